@@ -1,0 +1,143 @@
+"""The environment's configuration: the paper's defaults in one place.
+
+Every number the environment uses comes from `EnvConfig`; the Taichi env and the numpy reference read
+the same object. Units are in the comments.
+
+Reading of the paper's Table 1 (Shibata & Yamada), where it is ambiguous:
+- "When a horizontal wall is detected: +1/(10^2 x distance^3)": we read "horizontal" as "in the same
+  row as the previously inspected cell" (same building, same cell row `k // cell_h`), i.e. sweeping
+  sideways along a band of the facade. Any other new cell gets `1/(10^3 x distance^3)`.
+- "distance" is between the centres of the previously and the newly inspected cell, at least 1.0 m.
+  The first cell of an episode has no predecessor: it gets the "other" term with distance 1.0.
+- "Out of range / per step: -10^-3, -10^-6": -1e-3 once when the drone leaves the field (the episode
+  ends), -1e-6 on every step.
+- "When moving toward a distant target cell: alpha x 10 x normalised dot(a, b)", alpha = 1e-6 (Figure 7):
+  `toward_target` = 1e-5 times the cosine between the move made (a, 1 m) and the vector from the
+  drone to the target cell before the move (b). Negative when moving away; zero for turns and
+  blocked moves.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+TARGET_METHODS = ("A", "B", "C")
+OBS_PRESETS = ("paper",)
+
+
+@dataclass(frozen=True)
+class RewardScales:
+    """Named reward coefficients (paper Table 1)."""
+
+    same_row_cell: float = 1e-2
+    """New cell in the same row as the previous one: `same_row_cell / max(d, 1)^3`, d in metres."""
+    other_cell: float = 1e-3
+    """Any other new cell: `other_cell / max(d, 1)^3`."""
+    all_done: float = 1.0
+    """Once, when every cell of the city is inspected."""
+    out_of_range: float = -1e-3
+    """Once, when a move leaves the field (the episode ends)."""
+    per_step: float = -1e-6
+    """Every step."""
+    toward_target: float = 1e-5
+    """Times cos(move, drone-to-target) on each 1 m move: the paper's alpha = 1e-6 times 10."""
+
+
+REWARD_TERMS = ("cells", "all_done", "out_of_range", "per_step", "toward_target")
+"""Reward terms summed per episode and reported in the final statistics."""
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Rules, observation and reward settings of the inspection environment (paper defaults)."""
+
+    inspect_distance: float = 3.0
+    """Metres from the drone to the facade face its forward ray hits, at most, for the cell to count."""
+    one_building: bool = True
+    """Paper 3.4: only cells of the current building count until it is complete."""
+    target_method: str = "C"
+    """Paper 3.1: A nearest to the drone every step; B nearest to the last inspected cell, kept until
+    inspected; C nearest to the drone, chosen again after each inspection."""
+    obs_preset: str = "paper"
+    """Observation layout; see `observation_layout`."""
+    ray_azimuths_deg: tuple[float, ...] = (-60.0, -30.0, 0.0, 30.0, 60.0)
+    """Ray azimuths around forward, degrees, positive to the left."""
+    ray_elevations_deg: tuple[float, ...] = (-30.0, 0.0, 30.0)
+    """Ray elevations, degrees, positive up."""
+    ray_range: float = 20.0
+    """Metres; a ray that meets no building within it reads 1.0."""
+    max_steps: int = 0
+    """Steps before an episode is truncated; 0 means `steps_per_cell` x the number of cells."""
+    steps_per_cell: int = 20
+    """Step budget per facade cell when `max_steps` is 0."""
+    rewards: RewardScales = field(default_factory=RewardScales)
+
+    def __post_init__(self) -> None:
+        if self.target_method not in TARGET_METHODS:
+            raise ValueError(f"target_method must be one of {TARGET_METHODS}, got {self.target_method!r}")
+        if self.obs_preset not in OBS_PRESETS:
+            raise ValueError(f"obs_preset must be one of {OBS_PRESETS}, got {self.obs_preset!r}")
+        if not self.inspect_distance > 0 or not self.ray_range > 0:
+            raise ValueError("inspect_distance and ray_range must be positive")
+        if self.max_steps < 0 or self.steps_per_cell < 1:
+            raise ValueError("max_steps must be >= 0 and steps_per_cell >= 1")
+        if not self.ray_azimuths_deg or not self.ray_elevations_deg:
+            raise ValueError("at least one ray azimuth and one elevation are needed")
+
+    @property
+    def n_rays(self) -> int:
+        return len(self.ray_azimuths_deg) * len(self.ray_elevations_deg)
+
+    def episode_steps(self, n_cells: int) -> int:
+        return self.max_steps or self.steps_per_cell * n_cells
+
+
+def ray_directions(cfg: EnvConfig) -> np.ndarray:
+    """World-frame unit ray directions, float32 `(4 yaws, n_rays, 3)`, elevation-major order."""
+    out = np.zeros((4, cfg.n_rays, 3), dtype=np.float64)
+    for yaw in range(4):
+        fwd = np.array([math.cos(yaw * math.pi / 2), math.sin(yaw * math.pi / 2)])
+        left = np.array([-fwd[1], fwd[0]])
+        r = 0
+        for el in cfg.ray_elevations_deg:
+            for az in cfg.ray_azimuths_deg:
+                e, a = math.radians(el), math.radians(az)
+                xy = math.cos(e) * (math.cos(a) * fwd + math.sin(a) * left)
+                out[yaw, r] = (xy[0], xy[1], math.sin(e))
+                r += 1
+    out[np.abs(out) < 1e-12] = 0.0  # exact zeros keep axis-aligned rays axis-aligned
+    return out.astype(np.float32)
+
+
+def inverse_directions(d: np.ndarray) -> np.ndarray:
+    """`1 / d` per component in float32, 0 where the component is 0 (the ray marchers multiply by it)."""
+    inv = np.zeros_like(d, dtype=np.float32)
+    nz = d != 0
+    inv[nz] = np.float32(1.0) / d[nz]
+    return inv
+
+
+def observation_layout(cfg: EnvConfig) -> list[tuple[str, slice, str]]:
+    """The observation vector slot by slot: (name, slice, normalisation)."""
+    if cfg.obs_preset == "paper":
+        r = cfg.n_rays
+        return [
+            ("position", slice(0, 3), "drone position (m) / field size per axis, in [0, 1)"),
+            ("yaw", slice(3, 4), "yaw / 360 deg: 0, 0.25, 0.5, 0.75"),
+            ("to_target", slice(4, 7), "target cell centre - drone (m) / field size per axis, in (-1, 1)"),
+            ("rays", slice(7, 7 + r), f"distance to the first building along each ray / {cfg.ray_range} m; 1 = none"),
+        ]
+    raise ValueError(cfg.obs_preset)
+
+
+def obs_dim(cfg: EnvConfig) -> int:
+    return observation_layout(cfg)[-1][1].stop
+
+
+FINAL_STATS = ("success", "coverage", "path_length_m", "steps", "collisions", "return") + tuple(
+    f"reward_{t}" for t in REWARD_TERMS
+)
+"""Columns of the per-episode statistics an env exposes on the step an episode ends."""

@@ -1,0 +1,423 @@
+"""The batched inspection environment: N drones in one voxelised city, stepped by one Taichi kernel.
+
+Step order per env (one parallel loop over envs): action -> move or collide -> inspect with the forward
+ray -> rewards -> dones -> on done, record the final statistics and reset (auto-reset) -> observation.
+The observation returned for a finished env is the first one of its next episode (Gymnasium's
+same-step auto-reset); `final` holds the finished episode's statistics on that step, and `pose` the pose
+the action reached before the reset (what a route records).
+
+Zero copy: actions, observations, rewards, terminated, truncated, final statistics and poses are torch
+tensors allocated once; the kernel takes them as `ti.types.ndarray()` and writes in place. `step()`
+accepts other tensors of the same shape (for example views of a rollout buffer) to write into instead.
+"""
+
+
+from dataclasses import dataclass
+
+import numpy as np
+import taichi as ti
+import torch
+
+from .city import City
+from .config import FINAL_STATS, REWARD_TERMS, EnvConfig, inverse_directions, obs_dim, ray_directions
+from .facades import DIRECTIONS, FacadeCells, build_facade_cells
+from .rays import MISS, VoxelGrid
+
+ACTIONS = ("forward", "backward", "left", "right", "up", "down", "turn_left", "turn_right")
+"""Discrete actions; moves are 1 m in the body frame, turns are 90 degrees."""
+
+MOVE_BODY = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1], [0, 0, 0], [0, 0, 0]])
+"""Per action: (forward, left, up) components of the move in voxels."""
+
+TURN = np.array([0, 0, 0, 0, 0, 0, 1, -1])
+"""Per action: change of the yaw index (+1 = 90 degrees to the left)."""
+
+STAT = {name: i for i, name in enumerate(FINAL_STATS)}
+TERM = {name: i for i, name in enumerate(REWARD_TERMS)}
+FIRST_TERM_STAT = len(FINAL_STATS) - len(REWARD_TERMS)
+
+
+@dataclass(frozen=True)
+class StepOutputs:
+    """The tensors one step writes: `(N, obs_dim)`, `(N,)` x 3, `(N, len(FINAL_STATS))`, `(N, 4)`."""
+
+    obs: torch.Tensor
+    reward: torch.Tensor
+    terminated: torch.Tensor
+    truncated: torch.Tensor
+    final: torch.Tensor
+    pose: torch.Tensor
+
+
+@ti.data_oriented
+class FacadeIndex:
+    """Facade cells in Taichi fields: centres, owners, rows, per-building ranges, face lookup."""
+
+    def __init__(self, cells: FacadeCells):
+        self.n = cells.n
+        self.n_buildings = cells.n_buildings
+        self.centre = ti.Vector.field(3, ti.f32, shape=cells.n)  # m
+        self.building = ti.field(ti.i32, shape=cells.n)
+        self.row = ti.field(ti.i32, shape=cells.n)
+        self.first = ti.field(ti.i32, shape=cells.n_buildings)
+        self.count = ti.field(ti.i32, shape=cells.n_buildings)
+        self.column_base = ti.field(ti.i32, shape=cells.column_base.shape)
+        self.slot_cell = ti.field(ti.i32, shape=len(cells.slot_cell))
+        self.centre.from_numpy(cells.centre)
+        self.building.from_numpy(cells.building)
+        self.row.from_numpy(cells.row)
+        self.first.from_numpy(cells.first)
+        self.count.from_numpy(cells.count)
+        self.column_base.from_numpy(cells.column_base)
+        self.slot_cell.from_numpy(cells.slot_cell)
+
+    @ti.func
+    def cell_of_face(self, v, normal_dir) -> ti.i32:
+        cell = -1
+        base = self.column_base[v[0], v[1], normal_dir]
+        if base >= 0:
+            cell = self.slot_cell[base + v[2]]
+        return cell
+
+
+@ti.data_oriented
+class InspectionEnv:
+    """`num_envs` drones inspecting the facades of one city; see the module docstring for the contract."""
+
+    def __init__(
+        self,
+        city: City,
+        num_envs: int,
+        cfg: EnvConfig | None = None,
+        device: str = "cpu",
+        building_order: list[int] | None = None,
+    ):
+        self.city, self.cfg, self.num_envs = city, cfg or EnvConfig(), num_envs
+        cfg = self.cfg
+        self.device = torch.device(device)
+        grid = city.voxelize()
+        self.cells = build_facade_cells(grid, city.cell)
+        self.voxels = VoxelGrid(grid)
+        self.index = FacadeIndex(self.cells)
+        self.n_cells, self.n_buildings = self.cells.n, self.cells.n_buildings
+        self.max_steps = cfg.episode_steps(self.n_cells)
+        self.obs_dim = obs_dim(cfg)
+        self.n_rays = cfg.n_rays
+        self.field_size = tuple(float(s) for s in city.size)
+
+        self.ray_dir = ti.Vector.field(3, ti.f32, shape=(4, cfg.n_rays))
+        self.ray_inv = ti.Vector.field(3, ti.f32, shape=(4, cfg.n_rays))
+        self.ray_dir.from_numpy(ray_directions(cfg))
+        self.ray_inv.from_numpy(inverse_directions(ray_directions(cfg)))
+        self.move_body = ti.Vector.field(3, ti.i32, shape=len(ACTIONS))
+        self.move_body.from_numpy(MOVE_BODY.astype(np.int32))
+        self.turn = ti.field(ti.i32, shape=len(ACTIONS))
+        self.turn.from_numpy(TURN.astype(np.int32))
+        self.directions = ti.Vector.field(2, ti.i32, shape=4)
+        self.directions.from_numpy(DIRECTIONS.astype(np.int32))
+        self.order = ti.field(ti.i32, shape=self.n_buildings)
+        self.use_order = ti.field(ti.i32, shape=())
+        self.start_building = ti.field(ti.i32, shape=())  # current building at episode start
+        self.start_target = ti.field(ti.i32, shape=())  # target cell at episode start
+        self.set_building_order(building_order)
+
+        n = num_envs
+        self.pos = ti.Vector.field(3, ti.i32, shape=n)  # voxel index; position in m is pos + 0.5
+        self.yaw = ti.field(ti.i32, shape=n)  # 0..3, x 90 degrees, 0 faces +x
+        # A cell is inspected in the current episode when its stamp equals the env's epoch (1..255):
+        # a reset only bumps the epoch, and clears the stamps once every 255 episodes.
+        self.inspected = ti.field(ti.u8, shape=(n, self.n_cells))
+        self.epoch = ti.field(ti.i32, shape=n)
+        self.remaining = ti.field(ti.i32, shape=n)  # cells left in the city
+        self.b_remaining = ti.field(ti.i32, shape=(n, self.n_buildings))  # cells left per building
+        self.current = ti.field(ti.i32, shape=n)  # building whose cells count now
+        self.order_pos = ti.field(ti.i32, shape=n)  # position of `current` in the building order
+        self.target = ti.field(ti.i32, shape=n)  # target cell (observation, toward-target reward)
+        self.last_cell = ti.field(ti.i32, shape=n)  # last inspected cell, -1 at episode start
+        self.steps = ti.field(ti.i32, shape=n)
+        self.path = ti.field(ti.i32, shape=n)  # metres flown (1 m per successful move)
+        self.collisions = ti.field(ti.i32, shape=n)
+        self.ep_return = ti.field(ti.f32, shape=n)
+        self.term_sum = ti.field(ti.f32, shape=(n, len(REWARD_TERMS)))
+
+        kw = dict(device=self.device)
+        self.actions = torch.zeros(n, dtype=torch.int32, **kw)
+        self.outputs = StepOutputs(
+            obs=torch.zeros(n, self.obs_dim, dtype=torch.float32, **kw),
+            reward=torch.zeros(n, dtype=torch.float32, **kw),
+            terminated=torch.zeros(n, dtype=torch.bool, **kw),
+            truncated=torch.zeros(n, dtype=torch.bool, **kw),
+            final=torch.zeros(n, len(FINAL_STATS), dtype=torch.float32, **kw),
+            pose=torch.zeros(n, 4, dtype=torch.int32, **kw),
+        )
+        self.reset()
+
+    # ------------------------------------------------------------------------------------ public API
+
+    def set_building_order(self, order: list[int] | None) -> None:
+        """Take buildings in this order (paper 4.3); None: next is the one nearest to the drone."""
+        if order is not None:
+            order = [int(b) for b in order]
+            if sorted(order) != list(range(self.n_buildings)):
+                raise ValueError(
+                    f"building_order must list each of the {self.n_buildings} buildings once, got {order}"
+                )
+            self.order.from_numpy(np.array(order, dtype=np.int32))
+        self.use_order[None] = order is not None
+        # Nothing is inspected at an episode's start, so its building and target are the same every time.
+        start = np.array(self.city.start_voxel, dtype=np.float32) + np.float32(0.5)
+        q = self.cells.centre - start
+        d2 = q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2]
+        first = int(np.argmin(d2))
+        building, target = int(self.cells.building[first]), first
+        if self.cfg.one_building and order is not None:
+            building = order[0]
+            lo = self.cells.first[building]
+            target = lo + int(np.argmin(d2[lo : lo + self.cells.count[building]]))
+        self.start_building[None], self.start_target[None] = building, target
+
+    def reset(self, obs: torch.Tensor | None = None) -> torch.Tensor:
+        """Reset every env to the start pose; write and return the first observations."""
+        obs = self.outputs.obs if obs is None else obs
+        self._reset_all(obs, *self._start_pose())
+        return obs
+
+    def step(self, actions: torch.Tensor, out: StepOutputs | None = None) -> StepOutputs:
+        """Apply one action per env (int32 `(N,)`); write the results into `out` (default: own buffers)."""
+        out = out or self.outputs
+        self._step(actions, out.obs, out.reward, out.terminated, out.truncated, out.final, out.pose,
+                   *self._start_pose())
+        return out
+
+    def inspected_flags(self, env: int) -> np.ndarray:
+        """Inspected flags of one env's current episode, bool `(n_cells,)` (a copy, for export)."""
+        return self.inspected.to_numpy()[env] == self.epoch.to_numpy()[env]
+
+    def current_pose(self) -> np.ndarray:
+        """Pose of every env now, int `(N, 4)`: voxel i, j, k and yaw index (a copy, not for the step path)."""
+        return np.concatenate([self.pos.to_numpy(), self.yaw.to_numpy()[:, None]], axis=1)
+
+    def _start_pose(self) -> tuple[int, int, int, int]:
+        sx, sy, sz = self.city.start_voxel
+        return sx, sy, sz, self.city.start_yaw_deg // 90
+
+    # ------------------------------------------------------------------------------------ kernels
+
+    @ti.kernel
+    def _reset_all(self, obs: ti.types.ndarray(), sx: ti.i32, sy: ti.i32, sz: ti.i32, syaw: ti.i32):
+        for e in range(self.num_envs):
+            self.reset_env(e, ti.math.ivec3(sx, sy, sz), syaw)
+            self.write_obs(e, obs)
+
+    @ti.kernel
+    def _step(
+        self,
+        actions: ti.types.ndarray(),
+        obs: ti.types.ndarray(),
+        reward: ti.types.ndarray(),
+        terminated: ti.types.ndarray(),
+        truncated: ti.types.ndarray(),
+        final: ti.types.ndarray(),
+        pose: ti.types.ndarray(),
+        sx: ti.i32,
+        sy: ti.i32,
+        sz: ti.i32,
+        syaw: ti.i32,
+    ):
+        for e in range(self.num_envs):
+            a = actions[e]
+            # --- move or collide
+            p = self.drone_position(e)
+            to_target = self.index.centre[self.target[e]] - p
+            f = self.directions[self.yaw[e]]
+            left = self.directions[(self.yaw[e] + 1) % 4]
+            mb = self.move_body[a]
+            delta = ti.math.ivec3(mb[0] * f[0] + mb[1] * left[0], mb[0] * f[1] + mb[1] * left[1], mb[2])
+            self.yaw[e] = (self.yaw[e] + self.turn[a] + 4) % 4
+            out_of_range = 0
+            moved = 0
+            if delta.any():
+                new = self.pos[e] + delta
+                if not self.voxels.inside(new):
+                    out_of_range = 1
+                elif self.voxels.occupied(new):
+                    self.collisions[e] += 1
+                else:
+                    self.pos[e] = new
+                    self.path[e] += 1
+                    moved = 1
+            self.steps[e] += 1
+            r_step = ti.f32(self.cfg.rewards.per_step)
+            self.term_sum[e, TERM["per_step"]] += r_step
+            r = r_step
+            if moved:
+                norm = to_target.norm()
+                if norm > 0:
+                    r_toward = ti.f32(self.cfg.rewards.toward_target) * (ti.cast(delta, ti.f32).dot(to_target) / norm)
+                    self.term_sum[e, TERM["toward_target"]] += r_toward
+                    r += r_toward
+            success = 0
+            if out_of_range:
+                r += ti.f32(self.cfg.rewards.out_of_range)
+                self.term_sum[e, TERM["out_of_range"]] += ti.f32(self.cfg.rewards.out_of_range)
+            else:
+                # --- inspect with the forward ray
+                cell = self.cell_in_view(e)
+                if cell >= 0:
+                    r_cell = self.inspect(e, cell)
+                    self.term_sum[e, TERM["cells"]] += r_cell
+                    r += r_cell
+                    if self.remaining[e] == 0:
+                        r += ti.f32(self.cfg.rewards.all_done)
+                        self.term_sum[e, TERM["all_done"]] += ti.f32(self.cfg.rewards.all_done)
+                        success = 1
+                    else:
+                        self.after_inspection(e, cell)
+                if ti.static(self.cfg.target_method == "A"):
+                    if not success:
+                        scope = self.current[e] if ti.static(self.cfg.one_building) else -1
+                        self.target[e] = self.nearest_cell_of(scope, self.drone_position(e), e)
+                        if ti.static(not self.cfg.one_building):
+                            self.current[e] = self.index.building[self.target[e]]
+            # --- dones and rewards
+            self.ep_return[e] += r
+            reward[e] = r
+            term = out_of_range or success
+            trunc = (not term) and self.steps[e] >= self.max_steps
+            terminated[e] = term
+            truncated[e] = trunc
+            pose[e, 0], pose[e, 1], pose[e, 2], pose[e, 3] = self.pos[e][0], self.pos[e][1], self.pos[e][2], self.yaw[e]
+            # --- auto-reset finished envs, recording the episode's statistics first
+            if term or trunc:
+                final[e, STAT["success"]] = ti.cast(success, ti.f32)
+                final[e, STAT["coverage"]] = 1.0 - ti.cast(self.remaining[e], ti.f32) / self.n_cells
+                final[e, STAT["path_length_m"]] = ti.cast(self.path[e], ti.f32)
+                final[e, STAT["steps"]] = ti.cast(self.steps[e], ti.f32)
+                final[e, STAT["collisions"]] = ti.cast(self.collisions[e], ti.f32)
+                final[e, STAT["return"]] = self.ep_return[e]
+                for t in ti.static(range(len(REWARD_TERMS))):
+                    final[e, FIRST_TERM_STAT + t] = self.term_sum[e, t]
+                self.reset_env(e, ti.math.ivec3(sx, sy, sz), syaw)
+            # --- observation
+            self.write_obs(e, obs)
+
+    # ------------------------------------------------------------------------------------ helpers
+
+    @ti.func
+    def drone_position(self, e) -> ti.math.vec3:
+        return ti.cast(self.pos[e], ti.f32) + 0.5
+
+    @ti.func
+    def reset_env(self, e, start, syaw):
+        self.pos[e] = start
+        self.yaw[e] = syaw
+        self.epoch[e] += 1
+        if self.epoch[e] > 255:
+            for c in range(self.n_cells):
+                self.inspected[e, c] = ti.u8(0)
+            self.epoch[e] = 1
+        for b in range(self.n_buildings):
+            self.b_remaining[e, b] = self.index.count[b]
+        for t in ti.static(range(len(REWARD_TERMS))):
+            self.term_sum[e, t] = 0.0
+        self.remaining[e] = self.n_cells
+        self.steps[e] = 0
+        self.path[e] = 0
+        self.collisions[e] = 0
+        self.ep_return[e] = 0.0
+        self.last_cell[e] = -1
+        self.order_pos[e] = 0
+        self.current[e] = self.start_building[None]
+        self.target[e] = self.start_target[None]
+
+    @ti.func
+    def is_inspected(self, e, c) -> ti.i32:
+        return ti.cast(self.inspected[e, c], ti.i32) == self.epoch[e]
+
+    @ti.func
+    def nearest_cell_of(self, b, p, e) -> ti.i32:
+        """Uninspected cell nearest to `p` (squared metres, ties to the lower index): of building `b`,
+        or of the whole city when `b` is -1. Returns -1 when there is none."""
+        lo, hi = 0, self.n_cells
+        if b >= 0:
+            lo = self.index.first[b]
+            hi = lo + self.index.count[b]
+        best, best_d2 = -1, ti.f32(MISS)
+        for c in range(lo, hi):
+            if not self.is_inspected(e, c):
+                q = self.index.centre[c] - p
+                d2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2]
+                if d2 < best_d2:
+                    best, best_d2 = c, d2
+        return best
+
+    @ti.func
+    def cell_in_view(self, e) -> ti.i32:
+        """New cell inspected by the forward ray this step, or -1 (paper 2.3 with the 3.4 restriction)."""
+        f = self.directions[self.yaw[e]]
+        d = ti.math.vec3(ti.cast(f[0], ti.f32), ti.cast(f[1], ti.f32), 0.0)
+        t, v, _axis = self.voxels.march(self.pos[e], d, d, ti.f32(self.cfg.inspect_distance))
+        cell = -1
+        if t <= self.cfg.inspect_distance:
+            c = self.index.cell_of_face(v, (self.yaw[e] + 2) % 4)
+            if c >= 0 and not self.is_inspected(e, c):
+                if ti.static(self.cfg.one_building):
+                    if self.index.building[c] == self.current[e]:
+                        cell = c
+                else:
+                    cell = c
+        return cell
+
+    @ti.func
+    def inspect(self, e, cell) -> ti.f32:
+        """Mark `cell` inspected and return its reward (Table 1, see `config`)."""
+        self.inspected[e, cell] = ti.cast(self.epoch[e], ti.u8)
+        self.remaining[e] -= 1
+        self.b_remaining[e, self.index.building[cell]] -= 1
+        coef = ti.f32(self.cfg.rewards.other_cell)
+        dist = ti.f32(1.0)
+        prev = self.last_cell[e]
+        if prev >= 0:
+            q = self.index.centre[cell] - self.index.centre[prev]
+            dist = ti.max(ti.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2]), 1.0)
+            if self.index.building[prev] == self.index.building[cell] and self.index.row[prev] == self.index.row[cell]:
+                coef = ti.f32(self.cfg.rewards.same_row_cell)
+        self.last_cell[e] = cell
+        return coef / (dist * dist * dist)
+
+    @ti.func
+    def after_inspection(self, e, cell):
+        """Advance the current building when it is complete, then choose the target (methods B, C)."""
+        p = self.drone_position(e)
+        if ti.static(self.cfg.one_building):
+            if self.b_remaining[e, self.current[e]] == 0:
+                if self.use_order[None]:
+                    k = self.order_pos[e] + 1
+                    while self.b_remaining[e, self.order[k]] == 0:
+                        k += 1
+                    self.order_pos[e] = k
+                    self.current[e] = self.order[k]
+                else:
+                    self.current[e] = self.index.building[self.nearest_cell_of(-1, p, e)]
+        scope = self.current[e] if ti.static(self.cfg.one_building) else -1
+        if ti.static(self.cfg.target_method == "B"):
+            if cell == self.target[e] or self.index.building[self.target[e]] != self.current[e]:
+                self.target[e] = self.nearest_cell_of(scope, self.index.centre[cell], e)
+        elif ti.static(self.cfg.target_method == "C"):
+            self.target[e] = self.nearest_cell_of(scope, p, e)
+        if ti.static(not self.cfg.one_building):
+            self.current[e] = self.index.building[self.target[e]]
+
+    @ti.func
+    def write_obs(self, e, obs: ti.template()):
+        """The `paper` observation preset; slot layout in `config.observation_layout`."""
+        p = self.drone_position(e)
+        to_target = self.index.centre[self.target[e]] - p
+        for a in ti.static(range(3)):
+            obs[e, a] = p[a] / self.field_size[a]
+            obs[e, 4 + a] = to_target[a] / self.field_size[a]
+        obs[e, 3] = ti.cast(self.yaw[e], ti.f32) * 0.25
+        rng = ti.f32(self.cfg.ray_range)
+        for r in ti.static(range(self.n_rays)):
+            t, _v, _axis = self.voxels.march(self.pos[e], self.ray_dir[self.yaw[e], r], self.ray_inv[self.yaw[e], r], rng)
+            obs[e, 7 + r] = ti.min(t, rng) / rng

@@ -1,0 +1,234 @@
+"""A slow, plain numpy reference of the environment's rules, to pin the Taichi env's behaviour.
+
+It implements the same contract as `env.InspectionEnv` (see that module) one drone at a time, with the
+plainest algorithms: a unit-step Amanatides-Woo DDA over the building-id grid, a dict from cell keys
+to cell indices, and `argmin` for the nearest cell. Arithmetic is float32 like the Taichi kernels.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .city import EMPTY, City
+from .config import FINAL_STATS, REWARD_TERMS, EnvConfig, inverse_directions, obs_dim, ray_directions
+from .facades import DIRECTIONS, build_facade_cells
+from .env import MOVE_BODY, TURN
+
+F32 = np.float32
+
+
+def march(grid: np.ndarray, start: np.ndarray, d: np.ndarray, max_t: float) -> tuple[float, np.ndarray | None]:
+    """Plain DDA from the centre of voxel `start` along unit `d`: (entry distance, voxel) of the first
+    building voxel within `max_t` metres, or (inf, None)."""
+    inv = inverse_directions(d)
+    o = start.astype(F32) + F32(0.5)
+    v = start.copy()
+    t = F32(0.0)
+    while True:
+        if not all(0 <= v[a] < grid.shape[a] for a in range(3)):
+            return float("inf"), None
+        if grid[v[0], v[1], v[2]] != EMPTY:
+            return float(t), v
+        times = []
+        for a in range(3):
+            if d[a] > 0:
+                times.append((F32(v[a] + 1) - o[a]) * inv[a])
+            elif d[a] < 0:
+                times.append((F32(v[a]) - o[a]) * inv[a])
+            else:
+                times.append(F32(np.inf))
+        axis = int(np.argmin(times))
+        if times[axis] > F32(max_t):
+            return float("inf"), None
+        t = times[axis]
+        v[axis] += 1 if d[axis] > 0 else -1
+
+
+class ReferenceEnv:
+    """Numpy twin of `InspectionEnv`: `step(actions)` returns a dict of arrays named like `StepOutputs`."""
+
+    def __init__(self, city: City, num_envs: int, cfg: EnvConfig | None = None,
+                 building_order: list[int] | None = None):
+        self.city, self.cfg, self.num_envs = city, cfg or EnvConfig(), num_envs
+        self.grid = city.voxelize()
+        self.cells = build_facade_cells(self.grid, city.cell)
+        c = self.cells
+        self.key_to_cell = {
+            (int(c.building[n]), int(c.direction[n]), int(c.plane[n]), int(c.u[n]), int(c.row[n])): n
+            for n in range(c.n)
+        }
+        self.n_cells = c.n
+        self.max_steps = self.cfg.episode_steps(c.n)
+        self.rays = ray_directions(self.cfg)
+        self.size = np.array(city.size, dtype=F32)
+        self.order = building_order
+        self.reset()
+
+    def reset(self) -> np.ndarray:
+        self.state = [self._fresh_state() for _ in range(self.num_envs)]
+        return np.stack([self._obs(s) for s in self.state])
+
+    def _fresh_state(self) -> dict:
+        s = {
+            "pos": np.array(self.city.start_voxel, dtype=np.int64),
+            "yaw": self.city.start_yaw_deg // 90,
+            "inspected": np.zeros(self.n_cells, dtype=bool),
+            "steps": 0, "path": 0, "collisions": 0, "ret": F32(0), "last": -1, "order_pos": 0,
+            "terms": {t: F32(0) for t in REWARD_TERMS},
+        }
+        p = self._position(s)
+        first = self._nearest(s, None, p)
+        if self.cfg.one_building:
+            s["current"] = self.order[0] if self.order is not None else int(self.cells.building[first])
+            s["target"] = self._nearest(s, s["current"], p)
+        else:
+            s["current"] = int(self.cells.building[first])
+            s["target"] = first
+        return s
+
+    @staticmethod
+    def _position(s: dict) -> np.ndarray:
+        return s["pos"].astype(F32) + F32(0.5)
+
+    def _nearest(self, s: dict, building: int | None, p: np.ndarray) -> int:
+        """Uninspected cell nearest to p (of `building`, or anywhere when None), lowest index on ties."""
+        candidates = ~s["inspected"]
+        if building is not None:
+            candidates &= self.cells.building == building
+        idx = np.flatnonzero(candidates)
+        q = self.cells.centre[idx] - p
+        d2 = q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2]
+        return int(idx[np.argmin(d2)])
+
+    def _cell_in_view(self, s: dict) -> int | None:
+        fwd = DIRECTIONS[s["yaw"]]
+        d = np.array([fwd[0], fwd[1], 0], dtype=F32)
+        t, v = march(self.grid, s["pos"], d, self.cfg.inspect_distance)
+        if v is None or t > self.cfg.inspect_distance:
+            return None
+        normal = (s["yaw"] + 2) % 4
+        plane, along = (v[0], v[1]) if DIRECTIONS[normal][0] != 0 else (v[1], v[0])
+        b = int(self.grid[v[0], v[1], v[2]])
+        key = (b, normal, int(plane), int(along) // self.city.cell[0], int(v[2]) // self.city.cell[1])
+        cell = self.key_to_cell.get(key)
+        if cell is None or s["inspected"][cell]:
+            return None
+        if self.cfg.one_building and self.cells.building[cell] != s["current"]:
+            return None
+        return cell
+
+    def _inspect(self, s: dict, cell: int) -> np.float32:
+        s["inspected"][cell] = True
+        rw = self.cfg.rewards
+        coef, dist = F32(rw.other_cell), F32(1.0)
+        prev = s["last"]
+        if prev >= 0:
+            q = self.cells.centre[cell] - self.cells.centre[prev]
+            dist = max(np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2]), F32(1.0))
+            same_row = (self.cells.building[prev] == self.cells.building[cell]
+                        and self.cells.row[prev] == self.cells.row[cell])
+            if same_row:
+                coef = F32(rw.same_row_cell)
+        s["last"] = cell
+        return coef / (dist * dist * dist)
+
+    def _after_inspection(self, s: dict, cell: int) -> None:
+        p = self._position(s)
+        if self.cfg.one_building and (s["inspected"][self.cells.building == s["current"]]).all():
+            if self.order is not None:
+                k = s["order_pos"] + 1
+                while s["inspected"][self.cells.building == self.order[k]].all():
+                    k += 1
+                s["order_pos"], s["current"] = k, self.order[k]
+            else:
+                s["current"] = int(self.cells.building[self._nearest(s, None, p)])
+        scope = s["current"] if self.cfg.one_building else None
+        if self.cfg.target_method == "B":
+            if cell == s["target"] or self.cells.building[s["target"]] != s["current"]:
+                s["target"] = self._nearest(s, scope, self.cells.centre[cell])
+        elif self.cfg.target_method == "C":
+            s["target"] = self._nearest(s, scope, p)
+        if not self.cfg.one_building:
+            s["current"] = int(self.cells.building[s["target"]])
+
+    def _obs(self, s: dict) -> np.ndarray:
+        p = self._position(s)
+        to_target = self.cells.centre[s["target"]] - p
+        rng = F32(self.cfg.ray_range)
+        rays = []
+        for d in self.rays[s["yaw"]]:
+            t, _ = march(self.grid, s["pos"], d, self.cfg.ray_range)
+            rays.append(min(F32(t), rng) / rng)
+        head = [p / self.size, [F32(s["yaw"]) * F32(0.25)], to_target / self.size]
+        out = np.concatenate(head + [np.array(rays, dtype=F32)]).astype(F32)
+        assert out.shape == (obs_dim(self.cfg),)
+        return out
+
+    def step(self, actions: np.ndarray) -> dict[str, np.ndarray]:
+        n = self.num_envs
+        out = {
+            "obs": np.zeros((n, obs_dim(self.cfg)), F32), "reward": np.zeros(n, F32),
+            "terminated": np.zeros(n, bool), "truncated": np.zeros(n, bool),
+            "final": np.zeros((n, len(FINAL_STATS)), F32), "pose": np.zeros((n, 4), np.int64),
+        }
+        rw = self.cfg.rewards
+        for e, s in enumerate(self.state):
+            a = int(actions[e])
+            p = self._position(s)
+            to_target = self.cells.centre[s["target"]] - p
+            fwd, left = DIRECTIONS[s["yaw"]], DIRECTIONS[(s["yaw"] + 1) % 4]
+            fb, lb, ub = MOVE_BODY[a]
+            delta = np.array([fb * fwd[0] + lb * left[0], fb * fwd[1] + lb * left[1], ub])
+            s["yaw"] = (s["yaw"] + TURN[a]) % 4
+            out_of_range = moved = False
+            if delta.any():
+                new = s["pos"] + delta
+                if not all(0 <= new[i] < self.city.size[i] for i in range(3)):
+                    out_of_range = True
+                elif self.grid[new[0], new[1], new[2]] != EMPTY:
+                    s["collisions"] += 1
+                else:
+                    s["pos"], moved = new, True
+                    s["path"] += 1
+            s["steps"] += 1
+            r = F32(rw.per_step)
+            s["terms"]["per_step"] += F32(rw.per_step)
+            if moved:
+                norm = np.sqrt(to_target @ to_target)
+                if norm > 0:
+                    r_toward = F32(rw.toward_target) * (delta.astype(F32) @ to_target / norm)
+                    s["terms"]["toward_target"] += r_toward
+                    r += r_toward
+            success = False
+            if out_of_range:
+                r += F32(rw.out_of_range)
+                s["terms"]["out_of_range"] += F32(rw.out_of_range)
+            else:
+                cell = self._cell_in_view(s)
+                if cell is not None:
+                    r_cell = self._inspect(s, cell)
+                    s["terms"]["cells"] += r_cell
+                    r += r_cell
+                    if s["inspected"].all():
+                        r += F32(rw.all_done)
+                        s["terms"]["all_done"] += F32(rw.all_done)
+                        success = True
+                    else:
+                        self._after_inspection(s, cell)
+                if self.cfg.target_method == "A" and not success:
+                    scope = s["current"] if self.cfg.one_building else None
+                    s["target"] = self._nearest(s, scope, self._position(s))
+                    if not self.cfg.one_building:
+                        s["current"] = int(self.cells.building[s["target"]])
+            s["ret"] += r
+            out["reward"][e] = r
+            term = out_of_range or success
+            trunc = not term and s["steps"] >= self.max_steps
+            out["terminated"][e], out["truncated"][e] = term, trunc
+            out["pose"][e] = [*s["pos"], s["yaw"]]
+            if term or trunc:
+                stats = [success, s["inspected"].mean(), s["path"], s["steps"], s["collisions"], s["ret"]]
+                out["final"][e] = stats + [s["terms"][t] for t in REWARD_TERMS]
+                s = self.state[e] = self._fresh_state()
+            out["obs"][e] = self._obs(s)
+        return out
