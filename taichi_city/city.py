@@ -1,8 +1,21 @@
 """City files: load, validate and voxelise a field of buildings.
 
-A city file is JSON (see the README for the format). Every building is a union of axis-aligned boxes
-with integer corners in metres. Loading refuses a bad file with one `CityError` whose message names the
-file, the building index and the field at fault, so a CLI can print it and exit without a traceback.
+A city file is JSON (see the README for the format). A building is one of
+- a box `{"min": [x, y, z], "max": [x, y, z]}` with integer corners in metres,
+- a union of boxes `{"boxes": [box, ...]}` (boxes of one building may overlap),
+- an extruded polygon `{"footprint": [[x, y], ...], "holes": [[[x, y], ...], ...], "height": h}` in local
+  metres (`holes` optional, `height` optional with default `DEFAULT_FOOTPRINT_HEIGHT_M`). A voxel column
+  belongs to it when the column's centre is inside the polygon and outside its holes (even-odd rule, a
+  centre on an edge counts for the polygon on its +x / +y side, so two polygons sharing an edge never
+  share a voxel); it is extruded from z = 0 to `height`.
+
+Buildings made of boxes keep at least 1 m from every other building. Two footprint buildings may touch
+(terraced rows) but not share voxels; a wall they share has no exposed face, hence no facade cells.
+Loading refuses a bad file with one `CityError` whose message names the file, the building index and the
+field at fault, so a CLI can print it and exit without a traceback.
+
+A footprint building also carries the boxes of its rasterised voxel columns (`Building.boxes`), so code
+that reads `boxes`, `bounds()` or `City.voxelize()` treats every kind of building alike.
 
 Voxels are 1 m cubes: voxel `(i, j, k)` covers `[i, i+1) x [j, j+1) x [k, k+1)`. The grid holds the
 building id of each voxel, or `EMPTY`.
@@ -30,10 +43,25 @@ EDGE_MARGIN_M = 1
 TOP_KEYS = {"name", "size", "cell", "start", "buildings"}
 OPTIONAL_TOP_KEYS = {"start_yaw_deg", "origin_lonlat", "description"}
 BOX_KEYS = {"min", "max"}
+FOOTPRINT_KEYS = {"footprint"}
+OPTIONAL_FOOTPRINT_KEYS = {"holes", "height"}
+
+DEFAULT_FOOTPRINT_HEIGHT_M = 8
+"""Height of a footprint building without `"height"`: the paper's 8 m."""
+
+Point = tuple[float, float]
+Ring = tuple[Point, ...]
 
 
 class CityError(ValueError):
-    """A city file that cannot be used, with a message naming the file and the field at fault."""
+    """A city file that cannot be used, with a message naming the file and the field at fault.
+
+    `building` is the index of the building at fault, or None when the problem is elsewhere.
+    """
+
+    def __init__(self, message: str, building: int | None = None):
+        super().__init__(message)
+        self.building = building
 
 
 @dataclass(frozen=True)
@@ -45,10 +73,76 @@ class Box:
 
 
 @dataclass(frozen=True)
+class Footprint:
+    """An extruded polygon: outer ring and holes in local metres (x east, y north), from z = 0 to `height`.
+
+    Rings are stored without a repeated closing vertex; their orientation does not matter.
+    """
+
+    outer: Ring
+    holes: tuple[Ring, ...] = ()
+    height: int = DEFAULT_FOOTPRINT_HEIGHT_M
+
+    def columns(self) -> np.ndarray:
+        """`(m, 2)` int64 voxel columns `(i, j)` whose centre `(i + .5, j + .5)` is inside, sorted."""
+        rings = [np.asarray(r, dtype=np.float64) for r in (self.outer, *self.holes)]
+        p0 = np.concatenate(rings)
+        p1 = np.concatenate([np.roll(r, -1, axis=0) for r in rings])
+        lo, hi = np.floor(p0.min(axis=0)).astype(int), np.ceil(p0.max(axis=0)).astype(int)
+        xc = np.arange(lo[0], hi[0]) + 0.5
+        found = []
+        for j in range(lo[1], hi[1]):
+            y = j + 0.5
+            # Edges crossing the row's centre line, half-open in y so a vertex is counted once.
+            crosses = (p0[:, 1] <= y) != (p1[:, 1] <= y)
+            a, b = p0[crosses], p1[crosses]
+            x_cross = a[:, 0] + (y - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
+            # Even-odd rule on the ray towards +x; a centre on an edge is outside on the edge's -x side.
+            inside = (x_cross[None, :] > xc[:, None]).sum(axis=1) % 2 == 1
+            i = xc[inside] - 0.5
+            found.append(np.stack([i, np.full_like(i, j)], axis=1))
+        cols = np.concatenate(found).astype(np.int64) if found else np.zeros((0, 2), np.int64)
+        return cols[np.lexsort((cols[:, 1], cols[:, 0]))]
+
+    def boxes(self) -> tuple[Box, ...]:
+        """The voxel columns merged into boxes: runs along y, joined across x where they repeat."""
+        by_column: dict[int, list[tuple[int, int]]] = {}
+        for i, j in self.columns().tolist():
+            runs = by_column.setdefault(i, [])
+            if runs and runs[-1][1] == j:
+                runs[-1] = (runs[-1][0], j + 1)
+            else:
+                runs.append((j, j + 1))
+        boxes: list[Box] = []
+        open_runs: dict[tuple[int, int], int] = {}  # run -> first column of the box it grows
+        prev = None
+        for i in sorted(by_column):
+            runs = set(by_column[i])
+            for run, first in list(open_runs.items()):
+                if i != prev + 1 or run not in runs:
+                    boxes.append(Box((first, run[0], 0), (prev + 1, run[1], self.height)))
+                    del open_runs[run]
+            for run in runs:
+                open_runs.setdefault(run, i)
+            prev = i
+        boxes += [Box((first, run[0], 0), (prev + 1, run[1], self.height)) for run, first in open_runs.items()]
+        return tuple(sorted(boxes, key=lambda b: (b.min, b.max)))
+
+
+@dataclass(frozen=True)
 class Building:
-    """A building: the union of its boxes (overlapping boxes of one building are allowed)."""
+    """A building: the union of its boxes (overlapping boxes of one building are allowed).
+
+    A footprint building keeps its polygon in `footprint`; its `boxes` are the polygon rasterised.
+    """
 
     boxes: tuple[Box, ...]
+    footprint: Footprint | None = None
+
+    @classmethod
+    def from_footprint(cls, footprint: Footprint) -> Building:
+        """The building of an extruded polygon (empty `boxes` when it covers no voxel centre)."""
+        return cls(footprint.boxes(), footprint)
 
     def bounds(self) -> Box:
         lo = tuple(min(b.min[a] for b in self.boxes) for a in range(3))
@@ -82,15 +176,17 @@ class City:
         return grid
 
     def to_json(self) -> dict[str, Any]:
-        """The city as a JSON-ready dict in the file format (boxes written as min/max or boxes)."""
+        """The city as a JSON-ready dict in the file format (a box, a union of boxes or a footprint)."""
 
         def box_json(b: Box) -> dict[str, list[int]]:
             return {"min": list(b.min), "max": list(b.max)}
 
-        buildings = [
-            box_json(b.boxes[0]) if len(b.boxes) == 1 else {"boxes": [box_json(x) for x in b.boxes]}
-            for b in self.buildings
-        ]
+        def building_json(b: Building) -> dict[str, Any]:
+            if b.footprint is not None:
+                return _footprint_json(b.footprint)
+            return box_json(b.boxes[0]) if len(b.boxes) == 1 else {"boxes": [box_json(x) for x in b.boxes]}
+
+        buildings = [building_json(b) for b in self.buildings]
         out: dict[str, Any] = {
             "name": self.name,
             "size": list(self.size),
@@ -101,6 +197,17 @@ class City:
         out.update(self.extra)
         out["buildings"] = buildings
         return out
+
+
+def _footprint_json(fp: Footprint) -> dict[str, Any]:
+    def ring(r: Ring) -> list[list[float | int]]:
+        return [[int(c) if float(c).is_integer() else c for c in p] for p in r]
+
+    out: dict[str, Any] = {"footprint": ring(fp.outer)}
+    if fp.holes:
+        out["holes"] = [ring(h) for h in fp.holes]
+    out["height"] = fp.height
+    return out
 
 
 # ------------------------------------------------------------------------------------------ loading
@@ -170,7 +277,7 @@ class _Validator:
 
     def fail(self, where: str, problem: str, building: int | None = None) -> None:
         prefix = f"buildings[{building}]." if building is not None else ""
-        raise CityError(f"{self.source}: {prefix}{where}: {problem}")
+        raise CityError(f"{self.source}: {prefix}{where}: {problem}", building)
 
     def keys(self, where: str, obj: dict, required: set[str], optional: set[str] = frozenset(), building=None):
         missing = sorted(required - obj.keys())
@@ -230,12 +337,104 @@ class _Validator:
             if not isinstance(raw["boxes"], list) or not raw["boxes"]:
                 self.fail("boxes", "must be a non-empty list of boxes", i)
             return Building(tuple(self.box(f"boxes[{n}].", b, size, i) for n, b in enumerate(raw["boxes"])))
+        if "footprint" in raw:
+            return self.footprint_building(i, raw, size)
         self.keys("", raw, BOX_KEYS, building=i)
         return Building((self.box("", raw, size, i),))
 
 
+    def ring(self, where: str, raw: Any, building: int) -> Ring:
+        """A polygon ring of at least 3 distinct [x, y] points, not crossing itself, of non-zero area."""
+        if not isinstance(raw, list) or len(raw) < 3:
+            self.fail(where, "must be a list of at least 3 [x, y] points", building)
+        points = [self.number_vector(f"{where}[{n}]", p, 2, building) for n, p in enumerate(raw)]
+        if len(points) > 3 and points[0] == points[-1]:
+            points.pop()  # a closed ring (GeoJSON style) repeats its first point
+        if len(set(points)) != len(points):
+            self.fail(where, "repeats a point", building)
+        ring = np.array(points)
+        if _ring_self_intersects(ring):
+            self.fail(where, "crosses or touches itself", building)
+        if _signed_area(ring) == 0:
+            self.fail(where, "has zero area", building)
+        return tuple(points)  # type: ignore[return-value]
+
+    def footprint_building(self, i: int, raw: dict, size: tuple[int, ...]) -> Building:
+        self.keys("", raw, FOOTPRINT_KEYS, OPTIONAL_FOOTPRINT_KEYS, building=i)
+        outer = self.ring("footprint", raw["footprint"], i)
+        raw_holes = raw.get("holes", [])
+        if not isinstance(raw_holes, list):
+            self.fail("holes", "must be a list of rings", i)
+        holes = tuple(self.ring(f"holes[{n}]", h, i) for n, h in enumerate(raw_holes))
+        outer_a = np.array(outer)
+        for n, h in enumerate(holes):
+            if not all(_inside_or_on(outer_a, p) for p in h):
+                self.fail(f"holes[{n}]", "is not inside the footprint", i)
+        height = raw.get("height", DEFAULT_FOOTPRINT_HEIGHT_M)
+        if isinstance(height, bool) or not isinstance(height, (int, float)) or height != int(height) or height < 1:
+            self.fail("height", f"must be a whole number of metres, at least 1, got {height!r}", i)
+        if height > size[2] - EDGE_MARGIN_M:
+            self.fail("height", f"{int(height)} m is closer than {EDGE_MARGIN_M} m to the ceiling {size[2]}", i)
+        building = Building.from_footprint(Footprint(outer, holes, int(height)))
+        if not building.boxes:
+            self.fail("footprint", "covers no voxel centre (a building needs at least one 1 m column)", i)
+        b = building.bounds()
+        for a, axis in enumerate("xy"):
+            if b.min[a] < EDGE_MARGIN_M or b.max[a] > size[a] - EDGE_MARGIN_M:
+                self.fail(
+                    "footprint",
+                    f"outside the field or closer than {EDGE_MARGIN_M} m to its edge along {axis} "
+                    f"(voxels {b.min[a]}..{b.max[a] - 1}, field {list(size)})",
+                    i,
+                )
+        return building
+
+
+def _signed_area(ring: np.ndarray) -> float:
+    x, y = ring[:, 0], ring[:, 1]
+    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+
+
+def _ring_self_intersects(ring: np.ndarray) -> bool:
+    """Whether two non-adjacent edges of a closed ring cross or touch (O(n^2), fine for buildings)."""
+    n = len(ring)
+    a, b = ring, np.roll(ring, -1, axis=0)
+
+    def orient(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
+        return np.sign((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
+
+    def on_segment(p: np.ndarray, q: np.ndarray, r: np.ndarray, o: np.ndarray) -> np.ndarray:
+        within = (np.minimum(p, q) <= r) & (r <= np.maximum(p, q))
+        return (o == 0) & within[..., 0] & within[..., 1]
+
+    a1, b1, a2, b2 = a[:, None], b[:, None], a[None], b[None]
+    a1, b1, a2, b2 = (np.broadcast_to(x, (n, n, 2)) for x in (a1, b1, a2, b2))
+    o1, o2, o3, o4 = orient(a1, b1, a2), orient(a1, b1, b2), orient(a2, b2, a1), orient(a2, b2, b1)
+    meet = ((o1 * o2 < 0) & (o3 * o4 < 0)) | on_segment(a1, b1, a2, o1) | on_segment(a1, b1, b2, o2) \
+        | on_segment(a2, b2, a1, o3) | on_segment(a2, b2, b1, o4)
+    i, j = np.triu_indices(n, k=1)
+    adjacent = (j == i + 1) | ((i == 0) & (j == n - 1))
+    return bool(np.any(meet[i, j] & ~adjacent))
+
+
+def _inside_or_on(ring: np.ndarray, p: Point) -> bool:
+    """Whether point `p` is inside the ring or on its boundary."""
+    a, b = ring, np.roll(ring, -1, axis=0)
+    d, w = b - a, np.asarray(p) - a
+    cross = d[:, 0] * w[:, 1] - d[:, 1] * w[:, 0]
+    t = np.einsum("ij,ij->i", w, d) / np.einsum("ij,ij->i", d, d)
+    if np.any((cross == 0) & (t >= 0) & (t <= 1)):
+        return True
+    crosses = (a[:, 1] <= p[1]) != (b[:, 1] <= p[1])
+    x_cross = a[crosses, 0] + (p[1] - a[crosses, 1]) * d[crosses, 0] / d[crosses, 1]
+    return bool(np.sum(x_cross > p[0]) % 2)
+
+
 def _check_separation(v: _Validator, buildings: tuple[Building, ...]) -> None:
-    """Refuse buildings whose boxes overlap or touch (closed boxes intersect), sweeping along x."""
+    """Refuse buildings whose boxes overlap or touch (closed boxes intersect), sweeping along x.
+
+    Two footprint buildings may touch: for such a pair only sharing voxels (open boxes intersect) fails.
+    """
     owner, lo, hi = [], [], []
     for b_id, b in enumerate(buildings):
         for box in b.boxes:
@@ -243,15 +442,23 @@ def _check_separation(v: _Validator, buildings: tuple[Building, ...]) -> None:
             lo.append(box.min)
             hi.append(box.max)
     owner_a, lo_a, hi_a = np.array(owner), np.array(lo), np.array(hi)
+    is_fp = np.array([buildings[o].footprint is not None for o in owner])
     order = np.argsort(lo_a[:, 0], kind="stable")
-    owner_a, lo_a, hi_a = owner_a[order], lo_a[order], hi_a[order]
+    owner_a, lo_a, hi_a, is_fp = owner_a[order], lo_a[order], hi_a[order], is_fp[order]
     # Candidates for box n are the later boxes whose x-min is at most box n's x-max.
     last = np.searchsorted(lo_a[:, 0], hi_a[:, 0], side="right")
     for n in range(len(owner_a)):
         m = np.arange(n + 1, last[n])
         if m.size == 0:
             continue
-        meet = np.all((lo_a[m] <= hi_a[n]) & (lo_a[n] <= hi_a[m]), axis=1) & (owner_a[m] != owner_a[n])
+        touch = np.all((lo_a[m] <= hi_a[n]) & (lo_a[n] <= hi_a[m]), axis=1)
+        share = np.all((lo_a[m] < hi_a[n]) & (lo_a[n] < hi_a[m]), axis=1)
+        both_fp = is_fp[m] & is_fp[n]
+        meet = np.where(both_fp, share, touch) & (owner_a[m] != owner_a[n])
         if meet.any():
-            a, b = sorted((int(owner_a[n]), int(owner_a[m[meet][0]])))
+            first = int(np.argmax(meet))
+            a, b = sorted((int(owner_a[n]), int(owner_a[m[first]])))
+            if both_fp[first]:
+                v.fail("footprint", f"shares voxels with building {a}; footprint buildings may touch but "
+                       "not overlap", b)
             v.fail("min/max", f"overlaps or touches building {a}; buildings need a gap of at least 1 m", b)
