@@ -26,11 +26,16 @@ from .rays import MISS, VoxelGrid
 ACTIONS = ("forward", "backward", "left", "right", "up", "down", "turn_left", "turn_right")
 """Discrete actions; moves are 1 m in the body frame, turns are 90 degrees."""
 
-MOVE_BODY = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1], [0, 0, 0], [0, 0, 0]])
-"""Per action: (forward, left, up) components of the move in voxels."""
+STAY = len(ACTIONS)
+"""A no-op used only when replaying recorded routes (a row that repeats the pose: a blocked move)."""
 
-TURN = np.array([0, 0, 0, 0, 0, 0, 1, -1])
-"""Per action: change of the yaw index (+1 = 90 degrees to the left)."""
+MOVE_BODY = np.array(
+    [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1], [0, 0, 0], [0, 0, 0], [0, 0, 0]]
+)
+"""Per action (and STAY): (forward, left, up) components of the move in voxels."""
+
+TURN = np.array([0, 0, 0, 0, 0, 0, 1, -1, 0])
+"""Per action (and STAY): change of the yaw index (+1 = 90 degrees to the left)."""
 
 STAT = {name: i for i, name in enumerate(FINAL_STATS)}
 TERM = {name: i for i, name in enumerate(REWARD_TERMS)}
@@ -109,9 +114,9 @@ class InspectionEnv:
         self.ray_inv = ti.Vector.field(3, ti.f32, shape=(4, cfg.n_rays))
         self.ray_dir.from_numpy(ray_directions(cfg))
         self.ray_inv.from_numpy(inverse_directions(ray_directions(cfg)))
-        self.move_body = ti.Vector.field(3, ti.i32, shape=len(ACTIONS))
+        self.move_body = ti.Vector.field(3, ti.i32, shape=len(MOVE_BODY))
         self.move_body.from_numpy(MOVE_BODY.astype(np.int32))
-        self.turn = ti.field(ti.i32, shape=len(ACTIONS))
+        self.turn = ti.field(ti.i32, shape=len(TURN))
         self.turn.from_numpy(TURN.astype(np.int32))
         self.directions = ti.Vector.field(2, ti.i32, shape=4)
         self.directions.from_numpy(DIRECTIONS.astype(np.int32))
@@ -197,6 +202,26 @@ class InspectionEnv:
         """Pose of every env now, int `(N, 4)`: voxel i, j, k and yaw index (a copy, not for the step path)."""
         return np.concatenate([self.pos.to_numpy(), self.yaw.to_numpy()[:, None]], axis=1)
 
+    def replay(self, actions: np.ndarray) -> np.ndarray:
+        """Fly env 0 through `actions` (int, may hold STAY) from the city's start pose with the env's own
+        rules, in one kernel launch, ignoring `max_steps`. Stops early at a terminal step.
+        Returns int32 `(T,)`: the cell inspected at each step, -1 for none, -2 after the episode ended."""
+        acts = torch.as_tensor(np.asarray(actions, dtype=np.int32), device=self.device)
+        cells = torch.full((len(acts),), -2, dtype=torch.int32, device=self.device)
+        self._replay(acts, cells, *self._start_pose())
+        return cells.cpu().numpy()
+
+    def episode_stats(self, env: int = 0) -> dict[str, float]:
+        """Statistics of env `env`'s current episode so far (named like FINAL_STATS, less success)."""
+        remaining = self.remaining.to_numpy()[env]
+        return {
+            "coverage": 1.0 - remaining / self.n_cells,
+            "path_length_m": float(self.path.to_numpy()[env]),
+            "steps": int(self.steps.to_numpy()[env]),
+            "collisions": int(self.collisions.to_numpy()[env]),
+            "return": float(self.ep_return.to_numpy()[env]),
+        }
+
     def _start_pose(self) -> tuple[int, int, int, int]:
         sx, sy, sz = self.city.start_voxel
         return sx, sy, sz, self.city.start_yaw_deg // 90
@@ -225,67 +250,13 @@ class InspectionEnv:
         syaw: ti.i32,
     ):
         for e in range(self.num_envs):
-            a = actions[e]
-            # --- move or collide
-            p = self.drone_position(e)
-            to_target = self.index.centre[self.target[e]] - p
-            f = self.directions[self.yaw[e]]
-            left = self.directions[(self.yaw[e] + 1) % 4]
-            mb = self.move_body[a]
-            delta = ti.math.ivec3(mb[0] * f[0] + mb[1] * left[0], mb[0] * f[1] + mb[1] * left[1], mb[2])
-            self.yaw[e] = (self.yaw[e] + self.turn[a] + 4) % 4
-            out_of_range = 0
-            moved = 0
-            if delta.any():
-                new = self.pos[e] + delta
-                if not self.voxels.inside(new):
-                    out_of_range = 1
-                elif self.voxels.occupied(new):
-                    self.collisions[e] += 1
-                else:
-                    self.pos[e] = new
-                    self.path[e] += 1
-                    moved = 1
-            self.steps[e] += 1
-            r_step = ti.f32(self.cfg.rewards.per_step)
-            self.term_sum[e, TERM["per_step"]] += r_step
-            r = r_step
-            if moved:
-                norm = to_target.norm()
-                if norm > 0:
-                    r_toward = ti.f32(self.cfg.rewards.toward_target) * (ti.cast(delta, ti.f32).dot(to_target) / norm)
-                    self.term_sum[e, TERM["toward_target"]] += r_toward
-                    r += r_toward
-            success = 0
-            if out_of_range:
-                r += ti.f32(self.cfg.rewards.out_of_range)
-                self.term_sum[e, TERM["out_of_range"]] += ti.f32(self.cfg.rewards.out_of_range)
-            else:
-                # --- inspect with the forward ray
-                cell = self.cell_in_view(e)
-                if cell >= 0:
-                    r_cell = self.inspect(e, cell)
-                    self.term_sum[e, TERM["cells"]] += r_cell
-                    r += r_cell
-                    if self.remaining[e] == 0:
-                        r += ti.f32(self.cfg.rewards.all_done)
-                        self.term_sum[e, TERM["all_done"]] += ti.f32(self.cfg.rewards.all_done)
-                        success = 1
-                    else:
-                        self.after_inspection(e, cell)
-                if ti.static(self.cfg.target_method == "A"):
-                    if not success:
-                        scope = self.current[e] if ti.static(self.cfg.one_building) else -1
-                        self.target[e] = self.nearest_cell_of(scope, self.drone_position(e), e)
-                        if ti.static(not self.cfg.one_building):
-                            self.current[e] = self.index.building[self.target[e]]
+            r, out_of_range, success, _cell = self.advance(e, actions[e])
             # --- dones and rewards
-            self.ep_return[e] += r
             reward[e] = r
             term = out_of_range or success
             trunc = (not term) and self.steps[e] >= self.max_steps
-            terminated[e] = term
-            truncated[e] = trunc
+            terminated[e] = ti.cast(term, ti.u1)
+            truncated[e] = ti.cast(trunc, ti.u1)
             pose[e, 0], pose[e, 1], pose[e, 2], pose[e, 3] = self.pos[e][0], self.pos[e][1], self.pos[e][2], self.yaw[e]
             # --- auto-reset finished envs, recording the episode's statistics first
             if term or trunc:
@@ -301,7 +272,80 @@ class InspectionEnv:
             # --- observation
             self.write_obs(e, obs)
 
+    @ti.kernel
+    def _replay(self, actions: ti.types.ndarray(), cells: ti.types.ndarray(), sx: ti.i32, sy: ti.i32,
+                sz: ti.i32, syaw: ti.i32):
+        for _ in range(1):  # one serial pass over time for env 0
+            self.reset_env(0, ti.math.ivec3(sx, sy, sz), syaw)
+            for t in range(actions.shape[0]):
+                _r, out_of_range, success, cell = self.advance(0, actions[t])
+                cells[t] = cell
+                if out_of_range or success:
+                    break
+
     # ------------------------------------------------------------------------------------ helpers
+
+    @ti.func
+    def advance(self, e, a):
+        """Apply action `a` to env `e`: move or collide, inspect, reward. Returns
+        `(reward, out_of_range, success, inspected cell or -1)`; no reset, no outputs."""
+        # --- move or collide
+        p = self.drone_position(e)
+        to_target = self.index.centre[self.target[e]] - p
+        f = self.directions[self.yaw[e]]
+        left = self.directions[(self.yaw[e] + 1) % 4]
+        mb = self.move_body[a]
+        delta = ti.math.ivec3(mb[0] * f[0] + mb[1] * left[0], mb[0] * f[1] + mb[1] * left[1], mb[2])
+        self.yaw[e] = (self.yaw[e] + self.turn[a] + 4) % 4
+        out_of_range = 0
+        moved = 0
+        if delta.any():
+            new = self.pos[e] + delta
+            if not self.voxels.inside(new):
+                out_of_range = 1
+            elif self.voxels.occupied(new):
+                self.collisions[e] += 1
+            else:
+                self.pos[e] = new
+                self.path[e] += 1
+                moved = 1
+        self.steps[e] += 1
+        r_step = ti.f32(self.cfg.rewards.per_step)
+        self.term_sum[e, TERM["per_step"]] += r_step
+        r = r_step
+        if moved:
+            norm = to_target.norm()
+            if norm > 0:
+                r_toward = ti.f32(self.cfg.rewards.toward_target) * (ti.cast(delta, ti.f32).dot(to_target) / norm)
+                self.term_sum[e, TERM["toward_target"]] += r_toward
+                r += r_toward
+        success = 0
+        cell = -1
+        if out_of_range:
+            r += ti.f32(self.cfg.rewards.out_of_range)
+            self.term_sum[e, TERM["out_of_range"]] += ti.f32(self.cfg.rewards.out_of_range)
+        else:
+            # --- inspect with the forward ray
+            cell = self.cell_in_view(e)
+            if cell >= 0:
+                r_cell = self.inspect(e, cell)
+                self.term_sum[e, TERM["cells"]] += r_cell
+                r += r_cell
+                if self.remaining[e] == 0:
+                    r += ti.f32(self.cfg.rewards.all_done)
+                    self.term_sum[e, TERM["all_done"]] += ti.f32(self.cfg.rewards.all_done)
+                    success = 1
+                else:
+                    self.after_inspection(e, cell)
+            if ti.static(self.cfg.target_method == "A"):
+                if not success:
+                    scope = self.current[e] if ti.static(self.cfg.one_building) else -1
+                    self.target[e] = self.nearest_cell_of(scope, self.drone_position(e), e)
+                    if ti.static(not self.cfg.one_building):
+                        self.current[e] = self.index.building[self.target[e]]
+        self.ep_return[e] += r
+        return r, out_of_range, success, cell
+
 
     @ti.func
     def drone_position(self, e) -> ti.math.vec3:
