@@ -401,7 +401,8 @@ def _ring_self_intersects(ring: np.ndarray) -> bool:
     a, b = ring, np.roll(ring, -1, axis=0)
 
     def orient(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
-        return np.sign((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
+        (qx, qy), (rx, ry) = (q - p).transpose(2, 0, 1), (r - p).transpose(2, 0, 1)
+        return np.sign(qx * ry - qy * rx)
 
     def on_segment(p: np.ndarray, q: np.ndarray, r: np.ndarray, o: np.ndarray) -> np.ndarray:
         within = (np.minimum(p, q) <= r) & (r <= np.maximum(p, q))

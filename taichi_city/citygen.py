@@ -94,7 +94,8 @@ class LayoutParams:
         if not 1 <= self.n_buildings <= MAX_BUILDINGS:
             raise CityGenError(f"the number of buildings must be 1 to {MAX_BUILDINGS}, got {self.n_buildings}")
         if min(self.size) < 2 * EDGE_MARGIN_M + 1:
-            raise CityGenError(f"every side of the field must be at least {2 * EDGE_MARGIN_M + 1} m, got {list(self.size)}")
+            raise CityGenError(f"every side of the field must be at least {2 * EDGE_MARGIN_M + 1} m, "
+                               f"got {list(self.size)}")
         if x * y * z > MAX_VOXELS:
             raise CityGenError(f"the field {list(self.size)} has {x * y * z:,} voxels, more than {MAX_VOXELS:,}")
         if self.style not in STYLES:
@@ -193,8 +194,8 @@ def _place_one(n: int, blocked: np.ndarray, params: LayoutParams, centres: np.nd
     if spot is None:
         raise CityGenError(
             f"only {n} of {params.n_buildings} buildings fitted: no free spot for a {w} x {d} m footprint "
-            f"in the {sx} x {sy} m field ({params.style} layout, gap {params.gap} m, margin {params.margin} m); ask for "
-            "fewer or smaller buildings, a larger field or a smaller gap"
+            f"in the {sx} x {sy} m field ({params.style} layout, gap {params.gap} m, margin {params.margin} m); "
+            "ask for fewer or smaller buildings, a larger field or a smaller gap"
         )
     x, y = spot
     g = params.gap
@@ -333,7 +334,8 @@ def curriculum_stages(city: City, counts: tuple[int, ...] = CURRICULUM_COUNTS) -
         return City(f"{city.name}_{name}", size, city.cell, city.start, city.start_yaw_deg, buildings,
                     {"description": note})
 
-    stages: list[tuple[str, City | None]] = [("three_walls", stage("three_walls", (three_walls(city.buildings[order[0]]),)))]
+    walls = three_walls(city.buildings[order[0]])
+    stages: list[tuple[str, City | None]] = [("three_walls", stage("three_walls", (walls,)))]
     for n in counts:
         name = f"{n}_building" + ("s" if n > 1 else "")
         stages.append((name, None if n == n_all else stage(name, tuple(city.buildings[i] for i in sorted(order[:n])))))

@@ -57,8 +57,9 @@ def test_sample_imports_to_the_bundled_city_and_round_trips(sample):
     assert len(courtyard.holes) == 1
     # Every footprint vertex maps back to the GeoJSON's longitude/latitude within the 1 cm rounding.
     origin = tuple(city.extra["origin_lonlat"])
-    rings = [poly[0] for f in sample["features"] for poly in
-             (f["geometry"]["coordinates"] if f["geometry"]["type"] == "MultiPolygon" else [f["geometry"]["coordinates"]])]
+    geometries = [f["geometry"] for f in sample["features"]]
+    rings = [poly[0] for g in geometries
+             for poly in (g["coordinates"] if g["type"] == "MultiPolygon" else [g["coordinates"]])]
     for b, ring in zip(city.buildings, rings):
         lon, lat = local_to_lonlat(*np.array(b.footprint.outer).T, origin)
         assert np.allclose(np.stack([lon, lat], 1), np.array(ring)[:-1], atol=2e-7, rtol=0)
@@ -90,7 +91,8 @@ def test_sample_hole_is_empty_and_terrace_walls_are_shared():
     (lambda d: d.update(features=[]), "has no features"),
     (lambda d: d["features"][2].update(geometry={"type": "Point", "coordinates": [139.7, 35.68]}),
      "features[2] (id 'terrace/3'): geometry type 'Point' is not a Polygon or MultiPolygon"),
-    (lambda d: d["features"][4]["geometry"].pop("coordinates"), "features[4] (id 'courtyard'): Polygon has no coordinates"),
+    (lambda d: d["features"][4]["geometry"].pop("coordinates"),
+     "features[4] (id 'courtyard'): Polygon has no coordinates"),
     (lambda d: d["features"][1].update(geometry=None), "features[1] (id 'terrace/2'): has no geometry"),
     (lambda d: d["features"][5]["properties"].update(height="tall"),
      "features[5] (id 'l_block'): property height must be a positive number, got 'tall'"),
@@ -119,8 +121,8 @@ def test_tiny_polygons_are_dropped_with_a_note():
 
 def test_cli_imports_and_rejects_a_bad_file(tmp_path):
     good, bad, out = tmp_path / "d.geojson", tmp_path / "bad.geojson", tmp_path / "d.json"
-    good.write_text(json.dumps(collection({"type": "Polygon", "coordinates": [square(2.35, 48.85), square(2.35003, 48.85003, 3e-5)]},
-                                          props={"building:levels": "4"})))
+    holed = {"type": "Polygon", "coordinates": [square(2.35, 48.85), square(2.35003, 48.85003, 3e-5)]}
+    good.write_text(json.dumps(collection(holed, props={"building:levels": "4"})))
     r = subprocess.run([sys.executable, "tools/city_gen.py", "--from-geojson", str(good), "-o", str(out)],
                        capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert r.returncode == 0, r.stderr

@@ -142,7 +142,8 @@ def run(args: argparse.Namespace) -> None:
                 write_city(city.to_json(), path, png)
             stages.append({"name": stage_name, "city": relative(path), "size": list(city.size),
                            "buildings": len(city.buildings)})
-            print(f"stage {k}: {stage_name:<13} {len(city.buildings):>3} buildings  {list(city.size)}  {relative(path)}")
+            print(f"stage {k}: {stage_name:<13} {len(city.buildings):>3} buildings  {list(city.size)}  "
+                  f"{relative(path)}")
         manifest = {"name": name, "description": f"The paper's curriculum (section 4.1) grown from "
                     f"{relative(args.curriculum_from)}; every stage keeps its buildings at their coordinates",
                     "stages": stages}
