@@ -1,0 +1,288 @@
+"""Facade sweep of one building, for any voxel shape, built one lattice step at a time.
+
+The sweep flies the ring of free voxels directly in front of the building's exposed faces (standoff 1:
+the voxel next to the face), one row of cells per loop, facing each face while passing it (sideways
+moves keep the yaw) and turning at corners. Standoff 1 is the shortest ring: around a rectilinear
+footprint the ring at standoff `s` is `8 (s - 1)` voxels longer than the one at standoff 1, and every
+voxel of it is free because the face is exposed.
+
+For each row of cells (a band of `cell_h` voxel layers) the sweep picks the altitude whose slots see
+the most cells still to inspect, then the one nearest to the next row, so consecutive loops are one
+or two voxels apart; leftover cells of the row (faces that exist only at another layer, e.g. a
+building whose height is odd) get a second, partial loop. Rows are taken bottom-up or top-down,
+whichever starts nearer to where the drone arrives, so alternate buildings alternate.
+
+Within a loop the drone steps to a neighbouring slot that still has a cell to see, preferring to keep
+its direction; when none is adjacent (a corner, the end of a wall), a small breadth-first search in the
+loop's plane finds the nearest one (around an outside corner that is 2 steps through the corner voxel);
+failing that, the shortest 3D path (`lattice.shortest_path`). Because the sweep tracks every cell the
+drone sees on the way (also from 2 or 3 voxels away, also while travelling in), it skips what is done.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from ..facades import DIRECTIONS, FacadeCells
+from .lattice import ViewTable, shortest_path
+
+BFS_RADIUS = 8
+"""Lattice steps the in-plane search for the next slot explores before falling back to 3D travel."""
+
+
+class RouteBuilder:
+    """The route as it is built: poses, moves, turns, and the cells of the watched building seen so far."""
+
+    def __init__(self, free: np.ndarray, start_pose: tuple[int, int, int, int]):
+        self.free = free
+        self.shape = free.shape
+        self.x, self.y, self.z, self.yaw = (int(v) for v in start_pose)
+        self.poses: list[tuple[int, int, int, int]] = [(self.x, self.y, self.z, self.yaw)]
+        self.watch: dict[int, int] = {}
+        self.seen = np.zeros(0, dtype=bool)
+        self.unseen = 0
+        self.unreachable: list[int] = []
+
+    # --------------------------------------------------------------------------------- recording
+
+    def key(self, x: int, y: int, z: int, yaw: int) -> int:
+        return ((x * self.shape[1] + y) * self.shape[2] + z) * 4 + yaw
+
+    def watch_building(self, watch: dict[int, int], n_cells: int) -> None:
+        """From now on, mark the cells of this building (pose key -> local cell) seen along the route."""
+        self.watch, self.seen, self.unseen = watch, np.zeros(n_cells, dtype=bool), n_cells
+
+    def _record(self) -> None:
+        self.poses.append((self.x, self.y, self.z, self.yaw))
+        c = self.watch.get(self.key(self.x, self.y, self.z, self.yaw))
+        if c is not None and not self.seen[c]:
+            self.seen[c] = True
+            self.unseen -= 1
+
+    def step_to(self, v: tuple[int, int, int]) -> None:
+        self.x, self.y, self.z = v
+        self._record()
+
+    def follow(self, path: list[tuple[int, int, int]]) -> None:
+        for v in path:
+            self.step_to(v)
+
+    def face(self, yaw: int) -> None:
+        """Turn in place to `yaw` (one or two 90 degree turns)."""
+        diff = (yaw - self.yaw) % 4
+        for _ in range({0: 0, 1: 1, 2: 2, 3: 1}[diff]):
+            self.yaw = (self.yaw + (1 if diff in (1, 2) else -1)) % 4
+            self._record()
+
+    def travel(self, target: tuple[int, int, int]) -> bool:
+        path = shortest_path(self.free, (self.x, self.y, self.z), target)
+        if path is None:
+            return False
+        self.follow(path)
+        return True
+
+    def array(self) -> np.ndarray:
+        return np.array(self.poses, dtype=np.int64)
+
+
+class BuildingSlots:
+    """The standoff-1 viewing poses of every building, grouped for the sweep, and the watch tables."""
+
+    def __init__(self, table: ViewTable, cells: FacadeCells):
+        self.cells = cells
+        b_of_entry = cells.building[table.cell]
+        order = np.argsort(b_of_entry, kind="stable")
+        self.b_sorted = b_of_entry[order]
+        self.key = table.key[order]
+        self.local = (table.cell[order] - cells.first[self.b_sorted]).astype(np.int64)
+        self.standoff = table.standoff[order]
+        pos = table.positions()[order]
+        self.pos = pos
+        self.yaw = (table.key[order] % 4).astype(np.int64)
+        self.bounds = np.searchsorted(self.b_sorted, np.arange(cells.n_buildings + 1))
+
+    def watch(self, b: int) -> dict[int, int]:
+        lo, hi = self.bounds[b], self.bounds[b + 1]
+        return dict(zip(self.key[lo:hi].tolist(), self.local[lo:hi].tolist()))
+
+    def slots(self, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`(m, 3)` positions, `(m,)` yaws and `(m,)` local cells of the standoff-1 poses of `b`."""
+        lo, hi = self.bounds[b], self.bounds[b + 1]
+        one = self.standoff[lo:hi] == 1
+        return self.pos[lo:hi][one], self.yaw[lo:hi][one], self.local[lo:hi][one]
+
+
+def sweep_building(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tuple[int, int] | None = None) -> None:
+    """Fly from the drone's pose until every cell of building `b` is seen (see the module docstring).
+
+    The caller has called `rb.watch_building` for `b`. `entry_xy`: the column to enter at (see
+    `choose_entries`); None for the slot nearest to the drone. Cells that no free path reaches (a
+    sealed cavity) are appended to `rb.unreachable` as global cell ids.
+    """
+    cells = slots.cells
+    pos, yaw, local = slots.slots(b)
+    if rb.unseen == 0 or len(pos) == 0:
+        return
+    row = cells.row[cells.first[b] + local]
+    bands = np.unique(row)
+    up = abs(rb.z - pos[:, 2].min()) <= abs(rb.z - pos[:, 2].max())
+    band_seq = bands if up else bands[::-1]
+    for n_band, band in enumerate(band_seq.tolist()):
+        in_band = row == band
+        while rb.unseen:
+            todo = in_band & ~rb.seen[local]
+            if not todo.any():
+                break
+            zs, z_index = np.unique(pos[todo, 2], return_inverse=True)
+            coverage = np.array([len(np.unique(local[todo][z_index == i])) for i in range(len(zs))])
+            # towards the next row: the first row of the sweep is flown at its far layer, the others at
+            # their near layer
+            toward = -zs if (up == (n_band == 0)) else zs
+            z = int(zs[np.lexsort((toward, -coverage))[0]])
+            at_z = todo & (pos[:, 2] == z)
+            _walk_plane(rb, pos[at_z], yaw[at_z], local[at_z], cells.first[b], len(bands) - n_band,
+                        entry_xy if n_band == 0 else None)
+        if rb.unseen == 0:
+            return
+
+
+def _walk_plane(rb: RouteBuilder, pos: np.ndarray, yaw: np.ndarray, local: np.ndarray, first: int,
+                loops_left: int = 1, entry_xy=None) -> None:
+    """Visit every slot of one altitude whose cell is unseen, following the ring (module docstring).
+
+    Arriving from elsewhere, the drone enters at the slot nearest by lattice distance, where a slot
+    in the middle of a wall (two slot neighbours) counts `loops_left` steps farther than the end of a
+    wall: a loop entered mid-wall must pass every corner to come back, one entered at an end passes
+    one corner fewer, and the following loops start where it stops. With `entry_xy`, the slot nearest
+    to that column is the entry instead."""
+    z = int(pos[0, 2])
+    targets: dict[tuple[int, int], list[tuple[int, int]]] = {}
+    for (x, y, _), w, c in zip(pos.tolist(), yaw.tolist(), local.tolist()):
+        targets.setdefault((x, y), []).append((w, c))
+    seen = rb.seen
+    plane_cells = np.unique(local).tolist()
+
+    def live(xy) -> bool:
+        return any(not seen[c] for _, c in targets.get(xy, ()))
+
+    last_dir = 0
+    while rb.unseen:
+        xy = (rb.x, rb.y)
+        if rb.z == z and live(xy):
+            todo = sorted({w for w, c in targets[xy] if not seen[c]}, key=lambda w: min((w - rb.yaw) % 4, (rb.yaw - w) % 4))
+            for w in todo:
+                rb.face(w)
+            targets.pop(xy)
+            continue
+        nxt = None
+        if rb.z == z:
+            for d in (last_dir, (last_dir + 1) % 4, (last_dir + 3) % 4, (last_dir + 2) % 4):
+                n = (xy[0] + int(DIRECTIONS[d, 0]), xy[1] + int(DIRECTIONS[d, 1]))
+                if live(n):
+                    nxt = d
+                    break
+        if nxt is not None:
+            rb.step_to((xy[0] + int(DIRECTIONS[nxt, 0]), xy[1] + int(DIRECTIONS[nxt, 1]), z))
+            last_dir = nxt
+            continue
+        if all(seen[c] for c in plane_cells):
+            return
+        path = _bfs_plane(rb.free, (rb.x, rb.y, rb.z), z, live) if rb.z == z else None
+        if path:
+            rb.follow(path)
+            last_dir = _direction(path[-2] if len(path) > 1 else (xy[0], xy[1], z), path[-1])
+            continue
+        remaining = [p for p in targets if live(p)]
+        if not remaining:
+            return
+        r = np.array(remaining)
+        d1 = np.abs(r[:, 0] - rb.x) + np.abs(r[:, 1] - rb.y) + abs(z - rb.z)
+        if rb.z != z or (rb.x, rb.y) not in targets:  # entering the plane from elsewhere
+            live_set = set(remaining)
+            mid = [sum((x + ux, y + uy) in live_set for ux, uy in ((1, 0), (0, 1), (-1, 0), (0, -1))) >= 2
+                   for x, y in remaining]
+            d1 = d1 + loops_left * np.array(mid, dtype=np.int64)
+            if entry_xy is not None:
+                d1 = d1 + (1 << 20) * (np.abs(r[:, 0] - entry_xy[0]) + np.abs(r[:, 1] - entry_xy[1]))
+            entry_xy = None
+        goal = tuple(int(v) for v in r[np.argmin(d1)])
+        if not rb.travel((goal[0], goal[1], z)):
+            for _, c in targets.pop(goal):
+                if not seen[c]:
+                    seen[c] = True
+                    rb.unseen -= 1
+                    rb.unreachable.append(first + c)
+
+
+def _direction(a, b) -> int:
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    for d, (ux, uy) in enumerate(DIRECTIONS.tolist()):
+        if (dx, dy) == (ux, uy):
+            return d
+    return 0
+
+
+def _bfs_plane(free: np.ndarray, start: tuple[int, int, int], z: int, goal, radius: int = BFS_RADIUS):
+    """Shortest in-plane path (start excluded) to the nearest pixel where `goal(xy)` holds, within
+    `radius` steps, or None."""
+    sx, sy = free.shape[0], free.shape[1]
+    parent = {(start[0], start[1]): None}
+    frontier = deque([(start[0], start[1], 0)])
+    while frontier:
+        x, y, d = frontier.popleft()
+        if d >= radius:
+            continue
+        for ux, uy in ((1, 0), (0, 1), (-1, 0), (0, -1)):
+            n = (x + ux, y + uy)
+            if n in parent or not (0 <= n[0] < sx and 0 <= n[1] < sy) or not free[n[0], n[1], z]:
+                continue
+            parent[n] = (x, y)
+            if goal(n):
+                path = []
+                while n != (start[0], start[1]):
+                    path.append((n[0], n[1], z))
+                    n = parent[n]
+                return path[::-1]
+            frontier.append((n[0], n[1], d + 1))
+    return None
+
+
+def choose_entries(slots: BuildingSlots, ids: list[int], start: tuple[int, int]) -> list[tuple[int, int] | None]:
+    """Per building of `ids`, the column where its sweep should start, by dynamic programming over the
+    sequence (Viterbi): candidates are the building's standoff-1 columns; a sweep ends next to where it
+    started, so consecutive buildings cost the Manhattan distance between their entry columns, plus
+    one step per loop for an entry in the middle of a wall (see `_walk_plane`)."""
+    out: list[tuple[int, int] | None] = []
+    prev = np.array([start], dtype=np.int64)
+    cost = np.zeros(1, dtype=np.int64)
+    back: list[np.ndarray] = []
+    cands: list[np.ndarray] = []
+    for b in ids:
+        pos, _, local = slots.slots(b)
+        if len(pos) == 0:
+            cands.append(np.zeros((0, 2), np.int64))
+            back.append(np.zeros(0, np.int64))
+            continue
+        xy = np.unique(pos[:, :2], axis=0)
+        n_loops = len(np.unique(slots.cells.row[slots.cells.first[b] + local]))
+        key = xy[:, 0] * (1 << 20) + xy[:, 1]
+        mid = np.zeros(len(xy), np.int64)
+        for ux, uy in ((1, 0), (0, 1), (-1, 0), (0, -1)):
+            mid += np.isin(key + ux * (1 << 20) + uy, key)
+        step = np.abs(prev[:, None, :] - xy[None, :, :]).sum(axis=2) + cost[:, None]
+        arg = np.argmin(step, axis=0)
+        cost = step[arg, np.arange(len(xy))] + n_loops * (mid >= 2)
+        back.append(arg)
+        cands.append(xy)
+        prev = xy
+    # walk back from the cheapest last entry
+    choice = int(np.argmin(cost)) if len(cost) else 0
+    for xy, arg in zip(reversed(cands), reversed(back)):
+        if len(xy) == 0:
+            out.append(None)
+            continue
+        out.append((int(xy[choice, 0]), int(xy[choice, 1])))
+        choice = int(arg[choice])
+    return out[::-1]
