@@ -1,0 +1,240 @@
+"""Classical planners: the view table against the reference env, the lower bound against brute force,
+orders against exhaustive search, and full-coverage routes on generated cities (numpy rule, reference
+env, and the Taichi env), plus CLI smoke runs."""
+
+import itertools
+import json
+import subprocess
+import sys
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from taichi_city.city import EMPTY, city_from_dict
+from taichi_city.citygen import LayoutParams, generate_city
+from taichi_city.config import EnvConfig
+from taichi_city.planners import ORDERS, PlanInput, lower_bound, plan_route, solve_order
+from taichi_city.planners.order import path_cost
+from taichi_city.reference import ReferenceEnv
+from taichi_city.routes import poses_to_actions
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def tiny(size, buildings, cell=(1, 2), start=(0.5, 0.5, 0.5)):
+    return city_from_dict({"name": "tiny", "size": list(size), "cell": list(cell), "start": list(start),
+                           "buildings": buildings})
+
+
+def box(lo, hi):
+    return {"min": list(lo), "max": list(hi)}
+
+
+TINY = {
+    "one box": tiny((6, 6, 3), [box((2, 2, 0), (3, 3, 2))]),
+    "two rows of cells": tiny((5, 5, 3), [box((2, 2, 0), (3, 3, 2))], cell=(1, 1)),
+    "2 m street": tiny((7, 5, 3), [box((1, 2, 0), (2, 3, 2)), box((4, 2, 0), (5, 3, 2))]),
+    "L": tiny((7, 7, 3), [{"boxes": [box((2, 2, 0), (4, 3, 2)), box((2, 3, 0), (3, 4, 2))]}]),
+}
+
+
+def generated(**kw):
+    return city_from_dict(generate_city(LayoutParams(**kw)))
+
+
+CITIES = {
+    "boxes": lambda: generated(n_buildings=5, size=(44, 44, 12), width=(3, 7), depth=(3, 7), height=(8, 8),
+                               margin=3, seed=1),
+    "mixed heights": lambda: generated(n_buildings=5, size=(44, 44, 16), width=(2, 7), depth=(2, 7),
+                                       height=(1, 13), margin=3, seed=2),
+    "L U courtyard": lambda: generated(n_buildings=4, size=(48, 48, 12), width=(5, 9), depth=(5, 9),
+                                       height=(3, 9), shapes=("L", "U", "courtyard"), margin=3, seed=3),
+    "3 m street grid": lambda: generated(n_buildings=8, size=(50, 50, 12), style="grid", block=10, street=3,
+                                         width=(4, 10), depth=(4, 10), height=(2, 10), gap=1, margin=3, seed=4),
+    "footprint with a hole": lambda: city_from_dict({
+        "name": "courtyard", "size": [30, 30, 10], "cell": [1, 2], "start": [0.5, 0.5, 0.5],
+        "buildings": [{"footprint": [[5, 5], [20, 5], [20, 18], [5, 18]], "holes": [[[9, 9], [15, 9], [15, 14], [9, 14]]],
+                       "height": 7},
+                      {"footprint": [[22, 5], [27, 5], [27, 12], [22, 12]], "height": 5}]}),
+}
+
+
+# ------------------------------------------------------------------------------------------ view rule
+
+
+def reference_views(city):
+    """(pose -> cell) for every free pose, from the reference env's own ray march."""
+    ref = ReferenceEnv(city, 1, EnvConfig(one_building=False))
+    views = {}
+    for v in np.argwhere(ref.grid == EMPTY):
+        for yaw in range(4):
+            s = {"pos": v.copy(), "yaw": yaw, "inspected": np.zeros(ref.n_cells, bool), "current": -1}
+            cell = ref._cell_in_view(s)
+            if cell is not None:
+                views[(*map(int, v), yaw)] = cell
+    return ref, views
+
+
+@pytest.mark.parametrize("name", ["2 m street", "L"])
+def test_view_table_matches_reference_env(name):
+    city = TINY[name]
+    _, views = reference_views(city)
+    inp = PlanInput.build(city)
+    poses = np.array([(*v, yaw) for v in np.argwhere(inp.grid == EMPTY) for yaw in range(4)])
+    seen = inp.table.cells_seen(poses)
+    expected = np.array([views.get(tuple(map(int, p)), -1) for p in poses])
+    np.testing.assert_array_equal(seen, expected)
+
+
+# ------------------------------------------------------------------------------------------ lower bound
+
+
+def brute_force_shortest(city) -> int:
+    """Exact shortest path length (moves; turns free) inspecting every cell, by 0-1 BFS over
+    (voxel, yaw, inspected set), without the one-building restriction (a relaxation)."""
+    ref, views = reference_views(city)
+    grid, full = ref.grid, (1 << ref.n_cells) - 1
+    start = (*city.start_voxel, city.start_yaw_deg // 90, 0)
+    dist = {start: 0}
+    queue = deque([start])
+    moves = [(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]
+    while queue:
+        state = queue.popleft()
+        x, y, z, yaw, mask = state
+        d = dist[state]
+        if mask == full:
+            return d
+        nexts = [((x, y, z, (yaw + t) % 4), 0) for t in (1, 3)]
+        for dx, dy, dz in moves:
+            v = (x + dx, y + dy, z + dz)
+            if all(0 <= v[a] < grid.shape[a] for a in range(3)) and grid[v] == EMPTY:
+                nexts.append(((*v, yaw), 1))
+        for pose, cost in nexts:
+            cell = views.get(pose)
+            new = (*pose, mask | (1 << cell) if cell is not None else mask)
+            if new not in dist or dist[new] > d + cost:
+                dist[new] = d + cost
+                (queue.appendleft if cost == 0 else queue.append)(new)
+    raise AssertionError("some cell cannot be inspected")
+
+
+@pytest.mark.parametrize("name", list(TINY))
+def test_lower_bound_below_brute_force_optimum(name):
+    city = TINY[name]
+    inp = PlanInput.build(city)
+    bound = lower_bound(inp)
+    best = brute_force_shortest(city)
+    plan = plan_route(city, "nn", inp=inp)
+    assert plan.coverage == 1.0
+    assert bound.total_m <= best <= plan.path_length_m
+    assert bound.total_m >= 0.7 * best, (bound, best)  # and not vacuous
+
+
+# ------------------------------------------------------------------------------------------ orders
+
+
+def test_orders_against_exhaustive_search():
+    rng = np.random.default_rng(0)
+    pts = rng.integers(0, 60, (8, 2))
+    D = np.abs(pts[:, None] - pts[None]).sum(axis=2)
+    best = min(path_cost(D, [0, *p]) for p in itertools.permutations(range(1, 8)))
+    costs = {}
+    for method in ORDERS:
+        order = solve_order(D, method, seed=0, time_limit_s=1.0)
+        assert sorted(order) == list(range(7))
+        costs[method] = path_cost(D, [0] + [b + 1 for b in order])
+    assert costs["ortools"] == best
+    assert costs["2opt"] <= costs["nn"] and costs["sa"] <= costs["nn"]
+
+
+# ------------------------------------------------------------------------------------------ routes
+
+
+@pytest.fixture(scope="module")
+def plans():
+    out = {}
+    for name, make in CITIES.items():
+        city = make()
+        inp = PlanInput.build(city)
+        out[name] = (city, inp, plan_route(city, "2opt", inp=inp), lower_bound(inp))
+    return out
+
+
+@pytest.mark.parametrize("name", list(CITIES))
+def test_routes_inspect_every_cell(plans, name):
+    city, inp, plan, bound = plans[name]
+    assert plan.coverage == 1.0 and not plan.unreachable
+    poses_to_actions(city, plan.poses, inp.grid)  # starts at the start, lattice steps, never in a building
+    assert bound.total_m <= plan.path_length_m
+
+
+@pytest.mark.parametrize("name", ["L U courtyard", "3 m street grid"])
+def test_routes_replay_in_reference_env(plans, name):
+    city, inp, plan, _ = plans[name]
+    ref = ReferenceEnv(city, 1, building_order=plan.order)
+    done = False
+    for action in poses_to_actions(city, plan.poses, inp.grid):
+        assert not done
+        out = ref.step(np.array([action]))
+        done = bool(out["terminated"][0])
+    assert done and out["final"][0, 0] == 1.0  # success: every cell inspected
+
+
+def test_route_replays_in_taichi_env(plans):
+    from taichi_city.env import InspectionEnv
+    from taichi_city.routes import replay_route
+
+    city, inp, plan, _ = plans["3 m street grid"]
+    env = InspectionEnv(city, 1, building_order=plan.order)
+    replay = replay_route(env, plan.poses)
+    assert replay.coverage == 1.0
+    assert replay.path_length_m == plan.path_length_m
+    np.testing.assert_array_equal(replay.inspected_step, plan.inspected_step)
+    assert env.episode_stats(0)["collisions"] == 0
+
+
+def test_travel_is_shortest_around_a_wall():
+    from taichi_city.planners import shortest_path
+
+    city = tiny((12, 12, 4), [box((5, 1, 0), (6, 11, 3))])
+    free = city.voxelize() == EMPTY
+    path = shortest_path(free, (3, 5, 0), (8, 5, 0))
+    assert len(path) == 5 + 2 * 3  # over the 3 m wall beats 12 m around it
+    assert all(free[v] for v in path)
+    assert all(np.abs(np.subtract(a, b)).sum() == 1 for a, b in zip([(3, 5, 0)] + path[:-1], path))
+
+
+# ------------------------------------------------------------------------------------------ CLIs
+
+
+def write_city(tmp_path, city):
+    path = tmp_path / "city.json"
+    path.write_text(json.dumps(city.to_json()))
+    return path
+
+
+def test_plan_route_cli(tmp_path):
+    city = write_city(tmp_path, CITIES["boxes"]())
+    out = tmp_path / "plan"
+    run = subprocess.run([sys.executable, str(ROOT / "tools" / "plan_route.py"), "--city", str(city), "--order", "sa",
+                          "--out", str(out), "--no-export"], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["coverage"] == 1.0 and summary["env_replay"]["coverage"] == 1.0
+    assert summary["path_length_m"] >= summary["lower_bound_m"]
+    order = json.loads((out / "order.json").read_text())["order"]
+    assert sorted(order) == list(range(5))
+    assert (out / "route.csv").read_text().startswith("step,x,y,z,yaw_deg")
+
+
+def test_evaluate_cli_classical_rows(tmp_path):
+    city = write_city(tmp_path, CITIES["boxes"]())
+    out = tmp_path / "eval"
+    run = subprocess.run([sys.executable, str(ROOT / "tools" / "evaluate.py"), "--city", str(city), "--flights", "2",
+                          "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    table = (out / "figure12.md").read_text()
+    assert "Lower bound" in table and "18,392.11" in table
+    assert (out / "figure12.csv").exists() and (out / "figure12.png").stat().st_size > 0

@@ -1,0 +1,106 @@
+"""Plan a classical inspection route: building order, lattice travel and facade sweeps; replay it in the env.
+
+    python tools/plan_route.py --city cities/paper60.json --order ortools --out runs/plan_paper60
+
+Writes into `--out`: `route.csv` (the route format of `taichi_city.routes`), `order.json`
+(`{"order": [building ids]}`, what `agents/ppo_taichi.py --building-order` reads), `summary.json`
+(coverage, path length, turns, steps, planning time, the lower bound and the gap to it, and the
+Taichi env's own replay of the route), and unless `--no-export`, the coverage export of
+`taichi_city.export` (coverage.ply, coverage.png, route.ply, ...).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from taichi_city.city import CityError, load_city  # noqa: E402
+from taichi_city.planners import ORDERS, PlanInput, lower_bound, plan_route  # noqa: E402
+from taichi_city.routes import write_route_csv  # noqa: E402
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--city", required=True, help="city JSON file")
+    p.add_argument("--order", choices=ORDERS, default="2opt",
+                   help="building order: nearest neighbour, simulated annealing, 2-opt + Or-opt, OR-Tools")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated annealing")
+    p.add_argument("--time-limit", type=float, default=None, help="OR-Tools search time in s (default: by size)")
+    p.add_argument("--no-export", action="store_true", help="skip coverage.ply / coverage.png")
+    p.add_argument("--renderer", default="auto", help="renderer of the export: auto, open3d, matplotlib, none")
+    p.add_argument("--no-env-replay", action="store_true", help="skip the Taichi env replay (numpy rule only)")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        city = load_city(args.city)
+    except CityError as e:
+        print(e, file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    inp = PlanInput.build(city)
+    plan = plan_route(city, args.order, seed=args.seed, time_limit_s=args.time_limit, inp=inp)
+    bound = lower_bound(inp)
+    write_route_csv(out / "route.csv", plan.poses)
+    (out / "order.json").write_text(json.dumps({"order": plan.order}))
+
+    summary = {
+        "city": str(args.city),
+        "order_method": args.order,
+        "seed": args.seed,
+        "buildings": inp.cells.n_buildings,
+        "cells": inp.cells.n,
+        "coverage": plan.coverage,
+        "path_length_m": plan.path_length_m,
+        "turns": plan.turns,
+        "steps": plan.steps,
+        "order_cost_m": plan.order_cost,
+        "unreachable_cells": len(plan.unreachable),
+        "planning_time_s": round(plan.timings["total_s"], 3),
+        "timings_s": {k: round(v, 3) for k, v in plan.timings.items()},
+        "lower_bound_m": bound.total_m,
+        "gap_to_lower_bound": plan.path_length_m / bound.total_m - 1 if bound.total_m else None,
+        "lower_bound": bound.as_dict(),
+    }
+    if not args.no_env_replay:
+        from taichi_city.env import InspectionEnv
+        from taichi_city.routes import replay_route
+        from taichi_city.runtime import init_taichi
+
+        t0 = time.perf_counter()
+        init_taichi("cpu")
+        env = InspectionEnv(city, 1, building_order=plan.order)
+        replay = replay_route(env, plan.poses)
+        stats = env.episode_stats(0)
+        summary["env_replay"] = {"coverage": replay.coverage, "path_length_m": replay.path_length_m,
+                                 "turns": replay.turns, "steps": replay.steps, "collisions": stats["collisions"],
+                                 "seconds": round(time.perf_counter() - t0, 2)}
+        inspected_step = replay.inspected_step
+    else:
+        inspected_step = plan.inspected_step
+    if not args.no_export:
+        from taichi_city.export import export_coverage
+
+        export_coverage(out, city, inspected_step >= 0, plan.poses, cells=inp.cells, grid=inp.grid,
+                        inspected_step=inspected_step, renderer=args.renderer,
+                        extra={"planner": f"sweep + {args.order}"})
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    env_cov = summary.get("env_replay", {}).get("coverage", plan.coverage)
+    print(f"{city.name}: sweep + {args.order}: {plan.path_length_m:,} m, {plan.turns:,} turns, {plan.steps:,} steps, "
+          f"coverage {env_cov:.4f} (env replay), lower bound {bound.total_m:,} m "
+          f"(+{summary['gap_to_lower_bound']:.1%}), planned in {plan.timings['total_s']:.2f} s -> {out}")
+    return 0 if env_cov == 1.0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
