@@ -1,0 +1,202 @@
+"""The paper's Figure 12 on one city: RL only, RL following the SA order, and the classical sweeps.
+
+    python tools/evaluate.py --city cities/paper60.json --flights 10 --out runs/eval_paper60
+    python tools/evaluate.py --city cities/paper60.json --checkpoint runs/.../agent.pt --flights 10 --out DIR
+
+Flights per column:
+- RL only / RL + SA (with `--checkpoint`): `agents/ppo_taichi.py --eval --stochastic --episodes N`, without
+  and with `--building-order` (the SA order of seed 0); what varies is the policy's sampled actions.
+- Sweep + SA: N flights with SA seeds 0..N-1 (the seed is what varies).
+- Sweep + NN, + 2-opt, + OR-Tools: deterministic, so one route, flown once; its N flights would be
+  identical, and the table says so (n = 1).
+Every classical route is replayed in the Taichi env with its building order; path, coverage and success
+come from that replay. Writes figure12.md, figure12.csv and figure12.png (bars: average, whiskers:
+shortest..longest, the lower bound as a line, the paper's two columns hatched).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from taichi_city.city import CityError, load_city  # noqa: E402
+from taichi_city.planners import PlanInput, lower_bound, plan_route  # noqa: E402
+
+PAPER = {
+    "RL only (A)": (18392.11, 17758.23, 18932.02),
+    "RL + SA (B)": (18444.81, 17132.19, 19263.37),
+}
+"""The paper's Figure 12, metres: average, shortest, longest over 10 flights on its 60 buildings."""
+
+CLASSICAL = (("Sweep + NN", "nn"), ("Sweep + SA", "sa"), ("Sweep + 2-opt", "2opt"), ("Sweep + OR-Tools", "ortools"))
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--city", required=True)
+    p.add_argument("--checkpoint", default=None, help="PPO checkpoint; without it only the classical rows run")
+    p.add_argument("--flights", type=int, default=10)
+    p.add_argument("--out", required=True)
+    p.add_argument("--device", default="cpu", help="device of the PPO evaluation")
+    p.add_argument("--time-limit", type=float, default=None, help="OR-Tools search time in s")
+    return p.parse_args(argv)
+
+
+def rl_flights(args, out: Path, order_file: Path | None, name: str) -> list[dict]:
+    """Run the PPO evaluation in a subprocess; its summary.json lists the episodes."""
+    folder = out / name
+    cmd = [sys.executable, str(ROOT / "agents" / "ppo_taichi.py"), "--eval", "--stochastic", "--checkpoint",
+           args.checkpoint, "--city", args.city, "--episodes", str(args.flights), "--out", str(folder),
+           "--device", args.device]
+    if order_file is not None:
+        cmd += ["--building-order", str(order_file)]
+    print("+", " ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True)
+    summary = json.loads((folder / "summary.json").read_text())
+    return [{"path_length_m": float(e["path_length_m"]), "coverage": float(e["coverage"]),
+             "success": bool(e["success"])} for e in summary["episodes"]]
+
+
+def classical_flights(city, inp, method: str, flights: int, env, time_limit) -> tuple[list[dict], list[int], str]:
+    from taichi_city.routes import replay_route
+
+    seeds = range(flights) if method == "sa" else range(1)
+    out, first_order = [], None
+    for seed in seeds:
+        plan = plan_route(city, method, seed=seed, time_limit_s=time_limit, inp=inp)
+        env.set_building_order(plan.order)
+        replay = replay_route(env, plan.poses)
+        out.append({"path_length_m": replay.path_length_m, "coverage": replay.coverage,
+                    "success": replay.coverage == 1.0, "plan_s": plan.timings["total_s"]})
+        first_order = first_order or plan.order
+    varies = "SA seed" if method == "sa" else "nothing (deterministic, flown once)"
+    return out, first_order, varies
+
+
+def column(flights: list[dict]) -> dict:
+    p = np.array([f["path_length_m"] for f in flights], dtype=float)
+    return {"n": len(p), "average": p.mean(), "shortest": p.min(), "longest": p.max(),
+            "coverage": float(np.mean([f["coverage"] for f in flights])),
+            "success": float(np.mean([f["success"] for f in flights]))}
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        city = load_city(args.city)
+    except CityError as e:
+        print(e, file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    from taichi_city.env import InspectionEnv
+    from taichi_city.runtime import init_taichi
+
+    init_taichi("cpu")
+    inp = PlanInput.build(city)
+    bound = lower_bound(inp)
+    env = InspectionEnv(city, 1)
+    cols: dict[str, dict] = {}
+    varies: dict[str, str] = {}
+    sa_order = None
+    for label, method in CLASSICAL:
+        flights, order, what = classical_flights(city, inp, method, args.flights, env, args.time_limit)
+        cols[label], varies[label] = column(flights), what
+        if method == "sa":
+            sa_order = order
+        print(f"{label}: {cols[label]['average']:,.1f} m over {cols[label]['n']} flight(s)", flush=True)
+    order_file = out / "sa_order.json"
+    order_file.write_text(json.dumps({"order": sa_order}))
+    if args.checkpoint:
+        cols = {"RL only (A)": column(rl_flights(args, out, None, "rl_only")),
+                "RL + SA (B)": column(rl_flights(args, out, order_file, "rl_sa")), **cols}
+        varies["RL only (A)"] = varies["RL + SA (B)"] = "sampled actions (stochastic policy)"
+    write_table(out, city.name, cols, varies, bound.total_m, args.flights)
+    return 0
+
+
+def write_table(out: Path, city_name: str, cols: dict[str, dict], varies: dict[str, str], bound: int, flights: int):
+    ref_name = "RL only (A)" if "RL only (A)" in cols else "Sweep + NN"
+    ref = cols[ref_name]
+    names = list(cols)
+    rows = [
+        ("Average (m)", [c["average"] for c in cols.values()], [p[0] for p in PAPER.values()]),
+        ("Shortest distance (m)", [c["shortest"] for c in cols.values()], [p[1] for p in PAPER.values()]),
+        ("Longest distance (m)", [c["longest"] for c in cols.values()], [p[2] for p in PAPER.values()]),
+        (f"Average ratio (÷ {ref_name})", [c["average"] / ref["average"] for c in cols.values()], [1.0, 1.002865]),
+        (f"Shortest ratio (÷ {ref_name})", [c["shortest"] / ref["shortest"] for c in cols.values()], [1.0, 0.964746]),
+        (f"Longest ratio (÷ {ref_name})", [c["longest"] / ref["longest"] for c in cols.values()], [1.0, 1.017502]),
+        ("Coverage", [c["coverage"] for c in cols.values()], [1.0, 1.0]),
+        ("Success", [c["success"] for c in cols.values()], [1.0, 1.0]),
+        ("Flights (n)", [c["n"] for c in cols.values()], [10, 10]),
+        ("Lower bound (m)", [bound] * len(cols), [None, None]),
+        ("Average / lower bound - 1", [c["average"] / bound - 1 for c in cols.values()], [None, None]),
+    ]
+
+    def fmt(v, row):
+        if v is None:
+            return ""
+        if row.startswith(("Average ratio", "Shortest ratio", "Longest ratio")):
+            return f"{v:.6f}"
+        if row in ("Coverage", "Success"):
+            return f"{v:.4f}"
+        if row.startswith("Average / lower"):
+            return f"{v:+.1%}"
+        if row == "Flights (n)":
+            return str(int(v))
+        return f"{v:,.2f}"
+
+    header = ["", *names, *[f"paper: {p}" for p in PAPER]]
+    md = [f"# Figure 12 on `{city_name}`", "",
+          f"{flights} flights requested per column; what varies between flights: " +
+          "; ".join(f"{k}: {v}" for k, v in varies.items()) + ". Paper columns: Shibata & Yamada, Figure 12, "
+          "their own 60-building city (for reference, not the same city unless this is paper60).", "",
+          "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    with (out / "figure12.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        for row, vals, paper in rows:
+            md.append("| " + " | ".join([row, *[fmt(v, row) for v in vals], *[fmt(v, row) for v in paper]]) + " |")
+            w.writerow([row, *vals, *["" if v is None else v for v in paper]])
+    text = "\n".join(md) + "\n"
+    (out / "figure12.md").write_text(text)
+    print(text)
+    plot(out / "figure12.png", city_name, cols, bound)
+
+
+def plot(path: Path, city_name: str, cols: dict[str, dict], bound: int):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = list(cols) + [f"paper: {p}" for p in PAPER]
+    avg = [c["average"] for c in cols.values()] + [p[0] for p in PAPER.values()]
+    lo = [c["average"] - c["shortest"] for c in cols.values()] + [p[0] - p[1] for p in PAPER.values()]
+    hi = [c["longest"] - c["average"] for c in cols.values()] + [p[2] - p[0] for p in PAPER.values()]
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    x = np.arange(len(labels))
+    bars = ax.bar(x, avg, yerr=[lo, hi], capsize=4, color=["#4c72b0"] * len(cols) + ["#cccccc"] * len(PAPER))
+    for b in bars[len(cols):]:
+        b.set_hatch("//")
+    ax.axhline(bound, color="#c44e52", ls="--", label=f"lower bound {bound:,} m")
+    ax.set_xticks(x, labels, rotation=20, ha="right")
+    ax.set_ylabel("path length (m)")
+    ax.set_title(f"Figure 12 on {city_name}: average, shortest..longest flight")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
