@@ -13,8 +13,15 @@ Hyperparameter defaults follow the paper's Table 2 (Shibata & Yamada, ML-Agents 
   minibatches (8,192 each).
 - The paper does not give num_epoch; we use ML-Agents' default of 3.
 - From CleanRL rather than the paper (ML-Agents has equivalents): separate actor and critic MLPs with
-  tanh, orthogonal init, per-minibatch advantage normalisation, clipped value loss, value coefficient
-  0.5, gradient norm clip 0.5.
+  tanh, orthogonal init, per-minibatch advantage normalisation, value coefficient 0.5, gradient norm
+  clip 0.5.
+
+What we changed for learning, not in the paper: the paper's rewards are tiny (1e-6 per step, 1e-3 for
+leaving the field), smaller than a freshly initialised critic's values, so the first advantages are the
+critic's noise: where it starts negative, ending the episode looks good and the policy learns to fly out
+of the field at once. So rewards are multiplied by `reward_scale` = 10 before learning (the optimal
+policy is the same; logged returns stay in the paper's units), the critic's last layer starts near zero
+(std 0.01), and the value loss is not clipped.
 
 Zero copy: the rollout storage is allocated once as `(num_steps, num_envs, ...)` tensors on the device,
 and the env kernel writes each step's observations, rewards, dones and final episode statistics straight
@@ -85,8 +92,8 @@ class Args:
     """ray azimuths of the observation, degrees (changes the observation layout)"""
     ray_elevations_deg: tuple[float, ...] = (-30.0, 0.0, 30.0)
     """ray elevations of the observation, degrees (changes the observation layout)"""
-    reward_scale: float = 1.0
-    """factor on every reward before learning (the env's own paper-scale rewards are what is logged)"""
+    reward_scale: float = 10.0
+    """factor on every reward before learning; the env keeps the paper's rewards, which are logged"""
 
     # --- the algorithm (paper Table 2 where it says)
     total_timesteps: int = 20_000_000
@@ -111,8 +118,8 @@ class Args:
     """normalise advantages per minibatch"""
     clip_coef: float = 0.2
     """PPO clip epsilon"""
-    clip_vloss: bool = True
-    """clip the value loss like the policy ratio"""
+    clip_vloss: bool = False
+    """clip the value loss like the policy ratio (off: it stalls the critic on returns of order 10)"""
     ent_coef: float = 0.01
     """entropy bonus beta"""
     vf_coef: float = 0.5
@@ -172,7 +179,7 @@ def mlp(n_in: int, hidden: int, layers: int, n_out: int, out_std: float) -> nn.S
 class Agent(nn.Module):
     def __init__(self, obs_dim: int, n_actions: int, hidden: int = 256, layers: int = 2):
         super().__init__()
-        self.critic = mlp(obs_dim, hidden, layers, 1, out_std=1.0)
+        self.critic = mlp(obs_dim, hidden, layers, 1, out_std=0.01)
         self.actor = mlp(obs_dim, hidden, layers, n_actions, out_std=0.01)
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
@@ -378,6 +385,7 @@ def train(args: Args, max_iterations: int | None = None) -> dict:
     recent: deque[tuple[int, int]] = deque()  # (episodes, successes) per iteration, for the curriculum
     timer = Timer(args.device)
     stats: dict = {}
+    history: list[tuple[int, float, dict]] = []  # (global step, wall time, timer totals) per iteration
     start_step, start_time = global_step, time.time()
     bar = tqdm(total=args.total_timesteps, initial=global_step, unit="step", disable=not args.progress,
                dynamic_ncols=True)
@@ -501,6 +509,7 @@ def train(args: Args, max_iterations: int | None = None) -> dict:
                 save_checkpoint(ckpt_path, agent, optimizer, args, cfg, global_step, iteration, stage)
             obs_buf[0].copy_(obs_buf[T])
             done_step, done_iteration = global_step, iteration
+            history.append((global_step, time.time(), dict(timer.total)))
     except KeyboardInterrupt:
         stop_reason = "interrupted"
     except FloatingPointError:
@@ -517,7 +526,7 @@ def train(args: Args, max_iterations: int | None = None) -> dict:
     writer.close()
     return {"stop": stop_reason, "global_step": global_step, "stage": stage, "timing": timer.total,
             "steps_timed": global_step - start_step, "wall_s": time.time() - start_time, "stats": stats,
-            "checkpoint": str(ckpt_path)}
+            "checkpoint": str(ckpt_path), "history": history}
 
 
 # ------------------------------------------------------------------------------------------ evaluation
