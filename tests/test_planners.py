@@ -219,10 +219,11 @@ def test_plan_route_cli(tmp_path):
     city = write_city(tmp_path, CITIES["boxes"]())
     out = tmp_path / "plan"
     run = subprocess.run([sys.executable, str(ROOT / "tools" / "plan_route.py"), "--city", str(city), "--order", "sa",
-                          "--out", str(out), "--no-export"], capture_output=True, text=True, timeout=300)
+                          "--out", str(out), "--no-export", "--no-env-replay"], capture_output=True, text=True,
+                         timeout=300)
     assert run.returncode == 0, run.stderr
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["coverage"] == 1.0 and summary["env_replay"]["coverage"] == 1.0
+    assert summary["coverage"] == 1.0  # the Taichi env replay is tested in-process above
     assert summary["path_length_m"] >= summary["lower_bound_m"]
     order = json.loads((out / "order.json").read_text())["order"]
     assert sorted(order) == list(range(5))

@@ -22,9 +22,9 @@ from taichi_city.city import city_from_dict, load_city  # noqa: E402
 from taichi_city.citygen import LayoutParams, generate_city  # noqa: E402
 from taichi_city.planners import ORDERS, PlanInput, lower_bound, plan_route  # noqa: E402
 
-BIG = LayoutParams(n_buildings=1000, size=(1000, 1000, 40), width=(8, 20), depth=(8, 20), height=(6, 30),
+BIG = LayoutParams(n_buildings=1000, size=(800, 800, 24), width=(8, 14), depth=(8, 14), height=(6, 16),
                    shapes=("box", "L", "U", "courtyard"), gap=6, margin=10, seed=0, name="generated1000")
-"""The 1,000-building city: mixed shapes and heights, 1 km x 1 km."""
+"""The 1,000-building city: paper-sized buildings (8..14 m footprints, 6..16 m tall) of mixed shapes."""
 SMALL = LayoutParams(n_buildings=6, size=(60, 60, 14), width=(4, 8), depth=(4, 8), height=(3, 10), margin=4,
                      seed=0, name="small")
 

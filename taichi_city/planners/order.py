@@ -272,14 +272,14 @@ def _or_move(path: list[int], pos: list[int], d, near, i: int, length: int) -> b
 def ortools_path(D: np.ndarray, time_limit_s: float | None = None) -> list[int]:
     """OR-Tools routing (Apache-2.0): a path from node 0 ending anywhere (a zero-cost dummy end node),
     started from our 2-opt/Or-opt path and improved by guided local search for `time_limit_s` seconds
-    (default: 1 s plus 0.02 s per building, at most 30 s). Near-exact for a few hundred buildings;
+    (default: 0.5 s plus 0.01 s per building, at most 30 s). Near-exact for a few hundred buildings;
     never worse than the path it starts from; our local search polishes its answer."""
     from ortools.constraint_solver import pywrapcp, routing_enums_pb2
 
     n = len(D)
     if n <= 2:
         return list(range(n))
-    time_limit_s = time_limit_s if time_limit_s is not None else min(30.0, 1.0 + 0.02 * (n - 1))
+    time_limit_s = time_limit_s if time_limit_s is not None else min(30.0, 0.5 + 0.01 * (n - 1))
     ext = np.zeros((n + 1, n + 1), dtype=np.int64)
     ext[:n, :n] = D
     manager = pywrapcp.RoutingIndexManager(n + 1, 1, [0], [n])
