@@ -68,8 +68,8 @@ class Args:
     """seed of torch, numpy, random and Taichi"""
     device: Literal["cpu", "cuda"] = "cpu"
     """where the env and the networks run"""
-    threads: int = 0
-    """torch CPU threads (0: torch's default)"""
+    threads: int = 1
+    """torch CPU threads (0: torch's default); on a small shared CPU one thread beside Taichi's is fastest"""
     progress: bool = True
     """show a tqdm progress bar"""
 
@@ -139,6 +139,10 @@ class Args:
     resume: str | None = None
     """checkpoint to go on from (networks, optimiser, step, stage, run name); other settings from the
     command line, so pass the same ones (a larger --total-timesteps extends the run)"""
+
+    init_from: str | None = None
+    """start a new run with the networks of this checkpoint (not its optimiser, step or stage), e.g. a
+    one-building policy for a later curriculum stage with --start-stage"""
 
     # --- evaluation
     eval: bool = False
@@ -362,6 +366,9 @@ def train(args: Args, max_iterations: int | None = None) -> dict:
         optimizer.load_state_dict(resume["optimizer"])
         global_step, iteration = resume["global_step"], resume["iteration"]
         print(f"resumed {args.resume}: step {global_step:,}, iteration {iteration}, stage {stage}")
+    elif args.init_from:
+        agent.load_state_dict(load_checkpoint(args.init_from, cfg)["agent"])
+        print(f"networks from {args.init_from}")
 
     writer = SummaryWriter(str(run_dir))
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(

@@ -30,7 +30,7 @@ TINY_CITY = {
 }
 N = 4
 SMALL = ["--num-envs", str(N), "--num-steps", "16", "--num-minibatches", "2", "--hidden", "32",
-         "--no-progress", "--checkpoint-every", "1"]
+         "--no-progress", "--checkpoint-every", "1", "--seed", "0"]  # seed 0 like conftest: one Taichi cache entry
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
@@ -89,7 +89,7 @@ def test_eval_writes_routes_and_summary(trained, city_file, tmp_path):
 
     out = tmp_path / "eval"
     r = run("--eval", "--checkpoint", str(trained), "--city", str(city_file), "--episodes", str(N),
-            "--out", str(out), "--stochastic")
+            "--out", str(out), "--stochastic", "--seed", "0")
     assert r.returncode == 0, r.stdout + r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert len(summary["episodes"]) == N and summary["policy"] == "stochastic"

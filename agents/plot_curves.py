@@ -1,0 +1,62 @@
+"""Learning curves from TensorBoard scalars into a PNG.
+
+    python agents/plot_curves.py runs/RUN [runs/RUN2 ...] --out docs/ppo_one_building.png
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import tyro  # noqa: E402
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # noqa: E402
+
+PANELS = (
+    ("charts/coverage", "coverage (mean of finished episodes)"),
+    ("charts/success_rate", "success rate (100% coverage)"),
+    ("charts/path_length_m", "path length (m)"),
+    ("charts/episodic_return", "return (paper reward units)"),
+    ("charts/curriculum_stage", "curriculum stage"),
+    ("losses/entropy", "policy entropy"),
+)
+
+
+@dataclass
+class PlotArgs:
+    runs: list[str]
+    """TensorBoard run folders, plotted one after the other (e.g. a run and the run that went on from it)"""
+    out: str = "docs/ppo_curve.png"
+    """PNG to write"""
+    title: str = ""
+    """figure title"""
+    labels: list[str] = field(default_factory=list)
+    """legend label per run (default: folder names)"""
+
+
+def main() -> None:
+    a = tyro.cli(PlotArgs)
+    fig, axes = plt.subplots(2, 3, figsize=(13, 6.5), sharex=True)
+    for r, run in enumerate(a.runs):
+        ea = EventAccumulator(run, size_guidance={"scalars": 0}).Reload()
+        label = a.labels[r] if r < len(a.labels) else run.rstrip("/").split("/")[-1]
+        for ax, (tag, name) in zip(axes.flat, PANELS):
+            if tag in ea.Tags()["scalars"]:
+                ev = ea.Scalars(tag)
+                ax.plot([e.step / 1e6 for e in ev], [e.value for e in ev], lw=1, label=label)
+            ax.set_title(name, fontsize=10)
+            ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("env steps (millions)")
+    if len(a.runs) > 1:
+        axes[0, 0].legend(fontsize=8)
+    fig.suptitle(a.title or "PPO on the Taichi inspection env")
+    fig.tight_layout()
+    fig.savefig(a.out, dpi=110)
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
