@@ -462,6 +462,6 @@ class InspectionEnv:
             obs[e, 4 + a] = to_target[a] / self.field_size[a]
         obs[e, 3] = ti.cast(self.yaw[e], ti.f32) * 0.25
         rng = ti.f32(self.cfg.ray_range)
-        for r in ti.static(range(self.n_rays)):
+        for r in range(self.n_rays):
             t, _v, _axis = self.voxels.march(self.pos[e], self.ray_dir[self.yaw[e], r], self.ray_inv[self.yaw[e], r], rng)
             obs[e, 7 + r] = ti.min(t, rng) / rng

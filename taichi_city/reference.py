@@ -19,29 +19,29 @@ F32 = np.float32
 
 def march(grid: np.ndarray, start: np.ndarray, d: np.ndarray, max_t: float) -> tuple[float, np.ndarray | None]:
     """Plain DDA from the centre of voxel `start` along unit `d`: (entry distance, voxel) of the first
-    building voxel within `max_t` metres, or (inf, None)."""
+    building voxel within `max_t` metres, or (inf, None). Ties go to the lowest axis."""
     inv = inverse_directions(d)
-    o = start.astype(F32) + F32(0.5)
-    v = start.copy()
+    o = [F32(c) + F32(0.5) for c in start]
+    v = [int(c) for c in start]
+    step = [1 if c > 0 else -1 if c < 0 else 0 for c in d]
     t = F32(0.0)
+    limit = F32(max_t)
     while True:
         if not all(0 <= v[a] < grid.shape[a] for a in range(3)):
             return float("inf"), None
         if grid[v[0], v[1], v[2]] != EMPTY:
-            return float(t), v
-        times = []
+            return float(t), np.array(v)
+        best, axis = F32(np.inf), -1
         for a in range(3):
-            if d[a] > 0:
-                times.append((F32(v[a] + 1) - o[a]) * inv[a])
-            elif d[a] < 0:
-                times.append((F32(v[a]) - o[a]) * inv[a])
-            else:
-                times.append(F32(np.inf))
-        axis = int(np.argmin(times))
-        if times[axis] > F32(max_t):
+            if step[a]:
+                boundary = v[a] + 1 if step[a] > 0 else v[a]
+                ta = (F32(boundary) - o[a]) * inv[a]
+                if ta < best:
+                    best, axis = ta, a
+        if best > limit:
             return float("inf"), None
-        t = times[axis]
-        v[axis] += 1 if d[axis] > 0 else -1
+        t = best
+        v[axis] += step[axis]
 
 
 class ReferenceEnv:

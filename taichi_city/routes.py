@@ -25,6 +25,11 @@ class RouteError(ValueError):
     """A route file that cannot be read or does not fit the city, naming the line at fault."""
 
 
+def _pose(p: np.ndarray) -> str:
+    """A voxel pose as people read it: metres and degrees."""
+    return f"({p[0] + 0.5:g}, {p[1] + 0.5:g}, {p[2] + 0.5:g}) m, yaw {int(p[3]) * 90} deg"
+
+
 def poses_to_rows(poses: np.ndarray) -> np.ndarray:
     """Voxel poses `(T, 4)` (i, j, k, yaw index) to route rows `(T, 5)`: step, x, y, z (m), yaw (deg)."""
     poses = np.asarray(poses)
@@ -100,17 +105,17 @@ def poses_to_actions(city: City, poses: np.ndarray, grid: np.ndarray | None = No
     poses = np.asarray(poses, dtype=np.int64)
     start = (*city.start_voxel, city.start_yaw_deg // 90)
     if tuple(int(v) for v in poses[0]) != start:
-        raise RouteError(f"{source}: line 2: the route starts at voxel pose {tuple(poses[0])}, "
-                         f"but the city {city.name!r} starts at {start}")
+        raise RouteError(f"{source}: line 2: the route starts at {_pose(poses[0])}, "
+                         f"but the city {city.name!r} starts at {_pose(start)}")
     index = {name: i for i, name in enumerate(ACTIONS)}
     actions = np.empty(len(poses) - 1, dtype=np.int32)
     for t in range(1, len(poses)):
         line = t + 2
         (i, j, k, yaw), prev = poses[t], poses[t - 1]
         if not (0 <= i < city.size[0] and 0 <= j < city.size[1] and 0 <= k < city.size[2]):
-            raise RouteError(f"{source}: line {line}: pose {tuple(poses[t])} is outside the field {city.size}")
+            raise RouteError(f"{source}: line {line}: pose {_pose(poses[t])} is outside the field {city.size} m")
         if grid[i, j, k] != EMPTY:
-            raise RouteError(f"{source}: line {line}: pose {tuple(poses[t])} is inside building {grid[i, j, k]}; "
+            raise RouteError(f"{source}: line {line}: pose {_pose(poses[t])} is inside building {grid[i, j, k]}; "
                              f"is this route for another city than {city.name!r}?")
         move = poses[t, :3] - prev[:3]
         turn = (yaw - prev[3]) % 4
@@ -131,7 +136,7 @@ def poses_to_actions(city: City, poses: np.ndarray, grid: np.ndarray | None = No
             else:
                 actions[t - 1] = index["right"]
         else:
-            raise RouteError(f"{source}: line {line}: from {tuple(prev)} to {tuple(poses[t])} is not one lattice "
+            raise RouteError(f"{source}: line {line}: from {_pose(prev)} to {_pose(poses[t])} is not one lattice "
                              "move or one 90 degree turn")
     return actions
 
