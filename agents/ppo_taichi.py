@@ -81,7 +81,8 @@ class Args:
     curriculum_threshold: float = 0.9
     """advance to the next stage when the success rate over the recent episodes reaches this"""
     curriculum_window: int = 256
-    """number of recent finished episodes the success rate is taken over"""
+    """at least this many finished episodes in the success-rate window (which spans at least one
+    episode step budget, `max_steps` env steps, so that slow episodes are counted as often as fast ones)"""
     start_stage: int = 0
     """curriculum stage to start from (a resumed run starts from its checkpoint's stage)"""
     building_order: str | None = None
@@ -389,7 +390,9 @@ def train(args: Args, max_iterations: int | None = None) -> dict:
             for t in range(T)]
     env.reset(obs_buf[0])
 
-    recent: deque[tuple[int, int]] = deque()  # (episodes, successes) per iteration, for the curriculum
+    # (episodes, successes) per iteration. The window spans at least max_steps env steps: all envs start
+    # together, so over a shorter one the finished episodes are mostly the fast ones (the successes).
+    recent: deque[tuple[int, int]] = deque()
     timer = Timer(args.device)
     stats: dict = {}
     history: list[tuple[int, float, dict]] = []  # (global step, wall time, timer totals) per iteration
@@ -438,11 +441,13 @@ def train(args: Args, max_iterations: int | None = None) -> dict:
                 for name in ("return", "success", "coverage", "path_length_m", "steps", "collisions"):
                     tag = {"return": "episodic_return", "success": "success_rate", "steps": "episodic_length"}.get(name, name)
                     writer.add_scalar(f"charts/{tag}", stats[name], global_step)
+                writer.add_scalar("charts/episodes", n_done, global_step)
                 for term in REWARD_TERMS:
                     writer.add_scalar(f"episode_reward/{term}", stats[f"reward_{term}"], global_step)
-                recent.append((n_done, round(stats["success"] * n_done)))
-                while sum(n for n, _ in recent) - recent[0][0] >= args.curriculum_window:
-                    recent.popleft()
+            recent.append((n_done, round(stats["success"] * n_done) if n_done else 0))
+            window_iters = math.ceil(env.max_steps / T)
+            while len(recent) > window_iters and sum(n for n, _ in recent) - recent[0][0] >= args.curriculum_window:
+                recent.popleft()
 
             # flatten the batch
             b_obs = obs_buf[:T].reshape(-1, D)
@@ -501,10 +506,11 @@ def train(args: Args, max_iterations: int | None = None) -> dict:
                 writer.add_scalar(f"perf/{part}_s", secs, global_step)
             n_recent = sum(n for n, _ in recent)
             success_rate = sum(s for _, s in recent) / n_recent if n_recent else 0.0
+            writer.add_scalar("charts/success_rate_window", success_rate, global_step)
             bar.update(N * T)
             bar.set_postfix(SPS=sps, stage=f"{stage}/{len(stages) - 1}", success=f"{success_rate:.2f}",
                             cov=f"{stats.get('coverage', 0):.2f}", refresh=False)
-            if n_recent >= args.curriculum_window and success_rate >= args.curriculum_threshold and stage + 1 < len(stages):
+            if len(recent) >= window_iters and n_recent >= args.curriculum_window and success_rate >= args.curriculum_threshold and stage + 1 < len(stages):
                 save_checkpoint(run_dir / f"stage{stage}.pt", agent, optimizer, args, cfg, global_step, iteration, stage)
                 stage += 1
                 tqdm.write(f"step {global_step:,}: success {success_rate:.2f} -> stage {stage} {stages[stage]['name']}")
