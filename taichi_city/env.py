@@ -123,6 +123,7 @@ class InspectionEnv:
         self.order = ti.field(ti.i32, shape=self.n_buildings)
         self.use_order = ti.field(ti.i32, shape=())
         self.start_building = ti.field(ti.i32, shape=())  # current building at episode start
+        self.start_order_pos = ti.field(ti.i32, shape=())  # its position in the building order
         self.start_target = ti.field(ti.i32, shape=())  # target cell at episode start
         self.set_building_order(building_order)
 
@@ -174,12 +175,15 @@ class InspectionEnv:
         q = self.cells.centre - start
         d2 = q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2]
         first = int(np.argmin(d2))
-        building, target = int(self.cells.building[first]), first
+        building, target, order_pos = int(self.cells.building[first]), first, 0
         if self.cfg.one_building and order is not None:
-            building = order[0]
+            # The first building in the order that has facade cells (a fully enclosed one has none).
+            order_pos = next(k for k, b in enumerate(order) if self.cells.count[b] > 0)
+            building = order[order_pos]
             lo = self.cells.first[building]
             target = lo + int(np.argmin(d2[lo : lo + self.cells.count[building]]))
         self.start_building[None], self.start_target[None] = building, target
+        self.start_order_pos[None] = order_pos
 
     def reset(self, obs: torch.Tensor | None = None) -> torch.Tensor:
         """Reset every env to the start pose; write and return the first observations."""
@@ -261,7 +265,7 @@ class InspectionEnv:
             # --- auto-reset finished envs, recording the episode's statistics first
             if term or trunc:
                 final[e, STAT["success"]] = ti.cast(success, ti.f32)
-                final[e, STAT["coverage"]] = 1.0 - ti.cast(self.remaining[e], ti.f32) / self.n_cells
+                final[e, STAT["coverage"]] = ti.cast(self.n_cells - self.remaining[e], ti.f32) / self.n_cells
                 final[e, STAT["path_length_m"]] = ti.cast(self.path[e], ti.f32)
                 final[e, STAT["steps"]] = ti.cast(self.steps[e], ti.f32)
                 final[e, STAT["collisions"]] = ti.cast(self.collisions[e], ti.f32)
@@ -370,7 +374,7 @@ class InspectionEnv:
         self.collisions[e] = 0
         self.ep_return[e] = 0.0
         self.last_cell[e] = -1
-        self.order_pos[e] = 0
+        self.order_pos[e] = self.start_order_pos[None]
         self.current[e] = self.start_building[None]
         self.target[e] = self.start_target[None]
 

@@ -78,8 +78,12 @@ class ReferenceEnv:
         }
         p = self._position(s)
         first = self._nearest(s, None, p)
-        if self.cfg.one_building:
-            s["current"] = self.order[0] if self.order is not None else int(self.cells.building[first])
+        if self.cfg.one_building and self.order is not None:
+            k = next(k for k, b in enumerate(self.order) if (self.cells.building == b).any())
+            s["order_pos"], s["current"] = k, self.order[k]
+            s["target"] = self._nearest(s, s["current"], p)
+        elif self.cfg.one_building:
+            s["current"] = int(self.cells.building[first])
             s["target"] = self._nearest(s, s["current"], p)
         else:
             s["current"] = int(self.cells.building[first])
