@@ -25,7 +25,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 TARGET_METHODS = ("A", "B", "C")
-OBS_PRESETS = ("paper",)
+OBS_PRESETS = ("paper", "body")
+
+TARGET_DISTANCE_SCALE_M = 10.0
+"""`body` preset: a target d metres away reads d / (d + TARGET_DISTANCE_SCALE_M), in [0, 1)."""
 
 
 @dataclass(frozen=True)
@@ -62,7 +65,8 @@ class EnvConfig:
     """Paper 3.1: A nearest to the drone every step; B nearest to the last inspected cell, kept until
     inspected; C nearest to the drone, chosen again after each inspection."""
     obs_preset: str = "paper"
-    """Observation layout; see `observation_layout`."""
+    """Observation layout: "paper" (world frame, paper Table 1) or "body" (drone frame, relative to the
+    target, independent of the field size); see `observation_layout`."""
     ray_azimuths_deg: tuple[float, ...] = (-60.0, -30.0, 0.0, 30.0, 60.0)
     """Ray azimuths around forward, degrees, positive to the left."""
     ray_elevations_deg: tuple[float, ...] = (-30.0, 0.0, 30.0)
@@ -128,6 +132,15 @@ def observation_layout(cfg: EnvConfig) -> list[tuple[str, slice, str]]:
             ("position", slice(0, 3), "drone position (m) / field size per axis, in [0, 1)"),
             ("yaw", slice(3, 4), "yaw / 360 deg: 0, 0.25, 0.5, 0.75"),
             ("to_target", slice(4, 7), "target cell centre - drone (m) / field size per axis, in (-1, 1)"),
+            ("rays", slice(7, 7 + r), f"distance to the first building along each ray / {cfg.ray_range} m; 1 = none"),
+        ]
+    if cfg.obs_preset == "body":
+        r = cfg.n_rays
+        return [
+            ("to_target_dir", slice(0, 3), "unit vector to the target cell centre in the drone frame (forward, left, up)"),
+            ("to_target_distance", slice(3, 4), f"d / (d + {TARGET_DISTANCE_SCALE_M:g} m), d the distance to the target"),
+            ("target_normal", slice(4, 6), "cos, sin of the target cell's outward normal relative to forward"),
+            ("altitude", slice(6, 7), "drone height (m) / field height"),
             ("rays", slice(7, 7 + r), f"distance to the first building along each ray / {cfg.ray_range} m; 1 = none"),
         ]
     raise ValueError(cfg.obs_preset)

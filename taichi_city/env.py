@@ -19,7 +19,15 @@ import taichi as ti
 import torch
 
 from .city import City
-from .config import FINAL_STATS, REWARD_TERMS, EnvConfig, inverse_directions, obs_dim, ray_directions
+from .config import (
+    FINAL_STATS,
+    REWARD_TERMS,
+    TARGET_DISTANCE_SCALE_M,
+    EnvConfig,
+    inverse_directions,
+    obs_dim,
+    ray_directions,
+)
 from .facades import DIRECTIONS, FacadeCells, build_facade_cells
 from .rays import MISS, VoxelGrid
 
@@ -64,6 +72,7 @@ class FacadeIndex:
         self.centre = ti.Vector.field(3, ti.f32, shape=cells.n)  # m
         self.building = ti.field(ti.i32, shape=cells.n)
         self.row = ti.field(ti.i32, shape=cells.n)
+        self.direction = ti.field(ti.i32, shape=cells.n)  # outward normal, as a yaw index
         self.first = ti.field(ti.i32, shape=cells.n_buildings)
         self.count = ti.field(ti.i32, shape=cells.n_buildings)
         self.column_base = ti.field(ti.i32, shape=cells.column_base.shape)
@@ -71,6 +80,7 @@ class FacadeIndex:
         self.centre.from_numpy(cells.centre)
         self.building.from_numpy(cells.building)
         self.row.from_numpy(cells.row)
+        self.direction.from_numpy(cells.direction)
         self.first.from_numpy(cells.first)
         self.count.from_numpy(cells.count)
         self.column_base.from_numpy(cells.column_base)
@@ -458,14 +468,30 @@ class InspectionEnv:
 
     @ti.func
     def write_obs(self, e, obs: ti.template()):
-        """The `paper` observation preset; slot layout in `config.observation_layout`."""
+        """Write env `e`'s observation; slot layouts in `config.observation_layout`."""
         p = self.drone_position(e)
-        to_target = self.index.centre[self.target[e]] - p
-        for a in ti.static(range(3)):
-            obs[e, a] = p[a] / self.field_size[a]
-            obs[e, 4 + a] = to_target[a] / self.field_size[a]
-        obs[e, 3] = ti.cast(self.yaw[e], ti.f32) * 0.25
+        target = self.target[e]
+        to_target = self.index.centre[target] - p
+        yaw = self.yaw[e]
+        if ti.static(self.cfg.obs_preset == "paper"):
+            for a in ti.static(range(3)):
+                obs[e, a] = p[a] / self.field_size[a]
+                obs[e, 4 + a] = to_target[a] / self.field_size[a]
+            obs[e, 3] = ti.cast(yaw, ti.f32) * 0.25
+        else:  # "body"
+            f = ti.cast(self.directions[yaw], ti.f32)
+            left = ti.cast(self.directions[(yaw + 1) % 4], ti.f32)
+            body = ti.math.vec3(to_target[0] * f[0] + to_target[1] * f[1],
+                                to_target[0] * left[0] + to_target[1] * left[1], to_target[2])
+            d = to_target.norm()
+            for a in ti.static(range(3)):
+                obs[e, a] = body[a] / d if d > 0 else 0.0
+            obs[e, 3] = d / (d + TARGET_DISTANCE_SCALE_M)
+            rel = ti.cast(self.directions[(self.index.direction[target] - yaw + 4) % 4], ti.f32)
+            obs[e, 4] = rel[0]
+            obs[e, 5] = rel[1]
+            obs[e, 6] = p[2] / self.field_size[2]
         rng = ti.f32(self.cfg.ray_range)
         for r in range(self.n_rays):
-            t, _v, _axis = self.voxels.march(self.pos[e], self.ray_dir[self.yaw[e], r], self.ray_inv[self.yaw[e], r], rng)
+            t, _v, _axis = self.voxels.march(self.pos[e], self.ray_dir[yaw, r], self.ray_inv[yaw, r], rng)
             obs[e, 7 + r] = ti.min(t, rng) / rng

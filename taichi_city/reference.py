@@ -10,7 +10,15 @@ from __future__ import annotations
 import numpy as np
 
 from .city import EMPTY, City
-from .config import FINAL_STATS, REWARD_TERMS, EnvConfig, inverse_directions, obs_dim, ray_directions
+from .config import (
+    FINAL_STATS,
+    REWARD_TERMS,
+    TARGET_DISTANCE_SCALE_M,
+    EnvConfig,
+    inverse_directions,
+    obs_dim,
+    ray_directions,
+)
 from .facades import DIRECTIONS, build_facade_cells
 from .env import MOVE_BODY, TURN
 
@@ -163,7 +171,15 @@ class ReferenceEnv:
         for d in self.rays[s["yaw"]]:
             t, _ = march(self.grid, s["pos"], d, self.cfg.ray_range)
             rays.append(min(F32(t), rng) / rng)
-        head = [p / self.size, [F32(s["yaw"]) * F32(0.25)], to_target / self.size]
+        if self.cfg.obs_preset == "paper":
+            head = [p / self.size, [F32(s["yaw"]) * F32(0.25)], to_target / self.size]
+        else:  # "body": the target in the drone's frame
+            fwd, left = DIRECTIONS[s["yaw"]].astype(F32), DIRECTIONS[(s["yaw"] + 1) % 4].astype(F32)
+            body = np.array([to_target[:2] @ fwd, to_target[:2] @ left, to_target[2]], dtype=F32)
+            d = np.sqrt(to_target @ to_target)
+            rel = DIRECTIONS[(self.cells.direction[s["target"]] - s["yaw"]) % 4].astype(F32)
+            head = [body / d if d > 0 else np.zeros(3, F32), [d / (d + F32(TARGET_DISTANCE_SCALE_M))], rel,
+                    [p[2] / self.size[2]]]
         out = np.concatenate(head + [np.array(rays, dtype=F32)]).astype(F32)
         assert out.shape == (obs_dim(self.cfg),)
         return out

@@ -134,3 +134,14 @@ def test_bad_routes_name_the_line(tmp_path, text, problem):
     with pytest.raises(RouteError) as err:
         replay_route(make_env(1), read_route_csv(path), source=str(path))
     assert problem in str(err.value)
+
+
+def test_body_observation_is_relative_to_the_drone():
+    env = make_env(1, obs_preset="body")
+    obs = env.outputs.obs[0]
+    # Target: the west face's cell, centre (3, 3.5, 1) m; the drone at (1.5, 3.5, 0.5) faces +x.
+    assert obs[:3].tolist() == pytest.approx([1.5 / 1.5811, 0.0, 0.5 / 1.5811], abs=1e-4)
+    assert obs[3] == pytest.approx(1.5811 / (1.5811 + 10), abs=1e-4)
+    assert obs[4:6].tolist() == [-1.0, 0.0]  # the wall faces the drone
+    out = act(env, "turn_left")  # facing +y: the target is on the right and its wall faces left (-x)
+    assert out.obs[0, 1] < -0.9 and out.obs[0, 4:6].tolist() == [0.0, 1.0]

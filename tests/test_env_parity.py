@@ -26,7 +26,8 @@ def assert_same(step: int, name: str, fast: np.ndarray, ref: np.ndarray) -> None
 CONFIGS = {
     "paper defaults (C, one building)": (EnvConfig(max_steps=150), None),
     "method A, one building, building order": (EnvConfig(target_method="A", max_steps=120), "reversed"),
-    "method B, any building": (EnvConfig(target_method="B", one_building=False, max_steps=200), None),
+    "method B, any building, body observation": (
+        EnvConfig(target_method="B", one_building=False, obs_preset="body", max_steps=200), None),
 }
 
 
