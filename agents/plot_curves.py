@@ -16,7 +16,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 PANELS = (
     ("charts/coverage", "coverage (mean of finished episodes)"),
-    ("charts/success_rate", "success rate (100% coverage)"),
+    ("charts/success_rate_window", "success rate (100% coverage), window >= 1 episode budget"),
     ("charts/path_length_m", "path length (m)"),
     ("charts/episodic_return", "return (paper reward units)"),
     ("charts/curriculum_stage", "curriculum stage"),
