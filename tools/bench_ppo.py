@@ -40,8 +40,8 @@ class BenchArgs:
     """rollout length"""
     iterations: int = 4
     """timed PPO iterations (after one warm-up)"""
-    threads: int = 0
-    """torch CPU threads (0: default)"""
+    threads: int = 1
+    """torch CPU threads (0: torch's default; 1 is the training default)"""
 
 
 def sync(device: str) -> None:
