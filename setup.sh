@@ -17,7 +17,9 @@ if [ ! -x .venv/bin/python ]; then
   echo "setup: creating .venv"
   python3 -m venv .venv
 fi
-stamp=.venv/.installed-$(sha1sum pyproject.toml | cut -c1-12)
+# Reinstall only when the dependency lists change (not for tool settings in pyproject.toml).
+deps=$(sed -n -e '/^dependencies = \[/,/^\]/p' -e '/^\[project.optional-dependencies\]/,/^$/p' pyproject.toml)
+stamp=.venv/.installed-$(printf '%s' "$deps" | sha1sum | cut -c1-12)
 if [ ! -f "$stamp" ]; then
   echo "setup: installing Python packages (torch CPU wheel pinned in pyproject.toml)"
   .venv/bin/pip install -q --upgrade pip

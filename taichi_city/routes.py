@@ -72,9 +72,13 @@ def read_route_csv(path: str | Path) -> np.ndarray:
             raise RouteError(f"{path}: line 1: missing column(s) {', '.join(missing)} (header: {','.join(header)})")
         col = [header.index(c) for c in ROUTE_COLUMNS]
         poses = []
+        blank_line = None  # blank lines may only trail, so that row t is always on line t + 2
         for line_no, row in enumerate(reader, start=2):
-            if not row:
+            if not any(cell.strip() for cell in row):
+                blank_line = blank_line or line_no
                 continue
+            if blank_line is not None:
+                raise RouteError(f"{path}: line {blank_line}: empty row inside the route")
             try:
                 values = [float(row[c]) for c in col]
             except (ValueError, IndexError):

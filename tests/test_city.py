@@ -122,3 +122,14 @@ def test_cli_refuses_a_bad_file_without_traceback(tmp_path):
     ok = subprocess.run([sys.executable, "-m", "taichi_city", "check", "cities/paper60.json"],
                         capture_output=True, text=True)
     assert ok.returncode == 0 and "9600 facade cells" in ok.stdout
+
+
+def test_cli_checks_every_file_and_manifests(tmp_path):
+    manifest = write(tmp_path, {"name": "m", "stages": [{"name": "s", "city": "cities/paper60.json",
+                                                          "size": [340, 390, 41]}]}, "manifest.json")
+    files = [str(manifest), "cities/curriculum_paper.json", "cities/paper60.json"]
+    res = subprocess.run([sys.executable, "-m", "taichi_city", "check", *files], capture_output=True, text=True)
+    assert res.returncode == 1 and "Traceback" not in res.stderr
+    assert "stages[0].size: [340, 390, 41] but cities/paper60.json is [340, 390, 40]" in res.stderr
+    assert "1 of 3 files refused" in res.stderr
+    assert "8 stages" in res.stdout and "9600 facade cells" in res.stdout

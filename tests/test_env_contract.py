@@ -114,6 +114,8 @@ def test_route_csv_round_trip_and_replay(tmp_path):
     write_route_csv(path, poses)
     assert path.read_text().splitlines()[:2] == ["step,x,y,z,yaw_deg", "0,1.5,3.5,0.5,0"]
     assert (read_route_csv(path) == poses).all()
+    path.write_text(path.read_text() + "\n\n")  # trailing blank lines are fine
+    assert (read_route_csv(path) == poses).all()
     replay = replay_route(env, poses)
     assert replay.inspected.sum() == 1 and replay.inspected_step.max() == 1
     assert replay.path_length_m == 2 and replay.turns == 1
@@ -127,6 +129,7 @@ def test_route_csv_round_trip_and_replay(tmp_path):
     ("step,x,y,z,yaw_deg\n0,1.5,3.5,0.5,0\n1,2.5,3.5,0.5,0\n2,3.5,3.5,0.5,0\n", "line 4: pose (3.5, 3.5, 0.5) m, yaw 0 deg is inside building 0"),
     ("step,x,y,z,yaw_deg\n0,1.5,3.5,0.5,0\n1,1.5,5.5,0.5,0\n", "line 3: from"),
     ("step,x,y,z,yaw_deg\n0,0.5,0.5,0.5,0\n", "line 2: the route starts"),
+    ("step,x,y,z,yaw_deg\n0,1.5,3.5,0.5,0\n\n1,1.5,3.5,0.5,90\n", "line 3: empty row"),
 ])
 def test_bad_routes_name_the_line(tmp_path, text, problem):
     path = tmp_path / "bad.csv"
