@@ -93,6 +93,8 @@ class Args:
     """ray azimuths of the observation, degrees (changes the observation layout)"""
     ray_elevations_deg: tuple[float, ...] = (-30.0, 0.0, 30.0)
     """ray elevations of the observation, degrees (changes the observation layout)"""
+    obs_preset: Literal["paper", "body"] = "paper"
+    """observation layout: the paper's world-frame one, or drone-frame relative to the target cell"""
     reward_scale: float = 10.0
     """factor on every reward before learning; the env keeps the paper's rewards, which are logged"""
 
@@ -223,7 +225,7 @@ def compute_gae(rewards, values, dones, next_value, gamma: float, lam: float) ->
 
 def env_config(args: Args) -> EnvConfig:
     return EnvConfig(steps_per_cell=args.steps_per_cell, ray_azimuths_deg=tuple(args.ray_azimuths_deg),
-                     ray_elevations_deg=tuple(args.ray_elevations_deg))
+                     ray_elevations_deg=tuple(args.ray_elevations_deg), obs_preset=args.obs_preset)
 
 
 def env_config_from_dict(d: dict) -> EnvConfig:
