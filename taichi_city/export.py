@@ -273,7 +273,8 @@ def export_coverage(
     grid to skip recomputing them; `inspected_step`: int per cell (-1 never), default 0 where inspected.
     `renderer`: "auto" (Open3D, matplotlib if it cannot start), "open3d", "matplotlib" or "none".
     `extra`: more fields for coverage.json. `log`: where the one-line renderer fallback notice goes.
-    Raises `ExportError` when the flags or poses do not fit the city.
+    Raises `ExportError` when the flags or poses do not fit the city, or when `renderer="open3d"`
+    cannot render.
     """
     if renderer not in RENDERERS:
         raise ExportError(f"renderer must be one of {RENDERERS}, got {renderer!r}")
@@ -328,7 +329,7 @@ def export_coverage(
             if reason is None:
                 used = "open3d"
             elif renderer == "open3d":
-                raise RuntimeError(f"Open3D offscreen rendering failed: {reason}")
+                raise ExportError(f"Open3D offscreen rendering failed: {reason}")
             else:
                 log(f"Open3D offscreen rendering is not available here ({reason}); drew the pictures with matplotlib")
         if used is None:

@@ -137,6 +137,15 @@ def test_help_explains_every_option():
                 "--street", "--clusters", "--spread", "--start", "--cell", "--default-height", "--headroom",
                 "--stage-dir", "--no-png", "--name"):
         assert opt in r.stdout
+    assert "(default: None)" not in r.stdout
+    assert "the output file's stem)" in r.stdout
+
+
+def test_unwritable_output_fails_in_one_line(tmp_path):
+    (tmp_path / "file").write_text("")
+    r = run_tool("-n", "3", "-o", str(tmp_path / "file" / "city.json"))
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "file" in r.stderr
 
 
 def test_large_request_shows_progress(capsys):
@@ -284,11 +293,24 @@ def test_bundled_curriculum_is_what_the_generator_writes():
         assert path.read_text() == dumps_rows(city.to_json())
 
 
-def test_evaluation_cities_regenerate_from_their_parameters():
-    params = LayoutParams(name="downtown_grid", n_buildings=100, size=(187, 187, 48), style="grid", block=12,
-                          street=3, gap=3, width=(12, 12), depth=(12, 12), height=(10, 40), margin=20, seed=1)
-    path = ROOT / "cities" / "eval" / "downtown_grid.json"
-    assert path.read_text() == dumps_rows(generate_city(params))
+EVAL_CITY_COMMANDS = {
+    "downtown_grid": "-n 100 --size 187 187 48 --style grid --block 12 --street 3 --gap 3 --width 12 --depth 12 "
+                     "--height 10 40 --margin 20 --seed 1",
+    "mixed_heights": "-n 80 --size 340 390 48 --width 8 20 --depth 8 20 --height 4 40 --gap 3 --margin 10 --seed 1",
+    "district300": "-n 300 --size 600 600 32 --style clustered --clusters 8 --spread 40 --width 8 16 --depth 8 16 "
+                   "--height 6 24 --gap 4 --margin 10 --seed 2",
+    "shapes": "-n 40 --size 340 390 32 --shapes L U courtyard --width 12 24 --depth 12 24 --height 8 20 --gap 3 "
+              "--margin 10 --seed 3",
+}
+"""The `tools/city_gen.py` options of each bundled evaluation city (the name is the output file's stem)."""
+
+
+@pytest.mark.parametrize("name", list(EVAL_CITY_COMMANDS))
+def test_evaluation_cities_regenerate_byte_for_byte(tmp_path, name):
+    out = tmp_path / f"{name}.json"
+    r = run_tool(*EVAL_CITY_COMMANDS[name].split(), "--no-png", "-o", str(out))
+    assert r.returncode == 0, r.stderr
+    assert out.read_bytes() == (ROOT / "cities" / "eval" / f"{name}.json").read_bytes()
 
 
 def test_plot_only_mode(tmp_path):

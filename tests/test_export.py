@@ -145,6 +145,16 @@ def test_fallback_to_matplotlib_says_so(replayed, tmp_path, monkeypatch):
     _not_blank(tmp_path / "coverage_top.png", (300, 180))
 
 
+def test_open3d_asked_for_and_failing_is_an_export_error(replayed, tmp_path, monkeypatch):
+    import taichi_city.export as export
+
+    city, poses, replay, env = replayed
+    monkeypatch.setattr(export, "_render_open3d", lambda *a: "no device")
+    with pytest.raises(ExportError, match="Open3D offscreen rendering failed: no device"):
+        export_coverage(tmp_path, city, replay.inspected, poses, cells=env.cells, image_size=(64, 48),
+                        renderer="open3d")
+
+
 def test_flags_or_poses_of_another_city_are_refused(replayed, tmp_path):
     city, poses, replay, env = replayed
     with pytest.raises(ExportError, match="another city"):

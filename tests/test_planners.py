@@ -215,27 +215,109 @@ def write_city(tmp_path, city):
     return path
 
 
-def test_plan_route_cli(tmp_path):
+def tool(name, *args):
+    return subprocess.run([sys.executable, str(ROOT / "tools" / name), *map(str, args)], capture_output=True,
+                          text=True, timeout=300, cwd=ROOT)
+
+
+def test_plan_route_cli_with_env_replay_and_export(tmp_path):
     city = write_city(tmp_path, CITIES["boxes"]())
     out = tmp_path / "plan"
-    run = subprocess.run([sys.executable, str(ROOT / "tools" / "plan_route.py"), "--city", str(city), "--order", "sa",
-                          "--out", str(out), "--no-export", "--no-env-replay"], capture_output=True, text=True,
-                         timeout=300)
+    run = tool("plan_route.py", "--city", city, "--order", "sa", "--out", out, "--renderer", "none")
     assert run.returncode == 0, run.stderr
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["coverage"] == 1.0  # the Taichi env replay is tested in-process above
+    assert summary["coverage"] == 1.0
     assert summary["path_length_m"] >= summary["lower_bound_m"]
+    replay = summary["env_replay"]
+    assert replay["coverage"] == 1.0 and replay["collisions"] == 0
+    assert (replay["path_length_m"], replay["turns"], replay["steps"]) == (
+        summary["path_length_m"], summary["turns"], summary["steps"])
     order = json.loads((out / "order.json").read_text())["order"]
     assert sorted(order) == list(range(5))
     assert (out / "route.csv").read_text().startswith("step,x,y,z,yaw_deg")
+    coverage = json.loads((out / "coverage.json").read_text())
+    assert coverage["inspected"] == coverage["cells"] == summary["cells"]
+    assert coverage["path_length_m"] == summary["path_length_m"] and (out / "coverage.ply").stat().st_size > 0
+
+
+@pytest.fixture(scope="module")
+def tiny_city_file(tmp_path_factory):
+    return write_city(tmp_path_factory.mktemp("tiny"), TINY["one box"])
+
+
+@pytest.mark.parametrize("script, args, message", [
+    ("plan_route.py", ["--renderer", "nope"], "invalid choice"),
+    ("plan_route.py", ["--time-limit", "0"], "must be > 0"),
+    ("plan_route.py", ["--out", "{file}/plan"], "Not a directory"),
+    ("evaluate.py", ["--flights", "0"], "at least 1"),
+    ("evaluate.py", ["--checkpoint", "{tmp}/missing.pt"], "no such file"),
+    ("evaluate.py", ["--checkpoint", "{file}", "--flights", "1", "--time-limit", "0.1"], "PPO evaluation (rl_only)"),
+])
+def test_cli_refusals_are_one_line(tmp_path, tiny_city_file, script, args, message):
+    (tmp_path / "file").write_text("not a checkpoint")
+    args = [a.format(file=tmp_path / "file", tmp=tmp_path) for a in args]
+    if "--out" not in args:
+        args += ["--out", tmp_path / "out"]
+    run = tool(script, "--city", tiny_city_file, *args)
+    assert run.returncode != 0
+    assert "Traceback" not in run.stderr
+    assert message in run.stderr.strip().splitlines()[-1], run.stderr
+
+
+def read_figure12(out):
+    import csv
+
+    with (out / "figure12.csv").open() as f:
+        rows = list(csv.reader(f))
+    header = rows[0][1:]
+    return header, {r[0]: [float(v) if v else None for v in r[1:]] for r in rows[1:]}
+
+
+def check_figure12(out, ref):
+    """The table's ratios are divisions of its own averages (ours by `ref`, the paper's by its RL only)."""
+    header, rows = read_figure12(out)
+    avg, shortest, longest = rows["Average (m)"], rows["Shortest distance (m)"], rows["Longest distance (m)"]
+    a = header.index(ref)
+    pa = header.index("paper: RL only (A)")
+    for name, values in (("Average", avg), ("Shortest", shortest), ("Longest", longest)):
+        ratios = rows[f"{name} ratio (÷ {ref})"]
+        for k, col in enumerate(header):
+            den = values[pa] if col.startswith("paper: ") else values[a]
+            assert ratios[k] == pytest.approx(values[k] / den, rel=1e-12), (name, col)
+    assert rows["Coverage"][pa] is None and rows["Success"][pa] is None
+    assert all(lo <= m <= hi for lo, m, hi in zip(shortest, avg, longest))
+    md = (out / "figure12.md").read_text()
+    assert f"| {avg[header.index('paper: RL + SA (B)')] / avg[pa]:.6f} |" in md
+    return header, rows
 
 
 def test_evaluate_cli_classical_rows(tmp_path):
-    city = write_city(tmp_path, CITIES["boxes"]())
+    city = CITIES["boxes"]()
+    path = write_city(tmp_path, city)
     out = tmp_path / "eval"
-    run = subprocess.run([sys.executable, str(ROOT / "tools" / "evaluate.py"), "--city", str(city), "--flights", "2",
-                          "--out", str(out)], capture_output=True, text=True, timeout=300)
+    run = tool("evaluate.py", "--city", path, "--flights", "2", "--out", out)
     assert run.returncode == 0, run.stderr
-    table = (out / "figure12.md").read_text()
-    assert "Lower bound" in table and "18,392.11" in table
-    assert (out / "figure12.csv").exists() and (out / "figure12.png").stat().st_size > 0
+    header, rows = check_figure12(out, "Sweep + NN")
+    inp = PlanInput.build(city)
+    nn = header.index("Sweep + NN")
+    assert rows["Average (m)"][nn] == plan_route(city, "nn", inp=inp).path_length_m
+    assert rows["Lower bound (m)"][nn] == lower_bound(inp).total_m
+    assert rows["Flights (n)"][header.index("Sweep + SA")] == 2 and rows["Flights (n)"][nn] == 1
+    assert (out / "figure12.png").stat().st_size > 0
+
+
+def test_evaluate_cli_rl_rows(tmp_path, tiny_city_file):
+    """The RL columns with the bundled one-building checkpoint on a one-building city (about 20 s)."""
+    out = tmp_path / "eval"
+    run = tool("evaluate.py", "--city", tiny_city_file, "--checkpoint", ROOT / "checkpoints" / "ppo_one_building.pt",
+               "--flights", "2", "--time-limit", "0.1", "--out", out)
+    assert run.returncode == 0, run.stderr
+    header, rows = check_figure12(out, "RL only (A)")
+    for col, folder in (("RL only (A)", "rl_only"), ("RL + SA (B)", "rl_sa")):
+        episodes = json.loads((out / folder / "summary.json").read_text())["episodes"]
+        k = header.index(col)
+        paths = [e["path_length_m"] for e in episodes]
+        assert rows["Flights (n)"][k] == len(episodes) == 2
+        assert rows["Average (m)"][k] == pytest.approx(np.mean(paths))
+        assert (rows["Shortest distance (m)"][k], rows["Longest distance (m)"][k]) == (min(paths), max(paths))
+        assert rows["Coverage"][k] == pytest.approx(np.mean([e["coverage"] for e in episodes]))

@@ -35,12 +35,20 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULTS = LayoutParams()
 
 
+class _DefaultsHelp(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows "(default: ...)" only for options that have a default value (not None, where the help says
+    what happens without the option)."""
+
+    def _get_help_string(self, action):
+        return action.help if action.default is None else super()._get_help_string(action)
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         prog="city_gen.py",
         description="Write a city JSON file and a top-down PNG beside it (footprints shaded by height, start "
                     "marked). Without a mode option, places N buildings at random; lengths are whole metres.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_DefaultsHelp,
     )
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--from-geojson", metavar="FILE", type=Path,
@@ -174,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
         run(args)
-    except (CityGenError, CityError, GeoJSONError) as e:
+    except (CityGenError, CityError, GeoJSONError, OSError) as e:
         print(f"city_gen.py: error: {e}", file=sys.stderr)
         return 1
     return 0

@@ -11,7 +11,9 @@ Flights per column:
   identical, and the table says so (n = 1).
 Every classical route is replayed in the Taichi env with its building order; path, coverage and success
 come from that replay. Writes figure12.md, figure12.csv and figure12.png (bars: average, whiskers:
-shortest..longest, the lower bound as a line, the paper's two columns hatched).
+shortest..longest, the lower bound as a line, the paper's two columns hatched). The paper's ratios are
+computed from its path lengths (`PAPER`); its coverage and success are not stated as numbers, so their
+cells read "-". Errors (bad city, missing checkpoint, failed PPO evaluation) print one line and exit 2.
 """
 
 from __future__ import annotations
@@ -36,6 +38,28 @@ PAPER = {
     "RL + SA (B)": (18444.81, 17132.19, 19263.37),
 }
 """The paper's Figure 12, metres: average, shortest, longest over 10 flights on its 60 buildings."""
+PAPER_FLIGHTS = 10
+"""Flights per column of the paper's Figure 12."""
+PAPER_REF = "RL only (A)"
+"""The paper column its ratios divide by."""
+
+
+class EvalError(Exception):
+    """A failed step of the evaluation, with a one-line message for the CLI."""
+
+
+def at_least_one(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {text}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
 
 CLASSICAL = (("Sweep + NN", "nn"), ("Sweep + SA", "sa"), ("Sweep + 2-opt", "2opt"), ("Sweep + OR-Tools", "ortools"))
 
@@ -44,11 +68,14 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--city", required=True)
     p.add_argument("--checkpoint", default=None, help="PPO checkpoint; without it only the classical rows run")
-    p.add_argument("--flights", type=int, default=10)
+    p.add_argument("--flights", type=at_least_one, default=10, help="flights per column, at least 1")
     p.add_argument("--out", required=True)
     p.add_argument("--device", default="cpu", help="device of the PPO evaluation")
-    p.add_argument("--time-limit", type=float, default=None, help="OR-Tools search time in s")
-    return p.parse_args(argv)
+    p.add_argument("--time-limit", type=positive_float, default=None, help="OR-Tools search time in s, > 0")
+    args = p.parse_args(argv)
+    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
+        p.error(f"--checkpoint {args.checkpoint}: no such file")
+    return args
 
 
 def rl_flights(args, out: Path, order_file: Path | None, name: str) -> list[dict]:
@@ -60,10 +87,18 @@ def rl_flights(args, out: Path, order_file: Path | None, name: str) -> list[dict
     if order_file is not None:
         cmd += ["--building-order", str(order_file)]
     print("+", " ".join(cmd), flush=True)
-    subprocess.run(cmd, check=True)
-    summary = json.loads((folder / "summary.json").read_text())
-    return [{"path_length_m": float(e["path_length_m"]), "coverage": float(e["coverage"]),
-             "success": bool(e["success"])} for e in summary["episodes"]]
+    res = subprocess.run(cmd, stderr=subprocess.PIPE, text=True)
+    lines = [ln.strip() for ln in res.stderr.splitlines() if ln.strip()]
+    if res.returncode != 0:
+        last = lines[-1] if lines else "no message"
+        raise EvalError(f"the PPO evaluation ({name}) exited with status {res.returncode}: {last}")
+    sys.stderr.write(res.stderr)
+    try:
+        summary = json.loads((folder / "summary.json").read_text())
+        return [{"path_length_m": float(e["path_length_m"]), "coverage": float(e["coverage"]),
+                 "success": bool(e["success"])} for e in summary["episodes"]]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise EvalError(f"cannot read the PPO evaluation's {folder / 'summary.json'}: {e!r}") from None
 
 
 def classical_flights(city, inp, method: str, flights: int, env, time_limit) -> tuple[list[dict], list[int], str]:
@@ -92,10 +127,16 @@ def column(flights: list[dict]) -> dict:
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
-        city = load_city(args.city)
+        return run(args)
     except CityError as e:
         print(e, file=sys.stderr)
-        return 2
+    except (EvalError, OSError) as e:
+        print(f"evaluate: error: {e}", file=sys.stderr)
+    return 2
+
+
+def run(args) -> int:
+    city = load_city(args.city)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     from taichi_city.env import InspectionEnv
@@ -124,27 +165,37 @@ def main(argv=None) -> int:
     return 0
 
 
+def ratio(a: float, b: float) -> float | None:
+    """a / b, or None (a "-" cell) when b is 0 (e.g. a flight that ended at the start)."""
+    return a / b if b else None
+
+
 def write_table(out: Path, city_name: str, cols: dict[str, dict], varies: dict[str, str], bound: int, flights: int):
     ref_name = "RL only (A)" if "RL only (A)" in cols else "Sweep + NN"
     ref = cols[ref_name]
     names = list(cols)
+    paper_ref = PAPER[PAPER_REF]
+    paper_ratio = [[p[k] / paper_ref[k] for p in PAPER.values()] for k in range(3)]
     rows = [
         ("Average (m)", [c["average"] for c in cols.values()], [p[0] for p in PAPER.values()]),
         ("Shortest distance (m)", [c["shortest"] for c in cols.values()], [p[1] for p in PAPER.values()]),
         ("Longest distance (m)", [c["longest"] for c in cols.values()], [p[2] for p in PAPER.values()]),
-        (f"Average ratio (÷ {ref_name})", [c["average"] / ref["average"] for c in cols.values()], [1.0, 1.002865]),
-        (f"Shortest ratio (÷ {ref_name})", [c["shortest"] / ref["shortest"] for c in cols.values()], [1.0, 0.964746]),
-        (f"Longest ratio (÷ {ref_name})", [c["longest"] / ref["longest"] for c in cols.values()], [1.0, 1.017502]),
-        ("Coverage", [c["coverage"] for c in cols.values()], [1.0, 1.0]),
-        ("Success", [c["success"] for c in cols.values()], [1.0, 1.0]),
-        ("Flights (n)", [c["n"] for c in cols.values()], [10, 10]),
-        ("Lower bound (m)", [bound] * len(cols), [None, None]),
-        ("Average / lower bound - 1", [c["average"] / bound - 1 for c in cols.values()], [None, None]),
+        (f"Average ratio (÷ {ref_name})", [ratio(c["average"], ref["average"]) for c in cols.values()],
+         paper_ratio[0]),
+        (f"Shortest ratio (÷ {ref_name})", [ratio(c["shortest"], ref["shortest"]) for c in cols.values()],
+         paper_ratio[1]),
+        (f"Longest ratio (÷ {ref_name})", [ratio(c["longest"], ref["longest"]) for c in cols.values()],
+         paper_ratio[2]),
+        ("Coverage", [c["coverage"] for c in cols.values()], [None] * len(PAPER)),
+        ("Success", [c["success"] for c in cols.values()], [None] * len(PAPER)),
+        ("Flights (n)", [c["n"] for c in cols.values()], [PAPER_FLIGHTS] * len(PAPER)),
+        ("Lower bound (m)", [bound] * len(cols), [None] * len(PAPER)),
+        ("Average / lower bound - 1", [c["average"] / bound - 1 for c in cols.values()], [None] * len(PAPER)),
     ]
 
     def fmt(v, row):
         if v is None:
-            return ""
+            return "-"
         if row.startswith(("Average ratio", "Shortest ratio", "Longest ratio")):
             return f"{v:.6f}"
         if row in ("Coverage", "Success"):
@@ -159,7 +210,8 @@ def write_table(out: Path, city_name: str, cols: dict[str, dict], varies: dict[s
     md = [f"# Figure 12 on `{city_name}`", "",
           f"{flights} flights requested per column; what varies between flights: " +
           "; ".join(f"{k}: {v}" for k, v in varies.items()) + ". Paper columns: Shibata & Yamada, Figure 12, "
-          "their own 60-building city (for reference, not the same city unless this is paper60).", "",
+          f"their own 60-building city (for reference, not the same city unless this is paper60); their ratios "
+          f"divide by their {PAPER_REF} column; '-': not measured or not stated.", "",
           "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     with (out / "figure12.csv").open("w", newline="") as f:
         w = csv.writer(f)

@@ -6,7 +6,9 @@ Writes into `--out`: `route.csv` (the route format of `taichi_city.routes`), `or
 (`{"order": [building ids]}`, what `agents/ppo_taichi.py --building-order` reads), `summary.json`
 (coverage, path length, turns, steps, planning time, the lower bound and the gap to it, and the
 Taichi env's own replay of the route), and unless `--no-export`, the coverage export of
-`taichi_city.export` (coverage.ply, coverage.png, route.ply, ...).
+`taichi_city.export` (coverage.ply, coverage.png, route.ply, ...). summary.json is written before the
+export, so a failed export leaves the plan's files in place; the one-line message says so.
+Errors (bad city, unwritable folder, failed replay or export) print one line and exit 2.
 """
 
 from __future__ import annotations
@@ -20,8 +22,16 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from taichi_city.city import CityError, load_city  # noqa: E402
+from taichi_city.export import RENDERERS, ExportError  # noqa: E402
 from taichi_city.planners import ORDERS, PlanInput, lower_bound, plan_route  # noqa: E402
-from taichi_city.routes import write_route_csv  # noqa: E402
+from taichi_city.routes import RouteError, write_route_csv  # noqa: E402
+
+
+def positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -31,21 +41,18 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="building order: nearest neighbour, simulated annealing, 2-opt + Or-opt, OR-Tools")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated annealing")
-    p.add_argument("--time-limit", type=float, default=None, help="OR-Tools search time in s (default: by size)")
+    p.add_argument("--time-limit", type=positive_float, default=None,
+                   help="OR-Tools search time in s, > 0 (default: by size)")
     p.add_argument("--no-export", action="store_true", help="skip coverage.ply / coverage.png")
-    p.add_argument("--renderer", default="auto", help="renderer of the export: auto, open3d, matplotlib, none")
+    p.add_argument("--renderer", choices=RENDERERS, default="auto",
+                   help="pictures of the export: Open3D (matplotlib if it cannot start), one of them, or none")
     p.add_argument("--no-env-replay", action="store_true", help="skip the Taichi env replay (numpy rule only)")
     return p.parse_args(argv)
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    try:
-        city = load_city(args.city)
-    except CityError as e:
-        print(e, file=sys.stderr)
-        return 2
-    out = Path(args.out)
+def plan_and_replay(args: argparse.Namespace, city, out: Path, written: list[str]):
+    """Plan, write route.csv, order.json and summary.json (with the env replay unless switched off);
+    `written` collects the names of the files written so far."""
     out.mkdir(parents=True, exist_ok=True)
 
     inp = PlanInput.build(city)
@@ -53,6 +60,7 @@ def main(argv=None) -> int:
     bound = lower_bound(inp)
     write_route_csv(out / "route.csv", plan.poses)
     (out / "order.json").write_text(json.dumps({"order": plan.order}))
+    written += ["route.csv", "order.json"]
 
     summary = {
         "city": str(args.city),
@@ -88,13 +96,37 @@ def main(argv=None) -> int:
         inspected_step = replay.inspected_step
     else:
         inspected_step = plan.inspected_step
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    written.append("summary.json")
+    return summary, plan, bound, inp, inspected_step
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        city = load_city(args.city)
+    except CityError as e:
+        print(e, file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    written: list[str] = []
+    try:
+        summary, plan, bound, inp, inspected_step = plan_and_replay(args, city, out, written)
+    except (RouteError, OSError) as e:
+        done = f"; wrote only {', '.join(written)} in {out}" if written else ""
+        print(f"plan_route: error: {e}{done}", file=sys.stderr)
+        return 2
     if not args.no_export:
         from taichi_city.export import export_coverage
 
-        export_coverage(out, city, inspected_step >= 0, plan.poses, cells=inp.cells, grid=inp.grid,
-                        inspected_step=inspected_step, renderer=args.renderer,
-                        extra={"planner": f"sweep + {args.order}"})
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+        try:
+            export_coverage(out, city, inspected_step >= 0, plan.poses, cells=inp.cells, grid=inp.grid,
+                            inspected_step=inspected_step, renderer=args.renderer,
+                            extra={"planner": f"sweep + {args.order}"})
+        except (ExportError, OSError) as e:
+            print(f"plan_route: error: the export failed ({e}); wrote only {', '.join(written)} in {out}",
+                  file=sys.stderr)
+            return 2
     env_cov = summary.get("env_replay", {}).get("coverage", plan.coverage)
     print(f"{city.name}: sweep + {args.order}: {plan.path_length_m:,} m, {plan.turns:,} turns, {plan.steps:,} steps, "
           f"coverage {env_cov:.4f} (env replay), lower bound {bound.total_m:,} m "
