@@ -155,7 +155,11 @@ class Args:
     episodes: int = 10
     """evaluation episodes (flown in parallel)"""
     out: str = "out/eval"
-    """folder for the route CSVs and summary.json"""
+    """folder for the route CSVs, summary.json and the coverage exports"""
+    export: bool = True
+    """replay each evaluation route and write coverage.ply / coverage.png beside it (coverage_XX/)"""
+    export_pictures: bool = True
+    """render coverage.png in the exports (off: only the PLY files and coverage.json)"""
     stochastic: bool = False
     """sample actions in evaluation instead of taking the most likely one"""
 
@@ -600,6 +604,8 @@ def evaluate(args: Args) -> dict:
                          "path_length_m": f[COL["path_length_m"]], "steps": int(f[COL["steps"]]),
                          "collisions": int(f[COL["collisions"]]), "return": f[COL["return"]],
                          "route": route.name})
+    if args.export:
+        export_routes(args, env, cfg, out_dir, [poses[: length[e] + 1, e].cpu().numpy() for e in range(E)], episodes)
 
     def path_summary(eps: list[dict]) -> dict | None:
         paths = [ep["path_length_m"] for ep in eps]
@@ -617,6 +623,25 @@ def evaluate(args: Args) -> dict:
     print(f"{len(ok)}/{E} episodes at 100% coverage; mean coverage {summary['mean_coverage']:.4f}; path "
           f"mean {p['mean']:.0f} m, shortest {p['shortest']:.0f} m, longest {p['longest']:.0f} m -> {out_dir}")
     return summary
+
+
+def export_routes(args: Args, env: InspectionEnv, cfg: EnvConfig, out_dir: Path, routes: list[np.ndarray],
+                  episodes: list[dict]) -> None:
+    """Replay each route with the env's rules (the env has auto-reset, so its flags are the next
+    episode's) and write its coverage export into `out_dir/coverage_XX`."""
+    from taichi_city.export import export_coverage
+    from taichi_city.routes import replay_route
+
+    replayer = InspectionEnv(env.city, 1, cfg=dataclasses.replace(cfg, max_steps=max(len(r) for r in routes) + 1),
+                             device=args.device, building_order=load_order(args.building_order))
+    for e, poses in enumerate(routes):
+        replay = replay_route(replayer, poses)
+        folder = out_dir / f"coverage_{e:02d}"
+        export_coverage(folder, env.city, replay.inspected, poses, cells=env.cells,
+                        inspected_step=replay.inspected_step, renderer="auto" if args.export_pictures else "none",
+                        log=lambda *a: None)
+        episodes[e]["export"] = folder.name
+        episodes[e]["replay_coverage"] = replay.coverage
 
 
 def setup(args: Args) -> Args:

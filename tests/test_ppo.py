@@ -89,7 +89,7 @@ def test_eval_writes_routes_and_summary(trained, city_file, tmp_path):
 
     out = tmp_path / "eval"
     r = run("--eval", "--checkpoint", str(trained), "--city", str(city_file), "--episodes", str(N),
-            "--out", str(out), "--stochastic", "--seed", "0")
+            "--out", str(out), "--stochastic", "--seed", "0", "--no-export-pictures")
     assert r.returncode == 0, r.stdout + r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert len(summary["episodes"]) == N and summary["policy"] == "stochastic"
@@ -99,6 +99,9 @@ def test_eval_writes_routes_and_summary(trained, city_file, tmp_path):
         assert len(poses) == ep["steps"] + 1  # the start pose, then one row per step
         assert tuple(poses[0]) == (0, 0, 0, 0)
         assert 0.0 <= ep["coverage"] <= 1.0
+        # The export replays the route with the env's rules: it must see what the flight saw.
+        assert ep["replay_coverage"] == pytest.approx(ep["coverage"], abs=1e-6)
+        assert (out / ep["export"] / "coverage.ply").exists() and (out / ep["export"] / "route.ply").exists()
 
 
 def test_mismatched_checkpoint_is_refused(trained, city_file, tmp_path):
