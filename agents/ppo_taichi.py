@@ -40,6 +40,7 @@ import json
 import math
 import os
 import random
+import signal
 import sys
 import time
 from collections import deque
@@ -406,6 +407,10 @@ def train(args: Args, max_iterations: int | None = None) -> dict:
     bar = tqdm(total=args.total_timesteps, initial=global_step, unit="step", disable=not args.progress,
                dynamic_ncols=True)
     stop_reason = "done"
+    # Ctrl-C, `kill -INT` (also for a background run, which starts with SIGINT ignored) and `kill -TERM`
+    # stop after writing the checkpoint
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     done_step, done_iteration = global_step, iteration  # state after the last complete iteration
     try:
         while global_step < args.total_timesteps and (max_iterations is None or iteration < max_iterations):
