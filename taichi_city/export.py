@@ -13,7 +13,8 @@ the PLY files):
   step, coloured by time (viridis: dark at the start, yellow at the end).
 - `coverage.png` (oblique view) and `coverage_top.png` (top-down view): rendered offscreen by Open3D in
   a child process (a renderer that cannot start must not take the caller down); when that fails, drawn
-  with matplotlib instead, and one line says so.
+  with matplotlib instead, and one line says so. The pictures draw each exposed voxel face as one flat
+  quad in its cell's colour (two triangles), not the dense points of coverage.ply.
 - `coverage.json`: the summary (cells, inspected, coverage, per building, path length, files).
 
 `export_coverage(out_dir, city, inspected, poses=None, ...)` is the API for live runs (PPO evaluation,
@@ -63,6 +64,10 @@ TOP_VFOV_DEG = 10.0
 """Field of view of the top-down camera: narrow, so walls barely show (nearly orthographic)."""
 FRAME_MARGIN_M = 4.0
 """Free space around the buildings and the route in the pictures, metres."""
+FRAME_FILL = 0.96
+"""Share of the oblique picture's width or height (whichever binds) the framed box spans."""
+CAMERA_FIT_ROUNDS = 12
+"""Rounds of the oblique camera's fit (aim point and distance); it settles in a few."""
 
 
 class ExportError(ValueError):
@@ -121,6 +126,22 @@ class CoverageSummary:
 # ------------------------------------------------------------------------------------------ geometry
 
 
+def _exposed_faces_by_direction(grid: np.ndarray, cells: FacadeCells):
+    """Per direction with exposed faces: `(base float32 (f, 3), along (3,), face_cell (f,))`, where a face
+    spans `base + a * along + b * z` for a, b in [0, 1] (metres) and belongs to cell `face_cell`."""
+    for d, vox in enumerate(exposed_faces(grid)):
+        if len(vox) == 0:
+            continue
+        i, j, k = vox.T
+        face_cell = cells.slot_cell[cells.column_base[i, j, d] + k]
+        dx, dy = DIRECTIONS[d]
+        base = vox.astype(np.float32)
+        base[:, 0] += max(dx, 0)  # the face's plane: x = i + 1 for +x, x = i for -x (likewise y)
+        base[:, 1] += max(dy, 0)
+        along = np.array([0, 1, 0] if dx else [1, 0, 0], dtype=np.float32)
+        yield base, along, face_cell
+
+
 def facade_points(grid: np.ndarray, cells: FacadeCells, points_per_m: int = DEFAULT_POINTS_PER_M):
     """Sample every exposed voxel face as an `s x s` grid of points on the face (metres).
 
@@ -133,16 +154,7 @@ def facade_points(grid: np.ndarray, cells: FacadeCells, points_per_m: int = DEFA
     ga, gb = np.meshgrid(offs, offs, indexing="ij")
     grid_ab = np.stack([ga.ravel(), gb.ravel()], axis=1)  # (s^2, 2): along, up inside one face
     all_points, all_cells = [], []
-    for d, vox in enumerate(exposed_faces(grid)):
-        if len(vox) == 0:
-            continue
-        i, j, k = vox.T
-        face_cell = cells.slot_cell[cells.column_base[i, j, d] + k]
-        dx, dy = DIRECTIONS[d]
-        base = vox.astype(np.float32)
-        base[:, 0] += max(dx, 0)  # the face's plane: x = i + 1 for +x, x = i for -x (likewise y)
-        base[:, 1] += max(dy, 0)
-        along = np.array([0, 1, 0] if dx else [1, 0, 0], dtype=np.float32)
+    for base, along, face_cell in _exposed_faces_by_direction(grid, cells):
         pts = (base[:, None, :] + grid_ab[None, :, 0:1] * along + grid_ab[None, :, 1:2] * np.float32([0, 0, 1]))
         all_points.append(pts.reshape(-1, 3))
         all_cells.append(np.repeat(face_cell, s * s))
@@ -150,6 +162,20 @@ def facade_points(grid: np.ndarray, cells: FacadeCells, points_per_m: int = DEFA
     cell = np.concatenate(all_cells).astype(np.int32)
     order = np.argsort(cell, kind="stable")
     return points[order], cell[order]
+
+
+def facade_quads(grid: np.ndarray, cells: FacadeCells) -> tuple[np.ndarray, np.ndarray]:
+    """Every exposed voxel face as two triangles, for the pictures: float32 `(t, 3, 3)` corners and the
+    cell of each triangle (`t = 2 * faces`)."""
+    up = np.float32([0, 0, 1])
+    tris, tri_cells = [], []
+    for base, along, face_cell in _exposed_faces_by_direction(grid, cells):
+        c00, c10, c11, c01 = base, base + along, base + along + up, base + up
+        tris.append(np.stack([np.stack([c00, c10, c11], 1), np.stack([c00, c11, c01], 1)], 1).reshape(-1, 3, 3))
+        tri_cells.append(np.repeat(face_cell, 2))
+    if not tris:
+        return np.zeros((0, 3, 3), np.float32), np.zeros(0, np.int32)
+    return np.concatenate(tris).astype(np.float32), np.concatenate(tri_cells).astype(np.int32)
 
 
 def cell_colours(cells: FacadeCells, inspected: np.ndarray) -> np.ndarray:
@@ -199,32 +225,49 @@ def pose_points(poses: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------------------------ writers
 
 
+def _write_binary_ply(path: Path, elements: list[tuple[str, np.ndarray]]) -> None:
+    """Binary little-endian PLY of structured arrays (one per element, fields in order)."""
+    kinds = {"f4": "float", "f8": "double", "u1": "uchar", "i4": "int"}
+    header = ["ply", "format binary_little_endian 1.0", "comment Created by taichi_city.export"]
+    for name, arr in elements:
+        header.append(f"element {name} {len(arr)}")
+        header += [f"property {kinds[arr.dtype[f].str[1:]]} {f}" for f in arr.dtype.names]
+    header.append("end_header")
+    with Path(path).open("wb") as f:
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        for _, arr in elements:
+            f.write(arr.tobytes())
+
+
 def write_coverage_ply(path: Path, points: np.ndarray, point_cell: np.ndarray, cells: FacadeCells,
                        inspected: np.ndarray, inspected_step: np.ndarray) -> None:
     """Binary PLY: float x y z, uchar red green blue, int cell, building, inspected_step."""
-    import open3d as o3d
-
-    pc = o3d.t.geometry.PointCloud()
-    pc.point.positions = o3d.core.Tensor(points)
-    pc.point.colors = o3d.core.Tensor(cell_colours(cells, inspected)[point_cell])
-    pc.point.cell = o3d.core.Tensor(point_cell[:, None])
-    pc.point.building = o3d.core.Tensor(cells.building[point_cell].astype(np.int32)[:, None])
-    pc.point.inspected_step = o3d.core.Tensor(inspected_step[point_cell].astype(np.int32)[:, None])
-    if not o3d.t.io.write_point_cloud(str(path), pc):
-        raise OSError(f"{path}: Open3D could not write the point cloud")
+    dtype = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
+                      ("cell", "<i4"), ("building", "<i4"), ("inspected_step", "<i4")])
+    v = np.empty(len(points), dtype)
+    for a, name in enumerate("xyz"):
+        v[name] = points[:, a]
+    rgb = cell_colours(cells, inspected)
+    for a, name in enumerate(("red", "green", "blue")):
+        v[name] = rgb[point_cell, a]
+    v["cell"] = point_cell
+    v["building"] = cells.building[point_cell]
+    v["inspected_step"] = inspected_step[point_cell]
+    _write_binary_ply(path, [("vertex", v)])
 
 
 def write_route_ply(path: Path, poses: np.ndarray) -> None:
-    """Binary PLY LineSet: one vertex per pose, one edge per step coloured by time."""
-    import open3d as o3d
-
+    """Binary PLY LineSet: one vertex per pose (double x y z), one edge per step coloured by time."""
     pts = pose_points(poses)
     n = len(pts)
-    lines = np.stack([np.arange(n - 1), np.arange(1, n)], axis=1).astype(np.int32)
-    ls = o3d.geometry.LineSet(o3d.utility.Vector3dVector(pts), o3d.utility.Vector2iVector(lines))
-    ls.colors = o3d.utility.Vector3dVector(time_colours(n)[: max(n - 1, 0)])
-    if not o3d.io.write_line_set(str(path), ls):
-        raise OSError(f"{path}: Open3D could not write the line set")
+    v = np.empty(n, np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8")]))
+    v["x"], v["y"], v["z"] = pts.T
+    e = np.empty(max(n - 1, 0), np.dtype([("vertex1", "<i4"), ("vertex2", "<i4"), ("red", "u1"), ("green", "u1"),
+                                          ("blue", "u1")]))
+    e["vertex1"], e["vertex2"] = np.arange(n - 1), np.arange(1, n)
+    rgb = np.round(time_colours(n)[: max(n - 1, 0)] * 255).astype(np.uint8)
+    e["red"], e["green"], e["blue"] = rgb.T if len(e) else np.zeros((3, 0), np.uint8)
+    _write_binary_ply(path, [("vertex", v), ("edge", e)])
 
 
 def write_cells_csv(path: Path, cells: FacadeCells, inspected_step: np.ndarray) -> None:
@@ -322,7 +365,8 @@ def export_coverage(
 
     if renderer != "none":
         views = {"oblique": out / "coverage.png", "top": out / "coverage_top.png"}
-        scene = _Scene(city, grid, points, cell_colours(cells, inspected)[point_cell], poses, cells, inspected)
+        walls, wall_cell = facade_quads(grid, cells)
+        scene = _Scene(city, grid, walls, cell_colours(cells, inspected)[wall_cell], poses, cells, inspected)
         used = None
         if renderer in ("auto", "open3d"):
             reason = _render_open3d(scene, views, width, height)
@@ -373,8 +417,8 @@ def replay_route_file(city: City, route_path: str | Path, one_building: bool = F
 class _Scene:
     city: City
     grid: np.ndarray
-    points: np.ndarray
-    colours: np.ndarray  # uint8 per point
+    walls: np.ndarray  # float32 (t, 3, 3) triangles of the exposed voxel faces
+    colours: np.ndarray  # uint8 (t, 3) per triangle
     poses: np.ndarray | None
     cells: FacadeCells
     inspected: np.ndarray
@@ -387,22 +431,29 @@ def _cameras(lo: np.ndarray, hi: np.ndarray, width: int, height: int) -> dict[st
     aspect = width / height
     az, el = math.radians(OBLIQUE_AZIMUTH_DEG), math.radians(OBLIQUE_ELEVATION_DEG)
     view = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
-    # Distance at which the box's corners, projected on the image plane, fit both fields of view.
+    # Fit the box's corners to the picture under perspective: the far side projects smaller, so the
+    # camera aims off the box's centre. A few fixed-point rounds move the aim point (along the image's
+    # right and up) until the projected corners are centred, and the distance until they fill FRAME_FILL.
     right = np.array([-math.sin(az), math.cos(az), 0.0])
     up = np.cross(right, -view)
     corners = lo + ext * np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)], dtype=float)
-    rel = corners - centre
     tan_v = math.tan(math.radians(VFOV_DEG) / 2)
     tan_h = tan_v * aspect
-    dist = max(float(np.max(np.abs(rel @ right) / tan_h + rel @ view)),
-               float(np.max(np.abs(rel @ up) / tan_v + rel @ view)))
-    dist *= 1.04
-    eye = centre + dist * view
+    target, dist = centre.copy(), float(np.linalg.norm(ext)) / tan_v
+    for _ in range(CAMERA_FIT_ROUNDS):
+        rel = corners - (target + dist * view)
+        depth = -(rel @ view)
+        x, y = (rel @ right) / depth / tan_h, (rel @ up) / depth / tan_v
+        cx, cy = (x.max() + x.min()) / 2, (y.max() + y.min()) / 2
+        half = max((x.max() - x.min()) / 2, (y.max() - y.min()) / 2)
+        target = target + dist * (cx * tan_h * right + cy * tan_v * up)
+        dist *= half / FRAME_FILL
+    eye = target + dist * view
     # Top-down: a narrow perspective from high above (Open3D draws no lines under an orthographic camera).
     top_dist = 1.04 * max(0.5 * ext[0] / (math.tan(math.radians(TOP_VFOV_DEG) / 2) * aspect),
                           0.5 * ext[1] / math.tan(math.radians(TOP_VFOV_DEG) / 2)) + hi[2]
     return {
-        "oblique": {"vfov": VFOV_DEG, "center": centre.tolist(), "eye": eye.tolist(),
+        "oblique": {"vfov": VFOV_DEG, "center": target.tolist(), "eye": eye.tolist(),
                     "up": [0.0, 0.0, 1.0], "near": 1.0, "far": 4 * dist, "roofs": "roofs"},
         "top": {"vfov": TOP_VFOV_DEG, "center": centre.tolist(), "eye": [centre[0], centre[1], top_dist],
                 "up": [0.0, 1.0, 0.0], "near": 1.0, "far": 2 * top_dist, "roofs": "roofs_coverage"},
@@ -427,13 +478,12 @@ def _render_open3d(scene: _Scene, views: dict[str, Path], width: int, height: in
     job = {
         "width": width, "height": height, "cameras": _cameras(*_frame(scene), width, height),
         "outputs": {k: str(v) for k, v in views.items()},
-        "point_size": max(1.0, round(2.0 * width / 1000, 1)),
         "line_width": max(1.0, round(1.5 * width / 1000, 1)),
     }
     route = pose_points(scene.poses) if scene.poses is not None else np.zeros((0, 3))
     with tempfile.TemporaryDirectory(prefix="coverage_render_") as tmp:
         roofs, roof_building = roof_triangles(scene.grid)
-        np.savez(Path(tmp) / "scene.npz", points=scene.points, colours=scene.colours, roofs=roofs,
+        np.savez(Path(tmp) / "scene.npz", walls=scene.walls, colours=scene.colours, roofs=roofs,
                  roof_colours=_coverage_tints(scene)[roof_building], route=route,
                  ground=np.array([sx, sy], np.float64))
         (Path(tmp) / "job.json").write_text(json.dumps(job))
@@ -461,14 +511,14 @@ def _render_job(folder: str) -> None:
     r.scene.set_background(list(BACKGROUND_RGBA))
     r.scene.view.set_post_processing(False)  # exact colours: no tone mapping
 
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(data["points"].astype(np.float64)))
-    pc.colors = o3d.utility.Vector3dVector(data["colours"].astype(np.float64) / 255.0)
-    m_pts = rendering.MaterialRecord()
-    m_pts.shader, m_pts.point_size = "defaultUnlit", float(job["point_size"])
-    r.scene.add_geometry("facades", pc, m_pts)
-
     m_flat = rendering.MaterialRecord()
     m_flat.shader = "defaultUnlit"
+    walls = data["walls"].reshape(-1, 3).astype(np.float64)
+    if len(walls):
+        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(walls),
+                                         o3d.utility.Vector3iVector(np.arange(len(walls)).reshape(-1, 3)))
+        mesh.vertex_colors = o3d.utility.Vector3dVector(np.repeat(data["colours"], 3, axis=0) / 255.0)
+        r.scene.add_geometry("facades", mesh, m_flat)
     roofs = data["roofs"].reshape(-1, 3).astype(np.float64)
     roof_names = []
     if len(roofs):

@@ -18,6 +18,7 @@ from taichi_city.export import (
     cell_colours,
     export_coverage,
     facade_points,
+    facade_quads,
     replay_route_file,
 )
 from taichi_city.facades import build_facade_cells, exposed_faces
@@ -107,6 +108,18 @@ def test_coverage_ply_points_colours_and_attributes(replayed, tmp_path):
     assert len(lines) == cells.n + 1
 
 
+def test_picture_quads_cover_the_same_faces_as_the_points():
+    city = city_from_dict(CITY)
+    grid = city.voxelize()
+    cells = build_facade_cells(grid, city.cell)
+    points, point_cell = facade_points(grid, cells, 2)
+    walls, wall_cell = facade_quads(grid, cells)
+    for cell_ids, xyz in ((point_cell, points), (np.repeat(wall_cell, 3), walls.reshape(-1, 3))):
+        count = np.bincount(cell_ids, minlength=cells.n)
+        centre = np.stack([np.bincount(cell_ids, xyz[:, a], cells.n) for a in range(3)], 1) / count[:, None]
+        np.testing.assert_allclose(centre, cells.centre, atol=1e-5)
+
+
 def _not_blank(path, size):
     from PIL import Image
 
@@ -190,7 +203,7 @@ def test_route_for_another_city_is_reported(tmp_path):
         replay_route_file(city, path)
 
 
-def test_points_of_a_300_building_district_in_seconds():
+def test_export_of_a_300_building_district_in_seconds(tmp_path):
     buildings = [{"min": [2 + 14 * a, 2 + 14 * b, 0], "max": [12 + 14 * a, 12 + 14 * b, 8 + (a + b) % 5]}
                  for a in range(20) for b in range(15)]
     city = city_from_dict({"name": "district300", "size": [284, 214, 16], "cell": [1, 2],
@@ -198,13 +211,17 @@ def test_points_of_a_300_building_district_in_seconds():
     grid = city.voxelize()
     cells = build_facade_cells(grid, city.cell)
     inspected = np.random.default_rng(0).random(cells.n) < 0.3
+    poses = np.array([[0, 0, 0, 0], [0, 0, 1, 0], [1, 0, 1, 0]])
     t = time.perf_counter()
-    points, point_cell = facade_points(grid, cells)
-    colours = cell_colours(cells, inspected)[point_cell]
+    summary = export_coverage(tmp_path, city, inspected, poses, cells=cells, grid=grid, renderer="none")
     elapsed = time.perf_counter() - t
-    assert len(points) == sum(len(f) for f in exposed_faces(grid)) * 16 > 1_000_000
-    assert colours.shape == (len(points), 3)
-    assert elapsed < 5.0, f"{elapsed:.1f} s for {len(points)} points"
+    n_faces = sum(len(f) for f in exposed_faces(grid))
+    header = (tmp_path / "coverage.ply").read_bytes()[:400].split(b"end_header")[0].decode()
+    assert f"element vertex {n_faces * 16}" in header and n_faces * 16 > 1_000_000
+    assert summary.inspected == int(inspected.sum())
+    assert elapsed < 6.0, f"{elapsed:.1f} s for {n_faces * 16} points"
+    walls, wall_cell = facade_quads(grid, cells)
+    assert walls.shape == (2 * n_faces, 3, 3) and len(wall_cell) == 2 * n_faces  # the pictures: 2 per face
 
 
 def _cli(*args):

@@ -206,6 +206,29 @@ def test_travel_is_shortest_around_a_wall():
     assert all(np.abs(np.subtract(a, b)).sum() == 1 for a, b in zip([(3, 5, 0)] + path[:-1], path))
 
 
+def test_travel_is_exact_even_when_the_first_box_is_too_small(monkeypatch):
+    """With a 1-voxel first box, the path found in it is often a detour; the result must still be exact."""
+    from taichi_city.planners import lattice
+
+    monkeypatch.setattr(lattice, "WAVEFRONT_MARGIN", 1)
+    rng = np.random.default_rng(0)
+    moves = [(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]
+    for _ in range(60):
+        free = rng.random((14, 14, 3)) > 0.35
+        a, b = (tuple(int(v) for v in rng.integers(0, (14, 14, 3))) for _ in range(2))
+        free[a] = free[b] = True
+        dist, queue = {a: 0}, deque([a])
+        while queue:
+            v = queue.popleft()
+            for m in moves:
+                w = tuple(np.add(v, m))
+                if all(0 <= w[i] < free.shape[i] for i in range(3)) and free[w] and w not in dist:
+                    dist[w] = dist[v] + 1
+                    queue.append(w)
+        path = lattice.shortest_path(free, a, b)
+        assert (None if path is None else len(path)) == dist.get(b), (a, b)
+
+
 # ------------------------------------------------------------------------------------------ CLIs
 
 
@@ -321,3 +344,11 @@ def test_evaluate_cli_rl_rows(tmp_path, tiny_city_file):
         assert rows["Average (m)"][k] == pytest.approx(np.mean(paths))
         assert (rows["Shortest distance (m)"][k], rows["Longest distance (m)"][k]) == (min(paths), max(paths))
         assert rows["Coverage"][k] == pytest.approx(np.mean([e["coverage"] for e in episodes]))
+
+
+def test_bench_plan_small():
+    run = tool("bench_plan.py", "--small")
+    assert run.returncode == 0, run.stderr
+    rows = [ln for ln in run.stdout.splitlines() if ln.startswith("| small |")]
+    assert [r.split(" | ")[3] for r in rows] == list(ORDERS)
+    assert all("| 1.0000 |" in r and "(ok," in r for r in rows)

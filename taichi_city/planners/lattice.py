@@ -169,8 +169,10 @@ def shortest_path(free: np.ndarray, a: tuple[int, int, int], b: tuple[int, int, 
     First tries the Manhattan-length (monotone) paths: climb or descend at `a` then a monotone path in
     the plane at `b`'s altitude, or the plane at `a`'s altitude then the vertical at `b`. When both are
     blocked (a building in the way), a breadth-first wavefront over the free voxels of a box around `a`
-    and `b`, grown until it reaches `b`, gives the exact shortest path, over or around buildings,
-    whichever is cheaper.
+    and `b`, grown until it reaches `b`. A path found in a box with margin `m` is a shortest one over
+    the whole grid when its length is at most `|a - b|_1 + 2 (m + 1)` (any path leaving the box is at
+    least that long); otherwise the box is grown once to the margin that makes it so and searched again.
+    So the result is always an exact shortest path, over or around buildings, whichever is cheaper.
     """
     a, b = tuple(int(v) for v in a), tuple(int(v) for v in b)
     if a == b:
@@ -258,15 +260,21 @@ def _wavefront_path(free: np.ndarray, a, b):
     shape = np.array(free.shape)
     lo0, hi0 = np.minimum(a, b), np.maximum(a, b)
     margin = WAVEFRONT_MARGIN
+    manhattan = int((hi0 - lo0).sum())
     while True:
         lo = np.maximum(lo0 - margin, 0)
         hi = np.minimum(hi0 + margin + 1, shape)
+        whole = (lo == 0).all() and (hi == shape).all()
         sub = free[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
         la, lb = tuple(np.array(a) - lo), tuple(np.array(b) - lo)
         dist = _wavefront(sub, la, lb)
         if dist is not None:
-            return [tuple(int(c) for c in np.array(v) + lo) for v in _backtrack(dist, la, lb)]
-        if (lo == 0).all() and (hi == shape).all():
+            length = int(dist[lb])
+            if whole or length <= manhattan + 2 * (margin + 1):
+                return [tuple(int(c) for c in np.array(v) + lo) for v in _backtrack(dist, la, lb)]
+            margin = -(-(length - manhattan) // 2) - 1  # paths leaving the new box are >= length
+            continue
+        if whole:
             return None
         margin *= 2
 

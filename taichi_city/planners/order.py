@@ -1,7 +1,8 @@
-"""Building order: an open path from the start through every building, on lattice distances.
+"""Building order: an open path from the start through every building, on Manhattan gaps.
 
-Node 0 is the drone's start, nodes `1..n` the buildings; `D` is a symmetric integer matrix of lattice
-(Manhattan) distances (`building_distances`). A path `[0, b1, ..., bn]` costs `sum D[p[i], p[i+1]]`;
+Node 0 is the drone's start, nodes `1..n` the buildings; `D` is a symmetric integer matrix of Manhattan
+gaps between the buildings' grown bounding rectangles (`building_distances`, a lower bound on the
+lattice travel between them). A path `[0, b1, ..., bn]` costs `sum D[p[i], p[i+1]]`;
 it ends anywhere. Solvers: nearest neighbour, simulated annealing (paper 4.3, schedule below), 2-opt
 plus Or-opt local search, and OR-Tools' routing solver (guided local search) as the near-exact one.
 """
@@ -30,13 +31,16 @@ NEIGHBOURS = 12
 
 
 def building_distances(grid: np.ndarray, start: tuple[int, int, int]) -> np.ndarray:
-    """`(n + 1, n + 1)` int64 lattice distances: start, then each building's standoff-1 ring.
+    """`(n + 1, n + 1)` int64 distances between the start and each building's standoff-1 ring.
 
-    A building's ring is approximated by its footprint's bounding rectangle grown by one voxel; the
-    distance between two rings is the Manhattan gap between the rectangles (x gap + y gap), the
-    length of a lattice path when a monotone one exists, and never more than the ring-to-ring
-    distance of two boxes. The start's distance to a ring is the same gap from its voxel (z ignored:
-    rows are flown at both ends of a building, so the climb is part of the sweep).
+    A building's ring is approximated by its footprint's bounding rectangle grown by one voxel, and the
+    distance between two buildings is the gap between those rectangles (x gap + y gap; 0 when they
+    overlap in both axes), from the start's voxel for the start (z ignored: rows are flown at both ends
+    of a building, so the climb is part of the sweep). This is not the flown travel distance: it is the
+    Manhattan distance between the rectangles' nearest points, which equals the lattice travel between
+    the rings only when a straight (monotone) path between those points is free, and ignores where on
+    the ring the sweep actually starts and ends. It never exceeds the lattice distance between the two
+    rings (every ring voxel lies in its rectangle) and is cheap for thousands of buildings.
     """
     lo, hi = ring_rectangles(grid)
     lo = np.vstack([[start[0], start[1]], lo])

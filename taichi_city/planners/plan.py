@@ -82,7 +82,7 @@ def plan_route(city: City, order: str = "2opt", seed: int = 0, time_limit_s: flo
     """Plan a full inspection route of `city` with building order `order` (see `order.ORDERS`)."""
     t0 = time.perf_counter()
     inp = inp or PlanInput.build(city)
-    t_input = inp.seconds if inp is not None else 0.0
+    t_input = inp.seconds  # counted even when `inp` was built before this call
     cells = inp.cells
     # Buildings with no cell (walled in by neighbours) go last: the env skips them only after the first.
     t1 = time.perf_counter()
