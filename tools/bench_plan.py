@@ -1,7 +1,7 @@
 """Planning speed: cities/paper60.json (target < 5 s) and a generated 1,000-building city (target < 60 s).
 
     python tools/bench_plan.py            # both cities, every order on paper60, 2-opt on the big one
-    python tools/bench_plan.py --small    # a tiny run (the smoke test)
+    python tools/bench_plan.py --small    # a tiny run (the smoke test, run by tests/test_planners.py)
 
 Prints one row per (city, order): buildings, cells, planning time split into input (voxels, cells, view
 table, distances), order, route and check, path length, lower bound and gap. The baseline row of each
