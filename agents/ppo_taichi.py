@@ -16,6 +16,10 @@ Hyperparameter defaults follow the paper's Table 2 (Shibata & Yamada, ML-Agents 
   tanh, orthogonal init, per-minibatch advantage normalisation, value coefficient 0.5, gradient norm
   clip 0.5.
 
+Observation: the default is the env's `body` preset (drone frame, relative to the target cell) rather
+than the paper's world-frame one; with it one building is learned in about 1.2M steps and the curriculum
+reaches 100% on paper60 (README). `--obs-preset paper` gives the paper's.
+
 What we changed for learning, not in the paper: the paper's rewards are tiny (1e-6 per step, 1e-3 for
 leaving the field), smaller than a freshly initialised critic's values, so the first advantages are the
 critic's noise: where it starts negative, ending the episode looks good and the policy learns to fly out
@@ -94,8 +98,9 @@ class Args:
     """ray azimuths of the observation, degrees (changes the observation layout)"""
     ray_elevations_deg: tuple[float, ...] = (-30.0, 0.0, 30.0)
     """ray elevations of the observation, degrees (changes the observation layout)"""
-    obs_preset: Literal["paper", "body"] = "paper"
-    """observation layout: the paper's world-frame one, or drone-frame relative to the target cell"""
+    obs_preset: Literal["paper", "body"] = "body"
+    """observation layout: drone-frame relative to the target cell (default: it learned paper60 in 11.6M
+    steps, see the README), or the paper's world-frame one"""
     reward_scale: float = 10.0
     """factor on every reward before learning; the env keeps the paper's rewards, which are logged"""
 
