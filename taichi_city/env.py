@@ -119,11 +119,13 @@ class InspectionEnv:
         self.obs_dim = obs_dim(cfg)
         self.n_rays = cfg.n_rays
         self.field_size = tuple(float(s) for s in city.size)
+        self.start_pose = (*city.start_voxel, city.start_yaw_deg // 90)  # voxel i, j, k, yaw index
 
         self.ray_dir = ti.Vector.field(3, ti.f32, shape=(4, cfg.n_rays))
         self.ray_inv = ti.Vector.field(3, ti.f32, shape=(4, cfg.n_rays))
-        self.ray_dir.from_numpy(ray_directions(cfg))
-        self.ray_inv.from_numpy(inverse_directions(ray_directions(cfg)))
+        rays = ray_directions(cfg)
+        self.ray_dir.from_numpy(rays)
+        self.ray_inv.from_numpy(inverse_directions(rays))
         self.move_body = ti.Vector.field(3, ti.i32, shape=len(MOVE_BODY))
         self.move_body.from_numpy(MOVE_BODY.astype(np.int32))
         self.turn = ti.field(ti.i32, shape=len(TURN))
@@ -157,7 +159,6 @@ class InspectionEnv:
         self.term_sum = ti.field(ti.f32, shape=(n, len(REWARD_TERMS)))
 
         kw = dict(device=self.device)
-        self.actions = torch.zeros(n, dtype=torch.int32, **kw)
         self.outputs = StepOutputs(
             obs=torch.zeros(n, self.obs_dim, dtype=torch.float32, **kw),
             reward=torch.zeros(n, dtype=torch.float32, **kw),
@@ -198,23 +199,20 @@ class InspectionEnv:
     def reset(self, obs: torch.Tensor | None = None) -> torch.Tensor:
         """Reset every env to the start pose; write and return the first observations."""
         obs = self.outputs.obs if obs is None else obs
-        self._reset_all(obs, *self._start_pose())
+        self._reset_all(obs)
         return obs
 
     def step(self, actions: torch.Tensor, out: StepOutputs | None = None) -> StepOutputs:
         """Apply one action per env (int32 `(N,)`); write the results into `out` (default: own buffers)."""
         out = out or self.outputs
-        self._step(actions, out.obs, out.reward, out.terminated, out.truncated, out.final, out.pose,
-                   *self._start_pose())
+        self._step(actions, out.obs, out.reward, out.terminated, out.truncated, out.final, out.pose)
         return out
 
     def inspected_flags(self, env: int) -> np.ndarray:
         """Inspected flags of one env's current episode, bool `(n_cells,)` (a copy, for export)."""
-        return self.inspected.to_numpy()[env] == self.epoch.to_numpy()[env]
-
-    def current_pose(self) -> np.ndarray:
-        """Pose of every env now, int `(N, 4)`: voxel i, j, k and yaw index (a copy, not for the step path)."""
-        return np.concatenate([self.pos.to_numpy(), self.yaw.to_numpy()[:, None]], axis=1)
+        flags = torch.zeros(self.n_cells, dtype=torch.bool)
+        self._flags_of(env, flags)
+        return flags.numpy()
 
     def replay(self, actions: np.ndarray) -> np.ndarray:
         """Fly env 0 through `actions` (int, may hold STAY) from the city's start pose with the env's own
@@ -222,7 +220,7 @@ class InspectionEnv:
         Returns int32 `(T,)`: the cell inspected at each step, -1 for none, -2 after the episode ended."""
         acts = torch.as_tensor(np.asarray(actions, dtype=np.int32), device=self.device)
         cells = torch.full((len(acts),), -2, dtype=torch.int32, device=self.device)
-        self._replay(acts, cells, *self._start_pose())
+        self._replay(acts, cells)
         return cells.cpu().numpy()
 
     def episode_stats(self, env: int = 0) -> dict[str, float]:
@@ -236,16 +234,12 @@ class InspectionEnv:
             "return": float(self.ep_return.to_numpy()[env]),
         }
 
-    def _start_pose(self) -> tuple[int, int, int, int]:
-        sx, sy, sz = self.city.start_voxel
-        return sx, sy, sz, self.city.start_yaw_deg // 90
-
     # ------------------------------------------------------------------------------------ kernels
 
     @ti.kernel
-    def _reset_all(self, obs: ti.types.ndarray(), sx: ti.i32, sy: ti.i32, sz: ti.i32, syaw: ti.i32):
+    def _reset_all(self, obs: ti.types.ndarray()):
         for e in range(self.num_envs):
-            self.reset_env(e, ti.math.ivec3(sx, sy, sz), syaw)
+            self.reset_env(e)
             self.write_obs(e, obs)
 
     @ti.kernel
@@ -258,10 +252,6 @@ class InspectionEnv:
         truncated: ti.types.ndarray(),
         final: ti.types.ndarray(),
         pose: ti.types.ndarray(),
-        sx: ti.i32,
-        sy: ti.i32,
-        sz: ti.i32,
-        syaw: ti.i32,
     ):
         for e in range(self.num_envs):
             r, out_of_range, success, _cell = self.advance(e, actions[e])
@@ -282,15 +272,19 @@ class InspectionEnv:
                 final[e, STAT["return"]] = self.ep_return[e]
                 for t in ti.static(range(len(REWARD_TERMS))):
                     final[e, FIRST_TERM_STAT + t] = self.term_sum[e, t]
-                self.reset_env(e, ti.math.ivec3(sx, sy, sz), syaw)
+                self.reset_env(e)
             # --- observation
             self.write_obs(e, obs)
 
     @ti.kernel
-    def _replay(self, actions: ti.types.ndarray(), cells: ti.types.ndarray(), sx: ti.i32, sy: ti.i32,
-                sz: ti.i32, syaw: ti.i32):
+    def _flags_of(self, e: ti.i32, flags: ti.types.ndarray()):
+        for c in range(self.n_cells):
+            flags[c] = ti.cast(self.is_inspected(e, c), ti.u1)
+
+    @ti.kernel
+    def _replay(self, actions: ti.types.ndarray(), cells: ti.types.ndarray()):
         for _ in range(1):  # one serial pass over time for env 0
-            self.reset_env(0, ti.math.ivec3(sx, sy, sz), syaw)
+            self.reset_env(0)
             for t in range(actions.shape[0]):
                 _r, out_of_range, success, cell = self.advance(0, actions[t])
                 cells[t] = cell
@@ -366,9 +360,10 @@ class InspectionEnv:
         return ti.cast(self.pos[e], ti.f32) + 0.5
 
     @ti.func
-    def reset_env(self, e, start, syaw):
-        self.pos[e] = start
-        self.yaw[e] = syaw
+    def reset_env(self, e):
+        """Back to the city's start pose (compile-time constants) with nothing inspected."""
+        self.pos[e] = ti.math.ivec3(self.start_pose[0], self.start_pose[1], self.start_pose[2])
+        self.yaw[e] = self.start_pose[3]
         self.epoch[e] += 1
         if self.epoch[e] > 255:
             for c in range(self.n_cells):
@@ -414,7 +409,7 @@ class InspectionEnv:
         """New cell inspected by the forward ray this step, or -1 (paper 2.3 with the 3.4 restriction)."""
         f = self.directions[self.yaw[e]]
         d = ti.math.vec3(ti.cast(f[0], ti.f32), ti.cast(f[1], ti.f32), 0.0)
-        t, v, _axis = self.voxels.march(self.pos[e], d, d, ti.f32(self.cfg.inspect_distance))
+        t, v = self.voxels.march(self.pos[e], d, d, ti.f32(self.cfg.inspect_distance))
         cell = -1
         if t <= self.cfg.inspect_distance:
             c = self.index.cell_of_face(v, (self.yaw[e] + 2) % 4)
@@ -493,5 +488,5 @@ class InspectionEnv:
             obs[e, 6] = p[2] / self.field_size[2]
         rng = ti.f32(self.cfg.ray_range)
         for r in range(self.n_rays):
-            t, _v, _axis = self.voxels.march(self.pos[e], self.ray_dir[yaw, r], self.ray_inv[yaw, r], rng)
+            t, _v = self.voxels.march(self.pos[e], self.ray_dir[yaw, r], self.ray_inv[yaw, r], rng)
             obs[e, 7 + r] = ti.min(t, rng) / rng

@@ -53,14 +53,13 @@ class VoxelGrid:
         """First building voxel along the ray from the centre of voxel `start` in unit direction `d`.
 
         `inv_d` holds `1 / d` per axis (0 where `d` is 0), so the march divides nothing.
-        Returns `(t, voxel, axis)`: the distance (m) at which the ray enters that voxel and the axis it
-        crossed, or `(MISS, start, -1)` when no building starts within `max_t` metres.
+        Returns `(t, voxel)`: the distance (m) at which the ray enters that voxel, or `(MISS, start)`
+        when no building starts within `max_t` metres.
         """
         o = ti.cast(start, ti.f32) + 0.5
         v = start
         t = ti.f32(0.0)
         result_t = ti.f32(MISS)
-        hit_axis = -1
         hit_v = start
         while True:
             if not self.inside(v):
@@ -89,7 +88,4 @@ class VoxelGrid:
                 else:
                     fa = ti.cast(ti.floor(o[a] + t * d[a]), ti.i32)
                     v[a] = ti.min(ti.max(fa, v[a] - c + 1), v[a] + c - 1)
-            hit_axis = axis
-        if result_t == MISS:
-            hit_axis = -1
-        return result_t, hit_v, hit_axis
+        return result_t, hit_v

@@ -30,7 +30,7 @@ def memory_per_env_bytes(env) -> int:
         bits = int("".join(c for c in per_elem if c.isdigit()))
         n = int(np.prod(f.shape)) * (f.n if hasattr(f, "n") else 1)
         total += n * bits // 8
-    tensors = [env.actions] + [getattr(env.outputs, k) for k in env.outputs.__dataclass_fields__]
+    tensors = [getattr(env.outputs, k) for k in env.outputs.__dataclass_fields__]
     total += sum(t.element_size() * t.numel() for t in tensors)
     return total // env.num_envs
 
