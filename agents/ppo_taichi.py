@@ -73,8 +73,9 @@ class Args:
     """seed of torch, numpy, random and Taichi"""
     device: Literal["cpu", "cuda"] = "cpu"
     """where the env and the networks run"""
-    threads: int = 1
-    """torch CPU threads (0: torch's default); on a small shared CPU one thread beside Taichi's is fastest"""
+    threads: int = 0
+    """torch CPU threads (0: torch's default, one per core); the env and the networks take turns, so both
+    use every core (on a host busy with other work, 1 can be faster: see tools/bench_ppo.py)"""
     progress: bool = True
     """show a tqdm progress bar"""
 
@@ -86,8 +87,8 @@ class Args:
     curriculum_threshold: float = 0.9
     """advance to the next stage when the success rate over the recent episodes reaches this"""
     curriculum_window: int = 256
-    """at least this many finished episodes in the success-rate window (which spans at least one
-    episode step budget, `max_steps` env steps, so that slow episodes are counted as often as fast ones)"""
+    """at least this many finished episodes in the success-rate window (which also spans the longest
+    success in it; episodes running longer than that count as failures)"""
     start_stage: int = 0
     """curriculum stage to start from (a resumed run starts from its checkpoint's stage)"""
     building_order: str | None = None
@@ -346,6 +347,52 @@ class Timer:
             torch.cuda.synchronize()
 
 
+class SuccessWindow:
+    """Success rate over the recent iterations, for advancing the curriculum.
+
+    All envs start a stage together, so the first episodes to finish are the fast ones, mostly
+    successes, while slow failures (truncations at `max_steps`) are still in flight. So an episode still
+    running for longer than the longest success in the window counts as a failure, and the window spans
+    at least that longest success. The estimate errs low, never high, and needs no wait of `max_steps`.
+    """
+
+    def __init__(self, min_episodes: int, steps_per_iteration: int):
+        self.min_episodes, self.steps_per_iteration = min_episodes, steps_per_iteration
+        self.iterations: deque[tuple[int, int, int]] = deque()  # (episodes, successes, longest success)
+
+    def clear(self) -> None:
+        self.iterations.clear()
+
+    def add(self, episodes: int, successes: int, longest_success: int) -> None:
+        """One iteration's finished episodes; drops the oldest iterations the window no longer needs."""
+        self.iterations.append((episodes, successes, longest_success))
+        while len(self.iterations) > 1:
+            rest = list(self.iterations)[1:]
+            if sum(e for e, _, _ in rest) < self.min_episodes or len(rest) * self.steps_per_iteration < max(
+                    l for _, _, l in rest):
+                break
+            self.iterations.popleft()
+
+    def rate(self, ages: torch.Tensor) -> tuple[float, bool]:
+        """(success rate, whether the window is full enough to act on); `ages` holds each env's steps
+        into its running episode."""
+        episodes = sum(e for e, _, _ in self.iterations)
+        successes = sum(s for _, s, _ in self.iterations)
+        longest = max((l for _, _, l in self.iterations), default=0)
+        overdue = int((ages > longest).sum())
+        ready = episodes >= self.min_episodes and len(self.iterations) * self.steps_per_iteration >= longest
+        return (successes / (episodes + overdue) if episodes + overdue else 0.0), ready
+
+
+def episode_ages(ages: torch.Tensor, dones: torch.Tensor) -> torch.Tensor:
+    """Steps into the running episode of each env after a rollout of `dones` `(T, N)` (1 where an episode
+    ended with that step), from the ages before it."""
+    T = dones.shape[0]
+    step = torch.arange(1, T + 1, device=dones.device, dtype=dones.dtype)[:, None]
+    last = (dones * step).amax(0)  # 1-based step of the last end, 0 if none
+    return torch.where(last > 0, T - last, ages + T)
+
+
 # ------------------------------------------------------------------------------------------ training
 
 
@@ -402,9 +449,8 @@ def train(args: Args, max_iterations: int | None = None) -> dict:
             for t in range(T)]
     env.reset(obs_buf[0])
 
-    # (episodes, successes) per iteration. The window spans at least max_steps env steps: all envs start
-    # together, so over a shorter one the finished episodes are mostly the fast ones (the successes).
-    recent: deque[tuple[int, int]] = deque()
+    window = SuccessWindow(args.curriculum_window, T)
+    ages = torch.zeros(N, device=device)  # steps into each env's running episode
     timer = Timer(args.device)
     stats: dict = {}
     history: list[tuple[int, float, dict]] = []  # (global step, wall time, timer totals) per iteration
@@ -460,10 +506,10 @@ def train(args: Args, max_iterations: int | None = None) -> dict:
                 writer.add_scalar("charts/episodes", n_done, global_step)
                 for term in REWARD_TERMS:
                     writer.add_scalar(f"episode_reward/{term}", stats[f"reward_{term}"], global_step)
-            recent.append((n_done, round(stats["success"] * n_done) if n_done else 0))
-            window_iters = math.ceil(env.max_steps / T)
-            while len(recent) > window_iters and sum(n for n, _ in recent) - recent[0][0] >= args.curriculum_window:
-                recent.popleft()
+            success_mask = done_mask & (final_buf[..., COL["success"]] > 0.5)
+            longest = int(final_buf[..., COL["steps"]][success_mask].max()) if success_mask.any() else 0
+            window.add(n_done, int(success_mask.sum()), longest)
+            ages = episode_ages(ages, dones)
 
             # flatten the batch
             b_obs = obs_buf[:T].reshape(-1, D)
@@ -502,7 +548,7 @@ def train(args: Args, max_iterations: int | None = None) -> dict:
                         raise FloatingPointError
                     optimizer.zero_grad()
                     loss.backward()
-                    nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                    nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm, foreach=True)
                     optimizer.step()
             timer.stop("update")
 
@@ -520,19 +566,19 @@ def train(args: Args, max_iterations: int | None = None) -> dict:
             writer.add_scalar("charts/curriculum_stage", stage, global_step)
             for part, secs in timer.total.items():
                 writer.add_scalar(f"perf/{part}_s", secs, global_step)
-            n_recent = sum(n for n, _ in recent)
-            success_rate = sum(s for _, s in recent) / n_recent if n_recent else 0.0
+            success_rate, window_ready = window.rate(ages)
             writer.add_scalar("charts/success_rate_window", success_rate, global_step)
             bar.update(N * T)
             bar.set_postfix(SPS=sps, stage=f"{stage}/{len(stages) - 1}", success=f"{success_rate:.2f}",
                             cov=f"{stats.get('coverage', 0):.2f}", refresh=False)
-            if len(recent) >= window_iters and n_recent >= args.curriculum_window and success_rate >= args.curriculum_threshold and stage + 1 < len(stages):
+            if window_ready and success_rate >= args.curriculum_threshold and stage + 1 < len(stages):
                 save_checkpoint(run_dir / f"stage{stage}.pt", agent, optimizer, args, cfg, global_step, iteration, stage)
                 stage += 1
                 tqdm.write(f"step {global_step:,}: success {success_rate:.2f} -> stage {stage} {stages[stage]['name']}")
                 env = make_env(stages[stage]["city"], N, cfg, args.device, args.building_order)
                 env.reset(obs_buf[T])
-                recent.clear()
+                window.clear()
+                ages.zero_()
                 save_checkpoint(ckpt_path, agent, optimizer, args, cfg, global_step, iteration, stage)
             elif iteration % args.checkpoint_every == 0:
                 save_checkpoint(ckpt_path, agent, optimizer, args, cfg, global_step, iteration, stage)

@@ -3,9 +3,11 @@
     python tools/bench_ppo.py                       # CPU, the paper's network, one-building city
     python tools/bench_ppo.py --device cuda --num-envs 65536
 
-Prints one table; the baselines are measured in the same run: the env alone with random actions (the
-ceiling), the rollout (env + policy inference, no learning), then full PPO iterations from
-`agents/ppo_taichi.py` (its own loop, first iteration dropped as warm-up).
+Prints one table; the baselines are measured in the same run, because this shared host's speed drifts by
+up to 2x between runs: the env alone with random actions, the rollout (env + policy inference, no
+learning), the update's network work alone (forward, backward and Adam on one fixed minibatch, no env:
+the ceiling of end-to-end PPO), then full PPO iterations from `agents/ppo_taichi.py` (its own loop, first
+iteration dropped as warm-up) with the chosen torch threads and, for comparison, with one.
 """
 
 from __future__ import annotations
@@ -40,8 +42,10 @@ class BenchArgs:
     """rollout length"""
     iterations: int = 4
     """timed PPO iterations (after one warm-up)"""
-    threads: int = 1
-    """torch CPU threads (0: torch's default; 1 is the training default)"""
+    threads: int = 0
+    """torch CPU threads (0: torch's default, the training default)"""
+    compare_one_thread: bool = True
+    """also run PPO end to end with one torch thread (CPU only)"""
 
 
 def sync(device: str) -> None:
@@ -86,22 +90,55 @@ def main() -> None:
         sync(b.device)
     rows.append(("rollout (env + inference)", n_steps / (time.perf_counter() - t0), ""))
 
+    # the update's network work alone: the same minibatch over and over, no gathers, no env
+    ceiling = network_ceiling(agent, args, obs.shape[1])
+    rows.append(("update networks alone", ceiling, "ceiling of PPO end to end"))
+
     # full PPO from the training file
-    with tempfile.TemporaryDirectory() as runs:
-        args = dataclasses.replace(args, runs_dir=runs)
-        result = ppo.train(args)
-    (s0, w0, p0), (s1, w1, p1) = result["history"][0], result["history"][-1]
-    wall = w1 - w0
-    split = {k: p1[k] - p0[k] for k in p1}
-    shares = ", ".join(f"{k} {v / wall:.0%} ({(s1 - s0) / v:,.0f} SPS)" for k, v in split.items())
-    rows.append(("PPO end to end", (s1 - s0) / wall, shares))
+    threads = torch.get_num_threads()
+    runs_for = [threads] + ([1] if b.compare_one_thread and b.device == "cpu" and threads != 1 else [])
+    for n_threads in runs_for:
+        torch.set_num_threads(n_threads)
+        with tempfile.TemporaryDirectory() as runs:
+            result = ppo.train(dataclasses.replace(args, runs_dir=runs))
+        (s0, w0, p0), (s1, w1, p1) = result["history"][0], result["history"][-1]
+        wall = w1 - w0
+        split = {k: p1[k] - p0[k] for k in p1}
+        shares = ", ".join(f"{k} {v / wall:.0%} ({(s1 - s0) / v:,.0f} SPS)" for k, v in split.items())
+        sps = (s1 - s0) / wall
+        rows.append((f"PPO end to end, {n_threads} thr", sps, f"{sps / ceiling:.0%} of the ceiling; {shares}"))
 
     print(f"\n{b.num_envs} envs x {b.num_steps} steps on {b.device}, network {args.layers}x{args.hidden}, "
-          f"{args.update_epochs} epochs x {args.num_minibatches} minibatches, torch threads "
-          f"{torch.get_num_threads()}")
-    print(f"{'what':<28}{'SPS':>12}  split of the wall time")
+          f"{args.update_epochs} epochs x {args.num_minibatches} minibatches, torch threads {threads}")
+    print(f"{'what':<28}{'SPS':>12}  notes")
     for name, sps, note in rows:
         print(f"{name:<28}{sps:>12,.0f}  {note}")
+
+
+def network_ceiling(agent: torch.nn.Module, args: ppo.Args, obs_dim: int, repeats: int = 12) -> float:
+    """Env steps per second if PPO did nothing but the update's matrix work: `update_epochs` forward +
+    backward + Adam steps of one minibatch per `minibatch_size` env steps."""
+    agent = type(agent)(obs_dim, len(ppo.ACTIONS), args.hidden, args.layers).to(args.device)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    obs = torch.randn(args.minibatch_size, obs_dim, device=args.device)
+    act = torch.randint(0, len(ppo.ACTIONS), (args.minibatch_size,), device=args.device)
+    target = torch.randn(args.minibatch_size, device=args.device)
+
+    def step() -> None:
+        logp, entropy, value = agent.evaluate(obs, act)
+        loss = -logp.mean() - args.ent_coef * entropy.mean() + args.vf_coef * ((value - target) ** 2).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+
+    for _ in range(2):
+        step()
+    sync(args.device)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        step()
+    sync(args.device)
+    return args.minibatch_size / (args.update_epochs * (time.perf_counter() - t0) / repeats)
 
 
 if __name__ == "__main__":
