@@ -260,14 +260,18 @@ def resolve(path: str) -> Path:
 
 
 def load_stages(args: Args) -> list[dict]:
+    """Stages as `{"name", "cities": [paths]}`; a manifest stage gives `"city": PATH` or `"cities": [...]`."""
     if args.city:
-        return [{"name": Path(args.city).stem, "city": args.city}]
+        return [{"name": Path(args.city).stem, "cities": [args.city]}]
     path = resolve(args.curriculum)
     try:
         stages = json.loads(path.read_text())["stages"]
-    except (OSError, KeyError, json.JSONDecodeError) as e:
-        sys.exit(f"cannot read the curriculum manifest {path}: {e}; give --city FILE to train on one city")
-    return [dict(s, city=str(resolve(s["city"]))) for s in stages]
+        cities = [s["cities"] if "cities" in s else [s["city"]] for s in stages]
+    except (OSError, KeyError, TypeError, json.JSONDecodeError) as e:
+        sys.exit(f"cannot read the curriculum manifest {path}: {e!r}; each stage needs \"city\" or \"cities\"; "
+                 "give --city FILE to train on one city")
+    return [dict(s, name=s.get("name", f"stage {i}"), cities=[str(resolve(c)) for c in cs])
+            for i, (s, cs) in enumerate(zip(stages, cities))]
 
 
 def load_order(path: str | None) -> list[int] | None:
@@ -284,6 +288,28 @@ def make_env(city_path: str, num_envs: int, cfg: EnvConfig, device: str, order_f
     except CityError as e:
         sys.exit(str(e))
     return InspectionEnv(city, num_envs, cfg=cfg, device=device, building_order=load_order(order_file))
+
+
+class CityMix:
+    """The envs of one stage: `num_envs` drones split evenly over one or more cities, one InspectionEnv
+    each. Each writes into its slice of the env axis of the rollout storage (contiguous views, no copy)."""
+
+    def __init__(self, cities: list[str], num_envs: int, cfg: EnvConfig, device: str, order_file: str | None):
+        if num_envs < len(cities):
+            sys.exit(f"{num_envs} envs cannot be split over {len(cities)} cities")
+        bounds = [round(i * num_envs / len(cities)) for i in range(len(cities) + 1)]
+        self.parts = [(make_env(c, hi - lo, cfg, device, order_file), lo, hi)
+                      for c, lo, hi in zip(cities, bounds[:-1], bounds[1:])]
+        self.obs_dim = self.parts[0][0].obs_dim
+        self.max_steps = max(env.max_steps for env, _, _ in self.parts)
+
+    def reset(self, obs: torch.Tensor) -> None:
+        for env, lo, hi in self.parts:
+            env.reset(obs[lo:hi])
+
+    def step(self, actions: torch.Tensor, out: StepOutputs) -> None:
+        for env, lo, hi in self.parts:
+            env.step(actions[lo:hi], StepOutputs(*(getattr(out, f.name)[lo:hi] for f in dataclasses.fields(out))))
 
 
 def load_checkpoint(path: str, cfg: EnvConfig | None = None) -> dict:
@@ -411,12 +437,12 @@ def train(args: Args, max_iterations: int | None = None) -> dict:
     if resume:
         args.run_name = resume["args"]["run_name"]
     else:
-        city_name = Path(stages[0]["city"]).stem if args.city else Path(args.curriculum).stem
+        city_name = Path(args.city).stem if args.city else Path(args.curriculum).stem
         args.run_name = f"{city_name}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = Path(args.runs_dir) / args.run_name
     ckpt_path = run_dir / "checkpoint.pt"
 
-    env = make_env(stages[stage]["city"], args.num_envs, cfg, args.device, args.building_order)
+    env = CityMix(stages[stage]["cities"], args.num_envs, cfg, args.device, args.building_order)
     N, T, D, F = args.num_envs, args.num_steps, env.obs_dim, len(FINAL_STATS)
     agent = Agent(D, len(ACTIONS), args.hidden, args.layers).to(device)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
@@ -575,7 +601,7 @@ def train(args: Args, max_iterations: int | None = None) -> dict:
                 save_checkpoint(run_dir / f"stage{stage}.pt", agent, optimizer, args, cfg, global_step, iteration, stage)
                 stage += 1
                 tqdm.write(f"step {global_step:,}: success {success_rate:.2f} -> stage {stage} {stages[stage]['name']}")
-                env = make_env(stages[stage]["city"], N, cfg, args.device, args.building_order)
+                env = CityMix(stages[stage]["cities"], N, cfg, args.device, args.building_order)
                 env.reset(obs_buf[T])
                 window.clear()
                 ages.zero_()

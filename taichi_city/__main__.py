@@ -1,8 +1,9 @@
 """`python -m taichi_city check FILE...`: validate city files and curriculum manifests.
 
 Every file is checked; each bad one gets one line on stderr, and the exit status is 1 if any was bad.
-A manifest (a JSON object with "stages") is checked stage by stage: the city loads, and its field size
-and building count match what the manifest says.
+A manifest (a JSON object with "stages") is checked stage by stage: a stage with one "city" must load
+and match the manifest's field size (and building count, if given); a stage with a list of "cities"
+(trained on together) must have every one load.
 """
 
 import argparse
@@ -25,8 +26,14 @@ def check_manifest(path: str, stages: object, root: Path) -> str:
     if not isinstance(stages, list) or not stages:
         raise CityError(f"{path}: stages: must be a non-empty list")
     for n, stage in enumerate(stages):
+        if isinstance(stage, dict) and "name" in stage and "cities" in stage:
+            if not isinstance(stage["cities"], list) or not stage["cities"]:
+                raise CityError(f"{path}: stages[{n}].cities: must be a non-empty list of city files")
+            for city_path in stage["cities"]:
+                load_city(root / city_path)
+            continue
         if not isinstance(stage, dict) or not {"name", "city", "size"} <= stage.keys():
-            raise CityError(f"{path}: stages[{n}]: needs name, city and size")
+            raise CityError(f"{path}: stages[{n}]: needs name, city and size (or name and a list of cities)")
         city = load_city(root / stage["city"])
         if list(city.size) != list(stage["size"]):
             raise CityError(f"{path}: stages[{n}].size: {stage['size']} but {stage['city']} is {list(city.size)}")

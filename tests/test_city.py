@@ -133,3 +133,13 @@ def test_cli_checks_every_file_and_manifests(tmp_path):
     assert "stages[0].size: [340, 390, 41] but cities/paper60.json is [340, 390, 40]" in res.stderr
     assert "1 of 3 files refused" in res.stderr
     assert "8 stages" in res.stdout and "9600 facade cells" in res.stdout
+
+
+def test_cli_checks_multi_city_stages(tmp_path):
+    bad = write(tmp_path, {"stages": [{"name": "mix", "cities": ["cities/paper60.json", "cities/nope.json"]}]},
+                "bad.json")
+    files = [str(bad), "cities/train_mix.json"]
+    res = subprocess.run([sys.executable, "-m", "taichi_city", "check", *files], capture_output=True, text=True)
+    assert res.returncode == 1 and "Traceback" not in res.stderr
+    assert "nope.json" in res.stderr and "1 of 2 files refused" in res.stderr
+    assert "train_mix.json: curriculum manifest, 1 stages: mixed" in res.stdout

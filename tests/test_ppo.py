@@ -220,7 +220,7 @@ def test_success_window_waits_for_enough_episodes_and_steps():
 def test_curriculum_advances_to_the_next_stage(city_file, tmp_path):
     manifest = tmp_path / "curriculum.json"
     manifest.write_text(json.dumps({"stages": [{"name": "a", "city": str(city_file)},
-                                               {"name": "b", "city": str(city_file)}]}))
+                                               {"name": "b", "cities": [str(city_file)] * 2}]}))
     runs = tmp_path / "runs"
     r = run("--curriculum", str(manifest), "--curriculum-threshold", "0", "--curriculum-window", "1",
             "--steps-per-cell", "1", "--total-timesteps", str(4 * 16 * N), "--runs-dir", str(runs), *SMALL)
@@ -229,3 +229,31 @@ def test_curriculum_advances_to_the_next_stage(city_file, tmp_path):
     (run_dir,) = runs.iterdir()
     assert (run_dir / "stage0.pt").exists()
     assert ppo.load_checkpoint(str(run_dir / "checkpoint.pt"))["stage"] == 1
+
+
+def test_city_mix_steps_each_city_in_its_slice(city_file, tmp_path):
+    """Two cities in one rollout: each slice of the env axis sees exactly what its own env would."""
+    from taichi_city.city import load_city
+    from taichi_city.config import FINAL_STATS, EnvConfig
+    from taichi_city.env import InspectionEnv, StepOutputs
+
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps(dict(TINY_CITY, buildings=[{"min": [2, 6, 0], "max": [5, 9, 3]}])))
+    cfg = EnvConfig()
+    mix = ppo.CityMix([str(city_file), str(other)], 2 * N, cfg, "cpu", None)
+    alone = [InspectionEnv(load_city(c), N, cfg=cfg) for c in (city_file, other)]
+    assert [(lo, hi) for _, lo, hi in mix.parts] == [(0, N), (N, 2 * N)]
+    obs = torch.zeros(2 * N, mix.obs_dim)
+    mix.reset(obs)
+    for env in alone:
+        env.reset()
+    g = torch.Generator().manual_seed(3)
+    out = StepOutputs(obs, torch.zeros(2 * N), torch.zeros(2 * N, dtype=torch.bool), torch.zeros(2 * N, dtype=torch.bool),
+                      torch.zeros(2 * N, len(FINAL_STATS)), torch.zeros(2 * N, 4, dtype=torch.int32))
+    for _ in range(60):
+        act = torch.randint(0, 8, (2 * N,), generator=g, dtype=torch.int32)
+        mix.step(act, out)
+        for k, env in enumerate(alone):
+            ref = env.step(act[k * N:(k + 1) * N].contiguous())
+            for name in ("obs", "reward", "terminated", "truncated", "final", "pose"):
+                torch.testing.assert_close(getattr(out, name)[k * N:(k + 1) * N], getattr(ref, name))
