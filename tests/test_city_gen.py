@@ -24,7 +24,7 @@ from taichi_city.facades import build_facade_cells
 
 ROOT = Path(__file__).resolve().parents[1]
 TOOL = ROOT / "tools" / "city_gen.py"
-CITY_FILES = sorted(p for p in (ROOT / "cities").rglob("*.json") if p.name != "curriculum_paper.json")
+CITY_FILES = sorted(p for p in (ROOT / "cities").rglob("*.json") if p.name not in ("curriculum_paper.json", "train_mix.json"))
 
 
 def run_tool(*args: str) -> subprocess.CompletedProcess:
@@ -304,13 +304,35 @@ EVAL_CITY_COMMANDS = {
 }
 """The `tools/city_gen.py` options of each bundled evaluation city (the name is the output file's stem)."""
 
+TRAIN_MIX_COMMANDS = {
+    "heights10": "-n 10 --size 140 140 48 --width 8 20 --depth 8 20 --height 4 40 --seed 11",
+    "grid16": "-n 16 --size 100 100 48 --style grid --block 12 --street 6 --width 12 --depth 12 --height 10 40 "
+              "--margin 15 --seed 12",
+    "shapes10": "-n 10 --size 160 160 32 --shapes box L U courtyard --width 10 24 --depth 10 24 --height 6 24 --seed 13",
+    "boxes20": "-n 20 --size 220 220 40 --seed 14",
+    "clustered10": "-n 10 --size 160 160 40 --style clustered --clusters 2 --spread 20 --width 8 16 --depth 8 16 "
+                   "--height 4 30 --seed 15",
+    "towers6": "-n 6 --size 120 120 48 --width 8 14 --depth 8 14 --height 20 40 --seed 16",
+}
+"""The same for the generalisation training cities in cities/train_mix/."""
 
-@pytest.mark.parametrize("name", list(EVAL_CITY_COMMANDS))
-def test_evaluation_cities_regenerate_byte_for_byte(tmp_path, name):
-    out = tmp_path / f"{name}.json"
-    r = run_tool(*EVAL_CITY_COMMANDS[name].split(), "--no-png", "-o", str(out))
+REGENERATED = {f"eval/{k}": v for k, v in EVAL_CITY_COMMANDS.items()} | {
+    f"train_mix/{k}": v for k, v in TRAIN_MIX_COMMANDS.items()}
+
+
+@pytest.mark.parametrize("name", list(REGENERATED))
+def test_bundled_generated_cities_regenerate_byte_for_byte(tmp_path, name):
+    out = tmp_path / f"{name.split('/')[-1]}.json"  # the file name is the city's name
+    r = run_tool(*REGENERATED[name].split(), "--no-png", "-o", str(out))
     assert r.returncode == 0, r.stderr
-    assert out.read_bytes() == (ROOT / "cities" / "eval" / f"{name}.json").read_bytes()
+    assert out.read_bytes() == (ROOT / "cities" / f"{name}.json").read_bytes()
+
+
+def test_train_mix_manifest_lists_its_cities_and_no_evaluation_city():
+    stages = json.loads((ROOT / "cities" / "train_mix.json").read_text())["stages"]
+    assert sorted(stages[0]["cities"]) == sorted(f"cities/train_mix/{k}.json" for k in TRAIN_MIX_COMMANDS)
+    eval_texts = {p.read_text() for p in (ROOT / "cities" / "eval").glob("*.json")}
+    assert not any((ROOT / c).read_text() in eval_texts for c in stages[0]["cities"])
 
 
 def test_plot_only_mode(tmp_path):
