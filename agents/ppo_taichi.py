@@ -378,35 +378,35 @@ class SuccessWindow:
 
     All envs start a stage together, so the first episodes to finish are the fast ones, mostly
     successes, while slow failures (truncations at `max_steps`) are still in flight. So an episode still
-    running for longer than the longest success in the window counts as a failure, and the window spans
+    running for longer than the stage's longest success so far counts as a failure, and the window spans
     at least that longest success. The estimate errs low, never high, and needs no wait of `max_steps`.
     """
 
     def __init__(self, min_episodes: int, steps_per_iteration: int):
         self.min_episodes, self.steps_per_iteration = min_episodes, steps_per_iteration
-        self.iterations: deque[tuple[int, int, int]] = deque()  # (episodes, successes, longest success)
+        self.iterations: deque[tuple[int, int]] = deque()  # (episodes, successes) per iteration
+        self.longest = 0  # steps of the stage's longest success
 
     def clear(self) -> None:
+        """A new stage."""
         self.iterations.clear()
+        self.longest = 0
 
     def add(self, episodes: int, successes: int, longest_success: int) -> None:
         """One iteration's finished episodes; drops the oldest iterations the window no longer needs."""
-        self.iterations.append((episodes, successes, longest_success))
-        while len(self.iterations) > 1:
-            rest = list(self.iterations)[1:]
-            if sum(e for e, _, _ in rest) < self.min_episodes or len(rest) * self.steps_per_iteration < max(
-                    l for _, _, l in rest):
-                break
+        self.iterations.append((episodes, successes))
+        self.longest = max(self.longest, longest_success)
+        span = max(1, math.ceil(self.longest / self.steps_per_iteration))
+        while len(self.iterations) > span and sum(e for e, _ in self.iterations) - self.iterations[0][0] >= self.min_episodes:
             self.iterations.popleft()
 
     def rate(self, ages: torch.Tensor) -> tuple[float, bool]:
         """(success rate, whether the window is full enough to act on); `ages` holds each env's steps
         into its running episode."""
-        episodes = sum(e for e, _, _ in self.iterations)
-        successes = sum(s for _, s, _ in self.iterations)
-        longest = max((l for _, _, l in self.iterations), default=0)
-        overdue = int((ages > longest).sum())
-        ready = episodes >= self.min_episodes and len(self.iterations) * self.steps_per_iteration >= longest
+        episodes = sum(e for e, _ in self.iterations)
+        successes = sum(s for _, s in self.iterations)
+        overdue = int((ages > self.longest).sum())
+        ready = episodes >= self.min_episodes and len(self.iterations) * self.steps_per_iteration >= self.longest
         return (successes / (episodes + overdue) if episodes + overdue else 0.0), ready
 
 

@@ -211,10 +211,12 @@ def test_success_window_waits_for_enough_episodes_and_steps():
     window = ppo.SuccessWindow(min_episodes=2, steps_per_iteration=32)
     window.add(4, 4, 100)
     assert window.rate(torch.zeros(4))[1] is False  # one 32-step iteration does not span a 100-step success
-    for _ in range(3):
+    for _ in range(5):
         window.add(2, 2, 60)
     assert window.rate(torch.zeros(4))[1] is True
-    assert list(window.iterations) == [(2, 2, 60)] * 2  # the fewest iterations that span 60 steps
+    assert list(window.iterations) == [(2, 2)] * 4  # the fewest iterations that span the stage's longest, 100
+    window.clear()
+    assert window.longest == 0 and window.rate(torch.zeros(4)) == (0.0, False)
 
 
 def test_curriculum_advances_to_the_next_stage(city_file, tmp_path):
