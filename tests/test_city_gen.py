@@ -294,6 +294,7 @@ def test_bundled_curriculum_is_what_the_generator_writes():
 
 
 EVAL_CITY_COMMANDS = {
+    "boxes60": "-n 60 --seed 7",
     "downtown_grid": "-n 100 --size 187 187 48 --style grid --block 12 --street 3 --gap 3 --width 12 --depth 12 "
                      "--height 10 40 --margin 20 --seed 1",
     "mixed_heights": "-n 80 --size 340 390 48 --width 8 20 --depth 8 20 --height 4 40 --gap 3 --margin 10 --seed 1",
