@@ -87,8 +87,8 @@ class Args:
     curriculum_threshold: float = 0.9
     """advance to the next stage when the success rate over the recent episodes reaches this"""
     curriculum_window: int = 256
-    """at least this many finished episodes in the success-rate window (which also spans the longest
-    success in it; episodes running longer than that count as failures)"""
+    """at least this many finished episodes in the success-rate window (which also spans the stage's
+    longest success; episodes running longer than that count as failures)"""
     start_stage: int = 0
     """curriculum stage to start from (a resumed run starts from its checkpoint's stage)"""
     building_order: str | None = None
