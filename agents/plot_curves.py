@@ -14,13 +14,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 import tyro  # noqa: E402
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # noqa: E402
 
-PANELS = (
-    ("charts/coverage", "coverage (mean of finished episodes)"),
-    ("charts/success_rate_window", "success rate (100% coverage), window >= 1 episode budget"),
-    ("charts/path_length_m", "path length (m)"),
-    ("charts/episodic_return", "return (paper reward units)"),
-    ("charts/curriculum_stage", "curriculum stage"),
-    ("losses/entropy", "policy entropy"),
+PANELS = (  # (tags, the first one a run has is plotted; title)
+    (("charts/coverage",), "coverage (mean of finished episodes)"),
+    (("charts/success_rate_stage", "charts/success_rate_window"), "success rate (100% coverage), curriculum's estimate"),
+    (("charts/path_length_m",), "path length (m)"),
+    (("charts/episodic_return",), "return (paper reward units)"),
+    (("charts/curriculum_stage",), "curriculum stage"),
+    (("losses/entropy",), "policy entropy"),
 )
 
 
@@ -42,8 +42,9 @@ def main() -> None:
     for r, run in enumerate(a.runs):
         ea = EventAccumulator(run, size_guidance={"scalars": 0}).Reload()
         label = a.labels[r] if r < len(a.labels) else run.rstrip("/").split("/")[-1]
-        for ax, (tag, name) in zip(axes.flat, PANELS):
-            if tag in ea.Tags()["scalars"]:
+        for ax, (tags, name) in zip(axes.flat, PANELS):
+            tag = next((t for t in tags if t in ea.Tags()["scalars"]), None)
+            if tag:
                 ev = ea.Scalars(tag)
                 ax.plot([e.step / 1e6 for e in ev], [e.value for e in ev], lw=1, label=label)
             ax.set_title(name, fontsize=10)

@@ -85,10 +85,10 @@ class Args:
     curriculum: str = "cities/curriculum_paper.json"
     """curriculum manifest (used when --city is not given), city paths relative to the repository root"""
     curriculum_threshold: float = 0.9
-    """advance to the next stage when the success rate over the recent episodes reaches this"""
-    curriculum_window: int = 256
-    """at least this many finished episodes in the success-rate window (which also spans the stage's
-    longest success; episodes running longer than that count as failures)"""
+    """advance to the next stage when the success rate (each env's latest episode; an env with none yet
+    counts as a failure) reaches this"""
+    curriculum_min_episodes: int = 256
+    """a stage advances only after at least this many episodes finished in it"""
     start_stage: int = 0
     """curriculum stage to start from (a resumed run starts from its checkpoint's stage)"""
     building_order: str | None = None
@@ -373,50 +373,38 @@ class Timer:
             torch.cuda.synchronize()
 
 
-class SuccessWindow:
-    """Success rate over the recent iterations, for advancing the curriculum.
+class StageSuccess:
+    """Success rate for advancing the curriculum: the outcome of each env's latest finished episode in
+    the stage, averaged over the envs; an env that has not finished one yet counts as a failure.
 
-    All envs start a stage together, so the first episodes to finish are the fast ones, mostly
-    successes, while slow failures (truncations at `max_steps`) are still in flight. So an episode still
-    running for longer than the stage's longest success so far counts as a failure, and the window spans
-    at least that longest success. The estimate errs low, never high, and needs no wait of `max_steps`.
+    Not the share of successes among recently finished episodes: all envs start a stage together, so the
+    first episodes to finish are the quick ones, mostly successes, while slow failures (truncations at
+    `max_steps`) are still flying, and over any short window that share looks too good. Here the envs
+    still on their first episode count as failures (the estimate errs low), and an env's latest finished
+    episode is an ordinary sample of the policy's outcomes (only the running one is length-biased).
     """
 
-    def __init__(self, min_episodes: int, steps_per_iteration: int):
-        self.min_episodes, self.steps_per_iteration = min_episodes, steps_per_iteration
-        self.iterations: deque[tuple[int, int]] = deque()  # (episodes, successes) per iteration
-        self.longest = 0  # steps of the stage's longest success
+    def __init__(self, num_envs: int, min_episodes: int, device: torch.device):
+        self.min_episodes = min_episodes
+        self.latest = torch.zeros(num_envs, device=device)  # 1 where the env's latest episode succeeded
+        self.episodes = 0  # finished in this stage
 
     def clear(self) -> None:
         """A new stage."""
-        self.iterations.clear()
-        self.longest = 0
+        self.latest.zero_()
+        self.episodes = 0
 
-    def add(self, episodes: int, successes: int, longest_success: int) -> None:
-        """One iteration's finished episodes; drops the oldest iterations the window no longer needs."""
-        self.iterations.append((episodes, successes))
-        self.longest = max(self.longest, longest_success)
-        span = max(1, math.ceil(self.longest / self.steps_per_iteration))
-        while len(self.iterations) > span and sum(e for e, _ in self.iterations) - self.iterations[0][0] >= self.min_episodes:
-            self.iterations.popleft()
+    def update(self, dones: torch.Tensor, success: torch.Tensor) -> None:
+        """One rollout's `(T, N)` dones and successes (1 where the episode ended with that step / succeeded)."""
+        step = torch.arange(1, dones.shape[0] + 1, device=dones.device, dtype=dones.dtype)[:, None]
+        last = (dones * step).amax(0).long()  # 1-based step of each env's last episode end, 0 if none
+        outcome = success.gather(0, (last - 1).clamp(min=0)[None])[0]
+        self.latest = torch.where(last > 0, outcome, self.latest)
+        self.episodes += int(dones.sum())
 
-    def rate(self, ages: torch.Tensor) -> tuple[float, bool]:
-        """(success rate, whether the window is full enough to act on); `ages` holds each env's steps
-        into its running episode."""
-        episodes = sum(e for e, _ in self.iterations)
-        successes = sum(s for _, s in self.iterations)
-        overdue = int((ages > self.longest).sum())
-        ready = episodes >= self.min_episodes and len(self.iterations) * self.steps_per_iteration >= self.longest
-        return (successes / (episodes + overdue) if episodes + overdue else 0.0), ready
-
-
-def episode_ages(ages: torch.Tensor, dones: torch.Tensor) -> torch.Tensor:
-    """Steps into the running episode of each env after a rollout of `dones` `(T, N)` (1 where an episode
-    ended with that step), from the ages before it."""
-    T = dones.shape[0]
-    step = torch.arange(1, T + 1, device=dones.device, dtype=dones.dtype)[:, None]
-    last = (dones * step).amax(0)  # 1-based step of the last end, 0 if none
-    return torch.where(last > 0, T - last, ages + T)
+    def rate(self) -> tuple[float, bool]:
+        """(success rate, whether enough episodes finished in the stage to act on it)."""
+        return float(self.latest.mean()), self.episodes >= self.min_episodes
 
 
 # ------------------------------------------------------------------------------------------ training
@@ -475,8 +463,7 @@ def train(args: Args, max_iterations: int | None = None) -> dict:
             for t in range(T)]
     env.reset(obs_buf[0])
 
-    window = SuccessWindow(args.curriculum_window, T)
-    ages = torch.zeros(N, device=device)  # steps into each env's running episode
+    stage_success = StageSuccess(N, args.curriculum_min_episodes, device)
     timer = Timer(args.device)
     stats: dict = {}
     history: list[tuple[int, float, dict]] = []  # (global step, wall time, timer totals) per iteration
@@ -532,10 +519,7 @@ def train(args: Args, max_iterations: int | None = None) -> dict:
                 writer.add_scalar("charts/episodes", n_done, global_step)
                 for term in REWARD_TERMS:
                     writer.add_scalar(f"episode_reward/{term}", stats[f"reward_{term}"], global_step)
-            success_mask = done_mask & (final_buf[..., COL["success"]] > 0.5)
-            longest = int(final_buf[..., COL["steps"]][success_mask].max()) if success_mask.any() else 0
-            window.add(n_done, int(success_mask.sum()), longest)
-            ages = episode_ages(ages, dones)
+            stage_success.update(dones, final_buf[..., COL["success"]] * dones)
 
             # flatten the batch
             b_obs = obs_buf[:T].reshape(-1, D)
@@ -592,19 +576,18 @@ def train(args: Args, max_iterations: int | None = None) -> dict:
             writer.add_scalar("charts/curriculum_stage", stage, global_step)
             for part, secs in timer.total.items():
                 writer.add_scalar(f"perf/{part}_s", secs, global_step)
-            success_rate, window_ready = window.rate(ages)
-            writer.add_scalar("charts/success_rate_window", success_rate, global_step)
+            success_rate, stage_ready = stage_success.rate()
+            writer.add_scalar("charts/success_rate_stage", success_rate, global_step)
             bar.update(N * T)
             bar.set_postfix(SPS=sps, stage=f"{stage}/{len(stages) - 1}", success=f"{success_rate:.2f}",
                             cov=f"{stats.get('coverage', 0):.2f}", refresh=False)
-            if window_ready and success_rate >= args.curriculum_threshold and stage + 1 < len(stages):
+            if stage_ready and success_rate >= args.curriculum_threshold and stage + 1 < len(stages):
                 save_checkpoint(run_dir / f"stage{stage}.pt", agent, optimizer, args, cfg, global_step, iteration, stage)
                 stage += 1
                 tqdm.write(f"step {global_step:,}: success {success_rate:.2f} -> stage {stage} {stages[stage]['name']}")
                 env = CityMix(stages[stage]["cities"], N, cfg, args.device, args.building_order)
                 env.reset(obs_buf[T])
-                window.clear()
-                ages.zero_()
+                stage_success.clear()
                 save_checkpoint(ckpt_path, agent, optimizer, args, cfg, global_step, iteration, stage)
             elif iteration % args.checkpoint_every == 0:
                 save_checkpoint(ckpt_path, agent, optimizer, args, cfg, global_step, iteration, stage)

@@ -181,42 +181,26 @@ def test_env_writes_into_rollout_views(city_file):
     assert obs[0].abs().sum() > 0 and obs[1:].abs().sum() > 0
 
 
-def test_episode_ages_follow_the_dones():
-    dones = torch.tensor([[0, 1, 0], [0, 0, 0], [0, 1, 1]], dtype=torch.float32)  # (T=3, N=3)
-    ages = ppo.episode_ages(torch.tensor([5.0, 5.0, 5.0]), dones)
-    torch.testing.assert_close(ages, torch.tensor([8.0, 0.0, 0.0]))
+def test_stage_success_takes_each_envs_latest_episode():
+    stage = ppo.StageSuccess(num_envs=3, min_episodes=3, device=torch.device("cpu"))
+    dones = torch.tensor([[0, 1, 0], [0, 0, 0], [0, 1, 0]], dtype=torch.float32)  # (T=3, N=3)
+    success = torch.tensor([[0, 1, 0], [0, 0, 0], [0, 0, 0]], dtype=torch.float32)
+    stage.update(dones, success)  # env 1: a success, then a failure; envs 0 and 2 still on their first
+    assert stage.rate() == (0.0, False)
+    stage.update(torch.tensor([[1, 0, 1]], dtype=torch.float32), torch.tensor([[1, 0, 1]], dtype=torch.float32))
+    assert stage.rate() == (pytest.approx(2 / 3), True)
+    stage.clear()
+    assert stage.rate() == (0.0, False)
 
 
-def test_success_window_counts_slow_running_episodes_as_failures():
-    """A stage's first finished episodes are the fast successes; the slow ones still running must not
-    make the rate look like 100%."""
-    window = ppo.SuccessWindow(min_episodes=5, steps_per_iteration=32)
-    for _ in range(9):
-        window.add(0, 0, 0)
-    window.add(5, 5, 300)  # 10 iterations = 320 steps: five envs succeeded in 300 steps
-    ages = torch.tensor([20.0] * 5 + [320.0] * 5)  # the other five have run 320 steps
-    rate, ready = window.rate(ages)
-    assert ready and rate == pytest.approx(0.5)
-    window.add(0, 0, 0)
-    assert window.rate(torch.tensor([52.0] * 5 + [352.0] * 5))[0] == pytest.approx(0.5)
-    # once the slow ones finish as successes, the rate is theirs too
-    window.add(5, 5, 360)
-    assert window.rate(torch.tensor([84.0] * 5 + [24.0] * 5))[0] == 1.0
-
-
-def test_success_window_waits_for_enough_episodes_and_steps():
-    window = ppo.SuccessWindow(min_episodes=10, steps_per_iteration=32)
-    window.add(4, 4, 30)
-    assert window.rate(torch.zeros(4)) == (1.0, False)  # too few episodes
-    window = ppo.SuccessWindow(min_episodes=2, steps_per_iteration=32)
-    window.add(4, 4, 100)
-    assert window.rate(torch.zeros(4))[1] is False  # one 32-step iteration does not span a 100-step success
-    for _ in range(5):
-        window.add(2, 2, 60)
-    assert window.rate(torch.zeros(4))[1] is True
-    assert list(window.iterations) == [(2, 2)] * 4  # the fewest iterations that span the stage's longest, 100
-    window.clear()
-    assert window.longest == 0 and window.rate(torch.zeros(4)) == (0.0, False)
+def test_stage_success_does_not_trust_the_quick_first_episodes():
+    """A stage's first finished episodes are the quick successes; the envs still flying (here the slow
+    failures) must keep the rate at what they will make it, not 100%."""
+    stage = ppo.StageSuccess(num_envs=10, min_episodes=5, device=torch.device("cpu"))
+    dones = torch.zeros(32, 10)
+    dones[20, :5] = 1  # five envs succeed after 21 steps
+    stage.update(dones, dones.clone())
+    assert stage.rate() == (0.5, True)
 
 
 def test_curriculum_advances_to_the_next_stage(city_file, tmp_path):
@@ -224,7 +208,7 @@ def test_curriculum_advances_to_the_next_stage(city_file, tmp_path):
     manifest.write_text(json.dumps({"stages": [{"name": "a", "city": str(city_file)},
                                                {"name": "b", "cities": [str(city_file)] * 2}]}))
     runs = tmp_path / "runs"
-    r = run("--curriculum", str(manifest), "--curriculum-threshold", "0", "--curriculum-window", "1",
+    r = run("--curriculum", str(manifest), "--curriculum-threshold", "0", "--curriculum-min-episodes", "1",
             "--steps-per-cell", "1", "--total-timesteps", str(4 * 16 * N), "--runs-dir", str(runs), *SMALL)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "-> stage 1 b" in r.stdout + r.stderr
