@@ -92,11 +92,11 @@ class Args:
     """curriculum stage to start from (a resumed run starts from its checkpoint's stage)"""
     building_order: str | None = None
     """JSON file with the order to take buildings in ({"order": [...]} or a list); paper section 4.3"""
-    steps_per_cell: int = 20
+    steps_per_cell: int = EnvConfig.steps_per_cell
     """episode step budget per facade cell (the env's truncation)"""
-    ray_azimuths_deg: tuple[float, ...] = (-60.0, -30.0, 0.0, 30.0, 60.0)
+    ray_azimuths_deg: tuple[float, ...] = EnvConfig.ray_azimuths_deg
     """ray azimuths of the observation, degrees (changes the observation layout)"""
-    ray_elevations_deg: tuple[float, ...] = (-30.0, 0.0, 30.0)
+    ray_elevations_deg: tuple[float, ...] = EnvConfig.ray_elevations_deg
     """ray elevations of the observation, degrees (changes the observation layout)"""
     obs_preset: Literal["paper", "body"] = "body"
     """observation layout: drone-frame relative to the target cell (default: it learned paper60 in 11.6M

@@ -75,8 +75,10 @@ class EnvConfig:
     """Metres; a ray that meets no building within it reads 1.0."""
     max_steps: int = 0
     """Steps before an episode is truncated; 0 means `steps_per_cell` x the number of cells."""
-    steps_per_cell: int = 20
-    """Step budget per facade cell when `max_steps` is 0."""
+    steps_per_cell: int = 5
+    """Step budget per facade cell when `max_steps` is 0 (not in the paper, which never truncates). A facade
+    sweep needs under 2 steps per cell with its travel (paper60: 12,886 m for 9,600 cells), so 5 leaves room
+    and still ends a stuck flight soon enough to learn from."""
     rewards: RewardScales = field(default_factory=RewardScales)
 
     def __post_init__(self) -> None:
