@@ -87,7 +87,8 @@ class Args:
     """advance to the next stage when the success rate (each env's latest episode; an env with none yet
     counts as a failure) reaches this"""
     curriculum_min_episodes: int = 256
-    """a stage advances only after at least this many episodes finished in it"""
+    """a stage advances only after at least this many episodes finished in it (binds only with few envs:
+    the threshold alone needs most envs to have finished one)"""
     start_stage: int = 0
     """curriculum stage to start from (a resumed run starts from its checkpoint's stage)"""
     building_order: str | None = None
@@ -265,12 +266,17 @@ def load_stages(args: Args) -> list[dict]:
     path = resolve(args.curriculum)
     try:
         stages = json.loads(path.read_text())["stages"]
-        cities = [s["cities"] if "cities" in s else [s["city"]] for s in stages]
-    except (OSError, KeyError, TypeError, json.JSONDecodeError) as e:
-        sys.exit(f"cannot read the curriculum manifest {path}: {e!r}; each stage needs \"city\" or \"cities\"; "
-                 "give --city FILE to train on one city")
-    return [dict(s, name=s.get("name", f"stage {i}"), cities=[str(resolve(c)) for c in cs])
-            for i, (s, cs) in enumerate(zip(stages, cities))]
+        out = []
+        for s in stages:
+            cities = s["cities"] if "cities" in s else [s["city"]]
+            if not isinstance(s["name"], str) or not isinstance(cities, list) or not cities or not all(
+                    isinstance(c, str) for c in cities):
+                raise ValueError(f"bad stage {s}")
+            out.append(dict(s, cities=[str(resolve(c)) for c in cities]))
+    except (OSError, KeyError, TypeError, ValueError) as e:  # JSONDecodeError is a ValueError
+        sys.exit(f"cannot read the curriculum manifest {path}: {e!r}; each stage needs a \"name\" and a \"city\" "
+                 "file or a non-empty list of \"cities\"; give --city FILE to train on one city")
+    return out
 
 
 def load_order(path: str | None) -> list[int] | None:
@@ -300,7 +306,6 @@ class CityMix:
         self.parts = [(make_env(c, hi - lo, cfg, device, order_file), lo, hi)
                       for c, lo, hi in zip(cities, bounds[:-1], bounds[1:])]
         self.obs_dim = self.parts[0][0].obs_dim
-        self.max_steps = max(env.max_steps for env, _, _ in self.parts)
 
     def reset(self, obs: torch.Tensor) -> None:
         for env, lo, hi in self.parts:

@@ -26,7 +26,7 @@ def check_manifest(path: str, stages: object, root: Path) -> str:
     if not isinstance(stages, list) or not stages:
         raise CityError(f"{path}: stages: must be a non-empty list")
     for n, stage in enumerate(stages):
-        if isinstance(stage, dict) and "name" in stage and "cities" in stage:
+        if isinstance(stage, dict) and "name" in stage and "cities" in stage:  # the trainer's rule too
             if not isinstance(stage["cities"], list) or not stage["cities"]:
                 raise CityError(f"{path}: stages[{n}].cities: must be a non-empty list of city files")
             for city_path in stage["cities"]:

@@ -332,8 +332,12 @@ def test_bundled_generated_cities_regenerate_byte_for_byte(tmp_path, name):
 def test_train_mix_manifest_lists_its_cities_and_no_evaluation_city():
     stages = json.loads((ROOT / "cities" / "train_mix.json").read_text())["stages"]
     assert sorted(stages[0]["cities"]) == sorted(f"cities/train_mix/{k}.json" for k in TRAIN_MIX_COMMANDS)
-    eval_texts = {p.read_text() for p in (ROOT / "cities" / "eval").glob("*.json")}
-    assert not any((ROOT / c).read_text() in eval_texts for c in stages[0]["cities"])
+    def layout(path):
+        city = load_city(path)
+        return city.size, frozenset(city.buildings)
+
+    eval_layouts = {layout(p) for p in (ROOT / "cities" / "eval").glob("*.json")}
+    assert not any(layout(ROOT / c) in eval_layouts for c in stages[0]["cities"])
 
 
 def test_plot_only_mode(tmp_path):

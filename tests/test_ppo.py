@@ -215,6 +215,14 @@ def test_curriculum_advances_to_the_next_stage(city_file, tmp_path):
     (run_dir,) = runs.iterdir()
     assert (run_dir / "stage0.pt").exists()
     assert ppo.load_checkpoint(str(run_dir / "checkpoint.pt"))["stage"] == 1
+    # one step per cell: every episode is truncated, none succeeds, so a real threshold holds the stage
+    runs = tmp_path / "runs_held"
+    r = run("--curriculum", str(manifest), "--curriculum-threshold", "0.5", "--curriculum-min-episodes", "1",
+            "--steps-per-cell", "1", "--total-timesteps", str(4 * 16 * N), "--runs-dir", str(runs), *SMALL)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "-> stage" not in r.stdout + r.stderr
+    (run_dir,) = runs.iterdir()
+    assert ppo.load_checkpoint(str(run_dir / "checkpoint.pt"))["stage"] == 0
 
 
 def test_city_mix_steps_each_city_in_its_slice(city_file, tmp_path):
