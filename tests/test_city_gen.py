@@ -24,7 +24,8 @@ from taichi_city.facades import build_facade_cells
 
 ROOT = Path(__file__).resolve().parents[1]
 TOOL = ROOT / "tools" / "city_gen.py"
-CITY_FILES = sorted(p for p in (ROOT / "cities").rglob("*.json") if p.name not in ("curriculum_paper.json", "train_mix.json"))
+MANIFESTS = ("curriculum_paper.json", "train_mix.json", "train_mix_wide.json")
+CITY_FILES = sorted(p for p in (ROOT / "cities").rglob("*.json") if p.name not in MANIFESTS)
 
 
 def run_tool(*args: str) -> subprocess.CompletedProcess:
@@ -314,8 +315,16 @@ TRAIN_MIX_COMMANDS = {
     "clustered10": "-n 10 --size 160 160 40 --style clustered --clusters 2 --spread 20 --width 8 16 --depth 8 16 "
                    "--height 4 30 --seed 15",
     "towers6": "-n 6 --size 120 120 48 --width 8 14 --depth 8 14 --height 20 40 --seed 16",
+    "heights20a": "-n 20 --size 200 200 48 --width 8 20 --depth 8 20 --height 4 40 --gap 3 --seed 21",
+    "heights20b": "-n 20 --size 200 200 48 --width 8 20 --depth 8 20 --height 4 40 --gap 3 --seed 22",
+    "heights30": "-n 30 --size 240 240 48 --width 8 20 --depth 8 20 --height 4 40 --gap 3 --seed 23",
+    "shapes15": "-n 15 --size 200 200 32 --shapes L U courtyard --width 12 24 --depth 12 24 --height 8 20 --gap 3 "
+                "--seed 24",
+    "grid25": "-n 25 --size 100 100 48 --style grid --block 12 --street 3 --gap 3 --width 12 --depth 12 --height 10 40 "
+              "--margin 10 --seed 25",
 }
-"""The same for the generalisation training cities in cities/train_mix/."""
+"""The same for the generalisation training cities in cities/train_mix/ (the first six: train_mix.json;
+all of them: train_mix_wide.json)."""
 
 REGENERATED = {f"eval/{k}": v for k, v in EVAL_CITY_COMMANDS.items()} | {
     f"train_mix/{k}": v for k, v in TRAIN_MIX_COMMANDS.items()}
@@ -329,15 +338,19 @@ def test_bundled_generated_cities_regenerate_byte_for_byte(tmp_path, name):
     assert out.read_bytes() == (ROOT / "cities" / f"{name}.json").read_bytes()
 
 
-def test_train_mix_manifest_lists_its_cities_and_no_evaluation_city():
-    stages = json.loads((ROOT / "cities" / "train_mix.json").read_text())["stages"]
-    assert sorted(stages[0]["cities"]) == sorted(f"cities/train_mix/{k}.json" for k in TRAIN_MIX_COMMANDS)
+@pytest.mark.parametrize("manifest, count", [("train_mix.json", 6), ("train_mix_wide.json", 11)])
+def test_train_mix_manifests_list_their_cities_and_no_evaluation_city(manifest, count):
+    stages = json.loads((ROOT / "cities" / manifest).read_text())["stages"]
+    assert len(stages) == 1 and len(set(stages[0]["cities"])) == count
+    assert set(stages[0]["cities"]) <= {f"cities/train_mix/{k}.json" for k in TRAIN_MIX_COMMANDS}
     def layout(path):
         city = load_city(path)
         return city.size, frozenset(city.buildings)
 
     eval_layouts = {layout(p) for p in (ROOT / "cities" / "eval").glob("*.json")}
     assert not any(layout(ROOT / c) in eval_layouts for c in stages[0]["cities"])
+    assert list(TRAIN_MIX_COMMANDS)[:6] == [Path(c).stem for c in json.loads(
+        (ROOT / "cities" / "train_mix.json").read_text())["stages"][0]["cities"]]
 
 
 def test_plot_only_mode(tmp_path):
