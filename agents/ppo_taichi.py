@@ -217,6 +217,11 @@ class Agent(nn.Module):
         return logp_all.gather(-1, action[:, None]).squeeze(-1), entropy, self.value(obs)
 
 
+def make_optimizer(agent: Agent, args: Args) -> torch.optim.Adam:
+    """Adam over both networks (eps 1e-5 as CleanRL)."""
+    return torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+
+
 def compute_gae(rewards, values, dones, next_value, gamma: float, lam: float) -> torch.Tensor:
     """Advantages `(T, N)`. `dones[t]` is 1 where the episode ended with step t's action (no carry over
     to step t + 1); `next_value` is V of the observation after the last step."""
@@ -437,7 +442,7 @@ def train(args: Args, max_iterations: int | None = None) -> dict:
     env = CityMix(stages[stage]["cities"], args.num_envs, cfg, args.device, args.building_order)
     N, T, D, F = args.num_envs, args.num_steps, env.obs_dim, len(FINAL_STATS)
     agent = Agent(D, len(ACTIONS), args.hidden, args.layers).to(device)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    optimizer = make_optimizer(agent, args)
     global_step, iteration = 0, 0
     if resume:
         agent.load_state_dict(resume["agent"])
@@ -640,7 +645,7 @@ def evaluate(args: Args) -> dict:
 
     obs = env.reset()
     poses = torch.zeros((env.max_steps + 1, E, 4), dtype=torch.int32, device=device)
-    poses[0] = torch.tensor([*env.city.start_voxel, env.city.start_yaw_deg // 90], dtype=torch.int32)
+    poses[0] = torch.tensor(env.city.start_pose, dtype=torch.int32)
     finals = torch.zeros((E, len(FINAL_STATS)), device=device)
     length = torch.zeros(E, dtype=torch.long, device=device)
     finished = torch.zeros(E, dtype=torch.bool, device=device)

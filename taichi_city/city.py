@@ -166,6 +166,11 @@ class City:
     def start_voxel(self) -> tuple[int, int, int]:
         return tuple(int(math.floor(c)) for c in self.start)  # type: ignore[return-value]
 
+    @property
+    def start_pose(self) -> tuple[int, int, int, int]:
+        """The drone's start as a voxel pose: voxel i, j, k and yaw index (x 90 degrees)."""
+        return (*self.start_voxel, self.start_yaw_deg // 90)
+
     def voxelize(self) -> np.ndarray:
         """Building-id grid, shape `size`, dtype int16, `EMPTY` where free."""
         grid = np.full(self.size, EMPTY, dtype=np.int16)

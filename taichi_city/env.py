@@ -119,7 +119,7 @@ class InspectionEnv:
         self.obs_dim = obs_dim(cfg)
         self.n_rays = cfg.n_rays
         self.field_size = tuple(float(s) for s in city.size)
-        self.start_pose = (*city.start_voxel, city.start_yaw_deg // 90)  # voxel i, j, k, yaw index
+        self.start_pose = city.start_pose  # voxel i, j, k, yaw index; compile-time constants in reset_env
 
         self.ray_dir = ti.Vector.field(3, ti.f32, shape=(4, cfg.n_rays))
         self.ray_inv = ti.Vector.field(3, ti.f32, shape=(4, cfg.n_rays))

@@ -107,7 +107,7 @@ def poses_to_actions(city: City, poses: np.ndarray, grid: np.ndarray | None = No
 
     grid = city.voxelize() if grid is None else grid
     poses = np.asarray(poses, dtype=np.int64)
-    start = (*city.start_voxel, city.start_yaw_deg // 90)
+    start = city.start_pose
     if tuple(int(v) for v in poses[0]) != start:
         raise RouteError(f"{source}: line 2: the route starts at {_pose(poses[0])}, "
                          f"but the city {city.name!r} starts at {_pose(start)}")

@@ -96,7 +96,7 @@ def brute_force_shortest(city) -> int:
     (voxel, yaw, inspected set), without the one-building restriction (a relaxation)."""
     ref, views = reference_views(city)
     grid, full = ref.grid, (1 << ref.n_cells) - 1
-    start = (*city.start_voxel, city.start_yaw_deg // 90, 0)
+    start = (*city.start_pose, 0)
     dist = {start: 0}
     queue = deque([start])
     moves = [(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]

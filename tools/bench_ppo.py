@@ -91,7 +91,7 @@ def main() -> None:
     rows.append(("rollout (env + inference)", n_steps / (time.perf_counter() - t0), ""))
 
     # the update's network work alone: the same minibatch over and over, no gathers, no env
-    ceiling = network_ceiling(agent, args, obs.shape[1])
+    ceiling = network_ceiling(args, obs.shape[1])
     rows.append(("update networks alone", ceiling, "ceiling of PPO end to end"))
 
     # full PPO from the training file
@@ -115,11 +115,11 @@ def main() -> None:
         print(f"{name:<28}{sps:>12,.0f}  {note}")
 
 
-def network_ceiling(agent: torch.nn.Module, args: ppo.Args, obs_dim: int, repeats: int = 12) -> float:
+def network_ceiling(args: ppo.Args, obs_dim: int, repeats: int = 12) -> float:
     """Env steps per second if PPO did nothing but the update's matrix work: `update_epochs` forward +
     backward + Adam steps of one minibatch per `minibatch_size` env steps."""
-    agent = type(agent)(obs_dim, len(ppo.ACTIONS), args.hidden, args.layers).to(args.device)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    agent = ppo.Agent(obs_dim, len(ppo.ACTIONS), args.hidden, args.layers).to(args.device)
+    optimizer = ppo.make_optimizer(agent, args)
     obs = torch.randn(args.minibatch_size, obs_dim, device=args.device)
     act = torch.randint(0, len(ppo.ACTIONS), (args.minibatch_size,), device=args.device)
     target = torch.randn(args.minibatch_size, device=args.device)

@@ -58,7 +58,7 @@ def demo_route(city: City, grid: np.ndarray, n_buildings: int) -> np.ndarray:
     transit_k = max(b.bounds().max[2] for b in city.buildings) + 1
     if transit_k >= city.size[2]:
         raise ExportError(f"no room above the roofs of {city.name!r} for the demo route")
-    poses = [(*city.start_voxel, city.start_yaw_deg // 90)]
+    poses = [city.start_pose]
 
     def go(axis: int, target: int) -> None:
         i, j, k, yaw = poses[-1]

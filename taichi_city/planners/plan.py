@@ -43,7 +43,7 @@ class PlanInput:
 
     @property
     def start_pose(self) -> tuple[int, int, int, int]:
-        return (*self.city.start_voxel, self.city.start_yaw_deg // 90)
+        return self.city.start_pose
 
 
 @dataclass
