@@ -4,14 +4,16 @@
 set -euo pipefail
 cd "$(dirname "$0")"
 missing=()
-for pkg in libusb-1.0-0 libvulkan1 mesa-vulkan-drivers; do
+# chromium + chromium-driver: the browser test of the HTML report (tests skip with a reason without them)
+for pkg in libusb-1.0-0 libvulkan1 mesa-vulkan-drivers chromium chromium-driver; do
   dpkg -s "$pkg" >/dev/null 2>&1 || missing+=("$pkg")
 done
 if [ ${#missing[@]} -gt 0 ]; then
   echo "setup: installing Debian packages: ${missing[*]}"
   SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
-  $SUDO apt-get update -q >/dev/null
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q "${missing[@]}" >/dev/null
+  if ! { $SUDO apt-get update -q >/dev/null && DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q "${missing[@]}" >/dev/null; }; then
+    echo "setup: could not install ${missing[*]}; the tests that need them will skip" >&2
+  fi
 fi
 if [ ! -x .venv/bin/python ]; then
   echo "setup: creating .venv"
