@@ -12,14 +12,12 @@ import sys
 from pathlib import Path
 
 from .city import CityError, load_city
-from .facades import build_facade_cells
 
 
 def describe_city(path: str) -> str:
     city = load_city(path)
-    cells = build_facade_cells(city.voxelize(), city.cell)
     x, y, z = city.size
-    return f"{city.name!r}, {len(city.buildings)} buildings, {cells.n} facade cells, field {x} x {y} x {z} m"
+    return f"{city.name!r}, {len(city.buildings)} buildings, {city.cells.n} facade cells, field {x} x {y} x {z} m"
 
 
 def check_manifest(path: str, stages: object, root: Path) -> str:

@@ -3,11 +3,13 @@
 A city file is JSON (see the README for the format). A building is one of
 - a box `{"min": [x, y, z], "max": [x, y, z]}` with integer corners in metres,
 - a union of boxes `{"boxes": [box, ...]}` (boxes of one building may overlap),
-- an extruded polygon `{"footprint": [[x, y], ...], "holes": [[[x, y], ...], ...], "height": h}` in local
-  metres (`holes` optional, `height` optional with default `DEFAULT_FOOTPRINT_HEIGHT_M`). A voxel column
-  belongs to it when the column's centre is inside the polygon and outside its holes (even-odd rule, a
-  centre on an edge counts for the polygon on its +x / +y side, so two polygons sharing an edge never
-  share a voxel); it is extruded from z = 0 to `height`.
+- an extruded polygon `{"footprint": [[x, y], ...], "holes": [[[x, y], ...], ...], "height": h, "bottom": b}`
+  in local metres (`holes` optional, `height` optional with default `DEFAULT_FOOTPRINT_HEIGHT_M`, `bottom`
+  optional with default 0). A voxel column belongs to it when the column's centre is inside the polygon
+  and outside its holes (even-odd rule, a centre on an edge counts for the polygon on its +x / +y side, so
+  two polygons sharing an edge never share a voxel); it is extruded from z = `bottom` to `height` (a part
+  that starts above the ground, like a tower's `building:part` with `min_height`). A box starts above the
+  ground when its `min` z is above 0.
 
 Buildings made of boxes keep at least 1 m from every other building. Two footprint buildings may touch
 (terraced rows) but not share voxels; a wall they share has no exposed face, hence no facade cells.
@@ -25,11 +27,15 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .facades import FacadeCells
 
 EMPTY = -1
 """Voxel value of free space in the building-id grid."""
@@ -44,7 +50,7 @@ TOP_KEYS = {"name", "size", "cell", "start", "buildings"}
 OPTIONAL_TOP_KEYS = {"start_yaw_deg", "origin_lonlat", "description"}
 BOX_KEYS = {"min", "max"}
 FOOTPRINT_KEYS = {"footprint"}
-OPTIONAL_FOOTPRINT_KEYS = {"holes", "height"}
+OPTIONAL_FOOTPRINT_KEYS = {"holes", "height", "bottom"}
 
 DEFAULT_FOOTPRINT_HEIGHT_M = 8
 """Height of a footprint building without `"height"`: the paper's 8 m."""
@@ -74,7 +80,7 @@ class Box:
 
 @dataclass(frozen=True)
 class Footprint:
-    """An extruded polygon: outer ring and holes in local metres (x east, y north), from z = 0 to `height`.
+    """An extruded polygon: outer ring and holes in local metres (x east, y north), from z = `bottom` to `height`.
 
     Rings are stored without a repeated closing vertex; their orientation does not matter.
     """
@@ -82,6 +88,7 @@ class Footprint:
     outer: Ring
     holes: tuple[Ring, ...] = ()
     height: int = DEFAULT_FOOTPRINT_HEIGHT_M
+    bottom: int = 0
 
     def columns(self) -> np.ndarray:
         """`(m, 2)` int64 voxel columns `(i, j)` whose centre `(i + .5, j + .5)` is inside, sorted."""
@@ -120,12 +127,12 @@ class Footprint:
             runs = set(by_column[i])
             for run, first in list(open_runs.items()):
                 if i != prev + 1 or run not in runs:
-                    boxes.append(Box((first, run[0], 0), (prev + 1, run[1], self.height)))
+                    boxes.append(Box((first, run[0], self.bottom), (prev + 1, run[1], self.height)))
                     del open_runs[run]
             for run in runs:
                 open_runs.setdefault(run, i)
             prev = i
-        boxes += [Box((first, run[0], 0), (prev + 1, run[1], self.height)) for run, first in open_runs.items()]
+        boxes += [Box((first, run[0], self.bottom), (prev + 1, run[1], self.height)) for run, first in open_runs.items()]
         return tuple(sorted(boxes, key=lambda b: (b.min, b.max)))
 
 
@@ -171,8 +178,25 @@ class City:
         """The drone's start as a voxel pose: voxel i, j, k and yaw index (x 90 degrees)."""
         return (*self.start_voxel, self.start_yaw_deg // 90)
 
+    @cached_property
+    def grid(self) -> np.ndarray:
+        """The building-id grid of `voxelize()`, built on first use and shared (read-only) by every reader."""
+        grid = self.voxelize()
+        grid.flags.writeable = False
+        return grid
+
+    @cached_property
+    def cells(self) -> FacadeCells:
+        """The facade cells of `grid`, built on first use and shared (read-only arrays)."""
+        from .facades import build_facade_cells  # facades imports this module: import on use
+
+        cells = build_facade_cells(self.grid, self.cell)
+        for f in fields(cells):
+            getattr(cells, f.name).flags.writeable = False
+        return cells
+
     def voxelize(self) -> np.ndarray:
-        """Building-id grid, shape `size`, dtype int16, `EMPTY` where free."""
+        """A new building-id grid, shape `size`, dtype int16, `EMPTY` where free (`grid` is the shared one)."""
         grid = np.full(self.size, EMPTY, dtype=np.int16)
         for b_id, building in enumerate(self.buildings):
             for box in building.boxes:
@@ -212,6 +236,8 @@ def _footprint_json(fp: Footprint) -> dict[str, Any]:
     if fp.holes:
         out["holes"] = [ring(h) for h in fp.holes]
     out["height"] = fp.height
+    if fp.bottom:
+        out["bottom"] = fp.bottom
     return out
 
 
@@ -302,6 +328,13 @@ class _Validator:
                 self.fail(where, f"must hold finite numbers, got {c!r}", building)
         return tuple(float(c) for c in value)
 
+    def whole(self, where: str, value: Any, building: int | None, rule: str) -> int:
+        """A whole number (an int, or a float with no fraction), else a failure saying `rule`."""
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+                (isinstance(value, float) and not (math.isfinite(value) and value.is_integer())):
+            self.fail(where, f"must be a whole number {rule}, got {value!r}", building)
+        return int(value)
+
     def int_vector(self, where: str, value: Any, n: int, building=None) -> tuple[int, ...]:
         numbers = self.number_vector(where, value, n, building)
         if any(c != int(c) for c in numbers):
@@ -375,12 +408,16 @@ class _Validator:
         for n, h in enumerate(holes):
             if not all(_inside_or_on(outer_a, p) for p in h):
                 self.fail(f"holes[{n}]", "is not inside the footprint", i)
-        height = raw.get("height", DEFAULT_FOOTPRINT_HEIGHT_M)
-        if isinstance(height, bool) or not isinstance(height, (int, float)) or height != int(height) or height < 1:
+        height = self.whole("height", raw.get("height", DEFAULT_FOOTPRINT_HEIGHT_M), i, "of metres, at least 1")
+        if height < 1:
             self.fail("height", f"must be a whole number of metres, at least 1, got {height!r}", i)
         if height > size[2] - EDGE_MARGIN_M:
-            self.fail("height", f"{int(height)} m is closer than {EDGE_MARGIN_M} m to the ceiling {size[2]}", i)
-        building = Building.from_footprint(Footprint(outer, holes, int(height)))
+            self.fail("height", f"{height} m is closer than {EDGE_MARGIN_M} m to the ceiling {size[2]}", i)
+        bottom = self.whole("bottom", raw.get("bottom", 0), i, f"of metres from 0 to below the height {height}")
+        if not 0 <= bottom < height:
+            self.fail("bottom", f"must be a whole number of metres from 0 to below the height {height}, "
+                      f"got {bottom!r}", i)
+        building = Building.from_footprint(Footprint(outer, holes, height, bottom))
         if not building.boxes:
             self.fail("footprint", "covers no voxel centre (a building needs at least one 1 m column)", i)
         b = building.bounds()

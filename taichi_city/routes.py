@@ -105,7 +105,7 @@ def poses_to_actions(city: City, poses: np.ndarray, grid: np.ndarray | None = No
     """
     from .env import ACTIONS, STAY
 
-    grid = city.voxelize() if grid is None else grid
+    grid = city.grid if grid is None else grid
     poses = np.asarray(poses, dtype=np.int64)
     start = city.start_pose
     if tuple(int(v) for v in poses[0]) != start:

@@ -233,6 +233,49 @@ def test_bad_footprints_are_refused(building, message):
     assert str(e.value).startswith("<city>: buildings[1].")
 
 
+def test_parts_above_the_ground_voxelise_and_their_vertical_faces_are_cells():
+    podium = {"footprint": [[2, 2], [12, 2], [12, 12], [2, 12]], "height": 6}
+    tower = {"footprint": [[4, 4], [8, 4], [8, 8], [4, 8]], "bottom": 6, "height": 14}  # on the podium
+    floating = {"min": [20, 2, 4], "max": [24, 6, 8]}  # a box starting 4 m up
+    city = city_from_dict(small_city([podium, tower, floating]))
+    grid = city.grid
+    assert (grid[4:8, 4:8, 6:14] == 1).all() and (grid[4:8, 4:8, :6] == 0).all() and (grid[:, :, 14:] == EMPTY).all()
+    assert (grid[20:24, 2:6, :4] == EMPTY).all() and (grid[20:24, 2:6, 4:8] == 2).all()
+    cells = city.cells
+    # Podium 10 x 10 x 6: 4 x 10 x 3 rows; tower 4 x 4 from 6 to 14 m: 4 x 4 x 4 rows (rows 3..6);
+    # floating box 4 x 4 from 4 to 8 m: 4 x 4 x 2 rows. No cell for an underside or a roof.
+    assert list(cells.count) == [120, 64, 32]
+    assert set(cells.row[cells.building == 1].tolist()) == {3, 4, 5, 6}
+    assert set(cells.row[cells.building == 2].tolist()) == {2, 3}
+    assert (cells.normal[:, 2] == 0).all()
+    again = city_from_dict(json.loads(json.dumps(city.to_json())))
+    assert again == city and city.to_json()["buildings"][1]["bottom"] == 6
+    assert "bottom" not in city.to_json()["buildings"][0]  # default 0 left out: older files stay byte for byte
+
+
+@pytest.mark.parametrize("bottom, message", [
+    (8, "below the height 8"), (9, "below the height 8"), (-1, "from 0"), (1.5, "whole number"),
+    (float("nan"), "whole number"), (True, "whole number"), ("2", "whole number"),
+])
+def test_bad_bottom_is_refused_in_one_message(bottom, message):
+    first = {"footprint": [[2, 2], [12, 2], [12, 12], [2, 12]]}
+    bad = {"footprint": [[14, 2], [20, 2], [20, 12], [14, 12]], "bottom": bottom, "height": 8}
+    with pytest.raises(CityError, match=message) as e:
+        city_from_dict(small_city([first, bad]))
+    assert str(e.value).startswith("<city>: buildings[1].bottom: ") and e.value.building == 1
+
+
+def test_grid_and_cells_are_built_once_and_read_only():
+    city = city_from_dict(small_city([{"min": [3, 3, 0], "max": [8, 8, 4]}]))
+    assert city.grid is city.grid and city.cells is city.cells
+    assert (city.grid == city.voxelize()).all()
+    assert city.cells.n == build_facade_cells(city.voxelize(), city.cell).n
+    with pytest.raises(ValueError):
+        city.grid[0, 0, 0] = 0
+    with pytest.raises(ValueError):
+        city.cells.centre[0] = 0
+
+
 def test_footprint_buildings_keep_the_building_api():
     b = Building.from_footprint(Footprint(((2, 2), (10, 2), (10, 4), (4, 4), (4, 10), (2, 10)), height=7))
     assert b.bounds().min == (2, 2, 0) and b.bounds().max == (10, 10, 7)
