@@ -468,8 +468,10 @@ def train(args: Args, max_iterations: int | None = None) -> dict:
     trunc_buf = torch.zeros((T, N), dtype=torch.bool, device=device)
     final_buf = torch.zeros((T, N, F), device=device)
     pose_scratch = torch.zeros((N, 4), dtype=torch.int32, device=device)
-    outs = [StepOutputs(obs_buf[t + 1], rew_buf[t], term_buf[t], trunc_buf[t], final_buf[t], pose_scratch)
-            for t in range(T)]
+    cell_scratch = torch.zeros(N, dtype=torch.int32, device=device)
+    final_obs_scratch = torch.zeros((N, D), device=device)
+    outs = [StepOutputs(obs_buf[t + 1], rew_buf[t], term_buf[t], trunc_buf[t], final_buf[t], pose_scratch,
+                        cell_scratch, final_obs_scratch) for t in range(T)]
     env.reset(obs_buf[0])
 
     stage_success = StageSuccess(N, args.curriculum_min_episodes, device)

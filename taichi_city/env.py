@@ -3,12 +3,15 @@
 Step order per env (one parallel loop over envs): action -> move or collide -> inspect with the forward
 ray -> rewards -> dones -> on done, record the final statistics and reset (auto-reset) -> observation.
 The observation returned for a finished env is the first one of its next episode (Gymnasium's
-same-step auto-reset); `final` holds the finished episode's statistics on that step, and `pose` the pose
-the action reached before the reset (what a route records).
+same-step auto-reset). What the reset would erase is handed out beside it, as gymnax does: `final` holds
+the finished episode's statistics, `final_obs` the observation of the state the action reached, `pose`
+that state's pose (what a route records) and `cell` the facade cell the action inspected (-1 for none).
+`final` and `final_obs` are written only for envs that finished on this step; their other rows keep
+whatever they held (read them through `terminated | truncated`).
 
-Zero copy: actions, observations, rewards, terminated, truncated, final statistics and poses are torch
-tensors allocated once; the kernel takes them as `ti.types.ndarray()` and writes in place. `step()`
-accepts other tensors of the same shape (for example views of a rollout buffer) to write into instead.
+Zero copy: actions and every `StepOutputs` tensor are allocated once; the kernel takes them as
+`ti.types.ndarray()` and writes in place. `step()` accepts other tensors of the same shape (for example
+views of a rollout buffer) to write into instead.
 """
 
 
@@ -52,14 +55,24 @@ FIRST_TERM_STAT = len(FINAL_STATS) - len(REWARD_TERMS)
 
 @dataclass(frozen=True)
 class StepOutputs:
-    """The tensors one step writes: `(N, obs_dim)`, `(N,)` x 3, `(N, len(FINAL_STATS))`, `(N, 4)`."""
+    """The tensors one step writes, env axis first (see the module docstring for when each is written)."""
 
     obs: torch.Tensor
+    """float32 `(N, obs_dim)`: the next observation (a finished env's is its next episode's first)."""
     reward: torch.Tensor
+    """float32 `(N,)`."""
     terminated: torch.Tensor
+    """bool `(N,)`: success or out of range."""
     truncated: torch.Tensor
+    """bool `(N,)`: `max_steps` reached."""
     final: torch.Tensor
+    """float32 `(N, len(FINAL_STATS))`: the finished episode's statistics; rows of finished envs only."""
     pose: torch.Tensor
+    """int32 `(N, 4)`: voxel i, j, k and yaw index the action reached, before any reset."""
+    cell: torch.Tensor
+    """int32 `(N,)`: the facade cell the action inspected, -1 for none."""
+    final_obs: torch.Tensor
+    """float32 `(N, obs_dim)`: the observation of the state the action reached; rows of finished envs only."""
 
 
 @ti.data_oriented
@@ -166,6 +179,8 @@ class InspectionEnv:
             truncated=torch.zeros(n, dtype=torch.bool, **kw),
             final=torch.zeros(n, len(FINAL_STATS), dtype=torch.float32, **kw),
             pose=torch.zeros(n, 4, dtype=torch.int32, **kw),
+            cell=torch.zeros(n, dtype=torch.int32, **kw),
+            final_obs=torch.zeros(n, self.obs_dim, dtype=torch.float32, **kw),
         )
         self.reset()
 
@@ -205,7 +220,8 @@ class InspectionEnv:
     def step(self, actions: torch.Tensor, out: StepOutputs | None = None) -> StepOutputs:
         """Apply one action per env (int32 `(N,)`); write the results into `out` (default: own buffers)."""
         out = out or self.outputs
-        self._step(actions, out.obs, out.reward, out.terminated, out.truncated, out.final, out.pose)
+        self._step(actions, out.obs, out.reward, out.terminated, out.truncated, out.final, out.pose, out.cell,
+                   out.final_obs)
         return out
 
     def inspected_flags(self, env: int) -> np.ndarray:
@@ -252,9 +268,11 @@ class InspectionEnv:
         truncated: ti.types.ndarray(),
         final: ti.types.ndarray(),
         pose: ti.types.ndarray(),
+        cell: ti.types.ndarray(),
+        final_obs: ti.types.ndarray(),
     ):
         for e in range(self.num_envs):
-            r, out_of_range, success, _cell = self.advance(e, actions[e])
+            r, out_of_range, success, inspected = self.advance(e, actions[e])
             # --- dones and rewards
             reward[e] = r
             term = out_of_range or success
@@ -262,8 +280,10 @@ class InspectionEnv:
             terminated[e] = ti.cast(term, ti.u1)
             truncated[e] = ti.cast(trunc, ti.u1)
             pose[e, 0], pose[e, 1], pose[e, 2], pose[e, 3] = self.pos[e][0], self.pos[e][1], self.pos[e][2], self.yaw[e]
-            # --- auto-reset finished envs, recording the episode's statistics first
+            cell[e] = inspected
+            # --- auto-reset finished envs, recording the final observation and statistics first
             if term or trunc:
+                self.write_obs(e, final_obs)
                 final[e, STAT["success"]] = ti.cast(success, ti.f32)
                 final[e, STAT["coverage"]] = ti.cast(self.n_cells - self.remaining[e], ti.f32) / self.n_cells
                 final[e, STAT["path_length_m"]] = ti.cast(self.path[e], ti.f32)

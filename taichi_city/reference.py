@@ -190,6 +190,7 @@ class ReferenceEnv:
             "obs": np.zeros((n, obs_dim(self.cfg)), F32), "reward": np.zeros(n, F32),
             "terminated": np.zeros(n, bool), "truncated": np.zeros(n, bool),
             "final": np.zeros((n, len(FINAL_STATS)), F32), "pose": np.zeros((n, 4), np.int64),
+            "cell": np.full(n, -1, np.int32), "final_obs": np.zeros((n, obs_dim(self.cfg)), F32),
         }
         rw = self.cfg.rewards
         for e, s in enumerate(self.state):
@@ -226,6 +227,7 @@ class ReferenceEnv:
             else:
                 cell = self._cell_in_view(s)
                 if cell is not None:
+                    out["cell"][e] = cell
                     r_cell = self._inspect(s, cell)
                     s["terms"]["cells"] += r_cell
                     r += r_cell
@@ -247,6 +249,7 @@ class ReferenceEnv:
             out["terminated"][e], out["truncated"][e] = term, trunc
             out["pose"][e] = [*s["pos"], s["yaw"]]
             if term or trunc:
+                out["final_obs"][e] = self._obs(s)
                 stats = [success, s["inspected"].mean(), s["path"], s["steps"], s["collisions"], s["ret"]]
                 out["final"][e] = stats + [s["terms"][t] for t in REWARD_TERMS]
                 s = self.state[e] = self._fresh_state()

@@ -82,9 +82,30 @@ def test_steps_write_into_the_same_tensors_zero_copy():
     # Writing into caller-provided views (a rollout buffer) works the same way.
     buf = torch.zeros(3, 4, env.obs_dim)
     views = StepOutputs(buf[1], torch.zeros(4), torch.zeros(4, dtype=torch.bool), torch.zeros(4, dtype=torch.bool),
-                        torch.zeros(4, len(FINAL_STATS)), torch.zeros(4, 4, dtype=torch.int32))
+                        torch.zeros(4, len(FINAL_STATS)), torch.zeros(4, 4, dtype=torch.int32),
+                        torch.zeros(4, dtype=torch.int32), torch.zeros(4, env.obs_dim))
     env.step(torch.zeros(4, dtype=torch.int32), views)
     assert buf[1].abs().sum() > 0 and buf[0].abs().sum() == 0 and buf[2].abs().sum() == 0
+
+
+def test_the_step_hands_out_the_inspected_cell_and_the_final_observation():
+    env, replayed = make_env(2, max_steps=3), make_env(1, max_steps=3)
+    out = act(env, "forward", "turn_left")  # env 0 inspects the west face's lower cell; env 1 sees nothing
+    assert out.cell.tolist() == [int(replayed.replay(np.array([A["forward"]]))[0]), -1]
+    assert out.cell[0] >= 0 and env.inspected_flags(0)[out.cell[0]]
+    before = out.obs.clone()
+    out.final_obs.fill_(7.0)
+    out = act(env, "forward", "turn_left")  # env 0: blocked by the wall, nothing new; env 1: faces -x
+    assert out.cell.tolist() == [-1, -1]
+    assert (out.final_obs == 7.0).all(), "rows of envs that did not finish are left as they are"
+    out = act(env, "turn_left", "down")  # env 0 truncated at step 3; env 1 leaves the field
+    assert out.truncated.tolist() == [True, False] and out.terminated.tolist() == [False, True]
+    # The final observation is the state the action reached: env 0 turned left at (2, 3, 0); env 1 did not move.
+    assert out.final_obs[0, :3].tolist() == pytest.approx(before[0, :3].tolist())
+    assert out.final_obs[0, 3] == pytest.approx(0.25)
+    assert out.final_obs[1, :4].tolist() == pytest.approx([1.5 / 8, 3.5 / 7, 0.5 / 4, 0.5])
+    start_obs = make_env(1).outputs.obs[0]
+    assert torch.equal(out.obs[0], start_obs) and torch.equal(out.obs[1], start_obs)  # already reset
 
 
 def test_observation_layout_is_derived_from_the_config():

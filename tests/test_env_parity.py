@@ -23,6 +23,17 @@ def assert_same(step: int, name: str, fast: np.ndarray, ref: np.ndarray) -> None
                              f"vs reference {ref[tuple(where)]}")
 
 
+def assert_step_matches(step: int, out, want: dict) -> np.ndarray:
+    """Every StepOutputs field against the reference's; `final` and `final_obs` on finished rows only.
+    Returns the finished rows."""
+    for key in ("obs", "reward", "terminated", "truncated", "pose", "cell"):
+        assert_same(step, key, getattr(out, key).numpy(), want[key])
+    done = want["terminated"] | want["truncated"]
+    for key in ("final", "final_obs"):
+        assert_same(step, key, getattr(out, key).numpy()[done], want[key][done])
+    return done
+
+
 CONFIGS = {
     "paper defaults (C, one building)": (EnvConfig(max_steps=150), None),
     "method A, one building, building order": (EnvConfig(target_method="A", max_steps=120), "reversed"),
@@ -48,10 +59,7 @@ def test_taichi_env_matches_reference(name, seed):
         actions = rng.choice(8, size=N_ENVS, p=p).astype(np.int32)
         out = fast.step(torch.from_numpy(actions))
         want = ref.step(actions)
-        for key in ("obs", "reward", "terminated", "truncated", "pose"):
-            assert_same(step, key, getattr(out, key).numpy(), want[key])
-        done = want["terminated"] | want["truncated"]
-        assert_same(step, "final", out.final.numpy()[done], want["final"][done])
+        done = assert_step_matches(step, out, want)
         n_done += done.sum()
         n_inspections += sum(int(s["inspected"].sum()) for s in ref.state)
         for e in range(N_ENVS):
@@ -76,10 +84,7 @@ def test_success_and_reset_on_a_tiny_city():
     for step in range(1000):
         actions = np.where(rng.random(n) < 0.15, rng.integers(0, 8, n), orbit[t_episode % 5]).astype(np.int32)
         out, want = fast.step(torch.from_numpy(actions)), ref.step(actions)
-        for key in ("obs", "reward", "terminated", "truncated", "pose"):
-            assert_same(step, key, getattr(out, key).numpy(), want[key])
-        done = want["terminated"] | want["truncated"]
-        assert_same(step, "final", out.final.numpy()[done], want["final"][done])
+        done = assert_step_matches(step, out, want)
         successes += int(want["final"][done, 0].sum())
         t_episode = np.where(done, 0, t_episode + 1)
     assert successes >= 20

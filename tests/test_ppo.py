@@ -171,7 +171,8 @@ def test_env_writes_into_rollout_views(city_file):
     g = torch.Generator().manual_seed(1)
     for t in range(T):
         act = torch.randint(0, 8, (N,), generator=g, dtype=torch.int32)
-        a.step(act, StepOutputs(obs[t + 1], rew[t], term[t], trunc[t], final[t], pose))
+        a.step(act, StepOutputs(obs[t + 1], rew[t], term[t], trunc[t], final[t], pose,
+                                torch.zeros(N, dtype=torch.int32), torch.zeros(N, a.obs_dim)))
         ref = b.step(act)
         torch.testing.assert_close(obs[t + 1], ref.obs)
         torch.testing.assert_close(rew[t], ref.reward)
@@ -243,7 +244,8 @@ def test_city_mix_steps_each_city_in_its_slice(city_file, tmp_path):
         env.reset()
     g = torch.Generator().manual_seed(3)
     out = StepOutputs(obs, torch.zeros(2 * N), torch.zeros(2 * N, dtype=torch.bool), torch.zeros(2 * N, dtype=torch.bool),
-                      torch.zeros(2 * N, len(FINAL_STATS)), torch.zeros(2 * N, 4, dtype=torch.int32))
+                      torch.zeros(2 * N, len(FINAL_STATS)), torch.zeros(2 * N, 4, dtype=torch.int32),
+                      torch.zeros(2 * N, dtype=torch.int32), torch.zeros(2 * N, mix.obs_dim))
     for _ in range(60):
         act = torch.randint(0, 8, (2 * N,), generator=g, dtype=torch.int32)
         mix.step(act, out)
