@@ -1,0 +1,208 @@
+"""Fly a checkpoint's policy over a city: route CSVs, summary.json and coverage exports.
+
+All episodes fly in parallel in one env (one kernel launch and one network call per step). What each
+flight inspected comes from the rollout itself (`StepOutputs.cell`, the cell each step inspected), so
+the coverage exports need no second env and no replay. Called by `agents/ppo_taichi.py --eval` and by
+`tools/evaluate.py`, as CleanRL's scripts call `cleanrl_utils/evals`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..city import City, load_city
+from ..config import FINAL_STATS, EnvConfig, RewardScales, observation_layout
+from ..env import ACTIONS, STAT, InspectionEnv, StepOutputs
+from .agent import Agent
+from .curriculum import load_building_order
+
+
+class EvaluationError(Exception):
+    """A checkpoint or city that cannot be flown, with a one-line message."""
+
+
+# ------------------------------------------------------------------------------------------ checkpoints
+
+
+def layout_of(cfg: EnvConfig) -> list[list]:
+    """The observation layout as plain data (kept in checkpoints and compared on load)."""
+    return [[name, s.start, s.stop] for name, s, _ in observation_layout(cfg)] + [
+        ["preset", cfg.obs_preset], ["rays", list(cfg.ray_azimuths_deg), list(cfg.ray_elevations_deg),
+                                     cfg.ray_range]]
+
+
+def env_config_from_dict(d: dict) -> EnvConfig:
+    """The EnvConfig a checkpoint was trained with (stored as `dataclasses.asdict`)."""
+    d = dict(d)
+    d["rewards"] = RewardScales(**d["rewards"])
+    for k in ("ray_azimuths_deg", "ray_elevations_deg"):
+        d[k] = tuple(d[k])
+    return EnvConfig(**d)
+
+
+def load_checkpoint(path: str | Path, cfg: EnvConfig | None = None) -> dict:
+    """Load with `weights_only=True`; refuse a checkpoint whose observation layout differs from `cfg`'s."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise EvaluationError(f"checkpoint {path} does not exist") from None
+    except Exception as e:  # noqa: BLE001 - truncated, foreign or malicious files: one line, never a traceback
+        raise EvaluationError(f"cannot read checkpoint {path}: {str(e).splitlines()[0][:200] if str(e) else type(e).__name__}") from None
+    if not isinstance(ckpt, dict) or not {"agent", "args", "env_config", "obs_layout"} <= ckpt.keys():
+        raise EvaluationError(f"{path} is not a checkpoint of agents/ppo_taichi.py (agent, args, env_config, "
+                              "obs_layout missing)")
+    if cfg is not None and ckpt["obs_layout"] != layout_of(cfg):
+        raise EvaluationError(
+            f"refusing checkpoint {path}: its observation layout {ckpt['obs_layout']} does not match this "
+            f"env config's {layout_of(cfg)}; train a new model or use the checkpoint's ray/preset settings")
+    return ckpt
+
+
+def load_policy(path: str | Path, device: str = "cpu", steps_per_cell: int | None = None) -> tuple[Agent, EnvConfig]:
+    """The checkpoint's policy (in eval mode on `device`) and the env config to fly it with: the
+    checkpoint's own (its observation layout), with `steps_per_cell` replaced when given."""
+    ckpt = load_checkpoint(path)
+    try:
+        cfg = env_config_from_dict(ckpt["env_config"])
+        if steps_per_cell is not None:
+            cfg = dataclasses.replace(cfg, steps_per_cell=steps_per_cell)
+        agent = Agent(ckpt["obs_dim"], len(ACTIONS), ckpt["args"]["hidden"], ckpt["args"]["layers"])
+        agent.load_state_dict(ckpt["agent"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise EvaluationError(f"checkpoint {path} does not fit this version: {str(e).splitlines()[0][:200]}") from None
+    if ckpt["obs_layout"] != layout_of(cfg):
+        raise EvaluationError(f"refusing checkpoint {path}: its stored observation layout does not match its own env config")
+    return agent.to(device).eval(), cfg
+
+
+# ------------------------------------------------------------------------------------------ flights
+
+
+@dataclass
+class Flights:
+    """What `fly` recorded, per episode `e` (on the CPU)."""
+
+    poses: np.ndarray
+    """int `(max_steps + 1, E, 4)`: the start pose, then the pose after each step; rows past an episode's
+    end belong to the next episode (cut with `steps`)."""
+    cells: np.ndarray
+    """int32 `(max_steps, E)`: the cell each step inspected, -1 for none."""
+    final: np.ndarray
+    """float `(E, len(FINAL_STATS))`: each first episode's final statistics."""
+    steps: np.ndarray
+    """int `(E,)`: the length of each first episode."""
+
+    def route(self, e: int) -> np.ndarray:
+        """Voxel poses `(steps + 1, 4)` of episode `e`."""
+        return self.poses[: self.steps[e] + 1, e]
+
+    def inspected_step(self, e: int, n_cells: int) -> np.ndarray:
+        """Per cell, the route row at which episode `e` inspected it, -1 if never."""
+        cells = self.cells[: self.steps[e], e]
+        t = np.flatnonzero(cells >= 0)
+        out = np.full(n_cells, -1, dtype=np.int64)
+        out[cells[t]] = t + 1  # step t's action leads to route row t + 1
+        return out
+
+
+def fly(agent: Agent, env: InspectionEnv, stochastic: bool = False, progress: bool = False) -> Flights:
+    """Fly every env of `env` through its first episode with `agent` (greedy or sampled actions)."""
+    from tqdm import tqdm
+
+    E, T, device = env.num_envs, env.max_steps, env.device
+    poses = torch.zeros((T + 1, E, 4), dtype=torch.int32, device=device)
+    poses[0] = torch.tensor(env.city.start_pose, dtype=torch.int32)
+    cells = torch.full((T, E), -1, dtype=torch.int32, device=device)
+    final = torch.zeros((E, len(FINAL_STATS)), device=device)
+    steps = torch.zeros(E, dtype=torch.long, device=device)
+    finished = torch.zeros(E, dtype=torch.bool, device=device)
+    own = env.outputs
+    obs = env.reset()
+    bar = tqdm(total=E, desc="episodes done", unit="ep", disable=not progress, dynamic_ncols=True, leave=False)
+    with torch.no_grad():
+        for t in range(T):
+            actions = agent.policy_action(obs, stochastic).to(torch.int32)
+            out = env.step(actions, dataclasses.replace(own, pose=poses[t + 1], cell=cells[t]))
+            done = (out.terminated | out.truncated) & ~finished
+            if done.any():
+                final[done] = out.final[done]
+                steps[done] = t + 1
+                finished |= done
+                bar.update(int(done.sum()))
+                if finished.all():
+                    break
+            if t % 256 == 0:
+                bar.set_postfix(step=f"{t:,}/{T:,}", refresh=True)
+    bar.close()
+    return Flights(poses.cpu().numpy(), cells.cpu().numpy(), final.cpu().numpy(), steps.cpu().numpy())
+
+
+def _path_summary(eps: list[dict]) -> dict | None:
+    paths = [ep["path_length_m"] for ep in eps]
+    return {"mean": float(np.mean(paths)), "shortest": min(paths), "longest": max(paths)} if paths else None
+
+
+def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10, out: str | Path = "out/eval", *,
+             stochastic: bool = False, device: str = "cpu", steps_per_cell: int | None = EnvConfig.steps_per_cell,
+             building_order: str | Path | list[int] | None = None, export: bool = True,
+             export_pictures: bool = True, progress: bool = True, log=print) -> dict:
+    """Fly `episodes` drones with the checkpoint's policy over `city`; write route_XX.csv, summary.json
+    and (with `export`) coverage_XX/ into `out`; return the summary. Taichi must be started.
+
+    `steps_per_cell`: the episode budget (None: the checkpoint's); `building_order`: a file or a list.
+    Raises `EvaluationError` (checkpoint), `CityError` (city) or `ManifestError` (order file).
+    """
+    from ..routes import write_route_csv
+
+    agent, cfg = load_policy(checkpoint, device, steps_per_cell)
+    city_obj = city if isinstance(city, City) else load_city(city)
+    order = building_order if isinstance(building_order, list) or building_order is None else load_building_order(building_order)
+    try:
+        env = InspectionEnv(city_obj, episodes, cfg=cfg, device=device, building_order=order)
+    except ValueError as e:  # a building order of another city
+        raise EvaluationError(f"cannot fly {city_obj.name!r}: {e}") from None
+    if env.obs_dim != agent.obs_dim:
+        raise EvaluationError(f"checkpoint {checkpoint} expects {agent.obs_dim} observation floats, the env gives {env.obs_dim}")
+    flights = fly(agent, env, stochastic, progress)
+
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    eps = []
+    for e in range(episodes):
+        route = out_dir / f"route_{e:02d}.csv"
+        write_route_csv(route, flights.route(e))
+        f = flights.final[e]
+        eps.append({"episode": e, "success": bool(f[STAT["success"]]), "coverage": float(f[STAT["coverage"]]),
+                    "path_length_m": float(f[STAT["path_length_m"]]), "steps": int(f[STAT["steps"]]),
+                    "collisions": int(f[STAT["collisions"]]), "return": float(f[STAT["return"]]),
+                    "inspected_cells": int((flights.cells[: flights.steps[e], e] >= 0).sum()), "route": route.name})
+    if export:
+        from ..export import export_coverage
+
+        grid = city_obj.voxelize()
+        for e in range(episodes):
+            step = flights.inspected_step(e, env.n_cells)
+            folder = out_dir / f"coverage_{e:02d}"
+            export_coverage(folder, city_obj, step >= 0, flights.route(e), cells=env.cells, grid=grid,
+                            inspected_step=step, renderer="auto" if export_pictures else "none", log=lambda *a: None)
+            eps[e]["export"] = folder.name
+
+    ok = [ep for ep in eps if ep["success"]]
+    summary = {
+        "checkpoint": str(checkpoint), "city": str(city) if not isinstance(city, City) else city.name,
+        "policy": "stochastic" if stochastic else "greedy", "building_order": order, "max_steps": env.max_steps,
+        "n_cells": env.n_cells, "episodes": eps, "successes": len(ok),
+        "mean_coverage": float(np.mean([ep["coverage"] for ep in eps])),
+        "path_length_m": _path_summary(eps), "successful_path_length_m": _path_summary(ok),
+    }
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    p = summary["path_length_m"]
+    log(f"{len(ok)}/{episodes} episodes at 100% coverage; mean coverage {summary['mean_coverage']:.4f}; path "
+        f"mean {p['mean']:.0f} m, shortest {p['shortest']:.0f} m, longest {p['longest']:.0f} m -> {out_dir}")
+    return summary
