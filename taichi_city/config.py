@@ -52,6 +52,24 @@ class RewardScales:
 REWARD_TERMS = ("cells", "all_done", "out_of_range", "per_step", "toward_target")
 """Reward terms summed per episode and reported in the final statistics."""
 
+TERM = {name: i for i, name in enumerate(REWARD_TERMS)}
+"""Column of each reward term in the per-episode term sums."""
+
+ACTIONS = ("forward", "backward", "left", "right", "up", "down", "turn_left", "turn_right")
+"""Discrete actions; moves are 1 m in the body frame, turns are 90 degrees."""
+
+STAY = len(ACTIONS)
+"""A no-op used only when replaying recorded routes (a row that repeats the pose: a blocked move)."""
+
+MOVE_BODY = np.array(
+    [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1], [0, 0, 0], [0, 0, 0], [0, 0, 0]],
+    dtype=np.int32,
+)
+"""Per action (and STAY): (forward, left, up) components of the move in voxels."""
+
+TURN = np.array([0, 0, 0, 0, 0, 0, 1, -1, 0], dtype=np.int32)
+"""Per action (and STAY): change of the yaw index (+1 = 90 degrees to the left)."""
+
 
 @dataclass(frozen=True)
 class EnvConfig:
@@ -156,3 +174,10 @@ FINAL_STATS = ("success", "coverage", "path_length_m", "steps", "collisions", "r
     f"reward_{t}" for t in REWARD_TERMS
 )
 """Columns of the per-episode statistics an env exposes on the step an episode ends."""
+
+STAT = {name: i for i, name in enumerate(FINAL_STATS)}
+"""Column of each final statistic: `final[:, STAT["success"]]`."""
+
+FIRST_TERM_STAT = STAT[f"reward_{REWARD_TERMS[0]}"]
+"""Column of the first per-term return; the terms follow in `REWARD_TERMS` order."""
+

@@ -22,35 +22,27 @@ import taichi as ti
 import torch
 
 from .city import City
-from .config import (
+from .config import (  # the action table lives in config; re-exported here for existing imports
+    ACTIONS,
     FINAL_STATS,
+    FIRST_TERM_STAT,
+    MOVE_BODY,
     REWARD_TERMS,
+    STAT,
+    STAY,
     TARGET_DISTANCE_SCALE_M,
+    TERM,
+    TURN,
     EnvConfig,
     inverse_directions,
     obs_dim,
+    observation_layout,
     ray_directions,
 )
-from .facades import DIRECTIONS, FacadeCells, build_facade_cells
+from .facades import DIRECTIONS, FacadeCells
 from .rays import MISS, VoxelGrid
 
-ACTIONS = ("forward", "backward", "left", "right", "up", "down", "turn_left", "turn_right")
-"""Discrete actions; moves are 1 m in the body frame, turns are 90 degrees."""
-
-STAY = len(ACTIONS)
-"""A no-op used only when replaying recorded routes (a row that repeats the pose: a blocked move)."""
-
-MOVE_BODY = np.array(
-    [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1], [0, 0, 0], [0, 0, 0], [0, 0, 0]]
-)
-"""Per action (and STAY): (forward, left, up) components of the move in voxels."""
-
-TURN = np.array([0, 0, 0, 0, 0, 0, 1, -1, 0])
-"""Per action (and STAY): change of the yaw index (+1 = 90 degrees to the left)."""
-
-STAT = {name: i for i, name in enumerate(FINAL_STATS)}
-TERM = {name: i for i, name in enumerate(REWARD_TERMS)}
-FIRST_TERM_STAT = len(FINAL_STATS) - len(REWARD_TERMS)
+__all__ = ["ACTIONS", "MOVE_BODY", "STAY", "TURN", "FacadeIndex", "InspectionEnv", "StepOutputs"]
 
 
 @dataclass(frozen=True)
@@ -123,13 +115,13 @@ class InspectionEnv:
         self.city, self.cfg, self.num_envs = city, cfg or EnvConfig(), num_envs
         cfg = self.cfg
         self.device = torch.device(device)
-        grid = city.voxelize()
-        self.cells = build_facade_cells(grid, city.cell)
-        self.voxels = VoxelGrid(grid)
+        self.cells = city.cells
+        self.voxels = VoxelGrid(city.grid)
         self.index = FacadeIndex(self.cells)
         self.n_cells, self.n_buildings = self.cells.n, self.cells.n_buildings
         self.max_steps = cfg.episode_steps(self.n_cells)
         self.obs_dim = obs_dim(cfg)
+        self.slot = {name: slots.start for name, slots, _ in observation_layout(cfg)}  # first index per slot
         self.n_rays = cfg.n_rays
         self.field_size = tuple(float(s) for s in city.size)
         self.start_pose = city.start_pose  # voxel i, j, k, yaw index; compile-time constants in reset_env
@@ -140,9 +132,9 @@ class InspectionEnv:
         self.ray_dir.from_numpy(rays)
         self.ray_inv.from_numpy(inverse_directions(rays))
         self.move_body = ti.Vector.field(3, ti.i32, shape=len(MOVE_BODY))
-        self.move_body.from_numpy(MOVE_BODY.astype(np.int32))
+        self.move_body.from_numpy(MOVE_BODY)
         self.turn = ti.field(ti.i32, shape=len(TURN))
-        self.turn.from_numpy(TURN.astype(np.int32))
+        self.turn.from_numpy(TURN)
         self.directions = ti.Vector.field(2, ti.i32, shape=4)
         self.directions.from_numpy(DIRECTIONS.astype(np.int32))
         self.order = ti.field(ti.i32, shape=self.n_buildings)
@@ -338,30 +330,23 @@ class InspectionEnv:
                 self.path[e] += 1
                 moved = 1
         self.steps[e] += 1
-        r_step = ti.f32(self.cfg.rewards.per_step)
-        self.term_sum[e, TERM["per_step"]] += r_step
-        r = r_step
+        r = self.add_reward(e, TERM["per_step"], ti.f32(self.cfg.rewards.per_step))
         if moved:
             norm = to_target.norm()
             if norm > 0:
-                r_toward = ti.f32(self.cfg.rewards.toward_target) * (ti.cast(delta, ti.f32).dot(to_target) / norm)
-                self.term_sum[e, TERM["toward_target"]] += r_toward
-                r += r_toward
+                cos = ti.cast(delta, ti.f32).dot(to_target) / norm
+                r += self.add_reward(e, TERM["toward_target"], ti.f32(self.cfg.rewards.toward_target) * cos)
         success = 0
         cell = -1
         if out_of_range:
-            r += ti.f32(self.cfg.rewards.out_of_range)
-            self.term_sum[e, TERM["out_of_range"]] += ti.f32(self.cfg.rewards.out_of_range)
+            r += self.add_reward(e, TERM["out_of_range"], ti.f32(self.cfg.rewards.out_of_range))
         else:
             # --- inspect with the forward ray
             cell = self.cell_in_view(e)
             if cell >= 0:
-                r_cell = self.inspect(e, cell)
-                self.term_sum[e, TERM["cells"]] += r_cell
-                r += r_cell
+                r += self.add_reward(e, TERM["cells"], self.inspect(e, cell))
                 if self.remaining[e] == 0:
-                    r += ti.f32(self.cfg.rewards.all_done)
-                    self.term_sum[e, TERM["all_done"]] += ti.f32(self.cfg.rewards.all_done)
+                    r += self.add_reward(e, TERM["all_done"], ti.f32(self.cfg.rewards.all_done))
                     success = 1
                 else:
                     self.after_inspection(e, cell)
@@ -374,6 +359,12 @@ class InspectionEnv:
         self.ep_return[e] += r
         return r, out_of_range, success, cell
 
+    @ti.func
+    def add_reward(self, e, term: ti.template(), value) -> ti.f32:
+        """The one way a reward enters a step: add `value` to env `e`'s episode sum of term `term` (a
+        column of `TERM`) and return it, for the caller to add to the step's reward."""
+        self.term_sum[e, term] += value
+        return value
 
     @ti.func
     def drone_position(self, e) -> ti.math.vec3:
@@ -490,9 +481,9 @@ class InspectionEnv:
         yaw = self.yaw[e]
         if ti.static(self.cfg.obs_preset == "paper"):
             for a in ti.static(range(3)):
-                obs[e, a] = p[a] / self.field_size[a]
-                obs[e, 4 + a] = to_target[a] / self.field_size[a]
-            obs[e, 3] = ti.cast(yaw, ti.f32) * 0.25
+                obs[e, ti.static(self.slot["position"] + a)] = p[a] / self.field_size[a]
+                obs[e, ti.static(self.slot["to_target"] + a)] = to_target[a] / self.field_size[a]
+            obs[e, ti.static(self.slot["yaw"])] = ti.cast(yaw, ti.f32) * 0.25
         else:  # "body"
             f = ti.cast(self.directions[yaw], ti.f32)
             left = ti.cast(self.directions[(yaw + 1) % 4], ti.f32)
@@ -500,13 +491,13 @@ class InspectionEnv:
                                 to_target[0] * left[0] + to_target[1] * left[1], to_target[2])
             d = to_target.norm()
             for a in ti.static(range(3)):
-                obs[e, a] = body[a] / d if d > 0 else 0.0
-            obs[e, 3] = d / (d + TARGET_DISTANCE_SCALE_M)
+                obs[e, ti.static(self.slot["to_target_dir"] + a)] = body[a] / d if d > 0 else 0.0
+            obs[e, ti.static(self.slot["to_target_distance"])] = d / (d + TARGET_DISTANCE_SCALE_M)
             rel = ti.cast(self.directions[(self.index.direction[target] - yaw + 4) % 4], ti.f32)
-            obs[e, 4] = rel[0]
-            obs[e, 5] = rel[1]
-            obs[e, 6] = p[2] / self.field_size[2]
+            obs[e, ti.static(self.slot["target_normal"])] = rel[0]
+            obs[e, ti.static(self.slot["target_normal"] + 1)] = rel[1]
+            obs[e, ti.static(self.slot["altitude"])] = p[2] / self.field_size[2]
         rng = ti.f32(self.cfg.ray_range)
         for r in range(self.n_rays):
             t, _v = self.voxels.march(self.pos[e], self.ray_dir[yaw, r], self.ray_inv[yaw, r], rng)
-            obs[e, 7 + r] = ti.min(t, rng) / rng
+            obs[e, ti.static(self.slot["rays"]) + r] = ti.min(t, rng) / rng

@@ -12,15 +12,16 @@ import numpy as np
 from .city import EMPTY, City
 from .config import (
     FINAL_STATS,
+    MOVE_BODY,
     REWARD_TERMS,
+    TURN,
     TARGET_DISTANCE_SCALE_M,
     EnvConfig,
     inverse_directions,
     obs_dim,
     ray_directions,
 )
-from .facades import DIRECTIONS, build_facade_cells
-from .env import MOVE_BODY, TURN
+from .facades import DIRECTIONS
 
 F32 = np.float32
 
@@ -58,8 +59,8 @@ class ReferenceEnv:
     def __init__(self, city: City, num_envs: int, cfg: EnvConfig | None = None,
                  building_order: list[int] | None = None):
         self.city, self.cfg, self.num_envs = city, cfg or EnvConfig(), num_envs
-        self.grid = city.voxelize()
-        self.cells = build_facade_cells(self.grid, city.cell)
+        self.grid = city.grid
+        self.cells = city.cells
         c = self.cells
         self.key_to_cell = {
             (int(c.building[n]), int(c.direction[n]), int(c.plane[n]), int(c.u[n]), int(c.row[n])): n
@@ -78,8 +79,8 @@ class ReferenceEnv:
 
     def _fresh_state(self) -> dict:
         s = {
-            "pos": np.array(self.city.start_voxel, dtype=np.int64),
-            "yaw": self.city.start_yaw_deg // 90,
+            "pos": np.array(self.city.start_pose[:3], dtype=np.int64),
+            "yaw": self.city.start_pose[3],
             "inspected": np.zeros(self.n_cells, dtype=bool),
             "steps": 0, "path": 0, "collisions": 0, "ret": F32(0), "last": -1, "order_pos": 0,
             "terms": {t: F32(0) for t in REWARD_TERMS},
@@ -97,6 +98,12 @@ class ReferenceEnv:
             s["current"] = int(self.cells.building[first])
             s["target"] = first
         return s
+
+    @staticmethod
+    def _add_reward(s: dict, term: str, value: np.float32) -> np.float32:
+        """The one way a reward enters a step: add to the episode's sum of `term`, return the value."""
+        s["terms"][term] += value
+        return value
 
     @staticmethod
     def _position(s: dict) -> np.ndarray:
@@ -212,28 +219,22 @@ class ReferenceEnv:
                     s["pos"], moved = new, True
                     s["path"] += 1
             s["steps"] += 1
-            r = F32(rw.per_step)
-            s["terms"]["per_step"] += F32(rw.per_step)
+            r = self._add_reward(s, "per_step", F32(rw.per_step))
             if moved:
                 norm = np.sqrt(to_target @ to_target)
                 if norm > 0:
-                    r_toward = F32(rw.toward_target) * (delta.astype(F32) @ to_target / norm)
-                    s["terms"]["toward_target"] += r_toward
-                    r += r_toward
+                    cos = delta.astype(F32) @ to_target / norm
+                    r += self._add_reward(s, "toward_target", F32(rw.toward_target) * cos)
             success = False
             if out_of_range:
-                r += F32(rw.out_of_range)
-                s["terms"]["out_of_range"] += F32(rw.out_of_range)
+                r += self._add_reward(s, "out_of_range", F32(rw.out_of_range))
             else:
                 cell = self._cell_in_view(s)
                 if cell is not None:
                     out["cell"][e] = cell
-                    r_cell = self._inspect(s, cell)
-                    s["terms"]["cells"] += r_cell
-                    r += r_cell
+                    r += self._add_reward(s, "cells", self._inspect(s, cell))
                     if s["inspected"].all():
-                        r += F32(rw.all_done)
-                        s["terms"]["all_done"] += F32(rw.all_done)
+                        r += self._add_reward(s, "all_done", F32(rw.all_done))
                         success = True
                     else:
                         self._after_inspection(s, cell)
