@@ -1,0 +1,410 @@
+"""Inspection report: one self-contained HTML file with the city in 3D, what each route inspected, the flight
+replayed on a slider, the figures per route and per building.
+
+The file opens offline from disk in a current browser (WebGL 2, `DecompressionStream`): three.js (MIT,
+vendored in `report_assets/`, see `build_three.sh`) and the page's own script are inlined, and the data is
+one JSON block of gzip + base64 typed arrays (no list of objects per cell), so the district's 110,604 cells
+load in well under a second. The scene is a handful of draw calls whatever the city:
+- walls: one instanced quad per facade cell (one per exposed 1 m voxel face where a cell's faces do not fill
+  its rectangle), one `InstancedBufferGeometry` for the whole city; the shader colours each quad from its
+  cell's inspection step and the slider time (uniform), so replaying a flight changes one number per frame;
+- roofs: runs of top voxel faces along x, one quad each, in a second instanced geometry;
+- each route: one `LineSegments2` (screen-space width), coloured by time or in the route's colour, its
+  draw count following the slider; a cone for the drone; a sphere at the take-off;
+- the frame is drawn only when something changed (camera, slider, a toggle).
+
+`write_report(out_path, city, routes)` is the API for planners and evaluations: `routes` are `ReportRoute`s
+(`ReportRoute.from_replay` for a route replayed with `taichi_city.routes.replay_route`,
+`ReportRoute.from_step_cells` for a live rollout's cell per step). `replay_route_files` replays route CSVs in
+one env for the CLI (`tools/report.py`).
+"""
+
+from __future__ import annotations
+
+import base64
+import gzip
+import html
+import json
+import os
+import re
+import tempfile
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from importlib import resources
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+from .city import City
+from .export import (
+    CHECKER_SHADE,
+    GROUND_RGB,
+    INSPECTED_RGB,
+    MISSED_RGB,
+    OBLIQUE_AZIMUTH_DEG,
+    OBLIQUE_ELEVATION_DEG,
+    ROOF_RGB,
+    VFOV_DEG,
+    facade_quads,
+    time_colours,
+)
+from .facades import FacadeCells
+
+DEFAULT_SPEED_M_S = 3.0
+"""Cruise speed for the flight time, m/s: a slow inspection pace (every step of a route is 1 m)."""
+DEFAULT_TURN_S = 0.0
+"""Seconds added per 90 degree turn in the flight time (0: turns are free, as in the path length)."""
+DIRECTION_SHADE = (1.0, 0.86, 0.93, 0.79)
+"""Brightness of walls facing +x, +y, -x, -y, so the sides of a building read apart (no lighting)."""
+ROUTE_RGB = ((31, 119, 180), (255, 127, 14), (148, 103, 189), (140, 86, 75), (227, 119, 194), (127, 127, 127),
+             (188, 189, 34), (23, 190, 207))
+"""Route colours in order (matplotlib's tab10 without its green and red, which mean inspected and missed)."""
+TAKEOFF_RGB = (20, 20, 20)
+TIME_LUT_SIZE = 256
+"""Entries of the viridis table the page colours paths by time with."""
+ROOF_DIR = 4
+"""Direction code of a horizontal (roof) quad in the page's instance data; 0..3 are the wall directions."""
+ASSETS = "report_assets"
+
+
+class ReportError(ValueError):
+    """Inputs that do not fit together (a route of another city, an empty route), with a one-line message."""
+
+
+@dataclass
+class ReportRoute:
+    """One flight as the report shows it."""
+
+    name: str
+    poses: np.ndarray
+    """`(T, 4)` voxel poses i, j, k, yaw index; row 0 is the city's start pose."""
+    inspected_step: np.ndarray
+    """Per cell: the route row at which it was inspected, -1 if never (`Replay.inspected_step`)."""
+    collisions: int = 0
+    notes: dict[str, Any] = field(default_factory=dict)
+    """Shown under the route's name: e.g. source file, planner, seed, episode, success."""
+
+    @classmethod
+    def from_replay(cls, name: str, poses: np.ndarray, replay, env=None, **notes: Any) -> ReportRoute:
+        """From `routes.replay_route(env, poses)`; `env` (the replaying `InspectionEnv`) gives collisions."""
+        collisions = int(env.episode_stats(0)["collisions"]) if env is not None else 0
+        return cls(name, np.asarray(poses), np.asarray(replay.inspected_step), collisions, dict(notes))
+
+    @classmethod
+    def from_step_cells(cls, name: str, poses: np.ndarray, step_cells: np.ndarray, n_cells: int,
+                        collisions: int = 0, **notes: Any) -> ReportRoute:
+        """From a rollout: `step_cells[t]` is the cell inspected by action t (-1 none), which leads to row t + 1."""
+        step_cells = np.asarray(step_cells, dtype=np.int64)
+        inspected_step = np.full(n_cells, -1, dtype=np.int64)
+        t = np.flatnonzero(step_cells >= 0)
+        if len(t) and step_cells[t].max() >= n_cells:
+            raise ReportError(f"route {name!r}: cell {step_cells[t].max()} inspected, but the city has {n_cells}")
+        seen, first = np.unique(step_cells[t], return_index=True)  # the first step that saw a cell counts
+        inspected_step[seen] = t[first] + 1
+        return cls(name, np.asarray(poses), inspected_step, int(collisions), dict(notes))
+
+
+@dataclass
+class ReportSummary:
+    """What `write_report` wrote: the file, its size and the figures per route."""
+
+    path: Path
+    bytes: int
+    city: str
+    cells: int
+    lower_bound_m: int | None
+    routes: list[dict[str, Any]]
+
+    def text(self) -> str:
+        lines = []
+        for r in self.routes:
+            gap = f", gap to the lower bound {r['gap']:+.1%}" if r.get("gap") is not None else ""
+            lines.append(f"{r['name']}: {r['path_length_m']:,.0f} m, {r['steps']:,} steps, coverage "
+                         f"{100 * r['coverage']:.1f} % ({r['inspected']:,} / {self.cells:,} cells), "
+                         f"{r['collisions']} collisions{gap}")
+        lines.append(f"wrote {self.path} ({self.bytes / 1e6:.2f} MB)")
+        return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------ geometry
+
+
+def wall_instances(grid: np.ndarray, cells: FacadeCells) -> dict[str, np.ndarray]:
+    """The walls as quads: one per cell whose exposed faces fill its rectangle, else one per face.
+
+    Returns `base` uint16 `(m, 3)` (the quad's corner with the smallest coordinates, metres), `shape`
+    uint16 `(m, 4)` (width along the wall, height, direction 0..3, checker 0/1) and `cell` uint32 `(m,)`.
+    """
+    tris, tri_cell = facade_quads(grid, cells)
+    base = tris[0::2, 0].astype(np.int64)  # corner c00 of each face's first triangle
+    along_y = (tris[0::2, 1] - tris[0::2, 0])[:, 1] > 0.5
+    face_cell = tri_cell[0::2].astype(np.int64)
+    a = np.where(along_y, base[:, 1], base[:, 0])
+    z = base[:, 2]
+    n = cells.n
+    a_lo, z_lo = np.full(n, np.iinfo(np.int64).max), np.full(n, np.iinfo(np.int64).max)
+    a_hi, z_hi = np.full(n, -1), np.full(n, -1)
+    np.minimum.at(a_lo, face_cell, a)
+    np.maximum.at(a_hi, face_cell, a)
+    np.minimum.at(z_lo, face_cell, z)
+    np.maximum.at(z_hi, face_cell, z)
+    faces_per_cell = np.bincount(face_cell, minlength=n)
+    width, height = a_hi - a_lo + 1, z_hi - z_lo + 1
+    whole = faces_per_cell == width * height
+
+    # one quad per whole cell: any of its faces, moved to the rectangle's low corner
+    first_face = np.full(n, -1)
+    first_face[face_cell[::-1]] = np.arange(len(face_cell))[::-1]
+    cw = np.flatnonzero(whole & (faces_per_cell > 0))
+    cb = base[first_face[cw]].copy()
+    cy = along_y[first_face[cw]]
+    cb[cy, 1] = a_lo[cw][cy]
+    cb[~cy, 0] = a_lo[cw][~cy]
+    cb[:, 2] = z_lo[cw]
+    # one quad per face of the other cells
+    loose = np.flatnonzero(~whole[face_cell])
+    base_all = np.concatenate([cb, base[loose]])
+    cell_all = np.concatenate([cw, face_cell[loose]])
+    w_all = np.concatenate([width[cw], np.ones(len(loose), np.int64)])
+    h_all = np.concatenate([height[cw], np.ones(len(loose), np.int64)])
+    checker = (cells.u[cell_all] + cells.row[cell_all]) % 2
+    shape = np.stack([w_all, h_all, cells.direction[cell_all], checker], axis=1)
+    return {"base": base_all.astype(np.uint16), "shape": shape.astype(np.uint16), "cell": cell_all.astype(np.uint32)}
+
+
+def roof_instances(grid: np.ndarray) -> dict[str, np.ndarray]:
+    """The roofs as quads: each run along x of top faces (an occupied voxel with free space or the ceiling
+    above) of one building at one height. `base` uint16 `(r, 3)` (z is the roof's height), `shape` uint16
+    `(r, 4)` (length along x, 1, `ROOF_DIR`, 0), `building` uint16 `(r,)`."""
+    occupied = grid >= 0
+    top = occupied.copy()
+    top[:, :, :-1] &= ~occupied[:, :, 1:]
+    i, j, k = np.nonzero(top)
+    b = grid[i, j, k].astype(np.int64)
+    order = np.lexsort((i, b, k, j))
+    i, j, k, b = i[order], j[order], k[order], b[order]
+    new_run = np.ones(len(i), bool)
+    new_run[1:] = (j[1:] != j[:-1]) | (k[1:] != k[:-1]) | (b[1:] != b[:-1]) | (i[1:] != i[:-1] + 1)
+    starts = np.flatnonzero(new_run)
+    lengths = np.diff(np.r_[starts, len(i)])
+    base = np.stack([i[starts], j[starts], k[starts] + 1], axis=1)
+    shape = np.stack([lengths, np.ones_like(lengths), np.full_like(lengths, ROOF_DIR), np.zeros_like(lengths)], 1)
+    return {"base": base.astype(np.uint16), "shape": shape.astype(np.uint16), "building": b[starts].astype(np.uint16)}
+
+
+MOVES = np.array([[0, 0, 0, 0], [1, 0, 0, 0], [-1, 0, 0, 0], [0, 1, 0, 0], [0, -1, 0, 0], [0, 0, 1, 0], [0, 0, -1, 0],
+                  [0, 0, 0, 1], [0, 0, 0, 3]])
+"""Pose change of each move code the page decodes a route from: stay, +-x, +-y, +-z, turn left, turn right."""
+
+
+def encode_moves(poses: np.ndarray, name: str) -> np.ndarray:
+    """uint8 move code per step (`MOVES`); `ReportError` for a step that is not one lattice move or turn."""
+    d = np.diff(poses, axis=0)
+    d[:, 3] %= 4
+    match = np.all(d[:, None, :] == MOVES[None, :, :], axis=2)
+    bad = ~match.any(axis=1)
+    if bad.any():
+        t = int(np.argmax(bad)) + 1
+        raise ReportError(f"route {name!r}: row {t} {tuple(poses[t])} is not one lattice move or one 90 degree turn "
+                          f"from row {t - 1} {tuple(poses[t - 1])}")
+    return np.argmax(match, axis=1).astype(np.uint8)
+
+
+# ------------------------------------------------------------------------------------------ data
+
+
+def _pack(arr: np.ndarray, dtype: str) -> dict[str, Any]:
+    """A typed array for the page: little-endian `dtype` ("u1", "u2", "u4", "i4", "f4"), gzip, base64."""
+    a = np.ascontiguousarray(arr, dtype=np.dtype(dtype).newbyteorder("<"))
+    return {"dtype": dtype, "length": int(a.size),
+            "b64": base64.b64encode(gzip.compress(a.tobytes(), compresslevel=6, mtime=0)).decode("ascii")}
+
+
+def route_figures(route: ReportRoute, n_cells: int, lower_bound_m: int | None, speed_m_s: float,
+                  turn_s: float) -> dict[str, Any]:
+    """The side panel's figures of one route (also what `ReportSummary.routes` lists)."""
+    poses = route.poses
+    path = float(np.abs(np.diff(poses[:, :3], axis=0)).sum())
+    turns = int((np.diff(poses[:, 3]) % 4 != 0).sum())
+    step = route.inspected_step
+    inspected = int((step >= 0).sum())
+    coverage = inspected / n_cells if n_cells else 0.0
+    gap = path / lower_bound_m - 1 if lower_bound_m and inspected == n_cells else None
+    return {"name": route.name, "path_length_m": path, "steps": len(poses) - 1, "turns": turns,
+            "flight_time_s": path / speed_m_s + turns * turn_s, "coverage": coverage, "inspected": inspected,
+            "photos": int(len(np.unique(step[step >= 0]))), "collisions": int(route.collisions), "gap": gap}
+
+
+def check_route(city: City, route: ReportRoute, n_cells: int) -> None:
+    """`ReportError` naming the route when it does not fit the city (shape, start, field) or flies nowhere."""
+    poses = np.asarray(route.poses)
+    if poses.ndim != 2 or poses.shape[1] != 4:
+        raise ReportError(f"route {route.name!r}: poses must be a (T, 4) array of voxel poses, got shape {poses.shape}")
+    if len(poses) < 2:
+        raise ReportError(f"route {route.name!r}: only {len(poses)} pose(s), nothing was flown")
+    if tuple(int(v) for v in poses[0]) != city.start_pose:
+        raise ReportError(f"route {route.name!r}: starts at voxel pose {tuple(int(v) for v in poses[0])}, but "
+                          f"{city.name!r} starts at {city.start_pose}; is it a route of another city?")
+    outside = ~np.all((poses[:, :3] >= 0) & (poses[:, :3] < np.array(city.size)), axis=1)
+    if outside.any():
+        t = int(np.argmax(outside))
+        raise ReportError(f"route {route.name!r}: row {t} {tuple(poses[t])} is outside the field {city.size} of "
+                          f"{city.name!r}; is it a route of another city?")
+    step = np.asarray(route.inspected_step)
+    if step.shape != (n_cells,):
+        raise ReportError(f"route {route.name!r}: {step.size} inspection steps given, but {city.name!r} has "
+                          f"{n_cells} facade cells; is it a route of another city?")
+    if step.max(initial=-1) >= len(poses):
+        raise ReportError(f"route {route.name!r}: a cell is inspected at row {int(step.max())}, after the last row")
+
+
+def report_data(city: City, routes: list[ReportRoute], *, grid: np.ndarray | None = None,
+                cells: FacadeCells | None = None, lower_bound: Any = None, speed_m_s: float = DEFAULT_SPEED_M_S,
+                turn_s: float = DEFAULT_TURN_S, title: str | None = None) -> tuple[dict[str, Any], list[dict]]:
+    """The page's JSON data block and the figures per route. `lower_bound`: a `planners.LowerBound`, its
+    total in metres, or None."""
+    grid = city.grid if grid is None else grid
+    cells = city.cells if cells is None else cells
+    if not routes:
+        raise ReportError("no route to report")
+    if not speed_m_s > 0 or not turn_s >= 0:
+        raise ReportError(f"speed must be > 0 and turn time >= 0, got {speed_m_s} m/s and {turn_s} s")
+    for r in routes:
+        check_route(city, r, cells.n)
+    bound_m = None if lower_bound is None else int(getattr(lower_bound, "total_m", lower_bound))
+    bound_info = lower_bound.as_dict() if hasattr(lower_bound, "as_dict") else None
+    walls, roofs = wall_instances(grid, cells), roof_instances(grid)
+    boxes = np.array([[*b.bounds().min, *b.bounds().max] for b in city.buildings], dtype=np.int64).reshape(-1, 6)
+    figures, route_data = [], []
+    for n, r in enumerate(routes):
+        poses = np.asarray(r.poses, dtype=np.int64)
+        fig = route_figures(r, cells.n, bound_m, speed_m_s, turn_s)
+        figures.append(fig)
+        route_data.append({
+            **fig, "colour": list(ROUTE_RGB[n % len(ROUTE_RGB)]), "start": poses[0].tolist(),
+            "notes": {k: str(v) for k, v in r.notes.items()},
+            "moves": _pack(encode_moves(poses, r.name), "u1"),
+            "cell_step": _pack(np.asarray(r.inspected_step), "i4"),
+        })
+    data = {
+        "title": title or f"Inspection report: {city.name}",
+        "made": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "city": {"name": city.name, "size": list(city.size), "cell": list(city.cell), "start": list(city.start_pose),
+                 "buildings": len(city.buildings), "cells": cells.n, "description": str(city.extra.get("description", ""))},
+        "view": {"azimuth_deg": OBLIQUE_AZIMUTH_DEG, "elevation_deg": OBLIQUE_ELEVATION_DEG, "vfov_deg": VFOV_DEG},
+        "colours": {"inspected": INSPECTED_RGB.tolist(), "missed": MISSED_RGB.tolist(), "checker": CHECKER_SHADE,
+                    "direction_shade": list(DIRECTION_SHADE), "roof": [round(255 * c) for c in ROOF_RGB],
+                    "ground": [round(255 * c) for c in GROUND_RGB], "takeoff": list(TAKEOFF_RGB),
+                    "time_lut": _pack(np.round(255 * time_colours(TIME_LUT_SIZE)), "u1")},
+        "speed_m_s": speed_m_s, "turn_s": turn_s, "moves_table": MOVES.tolist(),
+        "lower_bound_m": bound_m, "lower_bound": bound_info,
+        "cell_building": _pack(cells.building, "u2"),
+        "building_box": _pack(boxes, "u2"),
+        "walls": {k: _pack(v, "u4" if k == "cell" else "u2") for k, v in walls.items()},
+        "roofs": {k: _pack(v, "u2") for k, v in roofs.items()},
+        "routes": route_data,
+    }
+    return data, figures
+
+
+def _asset(name: str) -> str:
+    return resources.files(__package__).joinpath(ASSETS, name).read_text(encoding="utf-8")
+
+
+def render_html(data: dict[str, Any]) -> str:
+    """The whole page: template, three.js, the page's script and the data, inline."""
+    parts = {"TITLE": html.escape(data["title"]), "THREE": _asset("three.bundle.min.js"), "APP": _asset("report.js"),
+             "DATA": json.dumps(data, separators=(",", ":")).replace("<", "\\u003c")}
+    return re.sub(r"\{\{(TITLE|THREE|APP|DATA)\}\}", lambda m: parts[m.group(1)], _asset("report.html"))
+
+
+def check_writable(out_path: str | Path) -> Path:
+    """The output path, or `OSError` with a one-line reason when the file cannot be written there."""
+    out = Path(out_path)
+    if out.is_dir():
+        raise OSError(f"{out}: is a folder, give a file name such as {out / 'report.html'}")
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise OSError(f"{out}: the folder {parent} does not exist")
+    if not os.access(parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
+        raise OSError(f"{out}: cannot write there (permission denied)")
+    return out
+
+
+def write_report(out_path: str | Path, city: City, routes: Iterable[ReportRoute], *,
+                 grid: np.ndarray | None = None, cells: FacadeCells | None = None, lower_bound: Any = "auto",
+                 speed_m_s: float = DEFAULT_SPEED_M_S, turn_s: float = DEFAULT_TURN_S,
+                 title: str | None = None) -> ReportSummary:
+    """Write the report of `routes` over `city` to `out_path` (one HTML file, written atomically).
+
+    `lower_bound`: "auto" computes `planners.lower_bound` (about 2 s on the district), a `LowerBound` or a
+    number of metres is used as given, None leaves it out. Raises `ReportError` for routes that do not fit
+    the city and `OSError` when the file cannot be written.
+    """
+    out = check_writable(out_path)
+    routes = list(routes)
+    if isinstance(lower_bound, str):
+        if lower_bound != "auto":
+            raise ReportError(f"lower_bound must be 'auto', a LowerBound, metres or None, got {lower_bound!r}")
+        lower_bound = compute_lower_bound(city)
+    data, figures = report_data(city, routes, grid=grid, cells=cells, lower_bound=lower_bound, speed_m_s=speed_m_s,
+                                turn_s=turn_s, title=title)
+    page = render_html(data).encode("utf-8")
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent if str(out.parent) else ".")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(page)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    n_cells = (city.cells if cells is None else cells).n
+    return ReportSummary(out, len(page), city.name, n_cells, data["lower_bound_m"], figures)
+
+
+def compute_lower_bound(city: City):
+    """`planners.lower_bound` of the city (the bound on any route that inspects every cell)."""
+    from .planners import PlanInput, lower_bound
+
+    return lower_bound(PlanInput.build(city, grid=city.grid))
+
+
+def replay_route_files(city: City, paths: list[str | Path], *, one_building: bool = False,
+                       progress: Callable[[str], None] | None = None) -> list[ReportRoute]:
+    """Read route CSVs and replay each with the env's own rule in one shared one-env `InspectionEnv`.
+
+    Every file is read and checked against the city before the env is built, so a bad file fails fast.
+    Raises `RouteError` naming the file and line. Needs Taichi initialised.
+    """
+    from .config import EnvConfig
+    from .env import InspectionEnv
+    from .routes import RouteError, poses_to_actions, read_route_csv, replay_route
+
+    loaded = []
+    for p in paths:
+        poses = read_route_csv(p)
+        if len(poses) < 2:
+            raise RouteError(f"{p}: only the start pose, nothing was flown")
+        poses_to_actions(city, poses, grid=city.grid, source=str(p))
+        loaded.append((Path(p), poses))
+    env = InspectionEnv(city, 1, EnvConfig(one_building=one_building))
+    names = _route_names([p for p, _ in loaded])
+    routes = []
+    for name, (p, poses) in zip(names, loaded):
+        if progress:
+            progress(f"replay {name}")
+        replay = replay_route(env, poses, source=str(p))
+        routes.append(ReportRoute.from_replay(name, poses, replay, env, file=str(p)))
+    return routes
+
+
+def _route_names(paths: list[Path]) -> list[str]:
+    """Short unique names: the file name, or parent/file where two files share a name."""
+    names = [p.stem for p in paths]
+    if len(set(names)) < len(names):
+        names = [f"{p.parent.name}/{p.stem}" for p in paths]
+    if len(set(names)) < len(names):
+        names = [f"{n} ({i + 1})" for i, n in enumerate(names)]
+    return names

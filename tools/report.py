@@ -1,0 +1,92 @@
+"""Write an inspection report: one HTML file that opens offline in a browser, the city in 3D and each route's coverage.
+
+    python tools/report.py --city cities/paper60.json --route runs/plan_paper60/route.csv --out report.html
+    python tools/report.py --city CITY --route RL.csv --route SWEEP.csv --out report.html --speed 5
+
+Each route is replayed with the environment's own inspection rule (`taichi_city.routes.replay_route`, as
+`tools/export_coverage.py` does); the page is described in `taichi_city/report.py`. Bad input (city, route,
+output file) ends with one line and exit status 2.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+from tqdm import tqdm
+
+from taichi_city.city import CityError, load_city
+from taichi_city.report import DEFAULT_SPEED_M_S, DEFAULT_TURN_S, ReportError, check_writable
+
+
+@dataclass
+class Args:
+    city: Path
+    """City file (JSON)."""
+    out: Path
+    """The HTML file to write (its folder must exist)."""
+    route: Annotated[list[Path], tyro.conf.UseAppendAction] = field(default_factory=list)
+    """Route CSV (header step,x,y,z,yaw_deg) starting at the city's start pose; repeat for several routes."""
+    speed: float = DEFAULT_SPEED_M_S
+    """Cruise speed for the flight time, m/s (the page can change it)."""
+    turn_seconds: float = DEFAULT_TURN_S
+    """Seconds added per 90 degree turn in the flight time."""
+    lower_bound: bool = True
+    """Compute the lower bound on the path (taichi_city.planners.lower_bound) and the gap to it."""
+    one_building: bool = False
+    """Count only the current building's cells until it is complete (the paper's training rule). Off by
+    default: every cell the forward ray sees within range counts, as in the coverage export."""
+    title: str | None = None
+    """Title of the page (default: "Inspection report: CITY")."""
+    device: Literal["cpu", "cuda"] = "cpu"
+    """Taichi backend for the replay."""
+
+
+def run(args: Args) -> int:
+    if not args.route:
+        raise ReportError("give at least one --route ROUTE.csv")
+    if not args.speed > 0:
+        raise ReportError(f"--speed must be > 0 m/s, got {args.speed}")
+    if not args.turn_seconds >= 0:
+        raise ReportError(f"--turn-seconds must be >= 0, got {args.turn_seconds}")
+    out = check_writable(args.out)
+    city = load_city(args.city)
+    from taichi_city.report import compute_lower_bound, replay_route_files, write_report
+    from taichi_city.runtime import init_taichi
+
+    with tqdm(total=len(args.route) + 3, desc="report", unit="stage", disable=None, leave=False) as bar:
+
+        def stage(what: str) -> None:
+            bar.update()
+            bar.set_postfix_str(what)
+
+        bar.set_postfix_str("facade cells")
+        city.cells  # noqa: B018  (built once, shared by the replay, the bound and the page)
+        init_taichi(args.device)
+        routes = replay_route_files(city, args.route, one_building=args.one_building, progress=stage)
+        stage("lower bound")
+        bound = compute_lower_bound(city) if args.lower_bound else None
+        stage("write")
+        summary = write_report(out, city, routes, lower_bound=bound, speed_m_s=args.speed, turn_s=args.turn_seconds,
+                               title=args.title)
+        bar.update()
+    print(summary.text())
+    return 0
+
+
+def main() -> None:
+    args = tyro.cli(Args, description=__doc__.split("\n\n")[0])
+    from taichi_city.routes import RouteError
+
+    try:
+        sys.exit(run(args))
+    except (CityError, RouteError, ReportError, OSError) as e:
+        print(f"report: error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()
