@@ -1,68 +1,168 @@
 """GeoJSON import: building polygons in WGS84 longitude/latitude to a city of extruded footprints.
 
-Coordinates become local metres, x east and y north, by an equirectangular projection about the
-field's (0, 0) corner `origin_lonlat = (lon0, lat0)`, recorded in the city file:
-`x = R cos(lat0) (lon - lon0)`, `y = R (lat - lat0)` (angles in radians, R = `EARTH_RADIUS_M`); see
-`lonlat_to_local` and its inverse `local_to_lonlat`. The origin is placed `margin` metres below and left
-of the footprints, measured in a projection about their centroid (the mean of the outer-ring vertices).
-Over a district the projection errs by millimetres.
+The import is forgiving by default: it reads the whole file, imports what it can and returns one `Note`
+per problem, each naming the feature by index and id. `strict=True` refuses the file at the first problem.
+The rules, in the order they are applied (the README lists them with the figures of the bundled extracts):
 
-Height comes from the feature's `height` property (metres), else `building:levels` x `LEVEL_HEIGHT_M`,
-else a default; it is rounded to whole metres. Each Polygon is one building, each part of a MultiPolygon
-one building. Polygons covering no 1 m voxel centre are dropped with a note.
+1. Features that are not Polygon / MultiPolygon features are skipped; rings that are not valid polygons
+   are repaired with shapely's `make_valid` (the reason is in the note). Each Polygon, and each part of a
+   MultiPolygon, is one building.
+2. An exact duplicate (same geometry, heights and `building:part` as an earlier feature) is dropped.
+3. Heights: the top is `height` (metres), else `building:levels` x `LEVEL_HEIGHT_M`, else the default; the
+   bottom is `min_height`, else `building:min_level` x `LEVEL_HEIGHT_M`, else 0. A value that is zero,
+   negative or not a number counts as missing (with a note). Both are rounded to whole metres.
+4. Coordinates become local metres, x east and y north, in the `LocalFrame` (transverse Mercator, pyproj)
+   about the field's (0, 0) corner `origin_lonlat`; vertices under 1 cm apart are merged and every vertex
+   is snapped to the centimetre (shapely `remove_repeated_points`, `set_precision`).
+5. `--size` clips the footprints to a field of that size centred on them; `max_height` cuts every building
+   at that altitude. The field's extent is checked against the voxel budget before anything is rasterised.
+6. An outline (a feature without `building:part`) that holds `building:part` features is replaced by its
+   parts, as in OSM's Simple 3D Buildings; what no part covers stays at the outline's height.
+7. Overlaps, taken from the tallest building down: where two solids overlap in plan and in height, the
+   taller keeps the overlap and the lower one loses it (the union of the two solids); a building inside
+   a lower one that starts above the ground (a tower's part on a podium) is stacked on the lower one's roof
+   instead. A building left with nothing is merged into the other. Pieces under `SLIVER_M2` are dropped.
+8. Polygons covering no 1 m voxel centre are dropped; pairs of buildings closer than 1 m (but not touching)
+   are noted, as their voxels close the gap.
 """
 
 from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, NoReturn
+from typing import Any
 
 import numpy as np
+import shapely
+from shapely.geometry import MultiPolygon, Polygon, box
 
-from .city import DEFAULT_FOOTPRINT_HEIGHT_M, CityError, Footprint, city_from_dict
+from .city import DEFAULT_FOOTPRINT_HEIGHT_M, EDGE_MARGIN_M, MAX_VOXELS, CityError, Footprint, city_from_dict
 from .citygen import DEFAULT_MARGIN_M
+from .geo import GeoError, LocalFrame, check_lonlat
 
-EARTH_RADIUS_M = 6_371_008.8
-"""Mean Earth radius (IUGG), metres."""
 LEVEL_HEIGHT_M = 3.0
-"""Height of one storey for `building:levels`."""
-COORD_DECIMALS = 2
-"""Local coordinates are written in centimetres."""
+"""Height of one storey for `building:levels` and `building:min_level`."""
+COORD_GRID_M = 0.01
+"""Local coordinates are snapped to centimetres (vertices made by resolving overlaps keep `NEW_DECIMALS`)."""
+NEW_DECIMALS = 6
+"""Decimals kept for vertices created by overlap resolution, so that shared walls match exactly."""
+SLIVER_M2 = 1.0
+"""Pieces of footprint (and overlaps) smaller than this are slivers."""
+GAP_M = 1.0
+"""Buildings closer than this (and not touching) are noted: one 1 m voxel closes the gap."""
 DEFAULT_HEADROOM_M = 10
 """Free air above the tallest building, metres (at least the format's 1 m)."""
+MAX_FILE_BYTES = 256 * 2**20
+"""Largest GeoJSON file read."""
+MAX_RING_POINTS = 5_000
+"""Rings with more vertices are simplified (the city validator's self-intersection test is quadratic)."""
+PART_SHARE = 0.5
+"""A `building:part` belongs to the outline that holds at least this share of its area."""
 
 
 class GeoJSONError(ValueError):
-    """A GeoJSON file that cannot be imported; the message names the file and the feature."""
+    """A GeoJSON file that cannot be imported; the message names the file and the feature.
+
+    `notes` holds the problems found before the one that stopped the import (printed before the error)."""
+
+    def __init__(self, message: str, notes: list[Note] | None = None):
+        super().__init__(message)
+        self.notes = notes or []
 
 
-def lonlat_to_local(lon: np.ndarray, lat: np.ndarray, origin: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
-    """Local metres (x east, y north) of WGS84 degrees, about `origin = (lon0, lat0)`."""
-    lon0, lat0 = origin
-    x = EARTH_RADIUS_M * math.cos(math.radians(lat0)) * np.radians(np.asarray(lon, dtype=np.float64) - lon0)
-    y = EARTH_RADIUS_M * np.radians(np.asarray(lat, dtype=np.float64) - lat0)
-    return x, y
+@dataclass(frozen=True)
+class Note:
+    """One thing the import did to a feature. `kind` groups notes for the summary (see `NOTE_KINDS`)."""
+
+    kind: str
+    text: str
+
+    def __str__(self) -> str:
+        return self.text
 
 
-def local_to_lonlat(x: np.ndarray, y: np.ndarray, origin: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
-    """WGS84 degrees of local metres about `origin = (lon0, lat0)`: the inverse of `lonlat_to_local`."""
-    lon0, lat0 = origin
-    lon = lon0 + np.degrees(np.asarray(x, dtype=np.float64) / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
-    lat = lat0 + np.degrees(np.asarray(y, dtype=np.float64) / EARTH_RADIUS_M)
-    return lon, lat
+NOTE_KINDS = {
+    "skipped": "skipped: not a polygon, or unusable geometry",
+    "duplicate": "dropped: exact duplicate of an earlier feature",
+    "height": "height or bottom missing, zero or unparsable: fallback used",
+    "repaired": "invalid polygon repaired (make_valid) or simplified",
+    "parts": "outline replaced by its building:parts",
+    "stacked": "stacked on the roof of the building it stands in",
+    "overlap": "overlap resolved: the taller keeps it",
+    "merged": "merged into a taller building that covers it",
+    "sliver": f"dropped: a piece under {SLIVER_M2:g} m2",
+    "tiny": "dropped: covers no 1 m voxel centre",
+    "clipped": "clipped by --size or --max-height",
+    "outside": "dropped: outside the --size field or above --max-height",
+    "gap": f"closer than {GAP_M:g} m to another building: the voxels close the gap",
+}
+"""Every note kind, with what it means (the README table's columns)."""
+INFO_KINDS = frozenset({"parts", "stacked"})
+"""Note kinds that describe the data's own structure, not a problem: `strict` accepts them."""
+
+
+# ------------------------------------------------------------------------------------------ reading
 
 
 def load_geojson(path: str | Path) -> Any:
-    """Parse a GeoJSON file, raising `GeoJSONError` when it cannot be read or is not JSON."""
+    """Parse a GeoJSON file, raising `GeoJSONError` in one line when it cannot be read or is not JSON."""
     path = Path(path)
     try:
-        return json.loads(path.read_text())
+        if path.is_dir():
+            raise GeoJSONError(f"{path}: is a directory, not a GeoJSON file")
+        if path.stat().st_size > MAX_FILE_BYTES:
+            raise GeoJSONError(f"{path}: {path.stat().st_size:,} bytes; the import reads at most "
+                               f"{MAX_FILE_BYTES:,} (cut the area first)")
+        raw = path.read_bytes()
     except OSError as e:
         raise GeoJSONError(f"{path}: cannot read the GeoJSON file ({e.strerror})") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        kind = "binary data" if b"\0" in raw[:4096] else "not UTF-8 text"
+        raise GeoJSONError(f"{path}: {kind} (byte 0x{raw[e.start]:02x} at offset {e.start}); GeoJSON must be "
+                           f"UTF-8 (RFC 7946): re-encode it, e.g. iconv -f latin1 -t utf-8") from None
+    try:
+        return json.loads(text)
     except json.JSONDecodeError as e:
         raise GeoJSONError(f"{path}: not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+    except RecursionError:
+        raise GeoJSONError(f"{path}: JSON nested too deeply to parse (GeoJSON needs at most 5 levels of "
+                           f"arrays)") from None
+
+
+# ------------------------------------------------------------------------------------------ the import
+
+
+@dataclass
+class _Solid:
+    """A building being imported: plan in degrees then local metres, z from `bottom` to `top` (metres)."""
+
+    n: int  # feature index
+    label: str
+    geom: Any  # shapely Polygon / MultiPolygon
+    top: int
+    bottom: int
+    part: bool
+    notes: list[Note] = field(default_factory=list)
+
+
+class _Report:
+    """Collects notes; in strict mode the first problem raises."""
+
+    def __init__(self, source: str, strict: bool):
+        self.source, self.strict, self.notes = source, strict, []
+
+    def note(self, kind: str, label: str, text: str) -> None:
+        line = f"{label}: {text}"
+        if self.strict and kind not in INFO_KINDS:
+            raise GeoJSONError(f"{self.source}: {line} (--strict refuses at the first problem)", self.notes)
+        self.notes.append(Note(kind, line))
+
+    def fail(self, text: str) -> None:
+        raise GeoJSONError(f"{self.source}: {text}", self.notes)
 
 
 def city_from_geojson(
@@ -73,65 +173,93 @@ def city_from_geojson(
     headroom: int = DEFAULT_HEADROOM_M,
     default_height: int = DEFAULT_FOOTPRINT_HEIGHT_M,
     cell: tuple[int, int] = (1, 2),
-) -> tuple[dict[str, Any], list[str]]:
-    """The city dict of a FeatureCollection (validated by `city_from_dict`) and notes on dropped features."""
+    *,
+    strict: bool = False,
+    size: tuple[int, int, int] | None = None,
+    start: tuple[float, ...] | None = None,
+    max_height: int | None = None,
+) -> tuple[dict[str, Any], list[Note]]:
+    """The city dict of a FeatureCollection (validated by `city_from_dict`) and the notes of the import.
+
+    `size` (x, y, z metres) fixes the field, centred on the footprints, and clips what crosses its edge;
+    `start` is the drone's start as (lon, lat) or (lon, lat, altitude metres), default the field's corner;
+    `max_height` cuts buildings at that altitude (and sets the ceiling with `headroom` unless `size` does).
+    """
+    rep = _Report(source, strict)
     if margin < 1 or headroom < 1 or default_height < 1:
-        raise GeoJSONError(f"{source}: margin, headroom and default height must be at least 1 m")
+        rep.fail("margin, headroom and default height must be at least 1 m")
+    if max_height is not None and max_height < 1:
+        rep.fail(f"--max-height must be at least 1 m, got {max_height}")
+    if size is not None and min(size) < 2 * margin + 1:
+        rep.fail(f"--size {list(size)} leaves no room inside the {margin} m margin")
     if not isinstance(data, dict) or data.get("type") != "FeatureCollection":
-        raise GeoJSONError(f"{source}: top level must be a GeoJSON FeatureCollection")
+        rep.fail("top level must be a GeoJSON FeatureCollection")
     features = data.get("features")
     if not isinstance(features, list) or not features:
-        raise GeoJSONError(f"{source}: the FeatureCollection has no features")
+        rep.fail("the FeatureCollection has no features")
 
-    parts: list[tuple[str, list[np.ndarray], int]] = []  # label, rings in degrees, height
-    for n, feature in enumerate(features):
-        label = _label(n, feature)
-        fail = _failer(source, label)
-        if not isinstance(feature, dict) or feature.get("type") != "Feature":
-            fail("is not a GeoJSON Feature")
-        props = feature.get("properties") or {}
-        if not isinstance(props, dict):
-            fail("properties must be an object")
-        height = _height(props, default_height, fail)
-        for polygon in _polygons(feature.get("geometry"), fail):
-            parts.append((label, polygon, height))
+    solids = _read_features(features, default_height, rep)
+    solids = _drop_duplicates(solids, rep)
+    if not solids:
+        rep.fail(f"none of the {len(features)} features is a usable building polygon; nothing to import")
 
-    outer = np.concatenate([rings[0] for _, rings, _ in parts])
-    centroid = (float(outer[:, 0].mean()), float(outer[:, 1].mean()))
-    all_pts = np.concatenate([r for _, rings, _ in parts for r in rings])
-    x, y = lonlat_to_local(all_pts[:, 0], all_pts[:, 1], centroid)
-    corner = (math.floor(float(x.min())) - margin, math.floor(float(y.min())) - margin)
-    lon0, lat0 = local_to_lonlat(np.array(corner[0]), np.array(corner[1]), centroid)
+    if max_height is not None:
+        if all(s.top > max_height for s in solids):
+            lowest = min(s.top for s in solids)
+            rep.fail(f"--max-height {max_height} m is below every building (the lowest roof is {lowest} m); "
+                     f"nothing would be imported whole")
+        solids = _cap_height(solids, max_height, rep)
+
+    # Project about the footprints' centre to size the field; then re-project about the field's corner.
+    lonlat = np.concatenate([np.asarray(p.exterior.coords)[:-1] for s in solids for p in shapely.get_parts(s.geom)])
+    centre = LocalFrame((float(lonlat[:, 0].mean()), float(lonlat[:, 1].mean())))  # mean outer-ring vertex
+    plans = [_to_local(s.geom, centre) for s in solids]
+    lo = np.min([shapely.bounds(p)[:2] for p in plans], axis=0)
+    hi = np.max([shapely.bounds(p)[2:] for p in plans], axis=0)
+    tallest = max(s.top for s in solids)
+    if size is not None:
+        mid = (lo + hi) / 2
+        corner = np.floor(mid - np.array(size[:2]) / 2)
+        field_xy = np.array(size[:2], dtype=float)
+    else:
+        corner = np.floor(lo) - margin
+        field_xy = np.ceil(hi - corner) + margin
+    height_z = size[2] if size is not None else tallest + headroom
+    _check_budget(field_xy, height_z, solids, plans, size is not None, rep)
+    lon0, lat0 = centre.to_lonlat(corner[0], corner[1])
     origin = (round(float(lon0), 9), round(float(lat0), 9))
+    frame = LocalFrame(origin)
+    for s in solids:
+        s.geom = _clean(_to_local(s.geom, frame), s, rep)
+    solids = [s for s in solids if not s.geom.is_empty]
 
-    buildings, labels, notes = [], [], []
-    far = np.zeros(2)
-    for label, rings, height in parts:
-        local = []
-        for ring in rings:
-            rx, ry = lonlat_to_local(ring[:, 0], ring[:, 1], origin)
-            local.append(np.round(np.stack([rx, ry], axis=1), COORD_DECIMALS) + 0.0)  # + 0.0: no -0.0
-        fp = Footprint(tuple(map(tuple, local[0].tolist())), tuple(tuple(map(tuple, h.tolist())) for h in local[1:]),
-                       height)
-        if len(fp.columns()) == 0:
-            notes.append(f"{label}: dropped, it covers no 1 m voxel centre")
-            continue
-        far = np.maximum(far, local[0].max(axis=0))
-        entry: dict[str, Any] = {"footprint": local[0].tolist()}
-        if len(local) > 1:
-            entry["holes"] = [h.tolist() for h in local[1:]]
-        entry["height"] = height
-        buildings.append(entry)
-        labels.append(label)
+    if size is not None:
+        solids = _clip_to_field(solids, size, margin, rep)
+        ceiling_top = size[2] - EDGE_MARGIN_M
+        if any(s.top > ceiling_top for s in solids):
+            solids = _cap_height(solids, ceiling_top, rep, why=f"the --size ceiling {size[2]} m")
+    if not solids:
+        rep.fail("no building is left inside the field; nothing to import")
+
+    solids = _replace_outlines_by_parts(solids, rep)
+    solids = _resolve_overlaps(solids, rep)
+    buildings, owners = _footprints(solids, rep)
     if not buildings:
-        raise GeoJSONError(f"{source}: no polygon covers a 1 m voxel centre; nothing to import")
+        rep.fail("no polygon covers a 1 m voxel centre; nothing to import")
+    buildings, owners = _drop_voxel_conflicts(buildings, owners, rep)
+    _note_gaps(buildings, owners, rep)
 
     tallest = max(b["height"] for b in buildings)
+    if size is not None:
+        city_size = [int(size[0]), int(size[1]), int(size[2])]
+    else:
+        far = np.max([np.max(b["footprint"], axis=0) for b in buildings], axis=0)
+        city_size = [int(math.ceil(far[0])) + margin, int(math.ceil(far[1])) + margin, tallest + headroom]
     city = {
         "name": name,
-        "size": [int(math.ceil(far[0])) + margin, int(math.ceil(far[1])) + margin, tallest + headroom],
+        "size": city_size,
         "cell": list(cell),
-        "start": [0.5, 0.5, 0.5],
+        "start": _start_voxel(start, frame, city_size, rep),
         "start_yaw_deg": 0,
         "origin_lonlat": list(origin),
         "description": f"{len(buildings)} footprints imported from {Path(source).name} (tools/city_gen.py "
@@ -141,29 +269,31 @@ def city_from_geojson(
     try:
         city_from_dict(city, source=source)
     except CityError as e:
-        where = f" ({labels[e.building]})" if e.building is not None else ""
-        raise GeoJSONError(f"{e}{where}") from None
-    return city, notes
+        where = f" ({owners[e.building].label})" if e.building is not None else ""
+        raise GeoJSONError(f"{e}{where}", rep.notes) from None
+    return city, rep.notes
+
+
+def summarize(notes: list[Note]) -> dict[str, int]:
+    """Number of notes of each kind (kinds without notes left out), in `NOTE_KINDS` order."""
+    counts = {k: 0 for k in NOTE_KINDS}
+    for n in notes:
+        counts[n.kind] += 1
+    return {k: v for k, v in counts.items() if v}
+
+
+# ------------------------------------------------------------------------------------------ features
 
 
 def _label(n: int, feature: Any) -> str:
     """`features[n]`, with the feature's id or name when it has one."""
     if isinstance(feature, dict):
         props = feature.get("properties") if isinstance(feature.get("properties"), dict) else {}
-        ident = feature.get("id", props.get("id", props.get("name")))
-        if ident is not None:
-            return f"features[{n}] (id {ident!r})"
+        ident = feature.get("id", props.get("id", props.get("@id", props.get("name"))))
+        if isinstance(ident, (str, int, float)) and not isinstance(ident, bool):
+            text = repr(ident)
+            return f"features[{n}] (id {text[:60] + '...' if len(text) > 60 else text})"
     return f"features[{n}]"
-
-
-Fail = Callable[[str], NoReturn]
-
-
-def _failer(source: str, label: str) -> Fail:
-    def fail(problem: str) -> NoReturn:
-        raise GeoJSONError(f"{source}: {label}: {problem}")
-
-    return fail
 
 
 def _number(value: Any) -> float | None:
@@ -171,56 +301,400 @@ def _number(value: Any) -> float | None:
     if isinstance(value, bool):
         return None
     if isinstance(value, str):
-        text = value.strip().removesuffix("m").strip()
+        text = value.strip().removesuffix("m").strip().replace(",", ".")
         try:
             value = float(text)
         except ValueError:
             return None
-    if isinstance(value, (int, float)) and math.isfinite(value):
-        return float(value)
+    if isinstance(value, (int, float)):
+        try:
+            value = float(value)
+        except OverflowError:
+            return None
+        return value if math.isfinite(value) else None
     return None
 
 
-def _height(props: dict, default_height: int, fail: Fail) -> int:
-    """Whole metres from `height`, else `building:levels` x `LEVEL_HEIGHT_M`, else the default."""
-    for key, scale in (("height", 1.0), ("building:levels", LEVEL_HEIGHT_M)):
-        if props.get(key) is not None:
-            value = _number(props[key])
-            if value is None or value <= 0:
-                fail(f"property {key} must be a positive number, got {props[key]!r}")
-            return max(1, math.floor(value * scale + 0.5))
-    return default_height
+def _measure(props: dict, keys: tuple[tuple[str, float], ...], label: str, rep: _Report) -> float | None:
+    """The first usable (positive, finite) value of `keys`, each scaled; notes the unusable ones."""
+    for key, scale in keys:
+        if props.get(key) is None:
+            continue
+        value = _number(props[key])
+        if value is not None and value > 0:
+            return value * scale
+        shown = repr(props[key])
+        rep.note("height", label, f"property {key} {shown[:40]} is not a positive number; treated as missing")
+    return None
 
 
-def _polygons(geometry: Any, fail: Fail) -> list[list[np.ndarray]]:
-    """The polygons of a Polygon or MultiPolygon geometry, each a list of rings of (lon, lat) degrees."""
+def _read_features(features: list, default_height: int, rep: _Report) -> list[_Solid]:
+    out = []
+    for n, feature in enumerate(features):
+        label = _label(n, feature)
+        if not isinstance(feature, dict) or feature.get("type") != "Feature":
+            rep.note("skipped", label, "skipped: not a GeoJSON Feature")
+            continue
+        props = feature.get("properties")
+        if props is None:
+            props = {}
+        if not isinstance(props, dict):
+            rep.note("skipped", label, "properties is not an object; read as empty")
+            props = {}
+        geom = _geometry(feature.get("geometry"), label, rep)
+        if geom is None:
+            continue
+        top = _measure(props, (("height", 1.0), ("building:levels", LEVEL_HEIGHT_M)), label, rep)
+        bottom = _measure(props, (("min_height", 1.0), ("building:min_level", LEVEL_HEIGHT_M)), label, rep)
+        top_m = max(1, math.floor(top + 0.5)) if top is not None else default_height
+        bottom_m = math.floor(bottom + 0.5) if bottom is not None else 0
+        if bottom_m >= top_m and top is not None and bottom is not None and top > bottom:
+            top_m = bottom_m + 1
+            rep.note("height", label, f"from {bottom:g} to {top:g} m, under 1 m once rounded; kept 1 m thick")
+        elif bottom_m >= top_m and _levels_only(props):
+            # Simple 3D Buildings counts building:levels from the ground; a part tagged with no more levels
+            # than its building:min_level means its own levels, above the skipped ones.
+            top_m = bottom_m + max(1, math.floor(top + 0.5))
+            rep.note("height", label, f"building:levels {props['building:levels']} is not above building:min_level "
+                     f"{props['building:min_level']}; read as levels above it (top {top_m} m)")
+        if bottom_m >= top_m:
+            rep.note("skipped", label, f"skipped: it starts at {bottom_m} m, not below its top {top_m} m")
+            continue
+        part = props.get("building:part") not in (None, "no", False)
+        out.append(_Solid(n, label, geom, top_m, bottom_m, part))
+    return out
+
+
+def _levels_only(props: dict) -> bool:
+    """Whether the top and the bottom both come from levels (no usable height or min_height)."""
+    def usable(key: str) -> bool:
+        value = _number(props.get(key))
+        return value is not None and value > 0
+    return usable("building:levels") and usable("building:min_level") and not usable("height") \
+        and not usable("min_height")
+
+
+def _geometry(geometry: Any, label: str, rep: _Report) -> Any:
+    """The (Multi)Polygon of a GeoJSON geometry in degrees, or None (with a note) when there is none."""
     if not isinstance(geometry, dict):
-        fail("has no geometry")
+        rep.note("skipped", label, "skipped: it has no geometry")
+        return None
     kind = geometry.get("type")
     if kind not in ("Polygon", "MultiPolygon"):
-        fail(f"geometry type {kind!r} is not a Polygon or MultiPolygon")
+        shown = repr(kind)[:40]
+        rep.note("skipped", label, f"skipped: geometry type {shown} is not a Polygon or MultiPolygon")
+        return None
     coords = geometry.get("coordinates")
     if not isinstance(coords, list) or not coords:
-        fail(f"{kind} has no coordinates")
-    polygons = coords if kind == "MultiPolygon" else [coords]
-    out = []
-    for p, polygon in enumerate(polygons):
+        rep.note("skipped", label, f"skipped: the {kind} has no coordinates")
+        return None
+    polygons = []
+    for p, polygon in enumerate(coords if kind == "MultiPolygon" else [coords]):
         where = f"polygon {p} " if kind == "MultiPolygon" else ""
-        if not isinstance(polygon, list) or not polygon:
-            fail(f"{where}has no rings")
-        rings = []
-        for r, ring in enumerate(polygon):
-            if not isinstance(ring, list) or len(ring) < 3:
-                fail(f"{where}ring {r} needs at least 3 positions")
-            for pos in ring:
-                if (not isinstance(pos, list) or len(pos) < 2
-                        or any(isinstance(c, bool) or not isinstance(c, (int, float)) for c in pos[:2])):
-                    fail(f"{where}ring {r} has a position that is not [longitude, latitude]: {pos!r}")
-                if not (-180 <= pos[0] <= 180 and -90 <= pos[1] <= 90):
-                    fail(f"{where}ring {r} has {pos[:2]!r}, not WGS84 longitude/latitude degrees")
-            pts = np.array([pos[:2] for pos in ring], dtype=np.float64)
-            if len(pts) > 3 and np.array_equal(pts[0], pts[-1]):
-                pts = pts[:-1]
-            rings.append(pts)
-        out.append(rings)
+        problem = _rings_problem(polygon)
+        if problem:
+            rep.note("skipped", label, f"skipped {where}of the {kind}: {problem}")
+            continue
+        rings = [[(float(c[0]), float(c[1])) for c in ring] for ring in polygon]
+        polygons.append(Polygon(rings[0], rings[1:]))
+    if not polygons:
+        return None
+    return polygons[0] if kind == "Polygon" else MultiPolygon(polygons)
+
+
+def _rings_problem(polygon: Any) -> str | None:
+    """Why a GeoJSON polygon's rings cannot be read, or None."""
+    if not isinstance(polygon, list) or not polygon:
+        return "it has no rings"
+    for r, ring in enumerate(polygon):
+        if not isinstance(ring, list) or len(ring) < 3:
+            return f"ring {r} needs at least 3 positions"
+        for pos in ring:
+            if (not isinstance(pos, list) or len(pos) < 2
+                    or any(isinstance(c, bool) or not isinstance(c, (int, float)) for c in pos[:2])):
+                return f"ring {r} has a position that is not [longitude, latitude]: {repr(pos)[:40]}"
+            try:
+                lon, lat = float(pos[0]), float(pos[1])
+            except OverflowError:
+                return f"ring {r} has a coordinate too large for a number"
+            if not (-180 <= lon <= 180 and -85 <= lat <= 85):
+                return f"ring {r} has {repr(pos[:2])[:40]}, not WGS84 longitude/latitude degrees (|lat| <= 85)"
+    return None
+
+
+def _drop_duplicates(solids: list[_Solid], rep: _Report) -> list[_Solid]:
+    seen: dict[tuple, str] = {}
+    out = []
+    for s in solids:
+        key = (shapely.to_wkb(shapely.normalize(s.geom)), s.top, s.bottom, s.part)
+        if key in seen:
+            rep.note("duplicate", s.label, f"dropped: an exact duplicate of {seen[key]}")
+            continue
+        seen[key] = s.label
+        out.append(s)
     return out
+
+
+def _cap_height(solids: list[_Solid], cap: int, rep: _Report, why: str | None = None) -> list[_Solid]:
+    why = why or f"--max-height {cap} m"
+    out = []
+    for s in solids:
+        if s.bottom >= cap:
+            rep.note("outside", s.label, f"dropped: it starts at {s.bottom} m, at or above {why}")
+            continue
+        if s.top > cap:
+            rep.note("clipped", s.label, f"clipped from {s.top} m to {cap} m ({why})")
+            s.top = cap
+        out.append(s)
+    return out
+
+
+# ------------------------------------------------------------------------------------------ geometry
+
+
+def _to_local(geom: Any, frame: LocalFrame) -> Any:
+    return shapely.transform(geom, lambda xy: np.column_stack(frame.to_local(xy[:, 0], xy[:, 1])))
+
+
+def _polygonal(geom: Any) -> Any:
+    """The polygons of any geometry, as one (Multi)Polygon (empty when there are none)."""
+    parts = [g for g in shapely.get_parts(geom) if isinstance(g, (Polygon, MultiPolygon)) and not g.is_empty]
+    polys = [p for g in parts for p in shapely.get_parts(g)]
+    if not polys:
+        return Polygon()
+    return polys[0] if len(polys) == 1 else MultiPolygon(polys)
+
+
+def _clean(geom: Any, s: _Solid, rep: _Report) -> Any:
+    """Valid, without vertices under 1 cm apart, on the centimetre grid; notes any repair."""
+    if not geom.is_valid:
+        reason = shapely.is_valid_reason(geom)
+        geom = _polygonal(shapely.make_valid(geom, method="structure", keep_collapsed=False))
+        rep.note("repaired", s.label, f"not a valid polygon ({reason}); repaired with make_valid")
+    geom = shapely.remove_repeated_points(geom, COORD_GRID_M)
+    geom = _polygonal(shapely.set_precision(geom, COORD_GRID_M))
+    n_points = max((len(r.coords) for p in shapely.get_parts(geom) for r in (p.exterior, *p.interiors)), default=0)
+    if n_points > MAX_RING_POINTS:
+        tol = COORD_GRID_M
+        while n_points > MAX_RING_POINTS:
+            tol *= 2
+            simple = _polygonal(shapely.set_precision(shapely.simplify(geom, tol), COORD_GRID_M))
+            n_points = max(len(r.coords) for p in shapely.get_parts(simple) for r in (p.exterior, *p.interiors))
+        rep.note("repaired", s.label, f"a ring of over {MAX_RING_POINTS:,} vertices simplified (tolerance {tol:g} m)")
+        geom = simple
+    if geom.is_empty:
+        rep.note("tiny", s.label, "dropped: nothing is left of it on the centimetre grid")
+    return geom
+
+
+def _check_budget(field_xy: np.ndarray, height_z: int, solids: list[_Solid], plans: list, sized: bool,
+                  rep: _Report) -> None:
+    """Refuse a field over the voxel budget before anything is rasterised, naming the largest feature."""
+    n_voxels = float(field_xy[0]) * float(field_xy[1]) * height_z
+    if n_voxels <= MAX_VOXELS:
+        return
+    if sized:
+        rep.fail(f"--size {int(field_xy[0])} x {int(field_xy[1])} x {height_z} m is {n_voxels:,.0f} voxels, over "
+                 f"the limit of {MAX_VOXELS:,}")
+    spans = [max(b[2] - b[0], b[3] - b[1]) for b in shapely.bounds(plans)]
+    k = int(np.argmax(spans))
+    rep.fail(f"the footprints need a {field_xy[0]:,.0f} x {field_xy[1]:,.0f} x {height_z} m field, "
+             f"{n_voxels:,.0f} voxels, over the limit of {MAX_VOXELS:,} ({solids[k].label} alone is "
+             f"{spans[k]:,.0f} m across); pass --size X Y Z to clip a field about their centre, "
+             f"--max-height to lower the ceiling, or cut the file")
+
+
+def _clip_to_field(solids: list[_Solid], size: tuple[int, int, int], margin: int, rep: _Report) -> list[_Solid]:
+    inner = box(margin, margin, size[0] - margin, size[1] - margin)
+    out = []
+    for s in solids:
+        if inner.contains(s.geom):
+            out.append(s)
+            continue
+        clipped = _polygonal(shapely.intersection(s.geom, inner, grid_size=COORD_GRID_M))
+        if clipped.area < SLIVER_M2:
+            rep.note("outside", s.label, f"dropped: outside the {size[0]} x {size[1]} m field (--size)")
+            continue
+        rep.note("clipped", s.label, f"clipped to the {size[0]} x {size[1]} m field (--size): "
+                 f"{clipped.area:,.0f} of {s.geom.area:,.0f} m2 kept")
+        s.geom = clipped
+        out.append(s)
+    return out
+
+
+def _replace_outlines_by_parts(solids: list[_Solid], rep: _Report) -> list[_Solid]:
+    parts = [s for s in solids if s.part]
+    if not parts:
+        return solids
+    tree = shapely.STRtree([p.geom for p in parts])
+    owner: dict[int, int] = {}  # part index -> outline position in solids
+    for k, s in enumerate(solids):
+        if s.part:
+            continue
+        for j in tree.query(s.geom, predicate="intersects"):
+            p = parts[int(j)]
+            share = shapely.intersection(p.geom, s.geom).area / max(p.geom.area, 1e-9)
+            if share >= PART_SHARE and (int(j) not in owner or s.geom.area < solids[owner[int(j)]].geom.area):
+                owner[int(j)] = k
+    by_outline: dict[int, list[int]] = {}
+    for j, k in owner.items():
+        by_outline.setdefault(k, []).append(j)
+    out = []
+    for k, s in enumerate(solids):
+        if k not in by_outline:
+            out.append(s)
+            continue
+        covered = shapely.union_all([parts[j].geom for j in by_outline[k]])
+        rest = _polygonal(shapely.difference(s.geom, covered))
+        pieces = [p for p in shapely.get_parts(rest) if p.area >= SLIVER_M2]
+        kept = sum(p.area for p in pieces)
+        what = (f"the {kept:,.0f} m2 no part covers stays at {s.top} m" if pieces
+                else "the parts cover all of it")
+        rep.note("parts", s.label, f"outline replaced by its {len(by_outline[k])} building:part(s); {what}")
+        if pieces:
+            s.geom = pieces[0] if len(pieces) == 1 else MultiPolygon(pieces)
+            out.append(s)
+    return out
+
+
+def _resolve_overlaps(solids: list[_Solid], rep: _Report) -> list[_Solid]:
+    """Make the solids disjoint, tallest first: the taller keeps an overlap (see the module's rule 7)."""
+    order = sorted(range(len(solids)), key=lambda k: (-solids[k].top, -solids[k].geom.area, solids[k].n))
+    start_geoms = [s.geom for s in solids]  # plans only shrink from here, so these find every candidate
+    tree = shapely.STRtree(start_geoms)
+    placed = np.zeros(len(solids), dtype=bool)
+    for k in order:
+        s = solids[k]
+        for j in sorted(int(j) for j in tree.query(start_geoms[k], predicate="intersects")):
+            p = solids[j]
+            if not placed[j] or p.geom.is_empty or s.geom.is_empty:
+                continue
+            if not (s.bottom < p.top and p.bottom < s.top):
+                continue  # one above the other
+            overlap = shapely.intersection(s.geom, p.geom).area
+            if overlap <= 0:
+                continue  # touching only
+            inside = shapely.difference(p.geom, s.geom).area < SLIVER_M2
+            if p.bottom > s.bottom and inside:
+                p.bottom = s.top
+                if p.bottom >= p.top:
+                    p.geom = Polygon()
+                    rep.note("merged", p.label, f"merged into {s.label}: it stands inside it and no higher")
+                else:
+                    rep.note("stacked", p.label, f"stands inside {s.label}: its bottom is raised to that roof, "
+                             f"{s.top} m")
+                continue
+            s.geom = _polygonal(shapely.difference(s.geom, p.geom))
+            if s.geom.area < SLIVER_M2:
+                rep.note("merged", s.label, f"merged into {p.label} ({p.top} m), which covers it and is at least "
+                         f"as tall")
+                s.geom = Polygon()
+                break
+            void = " (the space under it is left empty)" if p.bottom > s.bottom else ""
+            small = f", a sliver under {SLIVER_M2:g} m2" if overlap < SLIVER_M2 else ""
+            rep.note("overlap", s.label, f"overlaps {p.label} by {overlap:,.1f} m2{small}; {p.label} "
+                     f"({p.top} m) keeps it{void}")
+        placed[k] = True
+    return [s for s in solids if not s.geom.is_empty]
+
+
+def _coords(ring: Any) -> list[list[float]]:
+    pts = np.asarray(ring.coords)[:-1]
+    pts = np.round(pts, NEW_DECIMALS) + 0.0  # + 0.0: no -0.0
+    return [[int(c) if float(c).is_integer() else float(c) for c in p] for p in pts.tolist()]
+
+
+def _footprints(solids: list[_Solid], rep: _Report) -> tuple[list[dict], list[_Solid]]:
+    buildings, owners = [], []
+    for s in solids:
+        pieces = list(shapely.get_parts(s.geom))
+        for piece in pieces:
+            if piece.area < SLIVER_M2:
+                rest = " (a piece of it)" if len(pieces) > 1 else ""
+                rep.note("sliver", s.label, f"dropped{rest}: {piece.area:.2f} m2, under {SLIVER_M2:g} m2")
+                continue
+            outer = _coords(piece.exterior)
+            holes = [_coords(h) for h in piece.interiors]
+            fp = Footprint(tuple(map(tuple, outer)), tuple(tuple(map(tuple, h)) for h in holes), s.top, s.bottom)
+            if len(fp.columns()) == 0:
+                rep.note("tiny", s.label, f"dropped{' (a piece of it)' if len(pieces) > 1 else ''}: it covers "
+                         f"no 1 m voxel centre")
+                continue
+            entry: dict[str, Any] = {"footprint": outer}
+            if holes:
+                entry["holes"] = holes
+            entry["height"] = s.top
+            if s.bottom:
+                entry["bottom"] = s.bottom
+            buildings.append(entry)
+            owners.append(s)
+    return buildings, owners
+
+
+def _drop_voxel_conflicts(buildings: list[dict], owners: list[_Solid], rep: _Report) -> tuple[list, list]:
+    """Drop the smaller of two footprints that share a voxel once rasterised (walls that rounding moved)."""
+    cols = [_entry_footprint(b).columns() for b in buildings]
+    ids = np.concatenate([np.full(len(c), k) for k, c in enumerate(cols)])
+    allc = np.concatenate(cols)
+    key = allc[:, 0] * 1_000_003 + allc[:, 1]
+    order = np.argsort(key, kind="stable")
+    key, ids = key[order], ids[order]
+    same = np.flatnonzero(key[1:] == key[:-1])
+    dropped: set[int] = set()
+    for a, b in {(int(ids[i]), int(ids[i + 1])) for i in same}:
+        if a in dropped or b in dropped or a == b:
+            continue
+        ba, bb = buildings[a], buildings[b]
+        if not (ba.get("bottom", 0) < bb["height"] and bb.get("bottom", 0) < ba["height"]):
+            continue
+        small, big = (a, b) if len(cols[a]) < len(cols[b]) else (b, a)
+        dropped.add(small)
+        rep.note("overlap", owners[small].label, f"dropped a piece that shares voxels with {owners[big].label} "
+                 f"once rasterised")
+    keep = [k for k in range(len(buildings)) if k not in dropped]
+    return [buildings[k] for k in keep], [owners[k] for k in keep]
+
+
+def _entry_footprint(b: dict) -> Footprint:
+    return Footprint(tuple(map(tuple, b["footprint"])), tuple(tuple(map(tuple, h)) for h in b.get("holes", [])),
+                     b["height"], b.get("bottom", 0))
+
+
+def _note_gaps(buildings: list[dict], owners: list[_Solid], rep: _Report) -> None:
+    geoms = [Polygon(b["footprint"], b.get("holes", [])) for b in buildings]
+    tree = shapely.STRtree(geoms)
+    left, right = tree.query(geoms, predicate="dwithin", distance=GAP_M)
+    seen = set()
+    for a, b in zip(left.tolist(), right.tolist()):
+        sa, sb = owners[a], owners[b]
+        if a >= b or sa is sb or (sa.n, sb.n) in seen:
+            continue
+        ba, bb = buildings[a], buildings[b]
+        if not (ba.get("bottom", 0) < bb["height"] and bb.get("bottom", 0) < ba["height"]):
+            continue
+        d = geoms[a].distance(geoms[b])
+        if d <= 0:
+            continue
+        seen.add((sa.n, sb.n))
+        rep.note("gap", sa.label, f"{d:.2f} m from {sb.label}, under {GAP_M:g} m: their voxels close the gap "
+                 f"(no way through)")
+
+
+def _start_voxel(start: tuple[float, ...] | None, frame: LocalFrame, size: list[int], rep: _Report) -> list[float]:
+    """The drone's start as a voxel centre: the field's corner, or `start` = (lon, lat[, altitude m])."""
+    if start is None:
+        return [0.5, 0.5, 0.5]
+    if len(start) not in (2, 3):
+        rep.fail(f"--start takes LON LAT [ALT] with --from-geojson, got {len(start)} values")
+    try:
+        lon, lat = check_lonlat(start[0], start[1], "--start")
+    except GeoError as e:
+        rep.fail(str(e))
+    alt = float(start[2]) if len(start) == 3 else 0.0
+    x, y = frame.to_local(lon, lat)
+    p = [float(x), float(y), alt]
+    for a, axis in enumerate("xyz"):
+        if not (math.isfinite(p[a]) and 0 <= p[a] < size[a]):
+            rep.fail(f"--start {' '.join(f'{c:g}' for c in start)} is {p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f} m in the "
+                     f"field, outside it along {axis} (field {size} m)")
+    return [math.floor(c) + 0.5 for c in p]

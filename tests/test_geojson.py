@@ -1,4 +1,5 @@
-"""GeoJSON import: the bundled sample round-trips, holes and heights are kept, bad files name the feature."""
+"""GeoJSON import: the bundled sample regenerates, lengths and areas match geodesics, holes and heights are kept,
+and with --strict bad files are refused naming the feature."""
 
 from __future__ import annotations
 
@@ -14,7 +15,11 @@ import pytest
 from taichi_city.city import EMPTY, city_from_dict, load_city
 from taichi_city.citygen import dumps_rows
 from taichi_city.facades import build_facade_cells
-from taichi_city.geojson import GeoJSONError, city_from_geojson, load_geojson, local_to_lonlat, lonlat_to_local
+from taichi_city.geo import LocalFrame
+from taichi_city.geojson import GeoJSONError, city_from_geojson, load_geojson
+from pyproj import Geod
+from shapely.geometry import LineString, Polygon
+from shapely.geometry.polygon import orient
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "cities" / "geojson" / "sample_district.geojson"
@@ -35,12 +40,18 @@ def collection(*geometries: dict, props: dict | None = None) -> dict:
         {"type": "Feature", "id": f"f{n}", "properties": props or {}, "geometry": g} for n, g in enumerate(geometries)]}
 
 
-def test_projection_inverts():
-    lon, lat = np.array([139.7, 139.7012, 139.6995]), np.array([35.68, 35.6809, 35.6791])
-    x, y = lonlat_to_local(lon, lat, (139.7, 35.68))
-    assert abs(y[1] - 0.0009 * np.pi / 180 * 6_371_008.8) < 1e-6
-    back = local_to_lonlat(x, y, (139.7, 35.68))
-    assert np.allclose(back, (lon, lat), atol=1e-12, rtol=0)
+WGS84 = Geod(ellps="WGS84")
+
+
+def test_x_and_y_scales_match_geodesic_distances():
+    """The local frame against pyproj.Geod (an independent geodesic computation), 100 m east and north."""
+    frame = LocalFrame((139.7, 35.68))
+    for dlon, dlat in ((0.0011, 0.0), (0.0, 0.0009), (0.0008, 0.0006)):
+        x, y = frame.to_local(139.7 + dlon, 35.68 + dlat)
+        _, _, metres = WGS84.inv(139.7, 35.68, 139.7 + dlon, 35.68 + dlat)
+        assert abs(float(np.hypot(x, y)) - metres) < 1e-3  # a millimetre over about 100 m
+    x, y = frame.to_local(139.7011, 35.68)
+    assert abs(float(y)) < 0.01 and float(x) > 99  # east is +x
 
 
 def test_sample_imports_to_the_bundled_city_and_round_trips(sample):
@@ -55,14 +66,20 @@ def test_sample_imports_to_the_bundled_city_and_round_trips(sample):
     assert heights == [6, 9, 6, 9, 15, 13, 30, 8, 4, 4]  # levels x 3 m, "12.5" -> 13, default 8, "4 m"
     courtyard = city.buildings[4].footprint
     assert len(courtyard.holes) == 1
-    # Every footprint vertex maps back to the GeoJSON's longitude/latitude within the 1 cm rounding.
-    origin = tuple(city.extra["origin_lonlat"])
+    # Each footprint's area and perimeter match the geodesic ones of the GeoJSON polygon (pyproj.Geod, not
+    # our projection), within the centimetre rounding.
     geometries = [f["geometry"] for f in sample["features"]]
-    rings = [poly[0] for g in geometries
-             for poly in (g["coordinates"] if g["type"] == "MultiPolygon" else [g["coordinates"]])]
-    for b, ring in zip(city.buildings, rings):
-        lon, lat = local_to_lonlat(*np.array(b.footprint.outer).T, origin)
-        assert np.allclose(np.stack([lon, lat], 1), np.array(ring)[:-1], atol=2e-7, rtol=0)
+    polygons = [poly for g in geometries for poly in (g["coordinates"] if g["type"] == "MultiPolygon"
+                                                       else [g["coordinates"]])]
+    for b, rings in zip(city.buildings, polygons):
+        local = Polygon(b.footprint.outer, b.footprint.holes)
+        area, _ = WGS84.geometry_area_perimeter(orient(Polygon(rings[0], rings[1:])))
+        assert abs(local.area - area) < 0.01 * local.length  # 1 cm along every wall at most
+        outer = WGS84.geometry_length(LineString(rings[0]))
+        assert abs(local.exterior.length - outer) < 0.015 * len(rings[0])
+    # The field's corner sits `margin` metres below and left of the footprints.
+    lo = np.min([np.min(b.footprint.outer, axis=0) for b in city.buildings], axis=0)
+    assert (np.floor(lo) == 10).all()
 
 
 def test_sample_hole_is_empty_and_terrace_walls_are_shared():
@@ -86,36 +103,47 @@ def test_sample_hole_is_empty_and_terrace_walls_are_shared():
         assert (east | west).any()  # the taller house's wall above the lower roof
 
 
-@pytest.mark.parametrize("mutate, message", [
-    (lambda d: d.update(type="Feature"), "top level must be a GeoJSON FeatureCollection"),
-    (lambda d: d.update(features=[]), "has no features"),
+@pytest.mark.parametrize("mutate, message, fatal", [
+    (lambda d: d.update(type="Feature"), "top level must be a GeoJSON FeatureCollection", True),
+    (lambda d: d.update(features=[]), "has no features", True),
     (lambda d: d["features"][2].update(geometry={"type": "Point", "coordinates": [139.7, 35.68]}),
-     "features[2] (id 'terrace/3'): geometry type 'Point' is not a Polygon or MultiPolygon"),
+     "features[2] (id 'terrace/3'): skipped: geometry type 'Point' is not a Polygon or MultiPolygon", False),
     (lambda d: d["features"][4]["geometry"].pop("coordinates"),
-     "features[4] (id 'courtyard'): Polygon has no coordinates"),
-    (lambda d: d["features"][1].update(geometry=None), "features[1] (id 'terrace/2'): has no geometry"),
+     "features[4] (id 'courtyard'): skipped: the Polygon has no coordinates", False),
+    (lambda d: d["features"][1].update(geometry=None), "features[1] (id 'terrace/2'): skipped: it has no geometry",
+     False),
     (lambda d: d["features"][5]["properties"].update(height="tall"),
-     "features[5] (id 'l_block'): property height must be a positive number, got 'tall'"),
+     "features[5] (id 'l_block'): property height 'tall' is not a positive number; treated as missing", False),
     (lambda d: d["features"][0]["geometry"]["coordinates"][0].__setitem__(1, [139.7]),
-     "features[0] (id 'terrace/1'): ring 0 has a position that is not [longitude, latitude]"),
+     "features[0] (id 'terrace/1'): skipped of the Polygon: ring 0 has a position that is not [longitude, "
+     "latitude]", False),
     (lambda d: d["features"][0]["geometry"]["coordinates"][0].__setitem__(1, [500.0, 35.68]),
-     "not WGS84 longitude/latitude"),
+     "not WGS84 longitude/latitude", False),
     (lambda d: d["features"][7]["geometry"].update(coordinates=d["features"][6]["geometry"]["coordinates"]),
-     "may touch but not overlap (features[7] (id 'shed'))"),
+     "features[7] (id 'shed'): merged into features[6] (id 'tower') (30 m)", False),
 ])
-def test_bad_geojson_names_the_feature(sample, mutate, message):
+def test_bad_geojson_names_the_feature(sample, mutate, message, fatal):
+    """--strict refuses at the problem; the forgiving import notes it and imports the rest."""
     bad = copy.deepcopy(sample)
     mutate(bad)
     with pytest.raises(GeoJSONError) as e:
-        city_from_geojson(bad, "bad", "bad.geojson")
+        city_from_geojson(bad, "bad", "bad.geojson", strict=True)
     assert message in str(e.value) and str(e.value).startswith("bad.geojson")
+    if fatal:
+        with pytest.raises(GeoJSONError, match=message):
+            city_from_geojson(bad, "bad", "bad.geojson")
+        return
+    city, notes = city_from_geojson(bad, "bad", "bad.geojson")
+    assert len(notes) == 1 and message in str(notes[0])
+    assert 8 <= len(city["buildings"]) <= 10
 
 
 def test_tiny_polygons_are_dropped_with_a_note():
     data = collection({"type": "Polygon", "coordinates": [square(10.0, 50.0)]},
                       {"type": "Polygon", "coordinates": [square(10.0002, 50.0, 1e-6)]})
     city, notes = city_from_geojson(data, "two", "two.geojson")
-    assert len(city["buildings"]) == 1 and len(notes) == 1 and "features[1] (id 'f1')" in notes[0]
+    assert len(city["buildings"]) == 1 and len(notes) == 1 and notes[0].kind == "sliver"
+    assert str(notes[0]).startswith("features[1] (id 'f1'): dropped: 0.01 m2, under 1 m2")
     assert city["buildings"][0]["height"] == 8 and city["size"][2] == 18
 
 

@@ -4,6 +4,8 @@
     python tools/city_gen.py -o big.json -n 300 --size 600 600 40 --style clustered --height 6 24
     python tools/city_gen.py -o shapes.json --shapes box L U courtyard --width 12 24 --depth 12 24
     python tools/city_gen.py --from-geojson district.geojson -o cities/district.json
+    python tools/city_gen.py --from-geojson city.geojson -o c.json --size 400 400 130 --max-height 120 \\
+        --start 24.94 60.17 2
     python tools/city_gen.py --curriculum-from cities/paper60.json -o cities/curriculum_paper.json
     python tools/city_gen.py --plot cities/paper60.json                 # only the PNG
 
@@ -12,10 +14,14 @@ Every city is written with a top-down PNG beside it (same name, .png). Errors pr
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
+import tempfile
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated, Literal, Optional
+
+import tyro
 
 from taichi_city.city import DEFAULT_FOOTPRINT_HEIGHT_M, City, CityError, city_from_dict, load_city
 from taichi_city.citygen import (
@@ -29,97 +35,156 @@ from taichi_city.citygen import (
     generate_city,
     plot_city,
 )
-from taichi_city.geojson import DEFAULT_HEADROOM_M, GeoJSONError, city_from_geojson, load_geojson
+from taichi_city.geo import GeoError
+from taichi_city.geojson import DEFAULT_HEADROOM_M, GeoJSONError, city_from_geojson, load_geojson, summarize
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULTS = LayoutParams()
+MODE = tyro.conf.create_mutex_group(required=False, title="mode (at most one; default: a random layout)")
+
+Style = Literal[STYLES]  # type: ignore[valid-type]
+Shape = Literal[SHAPES]  # type: ignore[valid-type]
 
 
-class _DefaultsHelp(argparse.ArgumentDefaultsHelpFormatter):
-    """Shows "(default: ...)" only for options that have a default value (not None, where the help says
-    what happens without the option)."""
-
-    def _get_help_string(self, action):
-        return action.help if action.default is None else super()._get_help_string(action)
+def _hint(text: str) -> str:
+    return f"(default: {text})"
 
 
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
-        prog="city_gen.py",
-        description="Write a city JSON file and a top-down PNG beside it (footprints shaded by height, start "
-                    "marked). Without a mode option, places N buildings at random; lengths are whole metres.",
-        formatter_class=_DefaultsHelp,
-    )
-    mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--from-geojson", metavar="FILE", type=Path,
-                      help="import a GeoJSON FeatureCollection of building (Multi)Polygons in WGS84 lon/lat: "
-                           "height from 'height' (m), else 'building:levels' x 3 m, else --default-height")
-    mode.add_argument("--curriculum-from", metavar="CITY", type=Path,
-                      help="write the paper's curriculum stages (three walls, then 1, 2, 3, 10, 20, 30, 60 "
-                           "buildings) of CITY into --stage-dir, and the manifest to -o")
-    mode.add_argument("--plot", metavar="CITY", type=Path, help="only draw the PNG of an existing city file")
-    p.add_argument("-o", "--out", type=Path, help="output city JSON (the manifest with --curriculum-from); "
-                   "required except with --plot")
-    p.add_argument("--name", help="city name (default: the output file's stem)")
-    p.add_argument("--no-png", action="store_true", help="do not write the PNG")
+@dataclass
+class Args:
+    """Write a city JSON file and a top-down PNG beside it (footprints shaded by height, start marked).
+    Without a mode option, places N buildings at random; lengths are whole metres."""
 
-    g = p.add_argument_group("random layout")
-    g.add_argument("-n", "--buildings", type=int, default=DEFAULTS.n_buildings, help="number of buildings")
-    g.add_argument("--size", type=int, nargs=3, metavar=("X", "Y", "Z"), default=list(DEFAULTS.size),
-                   help="field size in metres (Z must leave at least 1 m above the tallest building)")
-    g.add_argument("--seed", type=int, default=DEFAULTS.seed, help="random seed: same options and seed, same file")
-    g.add_argument("--style", choices=STYLES, default=DEFAULTS.style,
-                   help="uniform: any free spot alike; grid: buildings inside blocks between streets; "
-                        "clustered: spots around random centres")
-    g.add_argument("--gap", type=int, default=DEFAULTS.gap,
-                   help="minimum free strip between two buildings, along x or y (at least 1)")
-    g.add_argument("--margin", type=int, default=DEFAULTS.margin,
-                   help="minimum distance from a building to the field's sides (at least 1; also used "
-                        "around imported footprints)")
-    g.add_argument("--width", type=int, nargs="+", metavar="M", default=list(DEFAULTS.width),
-                   help="footprint along x: one value (fixed) or MIN MAX (drawn uniformly)")
-    g.add_argument("--depth", type=int, nargs="+", metavar="M", default=list(DEFAULTS.depth),
-                   help="footprint along y: one value or MIN MAX")
-    g.add_argument("--height", type=int, nargs="+", metavar="M", default=list(DEFAULTS.height),
-                   help="building height: one value or MIN MAX")
-    g.add_argument("--shapes", nargs="+", choices=SHAPES, default=list(DEFAULTS.shapes),
-                   help="shapes drawn uniformly per building; L, U and courtyard are unions of boxes "
-                        "inside the footprint and need footprints of at least 3 m")
-    g.add_argument("--block", type=int, default=DEFAULTS.block, help="grid style: block side")
-    g.add_argument("--street", type=int, default=DEFAULTS.street, help="grid style: street width")
-    g.add_argument("--clusters", type=int, default=DEFAULTS.clusters, help="clustered style: number of clusters")
-    g.add_argument("--spread", type=float, default=DEFAULTS.spread,
-                   help="clustered style: standard deviation of a building's distance to its cluster centre (m)")
-    g.add_argument("--start", type=float, nargs=3, metavar=("X", "Y", "Z"), default=list(DEFAULTS.start),
-                   help="drone start, a voxel centre (coordinates ending in .5); kept free of buildings")
-    g.add_argument("--cell", type=int, nargs=2, metavar=("W", "H"), default=list(DEFAULTS.cell),
-                   help="facade cell width and height")
+    from_geojson: Annotated[Optional[Path], MODE, tyro.conf.arg(metavar="FILE", help_behavior_hint="")] = None
+    """import a GeoJSON FeatureCollection of building (Multi)Polygons in WGS84 lon/lat: height from 'height' (m),
+    else 'building:levels' x 3 m, else --default-height; 'min_height' / 'building:min_level' lift a part off the
+    ground. Every problem is a note and what can be imported is (see the README's rules); --strict refuses"""
+    curriculum_from: Annotated[Optional[Path], MODE, tyro.conf.arg(metavar="CITY", help_behavior_hint="")] = None
+    """write the paper's curriculum stages (three walls, then 1, 2, 3, 10, 20, 30, 60 buildings) of CITY into
+    --stage-dir, and the manifest to -o"""
+    plot: Annotated[Optional[Path], MODE, tyro.conf.arg(metavar="CITY", help_behavior_hint="")] = None
+    """only draw the PNG of an existing city file"""
+    out: Annotated[Optional[Path], tyro.conf.arg(aliases=("-o",), metavar="FILE", help_behavior_hint="")] = None
+    """output city JSON (the manifest with --curriculum-from); required except with --plot. A symbolic link is
+    refused (it would write onto another file)"""
+    name: Annotated[Optional[str], tyro.conf.arg(metavar="NAME", help_behavior_hint="")] = None
+    """city name (default: the output file's stem)"""
+    no_png: bool = False
+    """do not write the PNG"""
 
-    gj = p.add_argument_group("GeoJSON import")
-    gj.add_argument("--default-height", type=int, default=DEFAULT_FOOTPRINT_HEIGHT_M,
-                    help="height of a feature with neither 'height' nor 'building:levels'")
-    gj.add_argument("--headroom", type=int, default=DEFAULT_HEADROOM_M,
-                    help="free air above the tallest imported building")
+    # random layout
+    buildings: Annotated[int, tyro.conf.arg(aliases=("-n",))] = DEFAULTS.n_buildings
+    """number of buildings"""
+    size: Annotated[Optional[tuple[int, int, int]], tyro.conf.arg(
+        metavar="X Y Z", help_behavior_hint=_hint(f"{' '.join(map(str, DEFAULTS.size))}; with --from-geojson "
+                                                  f"the footprints' extent"))] = None
+    """field size in metres (Z must leave at least 1 m above the tallest building). With --from-geojson: a field
+    of X by Y centred on the footprints (those crossing its edge are clipped, those outside dropped, each with
+    a note) and a ceiling of Z"""
+    seed: int = DEFAULTS.seed
+    """random seed (at least 0): same options and seed, same file"""
+    style: Style = DEFAULTS.style
+    """uniform: any free spot alike; grid: buildings inside blocks between streets; clustered: spots around
+    random centres"""
+    gap: int = DEFAULTS.gap
+    """minimum free strip between two buildings, along x or y (at least 1)"""
+    margin: int = DEFAULTS.margin
+    """minimum distance from a building to the field's sides (at least 1; also used around imported
+    footprints)"""
+    width: Annotated[tuple[int, ...], tyro.conf.arg(metavar="M")] = tuple(sorted(set(DEFAULTS.width)))
+    """footprint along x: one value (fixed) or MIN MAX (drawn uniformly)"""
+    depth: Annotated[tuple[int, ...], tyro.conf.arg(metavar="M")] = tuple(sorted(set(DEFAULTS.depth)))
+    """footprint along y: one value or MIN MAX"""
+    height: Annotated[tuple[int, ...], tyro.conf.arg(metavar="M")] = tuple(sorted(set(DEFAULTS.height)))
+    """building height: one value or MIN MAX"""
+    shapes: tuple[Shape, ...] = tuple(DEFAULTS.shapes)
+    """shapes drawn uniformly per building; L, U and courtyard are unions of boxes inside the footprint and need
+    footprints of at least 3 m"""
+    block: int = DEFAULTS.block
+    """grid style: block side"""
+    street: int = DEFAULTS.street
+    """grid style: street width"""
+    clusters: int = DEFAULTS.clusters
+    """clustered style: number of clusters"""
+    spread: float = DEFAULTS.spread
+    """clustered style: standard deviation of a building's distance to its cluster centre (m)"""
+    start: Annotated[Optional[tuple[float, ...]], tyro.conf.arg(
+        metavar="X Y Z | LON LAT [ALT]",
+        help_behavior_hint=_hint(f"{' '.join(f'{c:g}' for c in DEFAULTS.start)}, the field's corner"))] = None
+    """drone start: a voxel centre X Y Z in local metres (coordinates ending in .5; kept free of buildings), or
+    with --from-geojson LON LAT [ALT] in WGS84 degrees and metres above the ground (snapped to its voxel's
+    centre; it must be in the field and not inside a building)"""
+    cell: Annotated[tuple[int, int], tyro.conf.arg(metavar="W H")] = tuple(DEFAULTS.cell)
+    """facade cell width and height"""
 
-    gc = p.add_argument_group("curriculum")
-    gc.add_argument("--stage-dir", type=Path,
-                    help="where the stage cities go (default: a 'curriculum' folder beside the manifest)")
-    args = p.parse_args(argv)
+    # GeoJSON import
+    default_height: int = DEFAULT_FOOTPRINT_HEIGHT_M
+    """height of a feature with neither 'height' nor 'building:levels'"""
+    headroom: int = DEFAULT_HEADROOM_M
+    """free air above the tallest imported building"""
+    max_height: Annotated[Optional[int], tyro.conf.arg(metavar="M", help_behavior_hint="(default: no cap)")] = None
+    """altitude cap for the import (e.g. 120 m): buildings are cut there, so only what is below is inspected,
+    and the ceiling is the cap plus --headroom (a cap below every building is refused)"""
+    strict: bool = False
+    """refuse a GeoJSON file at its first problem instead of importing what can be imported"""
+
+    # curriculum
+    stage_dir: Annotated[Optional[Path], tyro.conf.arg(metavar="DIR", help_behavior_hint="")] = None
+    """where the stage cities go (default: a 'curriculum' folder beside the manifest)"""
+
+
+class ArgError(ValueError):
+    """A command-line argument that breaks a rule; the message names it."""
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    """Parse and check the arguments; `ArgError` (one line) for a broken rule."""
+    args = tyro.cli(Args, prog="city_gen.py", args=argv, config=(tyro.conf.FlagCreatePairsOff,))
     if args.out is None and args.plot is None:
-        p.error("-o/--out is required")
+        raise ArgError("-o/--out is required (except with --plot)")
     for opt in ("width", "depth", "height"):
         values = getattr(args, opt)
-        if len(values) > 2:
-            p.error(f"--{opt} takes one value or MIN MAX, got {len(values)} values")
-        setattr(args, opt, (values[0], values[-1]))
+        if len(values) not in (1, 2):
+            raise ArgError(f"--{opt} takes one value or MIN MAX, got {len(values)} values")
+    if args.seed < 0:
+        raise ArgError(f"--seed must be at least 0, got {args.seed}")
+    if args.start is not None:
+        wanted = (2, 3) if args.from_geojson is not None else (3,)
+        if len(args.start) not in wanted:
+            form = "LON LAT [ALT] with --from-geojson" if args.from_geojson is not None else "X Y Z"
+            raise ArgError(f"--start takes {form}, got {len(args.start)} values")
+    if args.max_height is not None and args.from_geojson is None:
+        raise ArgError("--max-height applies to --from-geojson only")
     return args
+
+
+def check_out(path: Path) -> None:
+    """Refuse to write through a symbolic link or onto a directory (`OSError` names the path)."""
+    for p in (path, path.with_suffix(".png")):
+        if p.is_symlink():
+            raise OSError(f"{p}: is a symbolic link (to {os.readlink(p)}); refusing to write through it")
+        if p.is_dir():
+            raise OSError(f"{p}: is a directory")
+
+
+def write_text(path: Path, text: str) -> None:
+    """Write atomically: a temporary file beside `path`, then a rename (which replaces a link, never follows it)."""
+    check_out(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def write_city(data: dict, path: Path, png: bool) -> City:
     """Validate, write the JSON (and the PNG beside it) and return the city."""
     city = city_from_dict(data, source=str(path))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(dumps_rows(data))
+    write_text(path, dumps_rows(data))
     if png:
         plot_city(city, path.with_suffix(".png"))
     return city
@@ -130,14 +195,16 @@ def relative(path: Path) -> str:
     return Path(os.path.relpath(path.resolve(), REPO_ROOT)).as_posix()
 
 
-def run(args: argparse.Namespace) -> None:
+def run(args: Args) -> None:
     png = not args.no_png
     if args.plot is not None:
         out = args.plot.with_suffix(".png")
+        check_out(out)
         plot_city(load_city(args.plot), out)
         print(f"wrote {out}")
         return
     name = args.name or args.out.stem
+    check_out(args.out)
     if args.curriculum_from is not None:
         source = load_city(args.curriculum_from)
         stage_dir = args.stage_dir or args.out.parent / "curriculum"
@@ -155,34 +222,43 @@ def run(args: argparse.Namespace) -> None:
         manifest = {"name": name, "description": f"The paper's curriculum (section 4.1) grown from "
                     f"{relative(args.curriculum_from)}; every stage keeps its buildings at their coordinates",
                     "stages": stages}
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(dumps_rows(manifest, "stages"))
+        write_text(args.out, dumps_rows(manifest, "stages"))
         print(f"wrote {args.out}")
         return
+    summary = ""
     if args.from_geojson is not None:
-        data, notes = city_from_geojson(load_geojson(args.from_geojson), name, str(args.from_geojson),
-                                        margin=args.margin, headroom=args.headroom,
-                                        default_height=args.default_height, cell=tuple(args.cell))
+        geojson = load_geojson(args.from_geojson)
+        try:
+            data, notes = city_from_geojson(
+                geojson, name, str(args.from_geojson), margin=args.margin, headroom=args.headroom,
+                default_height=args.default_height, cell=args.cell, strict=args.strict, size=args.size,
+                start=args.start, max_height=args.max_height)
+        except GeoJSONError as e:
+            for note in e.notes:
+                print(f"note: {note}", file=sys.stderr)
+            raise
         for note in notes:
             print(f"note: {note}", file=sys.stderr)
+        counts = ", ".join(f"{kind} {n}" for kind, n in summarize(notes).items()) or "no notes"
+        summary = f"; {len(geojson['features'])} features, notes: {counts}"
     else:
         params = LayoutParams(
-            n_buildings=args.buildings, size=tuple(args.size), seed=args.seed, style=args.style, gap=args.gap,
-            margin=args.margin, width=args.width, depth=args.depth, height=args.height, shapes=tuple(args.shapes),
-            block=args.block, street=args.street, clusters=args.clusters, spread=args.spread,
-            start=tuple(args.start), cell=tuple(args.cell), name=name,
+            n_buildings=args.buildings, size=args.size or DEFAULTS.size, seed=args.seed, style=args.style,
+            gap=args.gap, margin=args.margin, width=(args.width[0], args.width[-1]),
+            depth=(args.depth[0], args.depth[-1]), height=(args.height[0], args.height[-1]),
+            shapes=tuple(args.shapes), block=args.block, street=args.street, clusters=args.clusters,
+            spread=args.spread, start=args.start or DEFAULTS.start, cell=args.cell, name=name,
         )
         data = generate_city(params, progress=args.buildings >= PROGRESS_MIN_BUILDINGS)
     city = write_city(data, args.out, png)
     print(f"wrote {args.out} ({len(city.buildings)} buildings, field {list(city.size)})"
-          + (f" and {args.out.with_suffix('.png')}" if png else ""))
+          + (f" and {args.out.with_suffix('.png')}" if png else "") + summary)
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
     try:
-        run(args)
-    except (CityGenError, CityError, GeoJSONError, OSError) as e:
+        run(parse_args(argv))
+    except (ArgError, CityGenError, CityError, GeoJSONError, GeoError, OSError) as e:
         print(f"city_gen.py: error: {e}", file=sys.stderr)
         return 1
     return 0
