@@ -314,6 +314,84 @@ def claim_run_dir(runs_dir: str | Path, prefix: str) -> Path:
     raise OSError(f"cannot claim a new run folder in {runs_dir}")  # pragma: no cover - 100 collisions
 
 
+class SafeWriter:
+    """A TensorBoard `SummaryWriter` that a full disk does not stop: the first failed write is reported in
+    one line and the run goes on without logs; every `retry_s` seconds a new event file is tried (the
+    old writer's thread is dead), and a success is reported too. Calls pass through (`add_scalar`, ...)."""
+
+    def __init__(self, log_dir: str | Path, retry_s: float = 10.0, say: Callable[[str], None] = _say, **kwargs: Any):
+        self.log_dir, self.retry_s, self.say, self.kwargs = str(log_dir), retry_s, say, kwargs
+        self.failures = 0  # times logging went from working to failing
+        self._writer: Any = None
+        self._failed_at: float | None = None
+        _quiet_tensorboard_thread_errors()
+        self._open()
+
+    def _open(self) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        try:
+            self._writer = SummaryWriter(self.log_dir, **self.kwargs)
+        except Exception as e:  # noqa: BLE001 - any failure to log must not stop training
+            self._fail(e)
+            return
+        if self._failed_at is not None:
+            self.say(f"note: TensorBoard logs are written again in {self.log_dir} (a new event file)")
+            self._failed_at = None
+
+    def _fail(self, e: BaseException) -> None:
+        if self._writer is not None:
+            try:
+                self._writer.close()
+            except Exception:  # noqa: BLE001 - its thread already died of the same error
+                pass
+            self._writer = None
+        if self._failed_at is None:
+            self.failures += 1
+            self.say(f"warning: TensorBoard logs not written: {self.log_dir}: {_reason(e)}; training goes on, "
+                     f"retrying every {self.retry_s:g} s")
+        self._failed_at = time.monotonic()
+
+    def __getattr__(self, name: str) -> Callable[..., Any]:
+        def call(*args: Any, **kwargs: Any) -> Any:
+            if self._writer is None:
+                if name == "close" or time.monotonic() - (self._failed_at or 0.0) < self.retry_s:
+                    return None
+                self._open()
+                if self._writer is None:
+                    return None
+            try:
+                return getattr(self._writer, name)(*args, **kwargs)
+            except Exception as e:  # noqa: BLE001
+                self._fail(e)
+                return None
+
+        return call
+
+
+def _quiet_tensorboard_thread_errors() -> None:
+    """TensorBoard's writer thread dies of an OSError (disk full) with a traceback on stderr, and its
+    writer re-raises the error in the main thread, where `SafeWriter` reports it in one line: silence the
+    thread's copy."""
+    import threading
+
+    try:
+        from tensorboard.summary.writer.event_file_writer import _AsyncWriterThread
+    except ImportError:  # pragma: no cover - another tensorboard layout: keep the default hook
+        return
+    previous = threading.excepthook
+    if getattr(previous, "_taichi_city_quiet", False):
+        return
+
+    def hook(a: threading.ExceptHookArgs) -> None:
+        if isinstance(a.thread, _AsyncWriterThread) and isinstance(a.exc_value, OSError):
+            return
+        previous(a)
+
+    hook._taichi_city_quiet = True  # type: ignore[attr-defined]
+    threading.excepthook = hook
+
+
 def resume_run_dir(runs_dir: str | Path, ckpt: dict, path: str | Path) -> Path:
     """The folder a resumed run goes on in: `runs_dir/` + the checkpoint's (validated) run name. Removes
     temporary files that killed processes left there."""
