@@ -27,12 +27,15 @@ from __future__ import annotations
 
 import json
 import math
+import re
+import reprlib
 from dataclasses import dataclass, field, fields
 from functools import cached_property
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
+import shapely
 
 if TYPE_CHECKING:
     from .facades import FacadeCells
@@ -42,6 +45,19 @@ EMPTY = -1
 
 MAX_VOXELS = 400_000_000
 """Largest field (in 1 m voxels) we agree to voxelise: about 1.2 GB for the id and clearance grids."""
+MAX_FILE_BYTES = 64 * 2**20
+"""Largest JSON file read (city or manifest): parsed, it takes about 20 times its size in memory."""
+MAX_POINTS_PER_BUILDING = 100_000
+"""Footprint points per building, outline and holes together."""
+MAX_BOXES_PER_BUILDING = 100_000
+"""Boxes of a `{"boxes": [...]}` building."""
+MAX_BOXES = 1_000_000
+"""Boxes of a city in all, footprints counting the boxes of their rasterised columns."""
+PAIR_CHUNK = 1 << 18
+"""Box pairs compared at once in the separation check."""
+
+RASTER_CHUNK_CELLS = 1 << 22
+"""Voxel columns a footprint is rasterised in at once (bounds the scanline's memory to tens of MB)."""
 
 EDGE_MARGIN_M = 1
 """Minimum free space between a building and the field's sides and ceiling, in metres."""
@@ -90,49 +106,67 @@ class Footprint:
     height: int = DEFAULT_FOOTPRINT_HEIGHT_M
     bottom: int = 0
 
-    def columns(self) -> np.ndarray:
-        """`(m, 2)` int64 voxel columns `(i, j)` whose centre `(i + .5, j + .5)` is inside, sorted."""
+    def columns(self, max_columns: int = MAX_VOXELS) -> np.ndarray:
+        """`(m, 2)` int64 voxel columns `(i, j)` whose centre `(i + .5, j + .5)` is inside, sorted.
+
+        A scanline per row of centres: each edge crossing the row (half-open in y, so a vertex counts once)
+        flips every centre west of the crossing, and a centre is inside when it was flipped an odd number of
+        times. Raises `CityError` before allocating when the bounding box spans more than `max_columns`.
+        """
         rings = [np.asarray(r, dtype=np.float64) for r in (self.outer, *self.holes)]
         p0 = np.concatenate(rings)
         p1 = np.concatenate([np.roll(r, -1, axis=0) for r in rings])
-        lo, hi = np.floor(p0.min(axis=0)).astype(int), np.ceil(p0.max(axis=0)).astype(int)
-        xc = np.arange(lo[0], hi[0]) + 0.5
-        found = []
-        for j in range(lo[1], hi[1]):
-            y = j + 0.5
-            # Edges crossing the row's centre line, half-open in y so a vertex is counted once.
-            crosses = (p0[:, 1] <= y) != (p1[:, 1] <= y)
-            a, b = p0[crosses], p1[crosses]
-            x_cross = a[:, 0] + (y - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
-            # Even-odd rule on the ray towards +x; a centre on an edge is outside on the edge's -x side.
-            inside = (x_cross[None, :] > xc[:, None]).sum(axis=1) % 2 == 1
-            i = xc[inside] - 0.5
-            found.append(np.stack([i, np.full_like(i, j)], axis=1))
+        lo, hi = np.floor(p0.min(axis=0)), np.ceil(p0.max(axis=0))
+        if not (hi - lo).prod() <= max_columns:
+            raise CityError(f"spans {hi[0] - lo[0]:g} x {hi[1] - lo[1]:g} m, more than {max_columns:,} voxel columns")
+        lo, hi = lo.astype(np.int64), hi.astype(np.int64)
+        xc, ys = np.arange(lo[0], hi[0]) + 0.5, np.arange(lo[1], hi[1]) + 0.5
+        # Rows each edge crosses: centres y with min(y0, y1) <= y < max(y0, y1).
+        first = np.searchsorted(ys, np.minimum(p0[:, 1], p1[:, 1]), side="left")
+        n_rows = np.maximum(np.searchsorted(ys, np.maximum(p0[:, 1], p1[:, 1]), side="left") - first, 0)
+        edge = np.repeat(np.arange(len(p0)), n_rows)
+        row = np.arange(n_rows.sum()) - np.repeat(np.cumsum(n_rows) - n_rows, n_rows) + np.repeat(first, n_rows)
+        a, b, y = p0[edge], p1[edge], ys[row]
+        x_cross = a[:, 0] + (y - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
+        # Even-odd rule on the ray towards +x: the centres strictly west of a crossing are flipped (a centre
+        # on an edge is outside on the edge's -x side), as a difference array over each row.
+        west = np.searchsorted(xc, x_cross, side="left")
+        order = np.argsort(row, kind="stable")
+        row, west = row[order], west[order]
+        width, found = len(xc), []
+        rows_per_chunk = max(1, RASTER_CHUNK_CELLS // (width + 1))
+        for r0 in range(0, len(ys), rows_per_chunk):
+            r1 = min(r0 + rows_per_chunk, len(ys))
+            s0, s1 = np.searchsorted(row, (r0, r1))
+            flips = np.zeros((r1 - r0, width + 1), np.int32)
+            np.add.at(flips, (row[s0:s1] - r0, 0), 1)
+            np.add.at(flips, (row[s0:s1] - r0, west[s0:s1]), -1)
+            r, c = np.nonzero(np.cumsum(flips, axis=1)[:, :width] % 2)
+            found.append(np.stack([c + lo[0], r + r0 + lo[1]], axis=1))
         cols = np.concatenate(found).astype(np.int64) if found else np.zeros((0, 2), np.int64)
         return cols[np.lexsort((cols[:, 1], cols[:, 0]))]
 
     def boxes(self) -> tuple[Box, ...]:
         """The voxel columns merged into boxes: runs along y, joined across x where they repeat."""
-        by_column: dict[int, list[tuple[int, int]]] = {}
-        for i, j in self.columns().tolist():
-            runs = by_column.setdefault(i, [])
-            if runs and runs[-1][1] == j:
-                runs[-1] = (runs[-1][0], j + 1)
-            else:
-                runs.append((j, j + 1))
-        boxes: list[Box] = []
-        open_runs: dict[tuple[int, int], int] = {}  # run -> first column of the box it grows
-        prev = None
-        for i in sorted(by_column):
-            runs = set(by_column[i])
-            for run, first in list(open_runs.items()):
-                if i != prev + 1 or run not in runs:
-                    boxes.append(Box((first, run[0], self.bottom), (prev + 1, run[1], self.height)))
-                    del open_runs[run]
-            for run in runs:
-                open_runs.setdefault(run, i)
-            prev = i
-        boxes += [Box((first, run[0], self.bottom), (prev + 1, run[1], self.height)) for run, first in open_runs.items()]
+        cols = self.columns()
+        if not len(cols):
+            return ()
+        i, j = cols[:, 0], cols[:, 1]
+        # Runs along y within a column of x: a new run where i changes or j jumps.
+        new_run = np.ones(len(cols), bool)
+        new_run[1:] = (i[1:] != i[:-1]) | (j[1:] != j[:-1] + 1)
+        run_start = np.flatnonzero(new_run)
+        run_end = np.append(run_start[1:], len(cols)) - 1
+        ri, r0, r1 = i[run_start], j[run_start], j[run_end] + 1
+        # The same run (r0, r1) in consecutive columns of x grows one box.
+        order = np.lexsort((ri, r1, r0))
+        ri, r0, r1 = ri[order], r0[order], r1[order]
+        new_box = np.ones(len(ri), bool)
+        new_box[1:] = (r0[1:] != r0[:-1]) | (r1[1:] != r1[:-1]) | (ri[1:] != ri[:-1] + 1)
+        box_start = np.flatnonzero(new_box)
+        box_end = np.append(box_start[1:], len(ri)) - 1
+        boxes = [Box((int(ri[s]), int(r0[s]), self.bottom), (int(ri[e]) + 1, int(r1[s]), self.height))
+                 for s, e in zip(box_start, box_end)]
         return tuple(sorted(boxes, key=lambda b: (b.min, b.max)))
 
 
@@ -244,18 +278,61 @@ def _footprint_json(fp: Footprint) -> dict[str, Any]:
 # ------------------------------------------------------------------------------------------ loading
 
 
-def load_city(path: str | Path) -> City:
-    """Read and validate a city file; raise `CityError` naming the file and field on any problem."""
+def show(value: Any) -> str:
+    """A short repr of a value from a file, for one-line messages (long lists, strings and ints cut)."""
+    return _SHORT.repr(value)
+
+
+_SHORT = reprlib.Repr()
+_SHORT.maxlevel, _SHORT.maxlist, _SHORT.maxdict, _SHORT.maxstring, _SHORT.maxlong, _SHORT.maxother = 2, 4, 4, 40, 24, 40
+
+
+def read_json(path: str | Path, what: str = "city") -> Any:
+    """Parse a UTF-8 JSON file of at most `MAX_FILE_BYTES` (a BOM is allowed); `CityError` in one line if not.
+
+    Shared by every reader of the project's JSON files (cities, manifests), so each refuses a missing,
+    huge, binary, Latin-1, truncated or too deeply nested file the same way.
+    """
     path = Path(path)
     try:
-        text = path.read_text()
+        with path.open("rb") as f:
+            raw = f.read(MAX_FILE_BYTES + 1)
     except OSError as e:
-        raise CityError(f"{path}: cannot read the city file ({e.strerror})") from None
+        raise CityError(f"{path}: cannot read the {what} file ({e.strerror})") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise CityError(f"{path}: larger than {MAX_FILE_BYTES // 2**20} MiB, the limit for a {what} file")
     try:
-        data = json.loads(text)
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise CityError(f"{path}: not UTF-8 text (byte 0x{raw[e.start]:02x} at offset {e.start}); "
+                        f"{what} files are UTF-8 JSON") from None
+    try:
+        return json.loads(text)
     except json.JSONDecodeError as e:
         raise CityError(f"{path}: not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
-    return city_from_dict(data, source=str(path))
+    except RecursionError:
+        raise CityError(f"{path}: not usable JSON: nested too deeply") from None
+    except ValueError as e:  # an integer of more than sys.get_int_max_str_digits() digits
+        raise CityError(f"{path}: not usable JSON: {str(e).split(':')[0].lower()}") from None
+
+
+def load_city(path: str | Path) -> City:
+    """Read and validate a city file; raise `CityError` naming the file and field on any problem."""
+    return city_from_dict(read_json(path, "city"), source=str(path))
+
+
+def check_field_size(size: tuple[int, ...], source: str = "<city>", where: str = "size") -> int:
+    """The voxel count of a field `size`, or `CityError` naming `where` if it is over `MAX_VOXELS`.
+
+    Call it before allocating anything of the field's size (city files, the generator, the env); an empty
+    `source` or `where` is left out of the message.
+    """
+    n_voxels = math.prod(int(c) for c in size)
+    if n_voxels > MAX_VOXELS:
+        at = ": ".join(p for p in (source, where) if p)
+        raise CityError(f"{at}: {list(size)} is {n_voxels:,} voxels, more than the limit "
+                        f"{MAX_VOXELS:,} (see the README's Reliability section for the memory it takes)")
+    return n_voxels
 
 
 def city_from_dict(data: Any, source: str = "<city>") -> City:
@@ -266,13 +343,11 @@ def city_from_dict(data: Any, source: str = "<city>") -> City:
     v.keys("top level", data, TOP_KEYS, OPTIONAL_TOP_KEYS)
     name = data["name"]
     if not isinstance(name, str) or not name:
-        v.fail("name", "must be a non-empty string")
+        v.fail("name", f"must be a non-empty string, got {show(name)}")
     size = v.int_vector("size", data["size"], 3)
     if min(size) < 2 * EDGE_MARGIN_M + 1:
         v.fail("size", f"every side must be at least {2 * EDGE_MARGIN_M + 1} m, got {list(size)}")
-    n_voxels = size[0] * size[1] * size[2]
-    if n_voxels > MAX_VOXELS:
-        v.fail("size", f"{list(size)} is {n_voxels:,} voxels; the grid would not fit (limit {MAX_VOXELS:,})")
+    check_field_size(size, source)
     cell = v.int_vector("cell", data["cell"], 2)
     if min(cell) < 1:
         v.fail("cell", f"cell width and height must be at least 1 m, got {list(cell)}")
@@ -283,20 +358,29 @@ def city_from_dict(data: Any, source: str = "<city>") -> City:
         if c - math.floor(c) != 0.5:
             v.fail("start", f"{list(start)} is not a voxel centre (each coordinate must end in .5)")
     yaw = data.get("start_yaw_deg", 0)
-    if isinstance(yaw, bool) or not isinstance(yaw, (int, float)) or not math.isfinite(yaw) or yaw % 90:
-        v.fail("start_yaw_deg", f"must be a multiple of 90, got {yaw!r}")
+    if isinstance(yaw, bool) or not isinstance(yaw, (int, float)) or not (isinstance(yaw, int) or math.isfinite(yaw)) \
+            or yaw % 90:
+        v.fail("start_yaw_deg", f"must be a multiple of 90, got {show(yaw)}")
     raw_buildings = data["buildings"]
     if not isinstance(raw_buildings, list) or not raw_buildings:
         v.fail("buildings", "must be a non-empty list")
     if len(raw_buildings) > np.iinfo(np.int16).max:
         v.fail("buildings", f"{len(raw_buildings)} buildings; at most {np.iinfo(np.int16).max} are supported")
-    buildings = tuple(v.building(i, b, size) for i, b in enumerate(raw_buildings))
-    _check_separation(v, buildings)
+    buildings = []
+    n_boxes = 0
+    for i, raw in enumerate(raw_buildings):
+        buildings.append(v.building(i, raw, size))
+        n_boxes += len(buildings[-1].boxes)
+        if n_boxes > MAX_BOXES:
+            v.fail("buildings", f"more than {MAX_BOXES:,} boxes in all (footprints count their rasterised boxes) "
+                   f"by building {i}")
+    table = _BoxTable(tuple(buildings))
+    table.check_separation(v)
     extra = {k: data[k] for k in OPTIONAL_TOP_KEYS - {"start_yaw_deg"} if k in data}
-    city = City(name, size, cell, start, int(yaw) % 360, buildings, extra)
-    for b_id, b in enumerate(buildings):
-        if any(all(box.min[a] <= city.start_voxel[a] < box.max[a] for a in range(3)) for box in b.boxes):
-            v.fail("start", f"{list(start)} is inside building {b_id}")
+    city = City(name, size, cell, start, int(yaw) % 360, tuple(buildings), extra)
+    owner = table.owner_of(city.start_voxel)
+    if owner is not None:
+        v.fail("start", f"{list(start)} is inside building {owner}")
     return city
 
 
@@ -306,7 +390,7 @@ class _Validator:
     def __init__(self, source: str):
         self.source = source
 
-    def fail(self, where: str, problem: str, building: int | None = None) -> None:
+    def fail(self, where: str, problem: str, building: int | None = None) -> NoReturn:
         prefix = f"buildings[{building}]." if building is not None else ""
         raise CityError(f"{self.source}: {prefix}{where}: {problem}", building)
 
@@ -316,29 +400,35 @@ class _Validator:
         if missing:
             self.fail(where, f"missing key(s) {', '.join(missing)}", building)
         if extra:
-            self.fail(where, f"unknown key(s) {', '.join(extra)}", building)
+            names = ", ".join(k[:40] for k in extra[:8]) + (", ..." if len(extra) > 8 else "")
+            self.fail(where, f"unknown key(s) {names}", building)
 
     def number_vector(self, where: str, value: Any, n: int, building=None) -> tuple[float, ...]:
         if not isinstance(value, list) or len(value) != n:
-            self.fail(where, f"must be a list of {n} numbers, got {value!r}", building)
+            self.fail(where, f"must be a list of {n} numbers, got {show(value)}", building)
+        out = []
         for c in value:
             if isinstance(c, bool) or not isinstance(c, (int, float)):
-                self.fail(where, f"must hold numbers, got {c!r}", building)
-            if not math.isfinite(c):
+                self.fail(where, f"must hold numbers, got {show(c)}", building)
+            try:
+                out.append(float(c))
+            except OverflowError:
+                self.fail(where, f"must hold finite numbers, got an integer of {len(str(abs(c)))} digits", building)
+            if not math.isfinite(out[-1]):
                 self.fail(where, f"must hold finite numbers, got {c!r}", building)
-        return tuple(float(c) for c in value)
+        return tuple(out)
 
     def whole(self, where: str, value: Any, building: int | None, rule: str) -> int:
         """A whole number (an int, or a float with no fraction), else a failure saying `rule`."""
         if isinstance(value, bool) or not isinstance(value, (int, float)) or \
                 (isinstance(value, float) and not (math.isfinite(value) and value.is_integer())):
-            self.fail(where, f"must be a whole number {rule}, got {value!r}", building)
+            self.fail(where, f"must be a whole number {rule}, got {show(value)}", building)
         return int(value)
 
     def int_vector(self, where: str, value: Any, n: int, building=None) -> tuple[int, ...]:
         numbers = self.number_vector(where, value, n, building)
         if any(c != int(c) for c in numbers):
-            self.fail(where, f"must hold whole metres, got {value!r}", building)
+            self.fail(where, f"must hold whole metres, got {show(value)}", building)
         return tuple(int(c) for c in numbers)
 
     def box(self, prefix: str, raw: Any, size: tuple[int, ...], building: int) -> Box:
@@ -374,14 +464,16 @@ class _Validator:
             self.keys("", raw, {"boxes"}, building=i)
             if not isinstance(raw["boxes"], list) or not raw["boxes"]:
                 self.fail("boxes", "must be a non-empty list of boxes", i)
+            if len(raw["boxes"]) > MAX_BOXES_PER_BUILDING:
+                self.fail("boxes", f"{len(raw['boxes']):,} boxes, more than the {MAX_BOXES_PER_BUILDING:,} allowed "
+                          "per building", i)
             return Building(tuple(self.box(f"boxes[{n}].", b, size, i) for n, b in enumerate(raw["boxes"])))
         if "footprint" in raw:
             return self.footprint_building(i, raw, size)
         self.keys("", raw, BOX_KEYS, building=i)
         return Building((self.box("", raw, size, i),))
 
-
-    def ring(self, where: str, raw: Any, building: int) -> Ring:
+    def ring(self, where: str, raw: Any, building: int) -> tuple[Ring, shapely.Polygon]:
         """A polygon ring of at least 3 distinct [x, y] points, not crossing itself, of non-zero area."""
         if not isinstance(raw, list) or len(raw) < 3:
             self.fail(where, "must be a list of at least 3 [x, y] points", building)
@@ -390,34 +482,48 @@ class _Validator:
             points.pop()  # a closed ring (GeoJSON style) repeats its first point
         if len(set(points)) != len(points):
             self.fail(where, "repeats a point", building)
-        ring = np.array(points)
-        if _ring_self_intersects(ring):
-            self.fail(where, "crosses or touches itself", building)
-        if _signed_area(ring) == 0:
-            self.fail(where, "has zero area", building)
-        return tuple(points)  # type: ignore[return-value]
+        polygon = shapely.Polygon(points)
+        if not shapely.is_valid(polygon):
+            if shapely.convex_hull(polygon).area == 0:
+                self.fail(where, "has zero area", building)
+            self.fail(where, f"crosses or touches itself ({_reason(polygon)})", building)
+        return tuple(points), polygon  # type: ignore[return-value]
 
     def footprint_building(self, i: int, raw: dict, size: tuple[int, ...]) -> Building:
         self.keys("", raw, FOOTPRINT_KEYS, OPTIONAL_FOOTPRINT_KEYS, building=i)
-        outer = self.ring("footprint", raw["footprint"], i)
         raw_holes = raw.get("holes", [])
         if not isinstance(raw_holes, list):
             self.fail("holes", "must be a list of rings", i)
-        holes = tuple(self.ring(f"holes[{n}]", h, i) for n, h in enumerate(raw_holes))
-        outer_a = np.array(outer)
-        for n, h in enumerate(holes):
-            if not all(_inside_or_on(outer_a, p) for p in h):
+        n_points = sum(len(r) if isinstance(r, list) else 0 for r in (raw["footprint"], *raw_holes))
+        if n_points > MAX_POINTS_PER_BUILDING:
+            self.fail("footprint", f"{n_points:,} points with its holes, more than the {MAX_POINTS_PER_BUILDING:,} "
+                      "allowed per building", i)
+        outer, shell = self.ring("footprint", raw["footprint"], i)
+        x0, y0, x1, y1 = shell.bounds
+        for axis, lo, hi, side in (("x", x0, x1, size[0]), ("y", y0, y1, size[1])):
+            if lo < 0 or hi > side:  # before rasterising: the raster never leaves the field
+                self.fail("footprint", f"outside the field along {axis} (from {lo:g} to {hi:g} m, field "
+                          f"{list(size)})", i)
+        holes = []
+        for n, h in enumerate(raw_holes):
+            hole, polygon = self.ring(f"holes[{n}]", h, i)
+            if not shell.covers(polygon):
                 self.fail(f"holes[{n}]", "is not inside the footprint", i)
+            holes.append(hole)
+        if holes:
+            whole = shapely.Polygon(outer, holes)
+            if not shapely.is_valid(whole):
+                self.fail("holes", f"overlap each other or the footprint's outline ({_reason(whole)})", i)
         height = self.whole("height", raw.get("height", DEFAULT_FOOTPRINT_HEIGHT_M), i, "of metres, at least 1")
         if height < 1:
             self.fail("height", f"must be a whole number of metres, at least 1, got {height!r}", i)
         if height > size[2] - EDGE_MARGIN_M:
-            self.fail("height", f"{height} m is closer than {EDGE_MARGIN_M} m to the ceiling {size[2]}", i)
+            self.fail("height", f"{show(height)} m is closer than {EDGE_MARGIN_M} m to the ceiling {size[2]}", i)
         bottom = self.whole("bottom", raw.get("bottom", 0), i, f"of metres from 0 to below the height {height}")
         if not 0 <= bottom < height:
             self.fail("bottom", f"must be a whole number of metres from 0 to below the height {height}, "
-                      f"got {bottom!r}", i)
-        building = Building.from_footprint(Footprint(outer, holes, height, bottom))
+                      f"got {show(bottom)}", i)
+        building = Building.from_footprint(Footprint(outer, tuple(holes), height, bottom))
         if not building.boxes:
             self.fail("footprint", "covers no voxel centre (a building needs at least one 1 m column)", i)
         b = building.bounds()
@@ -432,76 +538,76 @@ class _Validator:
         return building
 
 
-def _signed_area(ring: np.ndarray) -> float:
-    x, y = ring[:, 0], ring[:, 1]
-    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+def _reason(polygon: shapely.Polygon) -> str:
+    """shapely's reason for an invalid polygon, as "self-intersection at (x, y)"."""
+    reason = shapely.is_valid_reason(polygon)
+    m = re.fullmatch(r"(.*)\[(\S+) (\S+)\]", reason)
+    return f"{m[1].lower()} at ({float(m[2]):g}, {float(m[3]):g})" if m else reason.lower()
 
 
-def _ring_self_intersects(ring: np.ndarray) -> bool:
-    """Whether two non-adjacent edges of a closed ring cross or touch (O(n^2), fine for buildings)."""
-    n = len(ring)
-    a, b = ring, np.roll(ring, -1, axis=0)
+class _BoxTable:
+    """Every box of a city as int64 rows `(x0, y0, z0, x1, y1, z1)`, grouped by building, duplicates dropped."""
 
-    def orient(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
-        (qx, qy), (rx, ry) = (q - p).transpose(2, 0, 1), (r - p).transpose(2, 0, 1)
-        return np.sign(qx * ry - qy * rx)
+    def __init__(self, buildings: tuple[Building, ...]):
+        self.buildings = buildings
+        counts = np.array([len(b.boxes) for b in buildings])
+        rows = np.array([(*x.min, *x.max) for b in buildings for x in b.boxes], dtype=np.int64).reshape(-1, 6)
+        owner = np.repeat(np.arange(len(buildings)), counts)
+        table = np.unique(np.column_stack([owner, rows]), axis=0)  # sorted by building
+        self.owner, self.rows = table[:, 0], table[:, 1:]
+        self.first = np.searchsorted(self.owner, np.arange(len(buildings) + 1))
+        self.lo = np.minimum.reduceat(self.rows[:, :3], self.first[:-1])
+        self.hi = np.maximum.reduceat(self.rows[:, 3:], self.first[:-1])
 
-    def on_segment(p: np.ndarray, q: np.ndarray, r: np.ndarray, o: np.ndarray) -> np.ndarray:
-        within = (np.minimum(p, q) <= r) & (r <= np.maximum(p, q))
-        return (o == 0) & within[..., 0] & within[..., 1]
+    def boxes_of(self, b: int) -> np.ndarray:
+        return self.rows[self.first[b]:self.first[b + 1]]
 
-    a1, b1, a2, b2 = a[:, None], b[:, None], a[None], b[None]
-    a1, b1, a2, b2 = (np.broadcast_to(x, (n, n, 2)) for x in (a1, b1, a2, b2))
-    o1, o2, o3, o4 = orient(a1, b1, a2), orient(a1, b1, b2), orient(a2, b2, a1), orient(a2, b2, b1)
-    meet = ((o1 * o2 < 0) & (o3 * o4 < 0)) | on_segment(a1, b1, a2, o1) | on_segment(a1, b1, b2, o2) \
-        | on_segment(a2, b2, a1, o3) | on_segment(a2, b2, b1, o4)
-    i, j = np.triu_indices(n, k=1)
-    adjacent = (j == i + 1) | ((i == 0) & (j == n - 1))
-    return bool(np.any(meet[i, j] & ~adjacent))
+    def owner_of(self, voxel: tuple[int, int, int]) -> int | None:
+        """The lowest building id with a box holding `voxel`, or None."""
+        p = np.asarray(voxel)
+        inside = np.all((self.rows[:, :3] <= p) & (p < self.rows[:, 3:]), axis=1)
+        return int(self.owner[np.argmax(inside)]) if inside.any() else None
+
+    def check_separation(self, v: _Validator) -> None:
+        """Refuse buildings whose boxes overlap or touch (closed boxes intersect).
+
+        Two footprint buildings may touch: for such a pair only sharing voxels (open boxes intersect) fails.
+        Candidate pairs come from an R-tree (shapely's STRtree) over the buildings' bounding rectangles, and
+        each pair's boxes from an R-tree over one of them, so the work grows with the boxes that are near
+        each other, not with the square of their number. The pair reported is the one with the lowest
+        later building, then the lowest earlier one.
+        """
+        lo, hi = self.lo, self.hi
+        rects = shapely.box(lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1])
+        a, b = shapely.STRtree(rects).query(rects, predicate="intersects")  # closed rectangles: touching counts
+        keep = (a < b) & (lo[a, 2] <= hi[b, 2]) & (lo[b, 2] <= hi[a, 2])
+        is_fp = np.array([x.footprint is not None for x in self.buildings])
+        for x, y in sorted(zip(a[keep].tolist(), b[keep].tolist()), key=lambda p: (p[1], p[0])):
+            both_fp = bool(is_fp[x] and is_fp[y])
+            if _boxes_meet(self.boxes_of(x), self.boxes_of(y), strict=both_fp):
+                if both_fp:
+                    v.fail("footprint", f"shares voxels with building {x}; footprint buildings may touch but "
+                           "not overlap", y)
+                v.fail("min/max", f"overlaps or touches building {x}; buildings need a gap of at least 1 m", y)
 
 
-def _inside_or_on(ring: np.ndarray, p: Point) -> bool:
-    """Whether point `p` is inside the ring or on its boundary."""
-    a, b = ring, np.roll(ring, -1, axis=0)
-    d, w = b - a, np.asarray(p) - a
-    cross = d[:, 0] * w[:, 1] - d[:, 1] * w[:, 0]
-    t = np.einsum("ij,ij->i", w, d) / np.einsum("ij,ij->i", d, d)
-    if np.any((cross == 0) & (t >= 0) & (t <= 1)):
-        return True
-    crosses = (a[:, 1] <= p[1]) != (b[:, 1] <= p[1])
-    x_cross = a[crosses, 0] + (p[1] - a[crosses, 1]) * d[crosses, 0] / d[crosses, 1]
-    return bool(np.sum(x_cross > p[0]) % 2)
+def _meet(p: np.ndarray, q: np.ndarray, strict: bool) -> np.ndarray:
+    """Per row pair: whether box `p` and box `q` share voxels (`strict`) or touch (closed boxes intersect)."""
+    if strict:
+        return np.all((p[:, :3] < q[:, 3:]) & (q[:, :3] < p[:, 3:]), axis=1)
+    return np.all((p[:, :3] <= q[:, 3:]) & (q[:, :3] <= p[:, 3:]), axis=1)
 
 
-def _check_separation(v: _Validator, buildings: tuple[Building, ...]) -> None:
-    """Refuse buildings whose boxes overlap or touch (closed boxes intersect), sweeping along x.
-
-    Two footprint buildings may touch: for such a pair only sharing voxels (open boxes intersect) fails.
-    """
-    owner, lo, hi = [], [], []
-    for b_id, b in enumerate(buildings):
-        for box in b.boxes:
-            owner.append(b_id)
-            lo.append(box.min)
-            hi.append(box.max)
-    owner_a, lo_a, hi_a = np.array(owner), np.array(lo), np.array(hi)
-    is_fp = np.array([buildings[o].footprint is not None for o in owner])
-    order = np.argsort(lo_a[:, 0], kind="stable")
-    owner_a, lo_a, hi_a, is_fp = owner_a[order], lo_a[order], hi_a[order], is_fp[order]
-    # Candidates for box n are the later boxes whose x-min is at most box n's x-max.
-    last = np.searchsorted(lo_a[:, 0], hi_a[:, 0], side="right")
-    for n in range(len(owner_a)):
-        m = np.arange(n + 1, last[n])
-        if m.size == 0:
-            continue
-        touch = np.all((lo_a[m] <= hi_a[n]) & (lo_a[n] <= hi_a[m]), axis=1)
-        share = np.all((lo_a[m] < hi_a[n]) & (lo_a[n] < hi_a[m]), axis=1)
-        both_fp = is_fp[m] & is_fp[n]
-        meet = np.where(both_fp, share, touch) & (owner_a[m] != owner_a[n])
-        if meet.any():
-            first = int(np.argmax(meet))
-            a, b = sorted((int(owner_a[n]), int(owner_a[m[first]])))
-            if both_fp[first]:
-                v.fail("footprint", f"shares voxels with building {a}; footprint buildings may touch but "
-                       "not overlap", b)
-            v.fail("min/max", f"overlaps or touches building {a}; buildings need a gap of at least 1 m", b)
+def _boxes_meet(p: np.ndarray, q: np.ndarray, strict: bool) -> bool:
+    """Whether any box of `p` meets any box of `q` (see `_meet`), in chunks of at most `PAIR_CHUNK` pairs."""
+    if len(p) * len(q) <= PAIR_CHUNK:
+        i, j = np.divmod(np.arange(len(p) * len(q)), len(q))
+        return bool(_meet(p[i], q[j], strict).any())
+    tree = shapely.STRtree(shapely.box(q[:, 0], q[:, 1], q[:, 3], q[:, 4]))
+    step = max(64, PAIR_CHUNK // len(q))
+    for s in range(0, len(p), step):
+        c = p[s:s + step]
+        i, j = tree.query(shapely.box(c[:, 0], c[:, 1], c[:, 3], c[:, 4]), predicate="intersects")
+        if _meet(c[i], q[j], strict).any():
+            return True
+    return False

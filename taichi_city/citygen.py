@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from .city import EDGE_MARGIN_M, MAX_VOXELS, Box, Building, City
+from .city import EDGE_MARGIN_M, Box, Building, City, CityError, check_field_size
 
 STYLES = ("uniform", "grid", "clustered")
 SHAPES = ("box", "L", "U", "courtyard")
@@ -96,8 +96,14 @@ class LayoutParams:
         if min(self.size) < 2 * EDGE_MARGIN_M + 1:
             raise CityGenError(f"every side of the field must be at least {2 * EDGE_MARGIN_M + 1} m, "
                                f"got {list(self.size)}")
-        if x * y * z > MAX_VOXELS:
-            raise CityGenError(f"the field {list(self.size)} has {x * y * z:,} voxels, more than {MAX_VOXELS:,}")
+        try:
+            check_field_size(self.size, "", "the field")  # before allocating the field's plan
+        except CityError as e:
+            raise CityGenError(str(e)) from None
+        if self.seed < 0:
+            raise CityGenError(f"the seed must be 0 or more, got {self.seed}")
+        if min(self.cell) < 1:
+            raise CityGenError(f"cell width and height must be at least 1 m, got {list(self.cell)}")
         if self.style not in STYLES:
             raise CityGenError(f"unknown style {self.style!r}; choose from {', '.join(STYLES)}")
         if self.gap < MIN_GAP_M:
@@ -123,9 +129,9 @@ class LayoutParams:
             if max(self.width[1], self.depth[1]) > self.block:
                 raise CityGenError(f"footprints up to {self.width[1]} x {self.depth[1]} m do not fit in "
                                    f"{self.block} m blocks")
-        if self.style == "clustered" and (self.clusters < 1 or not self.spread > 0):
-            raise CityGenError(f"clustered layouts need at least 1 cluster and a spread above 0, got "
-                               f"{self.clusters} and {self.spread}")
+        if self.style == "clustered" and not (1 <= self.clusters <= MAX_BUILDINGS and 0 < self.spread < math.inf):
+            raise CityGenError(f"clustered layouts need 1 to {MAX_BUILDINGS} clusters and a finite spread above 0, "
+                               f"got {self.clusters} and {self.spread}")
         for a, c in enumerate(self.start):
             if not 0 <= c < self.size[a] or c - math.floor(c) != 0.5:
                 raise CityGenError(f"the start {list(self.start)} must be a voxel centre (ending in .5) inside "
@@ -220,7 +226,7 @@ def _find_spot(blocked: np.ndarray, w: int, d: int, params: LayoutParams, centre
         if not blocked[x:x + w, y:y + d].any():
             return x, y
     # Exact search: the blocked-cell count of every window from a summed area table.
-    table = np.zeros((sx + 1, sy + 1), dtype=np.int64)
+    table = np.zeros((sx + 1, sy + 1), dtype=np.int32 if sx * sy < 2**31 else np.int64)
     table[1:, 1:] = blocked.cumsum(axis=0).cumsum(axis=1)
     windows = table[w:, d:] - table[:-w, d:] - table[w:, :-d] + table[:-w, :-d]
     free = np.flatnonzero(windows == 0)
