@@ -3,10 +3,17 @@
 Everything is planned from the voxel grid (`City.voxelize()`), so any building shape works. The route
 is checked with the env's own rule replayed in numpy (`lattice.simulate_inspection`, one building at a
 time in the planned order); `tools/plan_route.py` replays it in the Taichi env as well.
+
+Pilot options (`PlanInput.build`): `standoff_m` sweeps the walls from at least that far (the paper's
+lattice gives 0.5, 1.5 or 2.5 m; inspection pilots fly 3-10 m, which needs an inspect distance that
+reaches); `safety_radius_m` keeps every planned pose that far from the city's real polygons
+(`safety.Obstacles.free_voxels`, the footprints inflated by the radius); `min_altitude_m` keeps the
+flight that high above the take-off point outside the take-off column. Defaults are the paper's.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -30,16 +37,41 @@ class PlanInput:
     table: ViewTable
     distances: np.ndarray
     seconds: float
+    allowed: np.ndarray | None = None
+    """Bool grid of the voxels the route may fly through (free, inflated, above the minimum altitude);
+    None: every free voxel (the paper)."""
+    sweep_standoff: int = 1
+    """Voxels from the wall to the sweep's slots (1 = adjacent, 0.5 m from the face)."""
 
     @classmethod
-    def build(cls, city: City, cfg: EnvConfig | None = None, grid: np.ndarray | None = None) -> PlanInput:
+    def build(cls, city: City, cfg: EnvConfig | None = None, grid: np.ndarray | None = None,
+              standoff_m: float | None = None, safety_radius_m: float = 0.0, min_altitude_m: float = 0.0) -> PlanInput:
+        """Grid, cells, the env's view table and the order distances of `city`, with the pilot options
+        of the module docstring (a `ValueError` naming the option when the inspect distance is too short)."""
         t0 = time.perf_counter()
         cfg = cfg or EnvConfig()
         grid = city.voxelize() if grid is None else grid
         cells = build_facade_cells(grid, city.cell)
         table = build_view_table(grid, cells, cfg.inspect_distance)
         distances = building_distances(grid, city.start_voxel)
-        return cls(city, grid, cells, table, distances, time.perf_counter() - t0)
+        standoff = 1 if standoff_m is None else standoff_voxels(standoff_m)
+        if standoff - 0.5 > cfg.inspect_distance:
+            raise ValueError(f"standoff {standoff_m:g} m puts the drone {standoff - 0.5:g} m from the walls, beyond "
+                             f"the inspect distance {cfg.inspect_distance:g} m; raise the inspect distance to at "
+                             f"least {standoff - 0.5:g} m")
+        allowed = None
+        if safety_radius_m > 0 or min_altitude_m > 0:
+            from ..safety import Obstacles
+
+            allowed = (grid == EMPTY) & Obstacles(city).free_voxels(city.size, safety_radius_m)
+            i, j, k = city.start_voxel
+            layers = np.arange(city.size[2])
+            low = layers - k < min_altitude_m - 1e-9  # altitude above the take-off voxel
+            climb = allowed[i, j] & low & (layers >= k)  # the take-off column up to the minimum altitude
+            allowed[:, :, low] = False
+            allowed[i, j] |= climb
+            allowed[i, j, k] = True  # the take-off point itself
+        return cls(city, grid, cells, table, distances, time.perf_counter() - t0, allowed, standoff)
 
     @property
     def start_pose(self) -> tuple[int, int, int, int]:
@@ -111,10 +143,18 @@ def plan_route(city: City, order: str = "2opt", seed: int = 0, time_limit_s: flo
     )
 
 
+def standoff_voxels(standoff_m: float) -> int:
+    """Lattice standoff (voxels from the wall) of a sweep at least `standoff_m` from it: the drone's
+    centre is `n - 0.5` m from the face of the voxel it looks at."""
+    if not (math.isfinite(standoff_m) and standoff_m > 0):
+        raise ValueError(f"standoff must be a positive number of metres, got {standoff_m!r}")
+    return max(1, math.ceil(standoff_m + 0.5 - 1e-9))
+
+
 def fly_order(inp: PlanInput, ids: list[int]) -> RouteBuilder:
     """Travel to and sweep each building of `ids` in turn, from the start pose."""
-    free = inp.grid == EMPTY
-    slots = BuildingSlots(inp.table, inp.cells)
+    free = inp.grid == EMPTY if inp.allowed is None else inp.allowed
+    slots = BuildingSlots(inp.table, inp.cells, inp.allowed, inp.sweep_standoff)
     rb = RouteBuilder(free, inp.start_pose)
     entries = choose_entries(slots, ids, inp.start_pose[:2])
     for b, entry in zip(ids, entries):

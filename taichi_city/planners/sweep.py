@@ -1,8 +1,9 @@
 """Facade sweep of one building, for any voxel shape, built one lattice step at a time.
 
 The sweep flies the ring of free voxels directly in front of the building's exposed faces (standoff 1:
-the voxel next to the face), one row of cells per loop, facing each face while passing it (sideways
-moves keep the yaw) and turning at corners. Standoff 1 is the shortest ring: around a rectilinear
+the voxel next to the face; `BuildingSlots` takes another standoff and a mask of the voxels that may be
+flown), one row of cells per loop, facing each face while passing it (sideways moves keep the yaw) and
+turning at corners. Standoff 1 is the shortest ring: around a rectilinear
 footprint the ring at standoff `s` is `8 (s - 1)` voxels longer than the one at standoff 1, and every
 voxel of it is free because the face is exposed.
 
@@ -88,29 +89,43 @@ class RouteBuilder:
 
 
 class BuildingSlots:
-    """The standoff-1 viewing poses of every building, grouped for the sweep, and the watch tables."""
+    """The sweep's viewing poses (slots) of every building, grouped for the sweep, and the watch tables.
 
-    def __init__(self, table: ViewTable, cells: FacadeCells):
+    A cell's slots are its poses at the sweep standoff (voxels from the wall; 1 in the paper), or, where
+    none of those may be flown (`allowed`: inflated footprints, minimum altitude, a narrow street), at the
+    nearest standoff above it, else the farthest below it that may be flown.
+    """
+
+    def __init__(self, table: ViewTable, cells: FacadeCells, allowed: np.ndarray | None = None, standoff: int = 1):
         self.cells = cells
         b_of_entry = cells.building[table.cell]
         order = np.argsort(b_of_entry, kind="stable")
         self.b_sorted = b_of_entry[order]
         self.key = table.key[order]
         self.local = (table.cell[order] - cells.first[self.b_sorted]).astype(np.int64)
-        self.standoff = table.standoff[order]
+        self.standoff = table.standoff[order].astype(np.int64)
         pos = table.positions()[order]
         self.pos = pos
         self.yaw = (table.key[order] % 4).astype(np.int64)
         self.bounds = np.searchsorted(self.b_sorted, np.arange(cells.n_buildings + 1))
+        ok = np.ones(len(pos), dtype=bool) if allowed is None else allowed[pos[:, 0], pos[:, 1], pos[:, 2]]
+        cell = table.cell[order]
+        big = np.iinfo(np.int64).max
+        above = np.full(cells.n, big)
+        np.minimum.at(above, cell[ok & (self.standoff >= standoff)], self.standoff[ok & (self.standoff >= standoff)])
+        below = np.full(cells.n, -1)
+        np.maximum.at(below, cell[ok & (self.standoff < standoff)], self.standoff[ok & (self.standoff < standoff)])
+        chosen = np.where(above < big, above, below)
+        self.is_slot = ok & (self.standoff == chosen[cell])
 
     def watch(self, b: int) -> dict[int, int]:
         lo, hi = self.bounds[b], self.bounds[b + 1]
         return dict(zip(self.key[lo:hi].tolist(), self.local[lo:hi].tolist()))
 
     def slots(self, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """`(m, 3)` positions, `(m,)` yaws and `(m,)` local cells of the standoff-1 poses of `b`."""
+        """`(m, 3)` positions, `(m,)` yaws and `(m,)` local cells of the slots of `b` (class docstring)."""
         lo, hi = self.bounds[b], self.bounds[b + 1]
-        one = self.standoff[lo:hi] == 1
+        one = self.is_slot[lo:hi]
         return self.pos[lo:hi][one], self.yaw[lo:hi][one], self.local[lo:hi][one]
 
 
