@@ -1,17 +1,17 @@
-"""`python -m taichi_city check FILE...`: validate city files and curriculum manifests.
+"""`python -m taichi_city check FILE...`: validate city files, curriculum manifests and route files.
 
-Every file is checked; each bad one gets one line on stderr, and the exit status is 1 if any was bad.
-A manifest (a JSON object with "stages") is checked stage by stage: a stage with one "city" must load
-and match the manifest's field size (and building count, if given); a stage with a list of "cities"
-(trained on together) must have every one load.
+Every file is checked, one line each: what it holds on stdout, or why it is refused on stderr; the exit
+status is 1 if any was refused. A manifest (a JSON object with "stages") is checked stage by stage with
+the trainer's own validator. A route (`.csv`) is checked against `--city`: it must be readable, name that
+city (or no city: older files), start at its start and fly lattice moves outside the buildings.
 """
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-from .city import CityError, load_city
+from .city import City, CityError, load_city, read_json
+from .routes import RouteError, poses_to_actions, read_route
 
 
 def describe_city(path: str) -> str:
@@ -20,34 +20,27 @@ def describe_city(path: str) -> str:
     return f"{city.name!r}, {len(city.buildings)} buildings, {city.cells.n} facade cells, field {x} x {y} x {z} m"
 
 
-def check_manifest(path: str, stages: object, root: Path) -> str:
-    if not isinstance(stages, list) or not stages:
-        raise CityError(f"{path}: stages: must be a non-empty list")
-    for n, stage in enumerate(stages):
-        if isinstance(stage, dict) and "name" in stage and "cities" in stage:  # the trainer's rule too
-            if not isinstance(stage["cities"], list) or not stage["cities"]:
-                raise CityError(f"{path}: stages[{n}].cities: must be a non-empty list of city files")
-            for city_path in stage["cities"]:
-                load_city(root / city_path)
-            continue
-        if not isinstance(stage, dict) or not {"name", "city", "size"} <= stage.keys():
-            raise CityError(f"{path}: stages[{n}]: needs name, city and size (or name and a list of cities)")
-        city = load_city(root / stage["city"])
-        if list(city.size) != list(stage["size"]):
-            raise CityError(f"{path}: stages[{n}].size: {stage['size']} but {stage['city']} is {list(city.size)}")
-        if "buildings" in stage and stage["buildings"] != len(city.buildings):
-            raise CityError(f"{path}: stages[{n}].buildings: {stage['buildings']} but {stage['city']} has "
-                            f"{len(city.buildings)}")
-    return f"curriculum manifest, {len(stages)} stages: " + ", ".join(s["name"] for s in stages)
+def describe_route(path: str, city: City | None, force: bool) -> str:
+    if city is None:
+        raise RouteError(f"{path}: a route is checked against a city: pass --city CITY.json")
+    route = read_route(path)
+    note = route.check_city(city, path, force)
+    poses_to_actions(city, route.poses, source=path)
+    moves = int(abs(route.poses[1:, :3] - route.poses[:-1, :3]).sum())
+    steps = f"route of {len(route.poses) - 1} steps, {moves} m"
+    if note:
+        return f"{steps}, checked against {city.name!r}; warning: {note}"
+    return f"{steps}, for {city.name!r}" + ("" if route.city_hash else " (checked: the file names no city)")
 
 
-def check(path: str, root: Path) -> str:
-    try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError):
-        data = None  # load_city gives the clear message
+def check(path: str, root: Path, city: City | None = None, force: bool = False) -> str:
+    if path.lower().endswith(".csv"):
+        return describe_route(path, city, force)
+    data = read_json(path, "city or manifest")
     if isinstance(data, dict) and "stages" in data:
-        return check_manifest(path, data["stages"], root)
+        from .rl.curriculum import describe_manifest, load_manifest  # the trainer's validator (imports torch)
+
+        return describe_manifest(load_manifest(path, (root,), data))
     return describe_city(path)
 
 
@@ -55,17 +48,32 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m taichi_city", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("check", help="validate city files and curriculum manifests")
-    p.add_argument("files", nargs="+", help="city or manifest JSON files")
+    p = sub.add_parser("check", help="validate city files, curriculum manifests and route files")
+    p.add_argument("files", nargs="+", help="city or manifest JSON files, route CSV files (with --city)")
     p.add_argument("--root", default=".", help="folder that manifest city paths are relative to")
+    p.add_argument("--city", help="the city JSON that route files are checked against")
+    p.add_argument("--force", action="store_true", help="accept a route of another city with a warning")
     args = parser.parse_args(argv)
+    city = None
+    if args.city:
+        try:
+            city = load_city(args.city)
+        except CityError as e:
+            print(f"error: --city: {e}", file=sys.stderr)
+            return 1
     bad = 0
     for path in args.files:
         try:
-            print(f"{path}: {check(path, Path(args.root))}")
-        except CityError as e:
-            print(f"error: {e}", file=sys.stderr)
-            bad += 1
+            print(f"{path}: {check(path, Path(args.root), city, args.force)}")
+            continue
+        except (CityError, RouteError) as e:
+            message = str(e)
+        except MemoryError:
+            message = f"{path}: ran out of memory while checking it"
+        except Exception as e:  # noqa: BLE001 - a checker reports every file and goes on
+            message = f"{path}: unexpected {type(e).__name__} while checking it: {str(e)[:200]}"
+        print(f"error: {' '.join(message.split())}", file=sys.stderr)
+        bad += 1
     if bad:
         print(f"{bad} of {len(args.files)} files refused", file=sys.stderr)
     return 1 if bad else 0

@@ -25,8 +25,11 @@ building id of each voxel, or `EMPTY`.
 
 from __future__ import annotations
 
+import errno
+import hashlib
 import json
 import math
+import os
 import re
 import reprlib
 from dataclasses import dataclass, field, fields
@@ -207,6 +210,15 @@ class City:
     def start_voxel(self) -> tuple[int, int, int]:
         return tuple(int(math.floor(c)) for c in self.start)  # type: ignore[return-value]
 
+    @cached_property
+    def content_hash(self) -> str:
+        """First 12 hex digits of the SHA-256 of the city's geometry (size, cell, start, buildings) as
+        canonical JSON: what a route or a summary records to say which city it flew (name and notes left out)."""
+        data = self.to_json()
+        geometry = {k: data[k] for k in ("size", "cell", "start", "start_yaw_deg", "buildings")}
+        text = json.dumps(geometry, sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:12]
+
     @property
     def start_pose(self) -> tuple[int, int, int, int]:
         """The drone's start as a voxel pose: voxel i, j, k and yaw index (x 90 degrees)."""
@@ -314,6 +326,21 @@ def read_json(path: str | Path, what: str = "city") -> Any:
         raise CityError(f"{path}: not usable JSON: nested too deeply") from None
     except ValueError as e:  # an integer of more than sys.get_int_max_str_digits() digits
         raise CityError(f"{path}: not usable JSON: {str(e).split(':')[0].lower()}") from None
+
+
+def open_for_writing(path: str | Path, binary: bool = False):
+    """Open `path` to write (created or truncated), refusing to follow a symbolic link onto another file.
+
+    Raises `OSError` (ELOOP, "is a symbolic link ...") for a link, so callers word it like any write error.
+    """
+    path = Path(path)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o666)
+    except OSError as e:
+        if e.errno == errno.ELOOP or path.is_symlink():
+            raise OSError(errno.ELOOP, "is a symbolic link; refusing to write through it", str(path)) from None
+        raise
+    return os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"newline": "", "encoding": "utf-8"}))
 
 
 def load_city(path: str | Path) -> City:

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from .city import EDGE_MARGIN_M, Box, Building, City, CityError, check_field_size
+from .city import EDGE_MARGIN_M, Box, Building, City, CityError, check_field_size, open_for_writing
 
 STYLES = ("uniform", "grid", "clustered")
 SHAPES = ("box", "L", "U", "courtyard")
@@ -400,5 +400,8 @@ def plot_city(city: City, path: str | Path) -> None:
     ax.legend(loc="upper right", fontsize=8)
     fig.colorbar(shade, ax=ax, label="height (m)", shrink=0.8)
     fig.tight_layout()
-    fig.savefig(path, dpi=PLOT_DPI, metadata={"Software": None})
-    plt.close(fig)
+    try:
+        with open_for_writing(path, binary=True) as f:  # never through a symbolic link onto another file
+            fig.savefig(f, format="png", dpi=PLOT_DPI, metadata={"Software": None})
+    finally:
+        plt.close(fig)

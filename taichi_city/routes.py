@@ -1,28 +1,43 @@
 """Route files: the trajectory of one drone as CSV, and its replay with the environment's own rules.
 
 Format: header `step,x,y,z,yaw_deg` (extra columns allowed after these), one row per step, the first
-row the start pose; positions in metres (voxel centres, index + 0.5), yaw in degrees (0 faces +x,
-90 faces +y). Consecutive rows differ by one lattice move (1 m along one axis), one 90 degree turn, or
-nothing (a blocked move).
+row the start pose; `step` counts rows from 0, positions in metres (voxel centres, index + 0.5), yaw in
+degrees (0 faces +x, 90 faces +y; a multiple of 90 from -360 to 360). Consecutive rows differ by one
+lattice move (1 m along one axis), one 90 degree turn, or nothing (a blocked move). Files written with a
+city carry two more columns, `city` and `city_hash` (`City.content_hash`), filled in the first row only:
+readers that know only the five columns skip them, and a route read for another city is refused.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import math
+import stat
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .city import EMPTY, City
+from .city import EMPTY, City, open_for_writing, show
+from .config import ACTIONS, STAY
 from .facades import DIRECTIONS
 
 ROUTE_COLUMNS = ("step", "x", "y", "z", "yaw_deg")
+CITY_COLUMNS = ("city", "city_hash")
+MAX_ROUTE_ROWS = 2_000_000
+"""Longest route read (rows); far beyond any episode budget, and about 200 MB while parsed."""
+MAX_ROUTE_BYTES = 128 * 2**20
+MAX_YAW_DEG = 360
 
 
 class RouteError(ValueError):
     """A route file that cannot be read or does not fit the city, naming the line at fault."""
+
+
+class RouteCityWarning(UserWarning):
+    """A route of another city read with `force=True`."""
 
 
 def _pose(p: np.ndarray) -> str:
@@ -40,61 +55,128 @@ def poses_to_rows(poses: np.ndarray) -> np.ndarray:
     return rows
 
 
-def write_route_csv(path: str | Path, poses: np.ndarray, extra: dict[str, np.ndarray] | None = None) -> None:
-    """Write voxel poses `(T, 4)` as a route CSV; `extra` adds named columns after the standard ones."""
+def write_route_csv(path: str | Path, poses: np.ndarray, extra: dict[str, np.ndarray] | None = None,
+                    city: City | None = None) -> None:
+    """Write voxel poses `(T, 4)` as a route CSV; `extra` adds named columns after the standard ones, and
+    `city` records the city's name and content hash (in the first row). Refuses to write through a
+    symbolic link (`RouteError`)."""
     rows = poses_to_rows(poses)
     extra = extra or {}
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(list(ROUTE_COLUMNS) + list(extra))
-        for t, row in enumerate(rows):
-            step, x, y, z, yaw = row
-            w.writerow([int(step), f"{x:g}", f"{y:g}", f"{z:g}", int(yaw)] + [extra[k][t] for k in extra])
+    names = [*(CITY_COLUMNS if city is not None else ()), *extra]
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open_for_writing(path) as f:
+            w = csv.writer(f)
+            w.writerow(list(ROUTE_COLUMNS) + names)
+            for t, row in enumerate(rows):
+                step, x, y, z, yaw = row
+                tag = ([city.name, city.content_hash] if t == 0 else ["", ""]) if city is not None else []
+                w.writerow([int(step), f"{x:g}", f"{y:g}", f"{z:g}", int(yaw)] + tag + [extra[k][t] for k in extra])
+    except OSError as e:
+        raise RouteError(f"{path}: cannot write the route ({e.strerror or e})") from None
 
 
-def read_route_csv(path: str | Path) -> np.ndarray:
-    """Read a route CSV into voxel poses `(T, 4)`; `RouteError` naming the line on bad content."""
+@dataclass(frozen=True)
+class Route:
+    """A route file's poses `(T, 4)` and the city it names (None for files written without one)."""
+
+    poses: np.ndarray
+    city_name: str | None = None
+    city_hash: str | None = None
+
+    def check_city(self, city: City, source: str = "route", force: bool = False) -> str | None:
+        """None if the route names `city` (or no city); else a RouteError, or with `force` the message."""
+        if self.city_hash is None or self.city_hash == city.content_hash:
+            return None
+        message = (f"{source}: line 2: the route was flown in city {self.city_name!r} ({self.city_hash}), not in "
+                   f"{city.name!r} ({city.content_hash})")
+        if not force:
+            raise RouteError(message + "; pass --force to use it anyway")
+        return message
+
+
+def read_route(path: str | Path) -> Route:
+    """Read a route CSV; `RouteError` naming the line on bad content (old files without a city as well)."""
     path = Path(path)
     try:
-        f = path.open(newline="")
+        info = path.stat()
+        if not stat.S_ISREG(info.st_mode):
+            raise RouteError(f"{path}: not a regular file")
+        if info.st_size > MAX_ROUTE_BYTES:
+            raise RouteError(f"{path}: {info.st_size:,} bytes, more than the {MAX_ROUTE_BYTES // 2**20} MiB a route "
+                             "may have")
+        raw = path.read_bytes()
     except OSError as e:
         raise RouteError(f"{path}: cannot read the route ({e.strerror})") from None
-    with f:
-        reader = csv.reader(f)
-        header = next(reader, None)
-        if header is None:
-            raise RouteError(f"{path}: empty file, expected the header {','.join(ROUTE_COLUMNS)}")
-        header = [h.strip() for h in header]
-        missing = [c for c in ROUTE_COLUMNS if c not in header]
-        if missing:
-            raise RouteError(f"{path}: line 1: missing column(s) {', '.join(missing)} (header: {','.join(header)})")
-        col = [header.index(c) for c in ROUTE_COLUMNS]
-        poses = []
-        blank_line = None  # blank lines may only trail, so that row t is always on line t + 2
-        for line_no, row in enumerate(reader, start=2):
-            if not any(cell.strip() for cell in row):
-                blank_line = blank_line or line_no
-                continue
-            if blank_line is not None:
-                raise RouteError(f"{path}: line {blank_line}: empty row inside the route")
-            try:
-                values = [float(row[c]) for c in col]
-            except (ValueError, IndexError):
-                raise RouteError(f"{path}: line {line_no}: non-numeric or missing value in {row}") from None
-            if not all(math.isfinite(v) for v in values):
-                raise RouteError(f"{path}: line {line_no}: non-finite value in {row}")
-            _, x, y, z, yaw = values
-            if yaw % 90 or any(c - math.floor(c) != 0.5 for c in (x, y, z)):
-                raise RouteError(
-                    f"{path}: line {line_no}: pose ({x}, {y}, {z}, {yaw} deg) is not on the lattice "
-                    "(voxel centres ending in .5, yaw a multiple of 90)"
-                )
-            poses.append((math.floor(x), math.floor(y), math.floor(z), int(yaw // 90) % 4))
+    try:
+        text = raw.decode("utf-8-sig")  # a BOM (spreadsheet exports) is skipped
+    except UnicodeDecodeError as e:
+        line = raw.count(b"\n", 0, e.start) + 1
+        raise RouteError(f"{path}: line {line}: not UTF-8 text (byte 0x{raw[e.start]:02x}); a route is a UTF-8 "
+                         "CSV file") from None
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        return _parse_route(path, reader)
+    except csv.Error as e:
+        raise RouteError(f"{path}: line {reader.line_num}: not a CSV row ({e})") from None
+
+
+def _parse_route(path: Path, reader) -> Route:
+    header = next(reader, None)
+    if header is None:
+        raise RouteError(f"{path}: empty file, expected the header {','.join(ROUTE_COLUMNS)}")
+    header = [h.strip() for h in header]
+    missing = [c for c in ROUTE_COLUMNS if c not in header]
+    if missing:
+        raise RouteError(f"{path}: line 1: missing column(s) {', '.join(missing)} (header: {show(','.join(header))})")
+    col = [header.index(c) for c in ROUTE_COLUMNS]
+    tag_col = [header.index(c) if c in header else None for c in CITY_COLUMNS]
+    tag: list[str | None] = [None, None]
+    poses = []
+    blank_line = None  # blank lines may only trail, so that row t is always on line t + 2
+    for line_no, row in enumerate(reader, start=2):
+        if not any(cell.strip() for cell in row):
+            blank_line = blank_line or line_no
+            continue
+        if blank_line is not None:
+            raise RouteError(f"{path}: line {blank_line}: empty row inside the route")
+        if len(poses) == MAX_ROUTE_ROWS:
+            raise RouteError(f"{path}: line {line_no}: more than {MAX_ROUTE_ROWS:,} rows")
+        try:
+            values = [float(row[c]) for c in col]
+        except (ValueError, IndexError):
+            raise RouteError(f"{path}: line {line_no}: non-numeric or missing value in {show(row)}") from None
+        if not all(math.isfinite(v) for v in values):
+            raise RouteError(f"{path}: line {line_no}: non-finite value in {show(row)}")
+        step, x, y, z, yaw = values
+        if step != len(poses):
+            raise RouteError(f"{path}: line {line_no}: step {step:g}, expected {len(poses)} (steps count rows from 0)")
+        if yaw % 90 or abs(yaw) > MAX_YAW_DEG or any(c - math.floor(c) != 0.5 for c in (x, y, z)):
+            raise RouteError(
+                f"{path}: line {line_no}: pose ({x:g}, {y:g}, {z:g}, {yaw:g} deg) is not on the lattice "
+                f"(voxel centres ending in .5, yaw a multiple of 90 from -{MAX_YAW_DEG} to {MAX_YAW_DEG})"
+            )
+        if line_no == 2:
+            tag = [row[c].strip() or None if c is not None and c < len(row) else None for c in tag_col]
+        poses.append((math.floor(x), math.floor(y), math.floor(z), int(yaw // 90) % 4))
     if not poses:
         raise RouteError(f"{path}: no poses after the header")
-    return np.array(poses, dtype=np.int64)
+    return Route(np.array(poses, dtype=np.int64), tag[0], tag[1])
+
+
+def read_route_csv(path: str | Path, city: City | None = None, force: bool = False) -> np.ndarray:
+    """Read a route CSV into voxel poses `(T, 4)`; `RouteError` naming the line on bad content.
+
+    With `city`, a route that names another city is refused, or with `force` accepted with a
+    `RouteCityWarning`.
+    """
+    route = read_route(path)
+    if city is not None:
+        message = route.check_city(city, str(path), force)
+        if message:
+            warnings.warn(message, RouteCityWarning, stacklevel=2)
+    return route.poses
 
 
 def poses_to_actions(city: City, poses: np.ndarray, grid: np.ndarray | None = None, source: str = "route") -> np.ndarray:
@@ -103,8 +185,6 @@ def poses_to_actions(city: City, poses: np.ndarray, grid: np.ndarray | None = No
     Checks that the route starts at the city's start pose, stays in the field, never enters a building
     and moves one lattice step at a time, raising `RouteError` with the CSV line number otherwise.
     """
-    from .env import ACTIONS, STAY
-
     grid = city.grid if grid is None else grid
     poses = np.asarray(poses, dtype=np.int64)
     start = city.start_pose
