@@ -403,7 +403,7 @@ def replay_route_file(city: City, route_path: str | Path, one_building: bool = F
     from .env import InspectionEnv
     from .routes import poses_to_actions, read_route_csv, replay_route
 
-    poses = read_route_csv(route_path)
+    poses = read_route_csv(route_path, city=city)  # a route that names another city is refused
     poses_to_actions(city, poses, source=str(route_path))  # validate before building the env
     env = InspectionEnv(city, 1, EnvConfig(one_building=one_building))
     replay = replay_route(env, poses, source=str(route_path))
