@@ -16,7 +16,7 @@ load in well under a second. The scene is a handful of draw calls whatever the c
 `write_report(out_path, city, routes)` is the API for planners and evaluations: `routes` are `ReportRoute`s
 (`ReportRoute.from_replay` for a route replayed with `taichi_city.routes.replay_route`,
 `ReportRoute.from_step_cells` for a live rollout's cell per step). `replay_route_files` replays route CSVs in
-one env for the CLI (`tools/report.py`).
+one env (`read_route_files` checks them without Taichi first, as `tools/report.py` does).
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
-from .city import City
+from .city import EMPTY, City
 from .export import (
     CHECKER_SHADE,
     GROUND_RGB,
@@ -371,33 +371,49 @@ def compute_lower_bound(city: City):
     return lower_bound(PlanInput.build(city, grid=city.grid))
 
 
-def replay_route_files(city: City, paths: list[str | Path], *, one_building: bool = False,
-                       progress: Callable[[str], None] | None = None) -> list[ReportRoute]:
-    """Read route CSVs and replay each with the env's own rule in one shared one-env `InspectionEnv`.
+def read_route_files(city: City, paths: Iterable[str | Path]) -> list[tuple[Path, np.ndarray]]:
+    """Read route CSVs and look for another city's route (start, field, buildings), without Taichi.
 
-    Every file is read and checked against the city before the env is built, so a bad file fails fast.
-    Raises `RouteError` naming the file and line. Needs Taichi initialised.
+    Returns `(path, poses)` per file; raises `RouteError` naming the file and line (`replay_routes` then
+    checks every step with the env's own rules).
     """
-    from .config import EnvConfig
-    from .env import InspectionEnv
-    from .routes import RouteError, poses_to_actions, read_route_csv, replay_route
+    from .routes import RouteError, poses_to_actions, read_route_csv
 
     loaded = []
     for p in paths:
         poses = read_route_csv(p)
         if len(poses) < 2:
             raise RouteError(f"{p}: only the start pose, nothing was flown")
-        poses_to_actions(city, poses, grid=city.grid, source=str(p))
+        inside = np.all((poses[:, :3] >= 0) & (poses[:, :3] < np.array(city.size)), axis=1)
+        blocked = ~inside
+        blocked[inside] = city.grid[tuple(poses[inside, :3].T)] != EMPTY
+        if tuple(int(v) for v in poses[0]) != city.start_pose or blocked.any():
+            poses_to_actions(city, poses, grid=city.grid, source=str(p))  # raises, naming the line
         loaded.append((Path(p), poses))
+    return loaded
+
+
+def replay_routes(city: City, loaded: list[tuple[Path, np.ndarray]], *, one_building: bool = False,
+                  progress: Callable[[str], None] | None = None) -> list[ReportRoute]:
+    """Replay `read_route_files`' routes with the env's own rule in one shared one-env `InspectionEnv`
+    (`RouteError` naming the file and line for a step the env refuses). Needs Taichi initialised."""
+    from .config import EnvConfig
+    from .env import InspectionEnv
+    from .routes import replay_route
+
     env = InspectionEnv(city, 1, EnvConfig(one_building=one_building))
-    names = _route_names([p for p, _ in loaded])
     routes = []
-    for name, (p, poses) in zip(names, loaded):
+    for name, (p, poses) in zip(_route_names([p for p, _ in loaded]), loaded):
         if progress:
             progress(f"replay {name}")
         replay = replay_route(env, poses, source=str(p))
         routes.append(ReportRoute.from_replay(name, poses, replay, env, file=str(p)))
     return routes
+
+
+def replay_route_files(city: City, paths: Iterable[str | Path], *, one_building: bool = False) -> list[ReportRoute]:
+    """`replay_routes(city, read_route_files(city, paths))`: route CSVs as `ReportRoute`s."""
+    return replay_routes(city, read_route_files(city, paths), one_building=one_building)
 
 
 def _route_names(paths: list[Path]) -> list[str]:

@@ -19,7 +19,7 @@ import tyro
 from tqdm import tqdm
 
 from taichi_city.city import CityError, load_city
-from taichi_city.report import DEFAULT_SPEED_M_S, DEFAULT_TURN_S, ReportError, check_writable
+from taichi_city.report import DEFAULT_SPEED_M_S, DEFAULT_TURN_S, ReportError, check_writable, read_route_files
 
 
 @dataclass
@@ -54,7 +54,8 @@ def run(args: Args) -> int:
         raise ReportError(f"--turn-seconds must be >= 0, got {args.turn_seconds}")
     out = check_writable(args.out)
     city = load_city(args.city)
-    from taichi_city.report import compute_lower_bound, replay_route_files, write_report
+    loaded = read_route_files(city, args.route)  # bad files fail here, before Taichi starts
+    from taichi_city.report import compute_lower_bound, replay_routes, write_report
     from taichi_city.runtime import init_taichi
 
     with tqdm(total=len(args.route) + 3, desc="report", unit="stage", disable=None, leave=False) as bar:
@@ -66,7 +67,7 @@ def run(args: Args) -> int:
         bar.set_postfix_str("facade cells")
         city.cells  # noqa: B018  (built once, shared by the replay, the bound and the page)
         init_taichi(args.device)
-        routes = replay_route_files(city, args.route, one_building=args.one_building, progress=stage)
+        routes = replay_routes(city, loaded, one_building=args.one_building, progress=stage)
         stage("lower bound")
         bound = compute_lower_bound(city) if args.lower_bound else None
         stage("write")

@@ -306,7 +306,8 @@
       }
       for (const rt of d.routes) {
         const t = Math.min(state.time, rt.T - 1);
-        rt.line.visible = rt.drone.visible = rt.visible;
+        rt.drone.visible = rt.visible;
+        rt.line.visible = rt.visible && state.showPaths;
         rt.lineGeo.instanceCount = t;
         const p = 4 * t;
         rt.drone.position.set(rt.poses[p] + 0.5, rt.poses[p + 1] + 0.5, rt.poses[p + 2] + 0.5);
@@ -320,13 +321,15 @@
   // ---------------------------------------------------------------------------------------- page
 
   async function main() {
+    const t0 = performance.now();
     const d = await load();
+    const tLoaded = performance.now();
     const D = d.D, nCells = D.city.cells;
     const state = {
       time: 0, selected: -1, roofTint: false, playing: false, combined: new Float32Array(nCells), combinedChanged: true,
-      share: new Float32Array(d.nB), done: new Int32Array(d.nB), speed: D.speed_m_s, turn: D.turn_s, frames: 0,
+      showPaths: true, share: new Float32Array(d.nB), done: new Int32Array(d.nB), speed: D.speed_m_s, turn: D.turn_s, frames: 0,
     };
-    const hook = { ready: false, state, frames: 0, errors: [] };
+    const hook = { ready: false, state, frames: 0, timings: { decode_ms: tLoaded - t0 }, measure: location.hash.includes("measure") };
     window.report = hook;
 
     document.title = D.title;
@@ -345,6 +348,7 @@
     };
     try {
       view = buildScene(d, $("canvas-holder"), requestRender);
+      hook.timings.scene_ms = performance.now() - tLoaded;
     } catch (e) {
       showMessage("The 3D view needs WebGL 2, which this browser could not start (" + (e.message || e) + "). The figures and tables still work.");
       console.error(e);
@@ -530,6 +534,7 @@
     });
     $("path-colour").value = d.routes.length > 1 ? "route" : "time";
     $("path-colour").addEventListener("change", (ev) => { if (view) view.setPathColours(ev.target.value); requestRender(); });
+    $("show-paths").addEventListener("change", (ev) => { state.showPaths = ev.target.checked; requestRender(); });
     $("roof-tint").addEventListener("change", (ev) => { state.roofTint = ev.target.checked; changed(); });
     const pressed = (id) => { for (const b of ["view-oblique", "view-top"]) $(b).classList.toggle("on", b === id); };
     $("view-oblique").addEventListener("click", () => { if (view) view.views.oblique(); pressed("view-oblique"); });
@@ -542,6 +547,7 @@
     $("view-building").addEventListener("click", () => { if (view && state.selected >= 0) view.views.building(state.selected); });
 
     function draw(now) {
+      const start = performance.now();
       pending = false;
       if (state.playing) {
         const rate = Number($("rate").value) || Number(slider.max) / 20;
@@ -564,9 +570,16 @@
         state.combinedChanged = false;
         view.render();
       }
+      if (view && hook.measure) view.renderer.getContext().finish(); // the time below then includes the GPU's work
+      hook.timings.last_frame_ms = performance.now() - start;
       hook.frames = ++state.frames;
       if (state.playing) requestRender();
-      if (!hook.ready) { hook.ready = true; document.body.dataset.ready = "1"; }
+      if (!hook.ready) {
+        hook.ready = true;
+        hook.timings.first_frame_ms = hook.timings.last_frame_ms;
+        hook.timings.ready_ms = performance.now() - t0;
+        document.body.dataset.ready = "1";
+      }
     }
 
     recombine();
