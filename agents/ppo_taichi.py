@@ -36,8 +36,12 @@ from taichi_city.config import FINAL_STATS, REWARD_TERMS, EnvConfig
 from taichi_city.env import ACTIONS, STAT, StepOutputs
 from taichi_city.rl import distributed
 from taichi_city.rl.agent import Agent, Batch, UpdateConfig, compute_gae, make_optimizer, minibatch_plan, ppo_update
-from taichi_city.rl.curriculum import CityMix, Curriculum, load_building_order, load_manifest, one_city
-from taichi_city.rl.evaluation import EvaluationError, evaluate, layout_of, load_checkpoint
+from taichi_city.rl.checkpoint import (CheckpointError, SafeWriter, checkpoint_dict, claim_run_dir, load_checkpoint,
+                                       restore_resume_state, resume_run_dir, resume_state, run_name_of, sanitise,
+                                       save_checkpoint)
+from taichi_city.rl.checks import ArgsError, check_eval_args, check_train_args
+from taichi_city.rl.curriculum import CityMix, Curriculum, Stage, load_building_order
+from taichi_city.rl.evaluation import EvaluationError, evaluate
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -191,41 +195,25 @@ def env_config(args: Args) -> EnvConfig:
                      ray_elevations_deg=tuple(args.ray_elevations_deg), obs_preset=args.obs_preset)
 
 
-def save_checkpoint(path: Path, agent: Agent, optimizer, args: Args, cfg: EnvConfig, global_step: int,
-                    iteration: int, stage: int) -> None:
-    """Atomic write: a temporary file in the same folder, then rename."""
-    import os
-
-    state = {"agent": agent.state_dict(), "optimizer": optimizer.state_dict(), "global_step": global_step,
-             "iteration": iteration, "stage": stage, "args": dataclasses.asdict(args),
-             "env_config": dataclasses.asdict(cfg), "obs_layout": layout_of(cfg), "obs_dim": agent.obs_dim,
-             "n_actions": len(ACTIONS)}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
-def train(args: Args, world: distributed.World) -> dict:
-    """Train; returns the last statistics, the step reached and the timing split."""
-    from torch.utils.tensorboard import SummaryWriter
+def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
+    """Train through `stages` (the checked curriculum); returns the last statistics, the step reached and
+    the timing split."""
     from tqdm import tqdm
 
     device = torch.device(args.device)
     cfg = env_config(args)
-    manifest = Path(args.curriculum)
-    manifest = manifest if manifest.is_absolute() or manifest.exists() else ROOT / manifest
-    stages = one_city(args.city) if args.city else load_manifest(manifest, (".", ROOT))
     order = load_building_order(args.building_order)
     resume = load_checkpoint(args.resume, cfg) if args.resume else None
     curriculum = Curriculum(stages, resume["stage"] if resume else args.start_stage, args.local_num_envs,
                             args.curriculum_threshold, args.curriculum_min_episodes, device)
+    # the run folder: the resumed run's, or a new one claimed by rank 0 (unique even for runs started together)
     if resume:
-        args.run_name = resume["args"]["run_name"]
+        args.run_name = run_name_of(resume, args.resume)
+        run_dir = resume_run_dir(args.runs_dir, resume, args.resume) if world.main else Path(args.runs_dir) / args.run_name
     else:
-        city_name = Path(args.city).stem if args.city else Path(args.curriculum).stem
-        args.run_name = distributed.broadcast_object(f"{city_name}__{args.exp_name}__{args.seed}__{int(time.time())}")
-    run_dir = Path(args.runs_dir) / args.run_name
+        prefix = sanitise(f"{Path(args.city or args.curriculum).stem}__{args.exp_name}__{args.seed}")
+        args.run_name = distributed.broadcast_object(claim_run_dir(args.runs_dir, prefix).name if world.main else None)
+        run_dir = Path(args.runs_dir) / args.run_name
     ckpt_path = run_dir / "checkpoint.pt"
 
     env = CityMix(curriculum.current.cities, args.local_num_envs, cfg, args.device, order)
@@ -246,7 +234,7 @@ def train(args: Args, world: distributed.World) -> dict:
     distributed.broadcast_module(agent)  # every rank starts from rank 0's weights
     update_cfg = UpdateConfig.of(args)
 
-    writer = SummaryWriter(str(run_dir)) if world.main else None
+    writer = SafeWriter(run_dir) if world.main else None  # a full disk stops the logs, not the run
     if writer:
         writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
             f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()))
@@ -268,6 +256,14 @@ def train(args: Args, world: distributed.World) -> dict:
                         final=final_buf[t], pose=pose_scratch, cell=cell_scratch, final_obs=final_obs_buf[t])
             for t in range(T)]
     env.reset(obs_buf[0])
+    if resume and world.size == 1:  # the drones, generators and success record as they were (one process only)
+        restore_resume_state(resume, env, obs_buf[0], curriculum.success)
+
+    def save(path: Path) -> None:
+        """Rank 0 writes (atomically; a failed write is reported and training goes on)."""
+        if world.main:
+            exact = resume_state(env, obs_buf[0], curriculum.success) if world.size == 1 else None
+            save_checkpoint(path, checkpoint_dict(agent, optimizer, args, cfg, global_step, iteration, curriculum.stage, exact))
 
     # Ctrl-C, `kill -INT` (also for a background run, which starts with SIGINT ignored) and `kill -TERM`
     # ask every rank to stop after the current iteration (agreed on by an all-reduce) and save
@@ -351,18 +347,16 @@ def train(args: Args, world: distributed.World) -> dict:
         history.append((global_step, time.time(), dict(timer.total)))
 
         # curriculum and checkpoints
+        obs_buf[0].copy_(obs_buf[T])
         if advance:
-            if world.main:
-                save_checkpoint(run_dir / f"stage{curriculum.stage}.pt", agent, optimizer, args, cfg, global_step,
-                                iteration, curriculum.stage)
+            save(run_dir / f"stage{curriculum.stage}.pt")
             stage = curriculum.next_stage()
             if world.main:
                 tqdm.write(f"step {global_step:,}: success {rate:.2f} -> stage {curriculum.stage} {stage.name}")
             env = CityMix(stage.cities, N, cfg, args.device, order)
-            env.reset(obs_buf[T])
-        if world.main and (advance or iteration % args.checkpoint_every == 0):
-            save_checkpoint(ckpt_path, agent, optimizer, args, cfg, global_step, iteration, curriculum.stage)
-        obs_buf[0].copy_(obs_buf[T])
+            env.reset(obs_buf[0])
+        if advance or iteration % args.checkpoint_every == 0:
+            save(ckpt_path)
         if n_stop:
             stop_reason = "interrupted"
             break
@@ -371,9 +365,10 @@ def train(args: Args, world: distributed.World) -> dict:
         global_step -= args.batch_size
         print(f"stopping: the loss is not finite at iteration {iteration} (step {global_step:,}); "
               f"the last good checkpoint is kept at {ckpt_path}", file=sys.stderr)
-    elif world.main:
-        save_checkpoint(ckpt_path, agent, optimizer, args, cfg, global_step, iteration, curriculum.stage)
-        print(f"{stop_reason}: step {global_step:,}, stage {curriculum.stage}; checkpoint {ckpt_path}")
+    else:
+        save(ckpt_path)
+        if world.main:
+            print(f"{stop_reason}: step {global_step:,}, stage {curriculum.stage}; checkpoint {ckpt_path}")
     if writer:
         writer.close()
     return {"stop": stop_reason, "global_step": global_step, "stage": curriculum.stage, "timing": timer.total,
@@ -392,11 +387,12 @@ def main() -> None:
     args.batch_size = args.num_envs * args.num_steps
     args.minibatch_size = args.batch_size // max(args.num_minibatches, 1)
     args.num_iterations = math.ceil(args.total_timesteps / max(args.batch_size, 1))
-    if not args.eval and args.num_envs % world.size:
-        sys.exit(f"--num-envs {args.num_envs} is not divisible by the {world.size} processes")
-    if not args.eval and args.batch_size % (args.num_minibatches * world.size):
-        sys.exit(f"num_envs x num_steps = {args.batch_size} is not divisible by num_minibatches "
-                 f"{args.num_minibatches} x processes {world.size}")
+    try:  # every argument, folder, input file and the memory needed, before any work (one line each)
+        stages = [] if args.eval else check_train_args(args, ROOT, world.size)
+        if args.eval:
+            check_eval_args(args)
+    except (ArgsError, CheckpointError) as e:
+        sys.exit(str(e))
     random.seed(args.seed + world.rank)
     np.random.seed(args.seed + world.rank)
     torch.manual_seed(args.seed + world.rank)
@@ -410,9 +406,9 @@ def main() -> None:
             evaluate(args.checkpoint, args.city, args.episodes, args.out, stochastic=args.stochastic, device=args.device,
                      steps_per_cell=args.steps_per_cell, building_order=args.building_order, export=args.export,
                      export_pictures=args.export_pictures, progress=args.progress)
-        elif train(args, world)["stop"] == "nan":
+        elif train(args, world, stages)["stop"] == "nan":
             sys.exit(1)
-    except (CityError, EvaluationError) as e:
+    except (CityError, CheckpointError, EvaluationError) as e:
         sys.exit(str(e))
     finally:
         distributed.close()

@@ -92,7 +92,10 @@ def load_manifest(path: str | Path, roots: Sequence[str | Path] = (".",), data: 
                 raise ManifestError(f"{where}.city: must be a city file name")
             names = [stage["city"]]
         paths = tuple(_resolve(c, roots) for c in names)
-        cities = tuple(load_city(p) for p in paths)
+        try:
+            cities = tuple(load_city(p) for p in paths)
+        except CityError as e:
+            raise ManifestError(f"{where}: {e}") from None
         if "size" in stage and stage["size"] != list(cities[0].size):
             raise ManifestError(f"{where}.size: {stage['size']!r:.80} but {names[0]} is {list(cities[0].size)}")
         if "buildings" in stage and stage["buildings"] != len(cities[0].buildings):

@@ -17,9 +17,10 @@ import numpy as np
 import torch
 
 from ..city import City, load_city
-from ..config import FINAL_STATS, EnvConfig, RewardScales, observation_layout
-from ..env import ACTIONS, STAT, InspectionEnv, StepOutputs
+from ..config import FINAL_STATS, EnvConfig
+from ..env import ACTIONS, STAT, InspectionEnv
 from .agent import Agent
+from .checkpoint import env_config_from_dict, layout_of, load_checkpoint
 from .curriculum import load_building_order
 
 
@@ -27,57 +28,21 @@ class EvaluationError(Exception):
     """A checkpoint or city that cannot be flown, with a one-line message."""
 
 
-# ------------------------------------------------------------------------------------------ checkpoints
-
-
-def layout_of(cfg: EnvConfig) -> list[list]:
-    """The observation layout as plain data (kept in checkpoints and compared on load)."""
-    return [[name, s.start, s.stop] for name, s, _ in observation_layout(cfg)] + [
-        ["preset", cfg.obs_preset], ["rays", list(cfg.ray_azimuths_deg), list(cfg.ray_elevations_deg),
-                                     cfg.ray_range]]
-
-
-def env_config_from_dict(d: dict) -> EnvConfig:
-    """The EnvConfig a checkpoint was trained with (stored as `dataclasses.asdict`)."""
-    d = dict(d)
-    d["rewards"] = RewardScales(**d["rewards"])
-    for k in ("ray_azimuths_deg", "ray_elevations_deg"):
-        d[k] = tuple(d[k])
-    return EnvConfig(**d)
-
-
-def load_checkpoint(path: str | Path, cfg: EnvConfig | None = None) -> dict:
-    """Load with `weights_only=True`; refuse a checkpoint whose observation layout differs from `cfg`'s."""
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise EvaluationError(f"checkpoint {path} does not exist") from None
-    except Exception as e:  # noqa: BLE001 - truncated, foreign or malicious files: one line, never a traceback
-        raise EvaluationError(f"cannot read checkpoint {path}: {str(e).splitlines()[0][:200] if str(e) else type(e).__name__}") from None
-    if not isinstance(ckpt, dict) or not {"agent", "args", "env_config", "obs_layout"} <= ckpt.keys():
-        raise EvaluationError(f"{path} is not a checkpoint of agents/ppo_taichi.py (agent, args, env_config, "
-                              "obs_layout missing)")
-    if cfg is not None and ckpt["obs_layout"] != layout_of(cfg):
-        raise EvaluationError(
-            f"refusing checkpoint {path}: its observation layout {ckpt['obs_layout']} does not match this "
-            f"env config's {layout_of(cfg)}; train a new model or use the checkpoint's ray/preset settings")
-    return ckpt
+# ------------------------------------------------------------------------------------------ the policy
 
 
 def load_policy(path: str | Path, device: str = "cpu", steps_per_cell: int | None = None) -> tuple[Agent, EnvConfig]:
     """The checkpoint's policy (in eval mode on `device`) and the env config to fly it with: the
-    checkpoint's own (its observation layout), with `steps_per_cell` replaced when given."""
-    ckpt = load_checkpoint(path)
-    try:
-        cfg = env_config_from_dict(ckpt["env_config"])
-        if steps_per_cell is not None:
-            cfg = dataclasses.replace(cfg, steps_per_cell=steps_per_cell)
-        agent = Agent(ckpt["obs_dim"], len(ACTIONS), ckpt["args"]["hidden"], ckpt["args"]["layers"])
-        agent.load_state_dict(ckpt["agent"])
-    except (KeyError, TypeError, ValueError, RuntimeError) as e:
-        raise EvaluationError(f"checkpoint {path} does not fit this version: {str(e).splitlines()[0][:200]}") from None
+    checkpoint's own (its observation layout), with `steps_per_cell` replaced when given. Raises
+    `CheckpointError` for a file that is not a usable checkpoint."""
+    ckpt = load_checkpoint(path)  # checks the structure and the networks' shapes
+    cfg = env_config_from_dict(ckpt["env_config"], path)
+    if steps_per_cell is not None:
+        cfg = dataclasses.replace(cfg, steps_per_cell=steps_per_cell)
     if ckpt["obs_layout"] != layout_of(cfg):
         raise EvaluationError(f"refusing checkpoint {path}: its stored observation layout does not match its own env config")
+    agent = Agent(ckpt["agent"]["actor.0.weight"].shape[1], len(ACTIONS), ckpt["args"]["hidden"], ckpt["args"]["layers"])
+    agent.load_state_dict(ckpt["agent"])
     return agent.to(device).eval(), cfg
 
 
@@ -156,7 +121,8 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
     and (with `export`) coverage_XX/ into `out`; return the summary. Taichi must be started.
 
     `steps_per_cell`: the episode budget (None: the checkpoint's); `building_order`: a file or a list.
-    Raises `EvaluationError` (checkpoint), `CityError` (city) or `ManifestError` (order file).
+    Raises `CheckpointError` (checkpoint), `CityError` (city), `ManifestError` (order file) or
+    `EvaluationError` (a checkpoint that does not fit the city).
     """
     from ..routes import write_route_csv
 
