@@ -14,14 +14,16 @@ The rules, in the order they are applied (the README lists them with the figures
 4. Coordinates become local metres, x east and y north, in the `LocalFrame` (transverse Mercator, pyproj)
    about the field's (0, 0) corner `origin_lonlat`; vertices under 1 cm apart are merged and every vertex
    is snapped to the centimetre (shapely `remove_repeated_points`, `set_precision`).
-5. `--size` clips the footprints to a field of that size centred on them; `max_height` cuts every building
+5. `--size` clips the footprints to a field of that size centred on `--start` (or on the footprints);
+   `max_height` cuts every building
    at that altitude. The field's extent is checked against the voxel budget before anything is rasterised.
 6. An outline (a feature without `building:part`) that holds `building:part` features is replaced by its
    parts, as in OSM's Simple 3D Buildings; what no part covers stays at the outline's height.
 7. Overlaps, taken from the tallest building down: where two solids overlap in plan and in height, the
    taller keeps the overlap and the lower one loses it (the union of the two solids); a building inside
-   a lower one that starts above the ground (a tower's part on a podium) is stacked on the lower one's roof
-   instead. A building left with nothing is merged into the other. Pieces under `SLIVER_M2` are dropped.
+   a lower one that starts above it (a tower's part on a podium) is stacked on the lower one's roof instead,
+   and one that fits under a higher one's bottom is cut there. A building left with nothing is merged into
+   the other. Pieces under `SLIVER_M2` are dropped.
 8. Polygons covering no 1 m voxel centre are dropped; pairs of buildings closer than 1 m (but not touching)
    are noted, as their voxels close the gap.
 """
@@ -30,6 +32,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -161,8 +164,9 @@ class _Report:
             raise GeoJSONError(f"{self.source}: {line} (--strict refuses at the first problem)", self.notes)
         self.notes.append(Note(kind, line))
 
-    def fail(self, text: str) -> None:
-        raise GeoJSONError(f"{self.source}: {text}", self.notes)
+    def fail(self, text: str, explained_by_notes: bool = False) -> None:
+        """Stop the import; the notes so far go with the error only when they explain it."""
+        raise GeoJSONError(f"{self.source}: {text}", self.notes if explained_by_notes else None)
 
 
 def city_from_geojson(
@@ -181,7 +185,8 @@ def city_from_geojson(
 ) -> tuple[dict[str, Any], list[Note]]:
     """The city dict of a FeatureCollection (validated by `city_from_dict`) and the notes of the import.
 
-    `size` (x, y, z metres) fixes the field, centred on the footprints, and clips what crosses its edge;
+    `size` (x, y, z metres) fixes the field, centred on `start` if given, else on the footprints, and clips what
+    crosses its edge;
     `start` is the drone's start as (lon, lat) or (lon, lat, altitude metres), default the field's corner;
     `max_height` cuts buildings at that altitude (and sets the ceiling with `headroom` unless `size` does).
     """
@@ -201,7 +206,7 @@ def city_from_geojson(
     solids = _read_features(features, default_height, rep)
     solids = _drop_duplicates(solids, rep)
     if not solids:
-        rep.fail(f"none of the {len(features)} features is a usable building polygon; nothing to import")
+        rep.fail(f"none of the {len(features)} features is a usable building polygon; nothing to import", explained_by_notes=True)
 
     if max_height is not None:
         if all(s.top > max_height for s in solids):
@@ -219,6 +224,11 @@ def city_from_geojson(
     tallest = max(s.top for s in solids)
     if size is not None:
         mid = (lo + hi) / 2
+        if start is not None and len(start) in (2, 3):
+            try:
+                mid = np.array(centre.to_local(*check_lonlat(start[0], start[1], "--start")), dtype=float)
+            except GeoError as e:
+                rep.fail(str(e))
         corner = np.floor(mid - np.array(size[:2]) / 2)
         field_xy = np.array(size[:2], dtype=float)
     else:
@@ -239,13 +249,13 @@ def city_from_geojson(
         if any(s.top > ceiling_top for s in solids):
             solids = _cap_height(solids, ceiling_top, rep, why=f"the --size ceiling {size[2]} m")
     if not solids:
-        rep.fail("no building is left inside the field; nothing to import")
+        rep.fail("no building is left inside the field; nothing to import", explained_by_notes=True)
 
     solids = _replace_outlines_by_parts(solids, rep)
     solids = _resolve_overlaps(solids, rep)
     buildings, owners = _footprints(solids, rep)
     if not buildings:
-        rep.fail("no polygon covers a 1 m voxel centre; nothing to import")
+        rep.fail("no polygon covers a 1 m voxel centre; nothing to import", explained_by_notes=True)
     buildings, owners = _drop_voxel_conflicts(buildings, owners, rep)
     _note_gaps(buildings, owners, rep)
 
@@ -269,8 +279,10 @@ def city_from_geojson(
     try:
         city_from_dict(city, source=source)
     except CityError as e:
-        where = f" ({owners[e.building].label})" if e.building is not None else ""
-        raise GeoJSONError(f"{e}{where}", rep.notes) from None
+        inside = re.search(r"inside building (\d+)$", str(e))
+        building = int(inside.group(1)) if inside else e.building
+        where = f" ({owners[building].label})" if building is not None else ""
+        raise GeoJSONError(f"{e}{where}") from None
     return city, rep.notes
 
 
@@ -348,30 +360,15 @@ def _read_features(features: list, default_height: int, rep: _Report) -> list[_S
         bottom = _measure(props, (("min_height", 1.0), ("building:min_level", LEVEL_HEIGHT_M)), label, rep)
         top_m = max(1, math.floor(top + 0.5)) if top is not None else default_height
         bottom_m = math.floor(bottom + 0.5) if bottom is not None else 0
-        if bottom_m >= top_m and top is not None and bottom is not None and top > bottom:
+        if bottom_m >= top_m and top is not None and bottom is not None and top >= bottom:
             top_m = bottom_m + 1
             rep.note("height", label, f"from {bottom:g} to {top:g} m, under 1 m once rounded; kept 1 m thick")
-        elif bottom_m >= top_m and _levels_only(props):
-            # Simple 3D Buildings counts building:levels from the ground; a part tagged with no more levels
-            # than its building:min_level means its own levels, above the skipped ones.
-            top_m = bottom_m + max(1, math.floor(top + 0.5))
-            rep.note("height", label, f"building:levels {props['building:levels']} is not above building:min_level "
-                     f"{props['building:min_level']}; read as levels above it (top {top_m} m)")
         if bottom_m >= top_m:
             rep.note("skipped", label, f"skipped: it starts at {bottom_m} m, not below its top {top_m} m")
             continue
         part = props.get("building:part") not in (None, "no", False)
         out.append(_Solid(n, label, geom, top_m, bottom_m, part))
     return out
-
-
-def _levels_only(props: dict) -> bool:
-    """Whether the top and the bottom both come from levels (no usable height or min_height)."""
-    def usable(key: str) -> bool:
-        value = _number(props.get(key))
-        return value is not None and value > 0
-    return usable("building:levels") and usable("building:min_level") and not usable("height") \
-        and not usable("min_height")
 
 
 def _geometry(geometry: Any, label: str, rep: _Report) -> Any:
@@ -583,6 +580,11 @@ def _resolve_overlaps(solids: list[_Solid], rep: _Report) -> list[_Solid]:
                 else:
                     rep.note("stacked", p.label, f"stands inside {s.label}: its bottom is raised to that roof, "
                              f"{s.top} m")
+                continue
+            if p.bottom > s.bottom and shapely.difference(s.geom, p.geom).area < SLIVER_M2:
+                s.top = p.bottom
+                rep.note("stacked", s.label, f"stands under {p.label}: its top is lowered to that bottom, "
+                         f"{p.bottom} m")
                 continue
             s.geom = _polygonal(shapely.difference(s.geom, p.geom))
             if s.geom.area < SLIVER_M2:

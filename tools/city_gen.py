@@ -79,8 +79,8 @@ class Args:
         metavar="X Y Z", help_behavior_hint=_hint(f"{' '.join(map(str, DEFAULTS.size))}; with --from-geojson "
                                                   f"the footprints' extent"))] = None
     """field size in metres (Z must leave at least 1 m above the tallest building). With --from-geojson: a field
-    of X by Y centred on the footprints (those crossing its edge are clipped, those outside dropped, each with
-    a note) and a ceiling of Z"""
+    of X by Y centred on --start if given, else on the footprints (those crossing its edge are clipped, those
+    outside dropped, each with a note), and a ceiling of Z"""
     seed: int = DEFAULTS.seed
     """random seed (at least 0): same options and seed, same file"""
     style: Style = DEFAULTS.style

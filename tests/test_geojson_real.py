@@ -1,0 +1,314 @@
+"""The forgiving GeoJSON import on real OSM extracts (cities/geojson/) and on hand-made flawed files: each
+problem is a note naming the feature, file-level problems are one line without a traceback."""
+
+from __future__ import annotations
+
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import shapely
+from pyproj import Geod
+from shapely.geometry import Polygon
+
+from taichi_city.city import EMPTY, city_from_dict, load_city
+from taichi_city.citygen import dumps_rows
+from taichi_city.facades import build_facade_cells
+from taichi_city.geojson import GeoJSONError, city_from_geojson, load_geojson, summarize
+
+ROOT = Path(__file__).resolve().parents[1]
+GEOJSON = ROOT / "cities" / "geojson"
+EXTRACTS = ("helsinki_centre", "kotka", "kirchberg_iller", "west_oakland")
+TOOL = ROOT / "tools" / "city_gen.py"
+
+LON0, LAT0 = 24.94, 60.17
+# Metres per degree here, from geodesics, to place test squares (the import itself uses LocalFrame).
+M_PER_DEG_LAT = Geod(ellps="WGS84").inv(LON0, LAT0, LON0, LAT0 + 1e-3)[2] * 1e3
+M_PER_DEG_LON = Geod(ellps="WGS84").inv(LON0, LAT0, LON0 + 1e-3, LAT0)[2] * 1e3
+
+
+def rect(x: float, y: float, w: float, d: float) -> list[list[float]]:
+    """A closed lon/lat ring of a w x d metre rectangle whose south-west corner is x, y metres from LON0, LAT0."""
+    pts = [(x, y), (x + w, y), (x + w, y + d), (x, y + d), (x, y)]
+    return [[LON0 + px / M_PER_DEG_LON, LAT0 + py / M_PER_DEG_LAT] for px, py in pts]
+
+
+def feature(ring: list, fid: str, **props) -> dict:
+    return {"type": "Feature", "id": fid, "properties": props, "geometry": {"type": "Polygon", "coordinates": [ring]}}
+
+
+def fc(*features: dict) -> dict:
+    return {"type": "FeatureCollection", "features": list(features)}
+
+
+def run_tool(*args: str, limit_bytes: int | None = None) -> subprocess.CompletedProcess:
+    def limit():
+        if limit_bytes:
+            resource.setrlimit(resource.RLIMIT_AS, (limit_bytes, limit_bytes))
+    return subprocess.run([sys.executable, str(TOOL), *args], capture_output=True, text=True, cwd=ROOT, timeout=120,
+                          preexec_fn=limit)
+
+
+def one_line_error(r: subprocess.CompletedProcess, *words: str) -> str:
+    assert r.returncode == 1, r.stderr
+    assert "Traceback" not in r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    for w in words:
+        assert w in lines[0], lines[0]
+    return lines[0]
+
+
+def polygons(city: dict) -> list[Polygon]:
+    return [Polygon(b["footprint"], b.get("holes", [])) for b in city["buildings"]]
+
+
+# ------------------------------------------------------------------------------------------ real extracts
+
+
+@pytest.fixture(scope="module")
+def imported() -> dict[str, tuple[dict, list, dict]]:
+    out = {}
+    for name in EXTRACTS:
+        data = load_geojson(GEOJSON / f"{name}.geojson")
+        city, notes = city_from_geojson(data, name, str(GEOJSON / f"{name}.geojson"))
+        out[name] = (data, city, notes)
+    return out
+
+
+@pytest.mark.parametrize("name", EXTRACTS)
+def test_extract_imports_in_one_run_to_the_bundled_city(imported, name):
+    data, city, notes = imported[name]
+    assert data["license"].startswith("ODbL") and data["osm_data_as_of"][:2] == "20" and data["source"]
+    assert dumps_rows(city) == (GEOJSON / f"{name}.json").read_text()
+    assert (GEOJSON / f"{name}.png").is_file()
+    assert (GEOJSON / f"{name}.notes.txt").read_text() == "".join(f"note: {n}\n" for n in notes)
+    loaded = load_city(GEOJSON / f"{name}.json")
+    assert len(loaded.buildings) == len(city["buildings"]) >= 20
+    # Every note names its feature by index (and OSM id) and says what happened and why.
+    for note in notes:
+        assert str(note).startswith("features[") and ("(id 'way/" in str(note) or "(id 'relation/" in str(note))
+        assert note.kind in summarize(notes)
+    # The buildings written are disjoint in plan wherever their heights overlap.
+    geoms = polygons(city)
+    tree = shapely.STRtree(geoms)
+    for a, b in zip(*tree.query(geoms, predicate="intersects")):
+        if a < b:
+            ba, bb = city["buildings"][a], city["buildings"][b]
+            if ba.get("bottom", 0) < bb["height"] and bb.get("bottom", 0) < ba["height"]:
+                assert geoms[a].intersection(geoms[b]).area < 1e-6
+
+
+def test_readme_table_lists_each_extract_with_its_notes(imported):
+    readme = (ROOT / "README.md").read_text()
+    for name, (data, city, notes) in imported.items():
+        row = next((line for line in readme.splitlines() if line.startswith(f"| `cities/geojson/{name}.geojson`")),
+                   None)
+        assert row is not None, name
+        cells = [c.strip() for c in row.split("|")]
+        assert cells[2].split()[0] == str(len(data["features"])) and cells[3] == str(len(city["buildings"]))
+        counts = ", ".join(f"{kind} {n}" for kind, n in summarize(notes).items()) or "none"
+        assert cells[4] == counts, (name, cells[4], counts)
+
+
+def test_helsinki_parts_start_above_the_ground_and_have_facade_cells(imported):
+    _, city, notes = imported["helsinki_centre"]
+    assert sum(n.kind == "parts" for n in notes) >= 20
+    raised = [b for b in city["buildings"] if b.get("bottom", 0) > 0]
+    assert len(raised) >= 10
+    c = city_from_dict(city)
+    grid = c.voxelize()
+    cells = build_facade_cells(grid, c.cell)
+    k = city["buildings"].index(raised[0])
+    fp = c.buildings[k].footprint
+    i, j = fp.columns()[0]
+    assert grid[i, j, fp.bottom] == k and (grid[i, j, fp.bottom - 1] != k)
+    assert ((cells.building == k) & (cells.row * c.cell[1] >= fp.bottom)).any()
+
+
+# ------------------------------------------------------------------------------------------ flawed files
+
+
+def test_every_problem_is_noted_in_one_pass_and_the_rest_imported():
+    point = {"type": "Feature", "id": "p", "properties": {}, "geometry": {"type": "Point", "coordinates": [LON0, LAT0]}}
+    data = fc(
+        feature(rect(0, 0, 10, 10), "ok", height=9),
+        point,
+        feature(rect(20, 0, 10, 10), "h0", height=0, **{"building:levels": 4}),
+        feature(rect(40, 0, 10, 10), "l0", **{"building:levels": "0"}),
+        feature(rect(60, 0, 10, 10), "dup", height=6),
+        feature(rect(60, 0, 10, 10), "dup", height=6),
+        feature(rect(0, 30, 10, 10), "huge", height=10 ** 400),
+        feature(rect(20, 30, 10, 10), "nan", height=float("nan"), **{"building:levels": "x"}),
+    )
+    city, notes = city_from_geojson(data, "t", "t.geojson", default_height=7)
+    text = [str(n) for n in notes]
+    assert "features[1] (id 'p'): skipped: geometry type 'Point' is not a Polygon or MultiPolygon" in text
+    assert any(t.startswith("features[2] (id 'h0'): property height 0") for t in text)
+    assert any(t.startswith("features[3] (id 'l0'): property building:levels '0'") for t in text)
+    assert "features[5] (id 'dup'): dropped: an exact duplicate of features[4] (id 'dup')" in text
+    assert any(t.startswith("features[6] (id 'huge'): property height") for t in text)
+    assert sum(t.startswith("features[7] (id 'nan')") for t in text) == 2  # height and levels
+    heights = [b["height"] for b in city["buildings"]]
+    assert heights == [9, 12, 7, 6, 7, 7]  # h0 falls back to 4 levels; l0, huge and nan to the default
+    with pytest.raises(GeoJSONError, match=r"t.geojson: features\[1\] \(id 'p'\): .*--strict"):
+        city_from_geojson(data, "t", "t.geojson", strict=True)
+
+
+def test_overlaps_are_resolved_by_the_stated_rule():
+    data = fc(
+        feature(rect(0, 0, 20, 10), "low", height=6),
+        feature(rect(15, 0, 20, 10), "high", height=20),  # overlaps low by 5 x 10 m
+        feature(rect(50, 0, 30, 30), "block", height=10),
+        feature(rect(60, 10, 8, 8), "inner_tall", height=30),  # inside block, taller: block gets a hole
+        feature(rect(52, 2, 4, 4), "inner_low", height=5),  # inside block, lower: merged into it
+        feature(rect(0, 40, 10, 10), "a", height=8),
+        feature(rect(9.95, 40, 10, 10), "b", height=8),  # a 0.05 m x 10 m sliver of overlap
+    )
+    city, notes = city_from_geojson(data, "t", "t.geojson")
+    kinds = {str(n).split(":")[0]: n.kind for n in notes}
+    assert kinds["features[0] (id 'low')"] == "overlap" and kinds["features[4] (id 'inner_low')"] == "merged"
+    assert kinds["features[2] (id 'block')"] == "overlap"
+    assert "a sliver under 1 m2" in next(str(n) for n in notes if "(id 'a')" in str(n).split(":")[0]
+                                          or "(id 'b')" in str(n).split(":")[0])
+    geoms = polygons(city)
+    assert len(geoms) == 6
+    for i in range(len(geoms)):
+        for j in range(i + 1, len(geoms)):
+            assert geoms[i].intersection(geoms[j]).area < 1e-6
+    by_height = {b["height"]: g for b, g in zip(city["buildings"], geoms) if b["height"] in (6, 20, 30)}
+    assert abs(by_height[20].area - 200) < 1 and abs(by_height[6].area - 150) < 1
+    block = next(b for b in city["buildings"] if b["height"] == 10)
+    assert len(block["holes"]) == 1
+    city_from_dict(city)  # no shared voxels
+    with pytest.raises(GeoJSONError, match="overlaps"):
+        city_from_geojson(data, "t", "t.geojson", strict=True)
+
+
+def test_near_duplicate_vertices_are_cleaned_before_rounding():
+    ring = rect(0, 0, 12, 12)
+    close = [ring[1][0] + 0.004 / M_PER_DEG_LON, ring[1][1] + 0.003 / M_PER_DEG_LAT]  # 5 mm from a corner
+    ring = ring[:2] + [close] + ring[2:]
+    city, notes = city_from_geojson(fc(feature(ring, "v", height=5)), "t", "t.geojson")
+    assert notes == [] and len(city["buildings"][0]["footprint"]) == 4
+
+
+def test_tiny_gaps_are_noted():
+    data = fc(feature(rect(0, 0, 10, 10), "w", height=8), feature(rect(10.4, 0, 10, 10), "e", height=8),
+              feature(rect(0, 10, 9, 10), "touching", height=8))
+    city, notes = city_from_geojson(data, "t", "t.geojson")
+    assert [n.kind for n in notes] == ["gap"]
+    assert str(notes[0]).startswith("features[0] (id 'w'): 0.40 m from features[1] (id 'e'), under 1 m")
+
+
+def test_a_tower_part_stands_on_its_podium():
+    data = fc(
+        feature(rect(0, 0, 40, 30), "outline", building="yes", height=60),
+        feature(rect(0, 0, 40, 30), "podium", **{"building:part": "yes", "height": 10}),
+        feature(rect(10, 10, 12, 12), "tower", **{"building:part": "yes", "height": 60, "min_height": 10}),
+        feature(rect(28, 5, 8, 8), "annex", **{"building:part": "yes", "height": 16, "building:min_level": 1}),
+    )
+    city, notes = city_from_geojson(data, "t", "t.geojson")
+    text = [str(n) for n in notes]
+    assert text[0] == "features[0] (id 'outline'): outline replaced by its 3 building:part(s); the parts cover all of it"
+    assert any(t.startswith("features[3] (id 'annex'): stands inside features[1] (id 'podium'): its bottom is "
+                            "raised to that roof, 10 m") for t in text)
+    entries = sorted((b.get("bottom", 0), b["height"]) for b in city["buildings"])
+    assert entries == [(0, 10), (10, 16), (10, 60)]
+    c = city_from_dict(city)
+    grid = c.voxelize()
+    tower = next(k for k, b in enumerate(city["buildings"]) if b["height"] == 60)
+    podium = next(k for k, b in enumerate(city["buildings"]) if b["height"] == 10)
+    i, j = c.buildings[tower].footprint.columns()[0]
+    assert grid[i, j, 9] == podium and grid[i, j, 10] == tower and grid[i, j, 60] == EMPTY
+    cells = build_facade_cells(grid, c.cell)
+    assert ((cells.building == tower) & (cells.row * c.cell[1] >= 10)).sum() > 0
+    assert city_from_geojson(data, "t", "t.geojson", strict=True)[0] == city  # parts are no problem
+
+
+def test_a_self_intersecting_ring_is_repaired_with_its_reason():
+    bowtie = rect(0, 0, 10, 10)
+    bowtie[1], bowtie[2] = bowtie[2], bowtie[1]
+    city, notes = city_from_geojson(fc(feature(bowtie, "bow", height=5), feature(rect(30, 0, 8, 8), "ok")),
+                                    "t", "t.geojson")
+    assert notes[0].kind == "repaired" and "Self-intersection" in str(notes[0])
+    assert len(city["buildings"]) >= 2
+
+
+def test_max_height_cuts_and_sets_the_ceiling():
+    data = fc(feature(rect(0, 0, 10, 10), "tower", height=320), feature(rect(30, 0, 10, 10), "house", height=9))
+    city, notes = city_from_geojson(data, "t", "t.geojson", max_height=120, headroom=10)
+    assert [b["height"] for b in city["buildings"]] == [120, 9] and city["size"][2] == 130
+    assert str(notes[0]) == "features[0] (id 'tower'): clipped from 320 m to 120 m (--max-height 120 m)"
+    with pytest.raises(GeoJSONError, match=r"--max-height 5 m is below every building \(the lowest roof is 9 m\)"):
+        city_from_geojson(data, "t", "t.geojson", max_height=5)
+
+
+def test_size_and_start_place_the_field():
+    data = fc(feature(rect(0, 0, 10, 10), "a", height=9), feature(rect(200, 0, 10, 10), "far", height=9))
+    start = (LON0 + 20 / M_PER_DEG_LON, LAT0 + 5 / M_PER_DEG_LAT, 3.2)
+    city, notes = city_from_geojson(data, "t", "t.geojson", size=(120, 60, 30), start=start)
+    assert city["size"] == [120, 60, 30] and len(city["buildings"]) == 1
+    assert [n.kind for n in notes] == ["outside"] and "(id 'far')" in str(notes[0])
+    sx, sy, sz = city_from_dict(city).start_voxel
+    assert abs(sx - 60) <= 1 and abs(sy - 30) <= 1 and sz == 3  # the field is centred on the start
+    a = np.array(city["buildings"][0]["footprint"]).min(axis=0)
+    assert np.allclose(a, (sx + 0.5 - 20, sy + 0.5 - 5), atol=0.6)  # 20 m west and 5 m south of the start
+    with pytest.raises(GeoJSONError, match="--start .* outside it along x"):
+        city_from_geojson(data, "t", "t.geojson", start=(LON0 + 0.01, LAT0))
+    with pytest.raises(GeoJSONError, match="inside building 0 .*id 'a'"):
+        city_from_geojson(data, "t", "t.geojson", start=(LON0 + 5 / M_PER_DEG_LON, LAT0 + 5 / M_PER_DEG_LAT))
+
+
+def test_a_50_km_polygon_fails_fast_in_bounded_memory_or_is_clipped(tmp_path):
+    big = tmp_path / "big.geojson"
+    big.write_text(json.dumps(fc(feature(rect(0, 0, 50_000, 50_000), "huge", height=20),
+                                 feature(rect(-100, -100, 10, 10), "small", height=5))))
+    out = tmp_path / "big.json"
+    t0 = time.monotonic()
+    r = run_tool("--from-geojson", str(big), "-o", str(out), limit_bytes=3 * 2**30)
+    line = one_line_error(r, str(big), "features[0] (id 'huge') alone is 50,", "--size")
+    assert time.monotonic() - t0 < 60 and not out.exists(), line
+    clipped, notes = city_from_geojson(load_geojson(big), "b", str(big), size=(300, 300, 40))
+    assert clipped["size"] == [300, 300, 40] and {n.kind for n in notes} <= {"clipped", "outside"}
+    assert any("features[0] (id 'huge'): clipped to the 300 x 300 m field" in str(n) for n in notes)
+
+
+@pytest.mark.parametrize("content, words", [
+    (b"\x89PNG\r\n\x1a\n\0\0\0\rIHDR" + bytes(range(256)), ("binary data", "UTF-8")),
+    ('{"type": "FeatureCollection", "features": [], "name": "Caf\u00e9"}'.encode("latin-1"), ("not UTF-8 text",)),
+    (b"[" * 200_000 + b"]" * 200_000, ("nested too deeply",)),
+    (b"", ("not valid JSON",)),
+])
+def test_unreadable_files_give_one_line(tmp_path, content, words):
+    bad = tmp_path / "bad.geojson"
+    bad.write_bytes(content)
+    one_line_error(run_tool("--from-geojson", str(bad), "-o", str(tmp_path / "c.json")), str(bad), *words)
+
+
+def test_cli_prints_notes_then_a_summary_and_refuses_bad_arguments(tmp_path):
+    src = tmp_path / "d.geojson"
+    src.write_text(json.dumps(fc(feature(rect(0, 0, 10, 10), "a", height=0), feature(rect(10.5, 0, 9, 9), "b", height=12))))
+    out = tmp_path / "d.json"
+    west = str(LON0 - 5 / M_PER_DEG_LON)
+    r = run_tool("--from-geojson", str(src), "-o", str(out), "--max-height", "10", "--start", west, str(LAT0))
+    assert r.returncode == 0, r.stderr
+    assert "note: features[0] (id 'a'): property height 0" in r.stderr and "0.50 m from" in r.stderr
+    assert "2 features, notes: height 1, clipped 1, gap 1" in r.stdout
+    assert load_city(out).size[2] == 20
+    one_line_error(run_tool("--from-geojson", str(src), "-o", str(out), "--max-height", "7"), "below every building")
+    one_line_error(run_tool("--from-geojson", str(src), "-o", str(out), "--strict"), "--strict", "(id 'a')")
+    one_line_error(run_tool("-o", str(out), "--seed", "-1"), "--seed must be at least 0")
+    one_line_error(run_tool("--from-geojson", str(src), "-o", str(out), "--start", "1"), "LON LAT [ALT]")
+    one_line_error(run_tool("--from-geojson", str(src), "-o", str(out), "--start", "500", "10"), "outside WGS84")
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me")
+    link = tmp_path / "link.json"
+    link.symlink_to(victim)
+    one_line_error(run_tool("--from-geojson", str(src), "-o", str(link)), "symbolic link")
+    assert victim.read_text() == "keep me"
