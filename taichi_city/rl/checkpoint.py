@@ -417,6 +417,15 @@ def _env_fields(env: Any) -> dict[str, Any]:
             if isinstance(f, ti.Field) and len(f.shape) >= 1 and f.shape[0] == env.num_envs}
 
 
+def _numpy_shape(f: Any) -> tuple[int, ...]:
+    """The shape of `f.to_numpy()`: the field's shape, then a vector's or matrix's own."""
+    import taichi as ti
+
+    if isinstance(f, ti.MatrixField):
+        return tuple(f.shape) + ((f.n,) if f.ndim == 1 else (f.n, f.m))
+    return tuple(f.shape)
+
+
 def resume_state(env: Any, next_obs: torch.Tensor, success: Any = None) -> dict:
     """What an exact resume needs besides weights and optimiser, taken at an iteration boundary: the
     generator states, each env's per-drone Taichi state, the next rollout's first observation and the
@@ -452,7 +461,7 @@ def restore_resume_state(ckpt: dict, env: Any, next_obs: torch.Tensor, success: 
     fields = [_env_fields(part) for part in parts]
     fits = (isinstance(envs, list) and len(envs) == len(parts)
             and all(isinstance(saved, dict) and saved.keys() == have.keys()
-                    and all(tuple(saved[k].shape) == tuple(have[k].shape) for k in have)
+                    and all(tuple(saved[k].shape) == _numpy_shape(have[k]) for k in have)
                     for saved, have in zip(envs, fields))
             and isinstance(state.get("next_obs"), torch.Tensor) and state["next_obs"].shape == next_obs.shape)
     if not fits:
