@@ -10,7 +10,8 @@ The rules, in the order they are applied (the README lists them with the figures
 2. An exact duplicate (same geometry, heights and `building:part` as an earlier feature) is dropped.
 3. Heights: the top is `height` (metres), else `building:levels` x `LEVEL_HEIGHT_M`, else the default; the
    bottom is `min_height`, else `building:min_level` x `LEVEL_HEIGHT_M`, else 0. A value that is zero,
-   negative or not a number counts as missing (with a note). Both are rounded to whole metres.
+   negative or not a number counts as missing (with a note). Both are rounded to whole metres; a part
+   thinner than 1 m is kept 1 m thick, one with a bottom but no top is one storey thick.
 4. Coordinates become local metres, x east and y north, in the `LocalFrame` (transverse Mercator, pyproj)
    about the field's (0, 0) corner `origin_lonlat`; vertices under 1 cm apart are merged and every vertex
    is snapped to the centimetre (shapely `remove_repeated_points`, `set_precision`).
@@ -40,9 +41,10 @@ from typing import Any
 import numpy as np
 import shapely
 from shapely.geometry import MultiPolygon, Polygon, box
+from tqdm import tqdm
 
 from .city import DEFAULT_FOOTPRINT_HEIGHT_M, EDGE_MARGIN_M, MAX_VOXELS, CityError, Footprint, city_from_dict
-from .citygen import DEFAULT_MARGIN_M
+from .citygen import DEFAULT_MARGIN_M, PROGRESS_MIN_BUILDINGS
 from .geo import GeoError, LocalFrame, check_lonlat
 
 LEVEL_HEIGHT_M = 3.0
@@ -360,7 +362,10 @@ def _read_features(features: list, default_height: int, rep: _Report) -> list[_S
         bottom = _measure(props, (("min_height", 1.0), ("building:min_level", LEVEL_HEIGHT_M)), label, rep)
         top_m = max(1, math.floor(top + 0.5)) if top is not None else default_height
         bottom_m = math.floor(bottom + 0.5) if bottom is not None else 0
-        if bottom_m >= top_m and top is not None and bottom is not None and top >= bottom:
+        if bottom_m >= top_m and top is None:
+            top_m = bottom_m + int(LEVEL_HEIGHT_M)
+            rep.note("height", label, f"no height above its bottom {bottom_m} m; one storey assumed (top {top_m} m)")
+        elif bottom_m >= top_m and top is not None and bottom is not None and top >= bottom:
             top_m = bottom_m + 1
             rep.note("height", label, f"from {bottom:g} to {top:g} m, under 1 m once rounded; kept 1 m thick")
         if bottom_m >= top_m:
@@ -387,10 +392,10 @@ def _geometry(geometry: Any, label: str, rep: _Report) -> Any:
         return None
     polygons = []
     for p, polygon in enumerate(coords if kind == "MultiPolygon" else [coords]):
-        where = f"polygon {p} " if kind == "MultiPolygon" else ""
+        where = f" polygon {p} of the MultiPolygon" if kind == "MultiPolygon" else ""
         problem = _rings_problem(polygon)
         if problem:
-            rep.note("skipped", label, f"skipped {where}of the {kind}: {problem}")
+            rep.note("skipped", label, f"skipped{where}: {problem}")
             continue
         rings = [[(float(c[0]), float(c[1])) for c in ring] for ring in polygon]
         polygons.append(Polygon(rings[0], rings[1:]))
@@ -557,6 +562,8 @@ def _replace_outlines_by_parts(solids: list[_Solid], rep: _Report) -> list[_Soli
 def _resolve_overlaps(solids: list[_Solid], rep: _Report) -> list[_Solid]:
     """Make the solids disjoint, tallest first: the taller keeps an overlap (see the module's rule 7)."""
     order = sorted(range(len(solids)), key=lambda k: (-solids[k].top, -solids[k].geom.area, solids[k].n))
+    if len(order) >= PROGRESS_MIN_BUILDINGS:
+        order = tqdm(order, desc="overlaps", unit="building", leave=False)
     start_geoms = [s.geom for s in solids]  # plans only shrink from here, so these find every candidate
     tree = shapely.STRtree(start_geoms)
     placed = np.zeros(len(solids), dtype=bool)
@@ -608,7 +615,8 @@ def _coords(ring: Any) -> list[list[float]]:
 
 def _footprints(solids: list[_Solid], rep: _Report) -> tuple[list[dict], list[_Solid]]:
     buildings, owners = [], []
-    for s in solids:
+    for s in tqdm(solids, desc="rasterising", unit="building", leave=False,
+                  disable=len(solids) < PROGRESS_MIN_BUILDINGS):
         pieces = list(shapely.get_parts(s.geom))
         for piece in pieces:
             if piece.area < SLIVER_M2:

@@ -115,7 +115,7 @@ def test_sample_hole_is_empty_and_terrace_walls_are_shared():
     (lambda d: d["features"][5]["properties"].update(height="tall"),
      "features[5] (id 'l_block'): property height 'tall' is not a positive number; treated as missing", False),
     (lambda d: d["features"][0]["geometry"]["coordinates"][0].__setitem__(1, [139.7]),
-     "features[0] (id 'terrace/1'): skipped of the Polygon: ring 0 has a position that is not [longitude, "
+     "features[0] (id 'terrace/1'): skipped: ring 0 has a position that is not [longitude, "
      "latitude]", False),
     (lambda d: d["features"][0]["geometry"]["coordinates"][0].__setitem__(1, [500.0, 35.68]),
      "not WGS84 longitude/latitude", False),

@@ -145,6 +145,8 @@ def test_every_problem_is_noted_in_one_pass_and_the_rest_imported():
         feature(rect(60, 0, 10, 10), "dup", height=6),
         feature(rect(0, 30, 10, 10), "huge", height=10 ** 400),
         feature(rect(20, 30, 10, 10), "nan", height=float("nan"), **{"building:levels": "x"}),
+        feature(rect(40, 30, 10, 10), "floating", min_height=18),
+        feature([[10 ** 400, LAT0]] + rect(60, 30, 10, 10)[1:], "bigint"),
     )
     city, notes = city_from_geojson(data, "t", "t.geojson", default_height=7)
     text = [str(n) for n in notes]
@@ -154,8 +156,10 @@ def test_every_problem_is_noted_in_one_pass_and_the_rest_imported():
     assert "features[5] (id 'dup'): dropped: an exact duplicate of features[4] (id 'dup')" in text
     assert any(t.startswith("features[6] (id 'huge'): property height") for t in text)
     assert sum(t.startswith("features[7] (id 'nan')") for t in text) == 2  # height and levels
+    assert "features[8] (id 'floating'): no height above its bottom 18 m; one storey assumed (top 21 m)" in text
+    assert "features[9] (id 'bigint'): skipped: ring 0 has a coordinate too large for a number" in text
     heights = [b["height"] for b in city["buildings"]]
-    assert heights == [9, 12, 7, 6, 7, 7]  # h0 falls back to 4 levels; l0, huge and nan to the default
+    assert heights == [9, 12, 7, 6, 7, 7, 21]  # h0 falls back to 4 levels; l0, huge and nan to the default
     with pytest.raises(GeoJSONError, match=r"t.geojson: features\[1\] \(id 'p'\): .*--strict"):
         city_from_geojson(data, "t", "t.geojson", strict=True)
 
