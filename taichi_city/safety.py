@@ -28,7 +28,11 @@ REPORT_DISTANCE_M = 20.0
 
 
 class SafetyError(ValueError):
-    """A path that fails the safety check (the message names the first step at fault), or bad limits."""
+    """A path that fails the safety check; the message names the first step at fault."""
+
+
+class LimitError(ValueError):
+    """A safety limit that makes no sense (negative radius, speed above the maximum, ...)."""
 
 
 @dataclass(frozen=True)
@@ -62,10 +66,11 @@ class SafetyLimits:
         for name, ok in checks.items():
             value = getattr(self, name)
             if not (ok and math.isfinite(value)):
-                raise SafetyError(f"safety limit {name} = {value!r} is not allowed (radii, altitudes and times >= 0, "
-                                  "speeds and rates > 0, max altitude above min altitude)")
+                option = name.removesuffix("_deg_s").removesuffix("_m_s").removesuffix("_m").removesuffix("_s")
+                raise LimitError(f"--{option.replace('_', '-')} {value!r} is not allowed (radii, altitudes and times "
+                                 ">= 0, speeds and rates > 0, the maximum altitude above the minimum)")
         if self.speed_m_s > self.max_speed_m_s:
-            raise SafetyError(f"speed {self.speed_m_s:g} m/s is above the maximum speed {self.max_speed_m_s:g} m/s")
+            raise LimitError(f"--speed {self.speed_m_s:g} m/s is above --max-speed {self.max_speed_m_s:g} m/s")
 
     @property
     def safety_radius_m(self) -> float:

@@ -9,6 +9,10 @@ Taichi env's own replay of the route), and unless `--no-export`, the coverage ex
 `taichi_city.export` (coverage.ply, coverage.png, route.ply, ...). summary.json is written before the
 export, so a failed export leaves the plan's files in place; the one-line message says so.
 Errors (bad city, unwritable folder, failed replay or export) print one line and exit 2.
+
+Pilot options: `--standoff`, `--safety-radius` and `--min-altitude` plan a route that keeps its distance
+from the real footprints (`taichi_city.planners.plan`); `--mission FORMAT` then writes it as a mission
+file (`tools/export_mission.py`), refused with exit status 1 when it fails the safety check.
 """
 
 from __future__ import annotations
@@ -19,12 +23,15 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from taichi_city.city import CityError, load_city  # noqa: E402
-from taichi_city.export import RENDERERS, ExportError  # noqa: E402
-from taichi_city.planners import ORDERS, PlanInput, lower_bound, plan_route  # noqa: E402
-from taichi_city.routes import RouteError, write_route_csv  # noqa: E402
+from taichi_city.city import CityError, load_city
+from taichi_city.config import EnvConfig
+from taichi_city.export import RENDERERS, ExportError
+from taichi_city.geo import GeoError
+from taichi_city.mission import FORMATS, MissionError
+from taichi_city.planners import ORDERS, PlanInput, lower_bound, plan_route
+from taichi_city.planners.plan import standoff_voxels
+from taichi_city.routes import RouteError, write_route_csv
+from taichi_city.safety import LimitError, SafetyError
 
 
 def positive_float(text: str) -> float:
@@ -47,7 +54,24 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--renderer", choices=RENDERERS, default="auto",
                    help="pictures of the export: Open3D (matplotlib if it cannot start), one of them, or none")
     p.add_argument("--no-env-replay", action="store_true", help="skip the Taichi env replay (numpy rule only)")
-    return p.parse_args(argv)
+    p.add_argument("--standoff", type=positive_float, default=None,
+                   help="sweep the walls from at least this far, m (pilots fly 3-10; default: the paper's 0.5 m "
+                        "slots); raises the inspect distance to reach")
+    p.add_argument("--safety-radius", type=float, default=0.0,
+                   help="keep every move this far from the real footprints, m (drone radius + position error)")
+    p.add_argument("--min-altitude", type=float, default=0.0, help="fly at least this high above take-off, m")
+    p.add_argument("--mission", choices=FORMATS, default=None,
+                   help="also write a mission file (tools/export_mission.py with the same safety radius)")
+    p.add_argument("--mission-out", default=None, help="mission file (default: OUT/mission.<format suffix>)")
+    p.add_argument("--origin", type=float, nargs=2, metavar=("LON", "LAT"), default=None,
+                   help="WGS84 origin of the field corner for --mission (default: the city's origin_lonlat)")
+    p.add_argument("--rotation", type=float, default=0.0,
+                   help="degrees the field's x axis is turned counter-clockwise from east, for --mission")
+    args = p.parse_args(argv)
+    for name in ("safety_radius", "min_altitude"):
+        if not getattr(args, name) >= 0:
+            p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    return args
 
 
 def plan_and_replay(args: argparse.Namespace, city, out: Path, written: list[str]):
@@ -55,10 +79,14 @@ def plan_and_replay(args: argparse.Namespace, city, out: Path, written: list[str
     `written` collects the names of the files written so far."""
     out.mkdir(parents=True, exist_ok=True)
 
-    inp = PlanInput.build(city)
+    cfg = EnvConfig()
+    if args.standoff is not None:
+        cfg = EnvConfig(inspect_distance=max(cfg.inspect_distance, standoff_voxels(args.standoff) - 0.5))
+    inp = PlanInput.build(city, cfg, standoff_m=args.standoff, safety_radius_m=args.safety_radius,
+                          min_altitude_m=args.min_altitude)
     plan = plan_route(city, args.order, seed=args.seed, time_limit_s=args.time_limit, inp=inp)
     bound = lower_bound(inp)
-    write_route_csv(out / "route.csv", plan.poses)
+    write_route_csv(out / "route.csv", plan.poses, city=city)
     (out / "order.json").write_text(json.dumps({"order": plan.order}))
     written += ["route.csv", "order.json"]
 
@@ -79,6 +107,12 @@ def plan_and_replay(args: argparse.Namespace, city, out: Path, written: list[str
         "lower_bound_m": bound.total_m,
         "gap_to_lower_bound": plan.path_length_m / bound.total_m - 1 if bound.total_m else None,
         "lower_bound": bound.as_dict(),
+        "inspect_distance_m": cfg.inspect_distance,
+        "standoff_m": args.standoff,
+        "sweep_standoff_voxels": inp.sweep_standoff,
+        "safety_radius_m": args.safety_radius,
+        "min_altitude_m": args.min_altitude,
+        "cells_seen": int(len(set(inp.table.cells_seen(plan.poses[1:]).tolist()) - {-1})),
     }
     if not args.no_env_replay:
         from taichi_city.env import InspectionEnv
@@ -87,7 +121,7 @@ def plan_and_replay(args: argparse.Namespace, city, out: Path, written: list[str
 
         t0 = time.perf_counter()
         init_taichi("cpu")
-        env = InspectionEnv(city, 1, building_order=plan.order)
+        env = InspectionEnv(city, 1, cfg, building_order=plan.order)
         replay = replay_route(env, plan.poses)
         stats = env.episode_stats(0)
         summary["env_replay"] = {"coverage": replay.coverage, "path_length_m": replay.path_length_m,
@@ -128,10 +162,38 @@ def main(argv=None) -> int:
                   file=sys.stderr)
             return 2
     env_cov = summary.get("env_replay", {}).get("coverage", plan.coverage)
+    seen = summary["cells_seen"] / max(inp.cells.n, 1)
     print(f"{city.name}: sweep + {args.order}: {plan.path_length_m:,} m, {plan.turns:,} turns, {plan.steps:,} steps, "
-          f"coverage {env_cov:.4f} (env replay), lower bound {bound.total_m:,} m "
+          f"coverage {env_cov:.4f} (env replay; {seen:.4f} of the cells in view), lower bound {bound.total_m:,} m "
           f"(+{summary['gap_to_lower_bound']:.1%}), planned in {plan.timings['total_s']:.2f} s -> {out}")
-    return 0 if env_cov == 1.0 else 1
+    if args.mission:
+        status = write_mission_files(args, city, plan, EnvConfig(inspect_distance=summary["inspect_distance_m"]), out)
+        if status:
+            return status
+    pilot = args.safety_radius > 0 or args.min_altitude > 0  # some cells may have no safe view: see cells_seen
+    return 0 if env_cov == 1.0 or (pilot and summary["cells_seen"] > 0) else 1
+
+
+def write_mission_files(args: argparse.Namespace, city, plan, cfg: EnvConfig, out: Path) -> int:
+    """`--mission`: the planned route as a mission file, checked with the planning's safety radius."""
+    from taichi_city.mission import SUFFIX, city_frame, export_route_mission
+    from taichi_city.safety import SafetyLimits
+
+    path = Path(args.mission_out) if args.mission_out else out / f"mission{SUFFIX[args.mission]}"
+    try:
+        limits = SafetyLimits(drone_radius_m=args.safety_radius, position_error_m=0.0,
+                              min_altitude_m=args.min_altitude)
+        frame = city_frame(city, tuple(args.origin) if args.origin else None, args.rotation)
+        done = export_route_mission(city, plan.poses, path, args.mission, frame, limits, cfg)
+    except SafetyError as e:
+        print(f"plan_route: the mission was refused: {e} (plan with --safety-radius and --min-altitude)",
+              file=sys.stderr)
+        return 1
+    except (MissionError, GeoError, LimitError, OSError) as e:
+        print(f"plan_route: error: the mission export failed ({e}); the plan's files are in {out}", file=sys.stderr)
+        return 2
+    print(f"mission: {done.text()}")
+    return 0
 
 
 if __name__ == "__main__":

@@ -6,9 +6,12 @@ time in the planned order); `tools/plan_route.py` replays it in the Taichi env a
 
 Pilot options (`PlanInput.build`): `standoff_m` sweeps the walls from at least that far (the paper's
 lattice gives 0.5, 1.5 or 2.5 m; inspection pilots fly 3-10 m, which needs an inspect distance that
-reaches); `safety_radius_m` keeps every planned pose that far from the city's real polygons
-(`safety.Obstacles.free_voxels`, the footprints inflated by the radius); `min_altitude_m` keeps the
-flight that high above the take-off point outside the take-off column. Defaults are the paper's.
+reaches); `safety_radius_m` keeps every planned move that far from the city's real polygons: only
+voxels whose centre is `sqrt(r^2 + 0.25)` from them may be flown (`safety.Obstacles.free_voxels`, the
+footprints inflated), which keeps every 1 m move between two such centres at least `r` from any wall,
+edge or corner (the nearest point of an edge or corner to a move is within 0.5 m, along the move, of
+one of its ends); `min_altitude_m` keeps the flight that high above the take-off point outside the
+take-off column. Defaults are the paper's.
 """
 
 from __future__ import annotations
@@ -63,7 +66,8 @@ class PlanInput:
         if safety_radius_m > 0 or min_altitude_m > 0:
             from ..safety import Obstacles
 
-            allowed = (grid == EMPTY) & Obstacles(city).free_voxels(city.size, safety_radius_m)
+            inflate = math.hypot(safety_radius_m, 0.5) if safety_radius_m > 0 else 0.0
+            allowed = (grid == EMPTY) & Obstacles(city).free_voxels(city.size, inflate)
             i, j, k = city.start_voxel
             layers = np.arange(city.size[2])
             low = layers - k < min_altitude_m - 1e-9  # altitude above the take-off voxel
@@ -121,8 +125,14 @@ def plan_route(city: City, order: str = "2opt", seed: int = 0, time_limit_s: flo
     ids = solve_order(inp.distances, order, seed=seed, time_limit_s=time_limit_s)
     has_cells = cells.count[ids] > 0
     ids = [b for b, h in zip(ids, has_cells) if h] + [b for b, h in zip(ids, has_cells) if not h]
+    slots = BuildingSlots(inp.table, cells, inp.allowed, inp.sweep_standoff)
+    if inp.allowed is not None:  # buildings with cells no allowed pose sees never complete: take them last
+        done = np.zeros(cells.n, dtype=bool)
+        done[inp.table.cell[np.argsort(cells.building[inp.table.cell], kind="stable")][slots.is_slot]] = True
+        whole = [bool(done[cells.first[b]:cells.first[b] + cells.count[b]].all()) for b in ids]
+        ids = [b for b, w in zip(ids, whole) if w] + [b for b, w in zip(ids, whole) if not w]
     t2 = time.perf_counter()
-    route = fly_order(inp, ids)
+    route = fly_order(inp, ids, slots)
     t3 = time.perf_counter()
     poses = route.array()
     inspected_step = simulate_inspection(inp.table, cells, poses, ids)
@@ -151,10 +161,10 @@ def standoff_voxels(standoff_m: float) -> int:
     return max(1, math.ceil(standoff_m + 0.5 - 1e-9))
 
 
-def fly_order(inp: PlanInput, ids: list[int]) -> RouteBuilder:
+def fly_order(inp: PlanInput, ids: list[int], slots: BuildingSlots | None = None) -> RouteBuilder:
     """Travel to and sweep each building of `ids` in turn, from the start pose."""
     free = inp.grid == EMPTY if inp.allowed is None else inp.allowed
-    slots = BuildingSlots(inp.table, inp.cells, inp.allowed, inp.sweep_standoff)
+    slots = slots or BuildingSlots(inp.table, inp.cells, inp.allowed, inp.sweep_standoff)
     rb = RouteBuilder(free, inp.start_pose)
     entries = choose_entries(slots, ids, inp.start_pose[:2])
     for b, entry in zip(ids, entries):

@@ -1,0 +1,820 @@
+"""Mission files a pilot can fly: a lattice route as few legs, photo points, and four file formats.
+
+From lattice poses (`routes`) to a mission:
+- Legs: consecutive moves in one direction at one yaw become one straight leg (the sweep's sideways
+  moves keep the yaw, so a leg along a wall runs parallel to it, facing it); a heading change happens on
+  the spot, as a MAVLink CONDITION_YAW with its turning direction, one per turn kept by the route.
+- Photo points: every pose that sees a facade cell first (the env's rule with every cell in view
+  counting) takes one photo facing that wall. A photo at a waypoint is IMAGE_START_CAPTURE; photos
+  inside a leg are a distance-triggered capture (DO_SET_CAM_TRIGG_DIST with the greatest common spacing
+  of the leg's photo points from its start, switched off at its end).
+- Files: at most `max_waypoints` positional items each (numbered files); every file takes off at the
+  take-off point (the route's first pose), flies to where the previous file stopped at a transit
+  altitude above every roof, flies its part, climbs, returns above the take-off point and lands (RTL).
+- Geo-referencing through `geo.LocalFrame`; altitudes relative to the take-off point; compass headings.
+
+`expand_items` turns a mission (items with local positions, e.g. read back from any of the four files)
+into lattice poses again, so the env can replay it; `tools/export_mission.py` is the command line.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+import shapely
+
+from .city import EMPTY, City
+from .config import EnvConfig
+from .geo import LocalFrame
+from .safety import Obstacles, SafetyLimits, SafetyReport, check_path
+
+FORMATS = ("plan", "wpl", "kml", "litchi")
+SUFFIX = {"plan": ".plan", "wpl": ".waypoints", "kml": ".kml", "litchi": ".csv"}
+
+NAV_WAYPOINT, NAV_RETURN_TO_LAUNCH, NAV_TAKEOFF = 16, 20, 22
+CONDITION_YAW, DO_CHANGE_SPEED, DO_SET_CAM_TRIGG_DIST, IMAGE_START_CAPTURE = 115, 178, 206, 2000
+POSITIONAL = (NAV_WAYPOINT, NAV_TAKEOFF)
+FRAME_GLOBAL, FRAME_MISSION, FRAME_GLOBAL_RELATIVE_ALT = 0, 2, 3
+FIRMWARE = {"ardupilot": 3, "px4": 12}
+"""QGroundControl firmwareType: MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_PX4."""
+VEHICLE_QUADROTOR = 2
+LITCHI_MAX_WAYPOINTS = 99
+LITCHI_MAX_ACTIONS = 15
+LITCHI_TAKE_PHOTO, LITCHI_ROTATE_AIRCRAFT = 1, 4
+TRANSIT_MARGIN_M = 2.0
+"""Transit altitude: this far above the tallest roof plus the safety radius."""
+TURN_LEFT, TURN_RIGHT = -1, 1
+"""CONDITION_YAW param 3: -1 counter-clockwise (a left turn seen from above), 1 clockwise."""
+
+
+class MissionError(ValueError):
+    """A mission that cannot be built or written (the message names the option or file)."""
+
+
+@dataclass(frozen=True)
+class Item:
+    """One mission item: a MAVLink command, a local position (metres) for positional ones, params 1-4."""
+
+    command: int
+    xyz: tuple[float, float, float] | None = None
+    params: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    label: str = ""
+    """What the item comes from ("route step 57", "transit"), for the safety messages."""
+    turn_deg: float = 0.0
+    """CONDITION_YAW: the turn the route makes here (90 or 180 degrees), for the flight time."""
+
+
+@dataclass
+class MissionFile:
+    items: list[Item]
+    photos: list[tuple[tuple[float, float, float], float, int]]
+    """Photo points: local position, compass heading, route step."""
+
+    @property
+    def waypoints(self) -> int:
+        return sum(it.command in POSITIONAL for it in self.items)
+
+
+@dataclass
+class Mission:
+    """A route as mission files: the frame, the take-off point, the files and the figures for the README."""
+
+    frame: LocalFrame
+    home: tuple[float, float, float]
+    files: list[MissionFile]
+    limits: SafetyLimits
+    field_size: tuple[int, int, int]
+    lattice_poses: int
+    route_length_m: float
+    transit_z: float
+    photo_points: int
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def waypoints(self) -> int:
+        return sum(f.waypoints for f in self.files)
+
+    def per_km(self, n: int) -> float:
+        return n / (self.route_length_m / 1000.0) if self.route_length_m else math.inf
+
+    def altitude(self, z: float) -> float:
+        """Altitude above the take-off point of local height `z`."""
+        return float(z) - self.home[2]
+
+    def lonlat(self, xyz) -> tuple[float, float]:
+        lon, lat = self.frame.to_lonlat(xyz[0], xyz[1])
+        return float(lon), float(lat)
+
+    def summary(self) -> str:
+        return (f"{len(self.files)} file(s), {self.waypoints:,} waypoints ({self.per_km(self.waypoints):,.1f} per km) "
+                f"for {self.lattice_poses:,} lattice poses ({self.per_km(self.lattice_poses):,.1f} per km, "
+                f"{self.lattice_poses / max(self.waypoints, 1):.1f}x fewer), {self.photo_points:,} photo points, "
+                f"route {self.route_length_m:,.0f} m")
+
+
+# ------------------------------------------------------------------------------------------ building
+
+
+def view_table(city: City, cfg: EnvConfig | None = None):
+    """The env's view table of `city` (which pose sees which cell), as the planners build it."""
+    from .planners.lattice import build_view_table
+
+    return build_view_table(city.grid, city.cells, (cfg or EnvConfig()).inspect_distance)
+
+
+def photo_rows(city: City, poses: np.ndarray, cfg: EnvConfig | None = None, table=None) -> np.ndarray:
+    """Bool per route row: the pose sees a facade cell that no earlier pose saw (the start pose excluded,
+    as the env inspects after each action)."""
+    table = view_table(city, cfg) if table is None else table
+    seen = table.cells_seen(np.asarray(poses, dtype=np.int64))
+    seen[0] = -1
+    rows = np.flatnonzero(seen >= 0)
+    _, first = np.unique(seen[rows], return_index=True)
+    out = np.zeros(len(poses), dtype=bool)
+    out[rows[first]] = True
+    return out
+
+
+# ------------------------------------------------------------------------------------------ facing legs
+
+
+def line_cells(a: tuple[int, int], b: tuple[int, int]) -> list[tuple[int, int]]:
+    """The 4-connected columns from `a` (excluded) to `b` (included) that follow the straight line between
+    their centres: the next step is along the axis whose next column boundary the line meets first
+    (x on a tie)."""
+    (x, y), (bx, by) = a, b
+    nx, ny = abs(bx - x), abs(by - y)
+    sx, sy = (1 if bx > x else -1), (1 if by > y else -1)
+    ix = iy = 0
+    out = []
+    while ix < nx or iy < ny:
+        if iy >= ny or (ix < nx and (2 * ix + 1) * ny <= (2 * iy + 1) * nx):
+            ix += 1
+            x += sx
+        else:
+            iy += 1
+            y += sy
+        out.append((x, y))
+    return out
+
+
+def facing_pair(phi_deg: float) -> tuple[int, int]:
+    """The two lattice yaws on either side of a local facing angle (degrees, 0 = +x, counter-clockwise)."""
+    a = int(math.floor((phi_deg % 360.0) / 90.0)) % 4
+    return a, (a + 1) % 4
+
+
+def facing_leg_poses(start: tuple[int, int, int, int], target: tuple[int, int], pair: tuple[int, int]) -> list:
+    """Lattice poses of a leg flown facing a wall that is not on the lattice: at the start and at every
+    column of `line_cells` the drone looks both ways (the two yaws of `pair`, turning from one to the
+    other), which a camera pointed between them sees. `start`'s yaw is one of the pair."""
+    i, j, k, yaw = (int(v) for v in start)
+    out = []
+    yaw = pair[1] if yaw == pair[0] else pair[0]
+    out.append((i, j, k, yaw))
+    for i, j in line_cells((i, j), target):
+        out.append((i, j, k, yaw))
+        yaw = pair[1] if yaw == pair[0] else pair[0]
+        out.append((i, j, k, yaw))
+    return out
+
+
+MIN_FACING_ROWS = 4
+"""A facing leg replaces at least this many lattice rows."""
+FACING_MARGIN_DEG = 1.0
+"""A wall within this angle of a lattice direction is flown on the lattice."""
+
+
+def _facing_legs(city: City, p: np.ndarray, table, obstacles: Obstacles, radius_m: float) -> dict[int, tuple]:
+    """Start row -> (end row, local facing angle) of the legs along walls off the lattice (module
+    docstring): a horizontal, monotone stretch of the route that looks only along two neighbouring yaws,
+    replaced by the straight leg between its ends when that leg keeps the safety radius from the real
+    walls, its lattice re-expansion (`facing_leg_poses`) stays in free voxels, sees every cell the stretch
+    saw, and sees no cell the whole route does not."""
+    seen = table.cells_seen(p)
+    seen_all = set(seen.tolist()) - {-1}
+    grid = city.grid
+    n = len(p)
+    d = np.diff(p, axis=0)
+    legs: dict[int, tuple] = {}
+    t = 0
+    while t < n - MIN_FACING_ROWS:
+        yaws = {int(p[t, 3])}
+        signs = [0, 0]
+        end = t
+        for e in range(t + 1, n):
+            if p[e, 2] != p[t, 2]:
+                break
+            yaws.add(int(p[e, 3]))
+            if len(yaws) > 2 or (len(yaws) == 2 and (max(yaws) - min(yaws)) % 2 == 0):
+                break
+            ok = True
+            for axis in (0, 1):
+                m = int(d[e - 1, axis])
+                if m and signs[axis] and m != signs[axis]:
+                    ok = False
+                signs[axis] = signs[axis] or m
+            if not ok:
+                break
+            end = e
+        found = None
+        if len(yaws) == 2 and end - t >= MIN_FACING_ROWS:
+            for e in range(end, t + MIN_FACING_ROWS - 1, -1):
+                a, b = p[t], p[e]
+                if a[0] == b[0] or a[1] == b[1] or len({int(v) for v in p[t:e + 1, 3]}) < 2:
+                    continue
+                mid = shapely.points((a[0] + b[0]) / 2 + 0.5, (a[1] + b[1]) / 2 + 0.5)
+                g = obstacles.geoms[obstacles.tree.query_nearest(mid)[0]]
+                near = shapely.get_coordinates(shapely.shortest_line(mid, g.boundary))
+                phi = math.degrees(math.atan2(near[1, 1] - near[0, 1], near[1, 0] - near[0, 0])) % 360.0
+                pair = facing_pair(phi)
+                off = min(phi % 90.0, 90.0 - phi % 90.0)
+                if off < FACING_MARGIN_DEG or int(a[3]) not in pair or set(p[t:e + 1, 3].tolist()) != set(pair):
+                    continue
+                ex = np.array(facing_leg_poses(tuple(a), (int(b[0]), int(b[1])), pair), dtype=np.int64)
+                if np.any(grid[ex[:, 0], ex[:, 1], ex[:, 2]] != EMPTY):
+                    continue
+                clear, _ = obstacles.clearance(a[None, :3] + 0.5, b[None, :3] + 0.5)
+                if clear[0] < radius_m:
+                    continue
+                s_ex = set(table.cells_seen(ex).tolist()) - {-1}
+                s_or = set(seen[t + 1:e + 1].tolist()) - {-1}
+                if s_or <= s_ex <= seen_all:
+                    found = (e, phi)
+                    break
+        if found:
+            legs[t] = found
+            t = found[0]
+        else:
+            t += 1
+    return legs
+
+
+@dataclass
+class _Stop:
+    row: int
+    xyz: np.ndarray
+    yaw: int
+    """Lattice yaw after this stop (for a facing leg: the yaw its re-expansion ends with)."""
+    turn: int = 0
+    """Quarter turns on the spot that reached this yaw: +1 / +2 left, -1 / -2 right, 0 a move."""
+    photo: bool = False
+    facing_deg: float | None = None
+    """The leg arriving here is flown facing a wall at this local angle (degrees), not on the lattice."""
+    trigger_m: float = 0.0
+    """Distance trigger on the leg that leaves this stop (0: none)."""
+    leg_photos: list = field(default_factory=list)
+    """Photo points inside the leg that leaves this stop: (local xyz, local facing angle, route row)."""
+
+
+def _stops(poses: np.ndarray, photo: np.ndarray, facing: dict[int, tuple] | None = None) -> list[_Stop]:
+    """The poses where the motion changes and the facing legs (see the module docstring), with photo and
+    trigger data. `facing` maps rows of the route without its repeated poses to (end row, angle)."""
+    keep = np.r_[True, np.any(poses[1:] != poses[:-1], axis=1)]  # drop blocked moves / STAY
+    idx = np.flatnonzero(keep)
+    p, ph = poses[idx], photo[idx]
+    facing = facing or {}
+    stops = [_Stop(int(idx[0]), p[0, :3] + 0.5, int(p[0, 3]))]
+    at = [0]  # index into p of each stop
+    d = np.diff(p, axis=0)
+    if len(d):
+        d[:, 3] = (d[:, 3] + 1) % 4 - 1  # a turn as +1 (left) or -1 (right)
+
+    def add(t: int, yaw: int, turn_dir: int, photo_here: bool, facing_deg=None) -> None:
+        turn = turn_dir * (((yaw - stops[-1].yaw) * turn_dir) % 4) if turn_dir else 0
+        stops.append(_Stop(int(idx[t]), p[t, :3] + 0.5, yaw, turn, photo_here, facing_deg))
+        at.append(t)
+
+    def lattice(u: int, v: int) -> None:
+        for t in range(u + 1, v + 1):
+            turn_end = d[t - 1, 3] != 0
+            changes = t == v or np.any(d[t] != d[t - 1])
+            if changes or (turn_end and ph[t]):
+                add(t, int(p[t, 3]), int(d[t - 1, 3]) if turn_end else 0, bool(ph[t]))
+
+    u = 0
+    for t0 in sorted(facing):
+        e, phi = facing[t0]
+        lattice(u, t0)  # ends with a stop at t0
+        ex = facing_leg_poses(tuple(p[t0]), (int(p[e, 0]), int(p[e, 1])), facing_pair(phi))
+        add(e, int(ex[-1][3]), 0, False, phi)
+        a = stops[-2]
+        n_ph = int(ph[t0 + 1:e + 1].sum())
+        if n_ph:
+            length = float(np.linalg.norm(p[e, :2] - p[t0, :2]))
+            a.trigger_m = length / n_ph
+            a.leg_photos = [(tuple(a.xyz + (p[e, :3] + 0.5 - a.xyz) * (q + 1) / n_ph), phi, int(idx[t0]))
+                            for q in range(n_ph)]
+        if int(p[e, 3]) != stops[-1].yaw:
+            diff = (int(p[e, 3]) - stops[-1].yaw) % 4
+            add(e, int(p[e, 3]), 1 if diff == 1 else -1, False)
+        u = e
+    lattice(u, len(p) - 1)
+    for k in range(len(stops) - 1):  # distance triggers for photos inside lattice legs
+        a, ka, kb = stops[k], at[k], at[k + 1]
+        if stops[k + 1].facing_deg is not None:
+            continue
+        inner = [q for q in range(ka + 1, kb) if ph[q]]
+        if inner:
+            offsets = [int(np.abs(p[q, :3] - p[ka, :3]).sum()) for q in inner]
+            a.trigger_m = float(math.gcd(*offsets))
+            a.leg_photos = [(tuple(p[q, :3] + 0.5), 90.0 * int(p[q, 3]), int(idx[q])) for q in inner]
+    return stops
+
+
+def _groups(stops: list[_Stop]) -> list[list[_Stop]]:
+    """Consecutive stops at one position: a waypoint and what happens on the spot."""
+    groups: list[list[_Stop]] = []
+    for s in stops:
+        if groups and np.all(groups[-1][-1].xyz == s.xyz):
+            groups[-1].append(s)
+        else:
+            groups.append([s])
+    return groups
+
+
+def transit_height(city: City, limits: SafetyLimits, home_z: float) -> float:
+    """Local height of the transit legs: above the tallest roof by the safety radius and a margin, on a
+    voxel centre, inside the field and under the maximum altitude; `MissionError` when there is none."""
+    top = max(float(b.bounds().max[2]) for b in city.buildings)
+    k = math.ceil(top + limits.safety_radius_m + TRANSIT_MARGIN_M - 0.5)
+    z = k + 0.5
+    if z > city.size[2] or z - home_z > limits.max_altitude_m:
+        raise MissionError(f"no transit altitude: the tallest roof ({top:g} m) plus the safety radius and "
+                           f"{TRANSIT_MARGIN_M:g} m is above the field's ceiling ({city.size[2]} m) or the maximum "
+                           f"altitude ({limits.max_altitude_m:g} m above take-off)")
+    return z
+
+
+def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: SafetyLimits | None = None,
+                  cfg: EnvConfig | None = None, max_waypoints: int = 200, acceptance_m: float = 0.5,
+                  facing_legs: bool = True) -> Mission:
+    """The mission of lattice `poses` (the module docstring), split into files of at most `max_waypoints`
+    positional items; `facing_legs=False` keeps every leg on the lattice."""
+    limits = limits or SafetyLimits()
+    if max_waypoints < 8:
+        raise MissionError(f"max waypoints per file must be at least 8 (take-off, transits and one leg), got {max_waypoints}")
+    poses = np.asarray(poses, dtype=np.int64)
+    table = view_table(city, cfg)
+    obstacles = Obstacles(city)
+    photo = photo_rows(city, poses, table=table)
+    facing = _facing_legs(city, poses[np.r_[True, np.any(poses[1:] != poses[:-1], axis=1)]], table, obstacles,
+                          limits.safety_radius_m) if facing_legs else {}
+    stops = _stops(poses, photo, facing)
+    groups = _groups(stops)
+    home = tuple(float(c) for c in poses[0, :3] + 0.5)
+    transit_z = transit_height(city, limits, home[2])
+    heading = lambda yaw: float(frame.compass_heading_deg(90.0 * yaw))  # noqa: E731
+    compass = lambda phi: float(frame.compass_heading_deg(phi))  # noqa: E731
+    hold = limits.photo_stop_s
+
+    def on_spot(g: list[_Stop], skip_first_move: bool) -> tuple[list[Item], list]:
+        """Items after arriving at group `g` (turns, photos, the trigger of the leg that leaves it)."""
+        items, photos = [], []
+        for n, s in enumerate(g):
+            label = f"route step {s.row}"
+            if s.turn:
+                direction = TURN_LEFT if s.turn > 0 else TURN_RIGHT
+                items.append(Item(CONDITION_YAW, None, (heading(s.yaw), limits.yaw_rate_deg_s, direction, 0), label,
+                                  90.0 * abs(s.turn)))
+            if s.photo and not (n == 0 and skip_first_move):
+                items.append(Item(IMAGE_START_CAPTURE, None, (0, 0, 1, 0), label))
+                photos.append((tuple(s.xyz), heading(s.yaw), s.row))
+        return items, photos
+
+    files: list[MissionFile] = []
+    gi = 0  # next group to fly to
+    first_file = True
+    while gi < len(groups) or first_file:
+        items: list[Item] = [Item(DO_CHANGE_SPEED, None, (1, limits.speed_m_s, -1, 0), "speed")]
+        photos: list = []
+        if first_file:
+            g0 = groups[0]
+            climb = len(groups) > 1 and np.all(groups[1][0].xyz[:2] == g0[0].xyz[:2]) and groups[1][0].xyz[2] > g0[0].xyz[2]
+            top = groups[1] if climb else g0
+            alt = top[0].xyz[2] - home[2] if climb else max(limits.min_altitude_m, 1.0)
+            items.insert(0, Item(NAV_TAKEOFF, (home[0], home[1], home[2] + alt), (0, 0, 0, heading(g0[0].yaw)),
+                                 "take-off"))
+            extra, ph = on_spot(g0, True)
+            items += extra
+            photos += ph
+            if climb:
+                extra, ph = on_spot(groups[1], False)
+                items += extra
+                photos += ph
+            gi = 2 if climb else 1
+            last = (top[-1].xyz, top[-1].yaw, top[-1].trigger_m)
+            leg_photos = top[-1].leg_photos
+            first_file = False
+        else:
+            xyz, yaw, trig = last
+            items.insert(0, Item(NAV_TAKEOFF, (home[0], home[1], transit_z), (0, 0, 0, heading(yaw)), "take-off"))
+            items += [Item(NAV_WAYPOINT, (xyz[0], xyz[1], transit_z), (0, acceptance_m, 0, heading(yaw)), "transit"),
+                      Item(NAV_WAYPOINT, tuple(xyz), (hold, acceptance_m, 0, heading(yaw)), "transit"),
+                      Item(CONDITION_YAW, None, (heading(yaw), limits.yaw_rate_deg_s, TURN_LEFT, 0), "transit",
+                           0.0)]
+        budget = max_waypoints - 2  # the climb and the return above the take-off point
+        while gi < len(groups) and sum(it.command in POSITIONAL for it in items) < budget:
+            g = groups[gi]
+            xyz, yaw, trig = last
+            label = f"route step {g[0].row}"
+            face = g[0].facing_deg
+            if face is not None:  # turn to the wall, fly along it
+                items.append(Item(CONDITION_YAW, None, (compass(face), limits.yaw_rate_deg_s, 0, 0), label,
+                                  abs((face - 90.0 * yaw + 180.0) % 360.0 - 180.0)))
+            if trig:
+                items.append(Item(DO_SET_CAM_TRIGG_DIST, None, (trig, 0, 1, 0), label))
+                photos += [(xyz_p, compass(phi), row) for xyz_p, phi, row in leg_photos]
+            has_action = any(s.turn or s.photo for s in g)
+            items.append(Item(NAV_WAYPOINT, tuple(g[0].xyz), (hold if has_action else 0, acceptance_m, 0,
+                                                              compass(face) if face is not None else heading(g[0].yaw)),
+                              label))
+            if trig:
+                items.append(Item(DO_SET_CAM_TRIGG_DIST, None, (0, 0, 0, 0), label))
+            extra, ph = on_spot(g, False)
+            items += extra
+            photos += ph
+            last = (g[-1].xyz, g[-1].yaw, g[-1].trigger_m)
+            leg_photos = g[-1].leg_photos
+            gi += 1
+        xyz, yaw, _ = last
+        items += [Item(NAV_WAYPOINT, (xyz[0], xyz[1], transit_z), (0, acceptance_m, 0, heading(yaw)), "return"),
+                  Item(NAV_WAYPOINT, (home[0], home[1], transit_z), (0, acceptance_m, 0, heading(yaw)), "return"),
+                  Item(NAV_RETURN_TO_LAUNCH, None, (0, 0, 0, 0), "return")]
+        files.append(MissionFile(items, photos))
+    length = float(np.abs(np.diff(poses[:, :3], axis=0)).sum())
+    n_photos = int(photo.sum())
+    return Mission(frame, home, files, limits, city.size, len(poses), length, transit_z, n_photos)
+
+
+# ------------------------------------------------------------------------------------------ checking
+
+
+def mission_path(mission: Mission, f: MissionFile) -> tuple[np.ndarray, list[str], np.ndarray]:
+    """The flown polyline of one file (take-off column, items, landing), a label per segment, and which
+    segments are the take-off climb or the landing (exempt from the minimum altitude)."""
+    home = np.array(mission.home)
+    pts, labels, exempt = [home], [], []
+    for n, it in enumerate(f.items):
+        if it.command in POSITIONAL:
+            pts.append(np.array(it.xyz))
+            labels.append(f"item {n + 1} ({it.label})")
+            exempt.append(it.command == NAV_TAKEOFF)
+        elif it.command == NAV_RETURN_TO_LAUNCH:
+            pts.append(np.array([home[0], home[1], pts[-1][2]]))
+            labels.append(f"item {n + 1} (return to launch)")
+            exempt.append(False)
+            pts.append(home)
+            labels.append(f"item {n + 1} (landing)")
+            exempt.append(True)
+    return np.array(pts), labels, np.array(exempt, dtype=bool)
+
+
+def check_mission(city: City, mission: Mission, obstacles: Obstacles | None = None) -> list[SafetyReport]:
+    """The safety check of every file as flown (transits and returns included)."""
+    obstacles = obstacles or Obstacles(city)
+    reports = []
+    for k, f in enumerate(mission.files):
+        pts, labels, exempt = mission_path(mission, f)
+        labels = [f"file {k + 1}, {lb}" for lb in labels]
+        stops = sum(it.command == IMAGE_START_CAPTURE for it in f.items)
+        turns = sum(it.turn_deg for it in f.items)
+        reports.append(check_path(city, pts, labels, mission.limits, mission.home[2], exempt, stops, turns, obstacles))
+    return reports
+
+
+# ------------------------------------------------------------------------------------------ writers
+
+
+def file_names(out: Path, n: int) -> list[Path]:
+    """`out` itself for one file, else `stem_01.ext`, `stem_02.ext`, ... beside it."""
+    if n == 1:
+        return [out]
+    return [out.with_name(f"{out.stem}_{k + 1:02d}{out.suffix}") for k in range(n)]
+
+
+def write_mission(mission: Mission, fmt: str, out: str | Path, firmware: str = "ardupilot",
+                  gimbal_pitch_deg: float = 0.0) -> list[Path]:
+    """Write every file of `mission` in `fmt` (one of `FORMATS`); returns the paths written."""
+    if fmt not in FORMATS:
+        raise MissionError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
+    if firmware not in FIRMWARE:
+        raise MissionError(f"firmware must be one of {', '.join(FIRMWARE)}, got {firmware!r}")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    paths = file_names(out, len(mission.files))
+    for path, f in zip(paths, mission.files):
+        if fmt == "plan":
+            text = json.dumps(_plan(mission, f, firmware), indent=1)
+        elif fmt == "wpl":
+            text = _wpl(mission, f)
+        elif fmt == "kml":
+            text = _kml(mission, f, path.stem)
+        else:
+            text = _litchi(mission, f, gimbal_pitch_deg)
+        path.write_text(text)
+    return paths
+
+
+def _geo(mission: Mission, it: Item) -> tuple[float, float, float]:
+    lon, lat = mission.lonlat(it.xyz)
+    return lat, lon, round(mission.altitude(it.xyz[2]), 3)
+
+
+def _fence(mission: Mission) -> list[tuple[float, float]]:
+    """The field's corners as (lon, lat), counter-clockwise from (0, 0)."""
+    sx, sy, _ = mission.field_size
+    return [mission.lonlat((x, y)) for x, y in ((0, 0), (sx, 0), (sx, sy), (0, sy))]
+
+
+def _plan(mission: Mission, f: MissionFile, firmware: str) -> dict:
+    items = []
+    for n, it in enumerate(f.items):
+        if it.command in POSITIONAL:
+            lat, lon, alt = _geo(mission, it)
+            item = {"AMSLAltAboveTerrain": None, "Altitude": alt, "AltitudeMode": 1, "autoContinue": True,
+                    "command": it.command, "doJumpId": n + 1, "frame": FRAME_GLOBAL_RELATIVE_ALT,
+                    "params": [*map(float, it.params), lat, lon, alt], "type": "SimpleItem"}
+        else:
+            item = {"autoContinue": True, "command": it.command, "doJumpId": n + 1, "frame": FRAME_MISSION,
+                    "params": [*map(float, it.params), 0, 0, 0], "type": "SimpleItem"}
+        items.append(item)
+    lon0, lat0 = mission.lonlat(mission.home)
+    return {
+        "fileType": "Plan",
+        "version": 1,
+        "groundStation": "taichi-city",
+        "mission": {
+            "version": 2,
+            "firmwareType": FIRMWARE[firmware],
+            "vehicleType": VEHICLE_QUADROTOR,
+            "cruiseSpeed": mission.limits.speed_m_s,
+            "hoverSpeed": mission.limits.speed_m_s,
+            "globalPlanAltitudeMode": 1,
+            "plannedHomePosition": [lat0, lon0, 0],
+            "items": items,
+        },
+        "geoFence": {"version": 2, "circles": [],
+                     "polygons": [{"inclusion": True, "version": 1,
+                                   "polygon": [[lat, lon] for lon, lat in _fence(mission)]}]},
+        "rallyPoints": {"version": 2, "points": []},
+    }
+
+
+def _wpl(mission: Mission, f: MissionFile) -> str:
+    lon0, lat0 = mission.lonlat(mission.home)
+    lines = ["QGC WPL 110", "\t".join(map(str, [0, 1, FRAME_GLOBAL, NAV_WAYPOINT, 0, 0, 0, 0,
+                                                 f"{lat0:.9f}", f"{lon0:.9f}", 0, 1]))]
+    for n, it in enumerate(f.items):
+        if it.command in POSITIONAL:
+            lat, lon, alt = _geo(mission, it)
+            frame, where = FRAME_GLOBAL_RELATIVE_ALT, [f"{lat:.9f}", f"{lon:.9f}", f"{alt:.3f}"]
+        else:
+            frame, where = FRAME_MISSION, [0, 0, 0]
+        lines.append("\t".join(map(str, [n + 1, 0, frame, it.command, *(f"{p:g}" for p in it.params), *where, 1])))
+    return "\n".join(lines) + "\n"
+
+
+def _kml(mission: Mission, f: MissionFile, name: str) -> str:
+    ns = "http://www.opengis.net/kml/2.2"
+    ET.register_namespace("", ns)
+    q = lambda tag: f"{{{ns}}}{tag}"  # noqa: E731
+    root = ET.Element(q("kml"))
+    doc = ET.SubElement(root, q("Document"))
+    ET.SubElement(doc, q("name")).text = name
+
+    def coords(xyz) -> str:
+        lon, lat = mission.lonlat(xyz)
+        return f"{lon:.9f},{lat:.9f},{mission.altitude(xyz[2]):.3f}"
+
+    def placemark(parent, title: str, xyz, data: dict) -> None:
+        pm = ET.SubElement(parent, q("Placemark"))
+        ET.SubElement(pm, q("name")).text = title
+        ext = ET.SubElement(pm, q("ExtendedData"))
+        for k, v in data.items():
+            d = ET.SubElement(ext, q("Data"), name=k)
+            ET.SubElement(d, q("value")).text = str(v)
+        pt = ET.SubElement(pm, q("Point"))
+        ET.SubElement(pt, q("altitudeMode")).text = "relativeToGround"
+        ET.SubElement(pt, q("coordinates")).text = coords(xyz)
+
+    pts, _, _ = mission_path(mission, f)
+    pm = ET.SubElement(doc, q("Placemark"))
+    ET.SubElement(pm, q("name")).text = f"{name}: flight path"
+    line = ET.SubElement(pm, q("LineString"))
+    ET.SubElement(line, q("altitudeMode")).text = "relativeToGround"
+    ET.SubElement(line, q("coordinates")).text = " ".join(coords(p) for p in pts)
+    folder = ET.SubElement(doc, q("Folder"))
+    ET.SubElement(folder, q("name")).text = "photo points"
+    for k, (xyz, hdg, row) in enumerate(f.photos):
+        placemark(folder, f"photo {k + 1}", xyz, {"heading_deg": f"{hdg:.2f}", "route_step": row})
+    folder = ET.SubElement(doc, q("Folder"))
+    ET.SubElement(folder, q("name")).text = "mission items"
+    here = mission.home
+    for n, it in enumerate(f.items):
+        if it.command in POSITIONAL:
+            here = it.xyz
+        if it.command in (*POSITIONAL, CONDITION_YAW, NAV_RETURN_TO_LAUNCH):
+            data = {"command": it.command, "heading_deg": f"{it.params[3 if it.command in POSITIONAL else 0]:.2f}",
+                    "direction": int(it.params[2]) if it.command == CONDITION_YAW else 0, "label": it.label}
+            placemark(folder, f"item {n + 1}", here if it.command != NAV_RETURN_TO_LAUNCH else mission.home, data)
+    ET.indent(root)
+    return ET.tostring(root, encoding="unicode", xml_declaration=True) + "\n"
+
+
+LITCHI_COLUMNS = (["latitude", "longitude", "altitude(m)", "heading(deg)", "curvesize(m)", "rotationdir", "gimbalmode",
+                   "gimbalpitchangle"] + [f"action{k}{n}" for n in range(1, LITCHI_MAX_ACTIONS + 1)
+                                          for k in ("type", "param")]
+                  + ["altitudemode", "speed(m/s)", "poi_latitude", "poi_longitude", "poi_altitude(m)",
+                     "poi_altitudemode", "photo_timeinterval", "photo_distinterval"])
+
+
+def _litchi(mission: Mission, f: MissionFile, gimbal_pitch_deg: float) -> str:
+    """Litchi waypoint CSV: a row per waypoint, its on-the-spot turns (one 90 degree rotate action each,
+    so the direction is kept) and photos as actions, distance triggers as the row's photo_distinterval.
+    Altitudes above take-off (altitudemode 0); Litchi flies home itself after the last row."""
+    rows: list[dict] = []
+    current_heading = 0.0
+    for it in f.items:
+        if it.command in POSITIONAL:
+            lat, lon, alt = _geo(mission, it)
+            current_heading = it.params[3]
+            rows.append({"lat": lat, "lon": lon, "alt": alt, "heading": current_heading, "actions": [], "dist": -1})
+        elif it.command == CONDITION_YAW:
+            quarter = round(((it.params[0] - current_heading) * it.params[2]) % 360 / 90)
+            for _ in range(quarter):
+                current_heading = (current_heading + 90 * it.params[2]) % 360
+                rows[-1]["actions"].append((LITCHI_ROTATE_AIRCRAFT, round(current_heading, 2)))
+        elif it.command == IMAGE_START_CAPTURE:
+            rows[-1]["actions"].append((LITCHI_TAKE_PHOTO, 0))
+        elif it.command == DO_SET_CAM_TRIGG_DIST and it.params[0] > 0:
+            rows[-1]["dist"] = it.params[0]
+    out = []
+    for r in rows:  # more actions than a row holds: repeat the waypoint
+        acts = r["actions"]
+        for k in range(0, max(len(acts), 1), LITCHI_MAX_ACTIONS):
+            out.append({**r, "actions": acts[k:k + LITCHI_MAX_ACTIONS], "dist": r["dist"] if k == 0 else -1})
+    if len(out) > LITCHI_MAX_WAYPOINTS:
+        raise MissionError(f"a Litchi mission holds at most {LITCHI_MAX_WAYPOINTS} waypoints, this file needs "
+                           f"{len(out)}: lower --max-waypoints")
+    import io
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(LITCHI_COLUMNS)
+    for r in out:
+        acts = r["actions"] + [(-1, 0)] * (LITCHI_MAX_ACTIONS - len(r["actions"]))
+        heading = r["heading"] % 360
+        w.writerow([f"{r['lat']:.9f}", f"{r['lon']:.9f}", f"{r['alt']:.3f}", f"{heading:.2f}", 0, 0, 2,
+                    f"{gimbal_pitch_deg:g}", *[v for a in acts for v in a], 0, f"{mission.limits.speed_m_s:g}",
+                    0, 0, 0, 0, -1, f"{r['dist']:g}"])
+    return buf.getvalue()
+
+
+# ------------------------------------------------------------------------------------------ re-expansion
+
+
+def local_angle(frame: LocalFrame, heading_deg: float) -> float:
+    """Local angle (degrees, 0 = +x, counter-clockwise) of a compass heading."""
+    return (90.0 - float(heading_deg) - frame.rotation_deg) % 360.0
+
+
+def on_lattice(frame: LocalFrame, heading_deg: float, tol_deg: float = FACING_MARGIN_DEG / 2) -> bool:
+    """Whether a compass heading is one of the four lattice yaws (else it faces a wall off the lattice)."""
+    a = local_angle(frame, heading_deg) % 90.0
+    return min(a, 90.0 - a) < tol_deg
+
+
+def heading_to_yaw(frame: LocalFrame, heading_deg: float) -> int:
+    """Lattice yaw index (0 = +x, counter-clockwise) nearest to a compass heading."""
+    return int(round(local_angle(frame, heading_deg) / 90.0)) % 4
+
+
+def expand_items(items, frame: LocalFrame, start_pose: tuple[int, int, int, int]) -> np.ndarray:
+    """Lattice poses `(T, 4)` of mission items `(command, local xyz or None, params 1-4)` flown from
+    `start_pose` (the take-off), e.g. read back from any of the four files:
+    - a positional item moves one axis at a time (z, x, y when climbing; x, y, z otherwise); one whose
+      heading is off the lattice is a facing leg (`facing_leg_poses`);
+    - CONDITION_YAW on the lattice turns in 90 degree steps in its direction (param 3; 0: the short way);
+      off the lattice (facing a wall before a facing leg) it changes no lattice pose;
+    - return to launch flies home at its altitude and lands.
+    Several files in a row re-expand into one route."""
+    i, j, k, yaw = (int(v) for v in start_pose)
+    home = (i, j, k)
+    out = [(i, j, k, yaw)]
+
+    def go(target) -> None:
+        nonlocal i, j, k
+        goal = tuple(target)
+        for axis in ((2, 0, 1) if goal[2] > k else (0, 1, 2)):
+            while (i, j, k)[axis] != goal[axis]:
+                step = 1 if goal[axis] > (i, j, k)[axis] else -1
+                i, j, k = (i + step * (axis == 0), j + step * (axis == 1), k + step * (axis == 2))
+                out.append((i, j, k, yaw))
+
+    for command, xyz, params in items:
+        if command in POSITIONAL:
+            target = tuple(int(round(c - 0.5)) for c in xyz)
+            if command == NAV_WAYPOINT and not on_lattice(frame, params[3]) and target[2] == k:
+                poses = facing_leg_poses((i, j, k, yaw), target[:2], facing_pair(local_angle(frame, params[3])))
+                out += poses
+                i, j, k, yaw = poses[-1]
+            else:
+                go(target)
+        elif command == CONDITION_YAW and on_lattice(frame, params[0]):
+            target = heading_to_yaw(frame, params[0])
+            step = {TURN_LEFT: 1, TURN_RIGHT: -1}.get(int(params[2]), 1 if (target - yaw) % 4 in (1, 2) else -1)
+            while yaw != target:
+                yaw = (yaw + step) % 4
+                out.append((i, j, k, yaw))
+        elif command == NAV_RETURN_TO_LAUNCH:
+            go((home[0], home[1], k))
+            go(home)
+    return np.array(out, dtype=np.int64)
+
+
+# ------------------------------------------------------------------------------------------ one call
+
+
+def city_frame(city: City, origin_lonlat: tuple[float, float] | None = None, rotation_deg: float = 0.0) -> LocalFrame:
+    """The city's geo-reference: `origin_lonlat` if given, else the city file's; `MissionError` when it has
+    none, `geo.GeoError` for an origin outside WGS84."""
+    origin = origin_lonlat if origin_lonlat is not None else city.extra.get("origin_lonlat")
+    if origin is None:
+        raise MissionError(f"city {city.name!r} has no origin_lonlat (a generated city): give --origin LON LAT, "
+                           "the longitude and latitude of its field corner (0, 0)")
+    return LocalFrame(tuple(origin), rotation_deg)
+
+
+@dataclass
+class MissionExport:
+    """What `export_route_mission` did: the mission, the files, the safety reports and notes."""
+
+    mission: Mission
+    paths: list[Path]
+    route_report: SafetyReport
+    file_reports: list[SafetyReport]
+    notes: list[str]
+
+    def text(self) -> str:
+        worst = min((r.min_clearance_m for r in self.file_reports), default=math.inf)
+        minutes = sum(r.flight_time_s for r in self.file_reports) / 60
+        files = ", ".join(str(p) for p in self.paths[:3]) + (" ..." if len(self.paths) > 3 else "")
+        verdict = "safe" if self.route_report.ok else "UNSAFE"
+        return (f"{self.mission.summary()}; route {verdict} (closest approach {self.route_report.min_clearance_m:.2f} m, "
+                f"safety radius {self.route_report.safety_radius_m:.2f} m); as flown with transits: closest approach "
+                f"{worst:.2f} m, {minutes:.1f} min of flight in all -> {files}")
+
+
+def export_route_mission(city: City, poses: np.ndarray, out: str | Path, fmt: str, frame: LocalFrame,
+                         limits: SafetyLimits | None = None, cfg: EnvConfig | None = None,
+                         max_waypoints: int | None = None, force: bool = False, firmware: str = "ardupilot",
+                         gimbal_pitch_deg: float = 0.0) -> MissionExport:
+    """Check a lattice route, build its mission, check the mission as flown, check that its re-expansion
+    sees the route's cells, and write it in `fmt`. Unsafe routes or missions raise `SafetyError` naming the
+    first step at fault (with `force`, they are written and the problems become notes). This is the one
+    call behind `tools/export_mission.py`, `tools/plan_route.py --mission` and the PPO evaluation's."""
+    from .safety import SafetyError, check_route
+
+    limits = limits or SafetyLimits()
+    poses = np.asarray(poses, dtype=np.int64)
+    if fmt not in FORMATS:
+        raise MissionError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
+    cap = max_waypoints if max_waypoints is not None else 200
+    if fmt == "litchi":
+        cap = min(cap, LITCHI_MAX_WAYPOINTS)
+    table = view_table(city, cfg)
+    obstacles = Obstacles(city)
+    notes: list[str] = []
+    route_report = check_route(city, poses, limits, int(photo_rows(city, poses, table=table).sum()), obstacles)
+
+    def refuse(report: SafetyReport, what: str) -> None:
+        first = report.problems[0]
+        more = f" (and {len(report.problems) - 1} more problem(s))" if len(report.problems) > 1 else ""
+        if not force:
+            raise SafetyError(f"{what} fails the safety check: {first}{more}; pass --force to write it anyway")
+        notes.append(f"{what} is UNSAFE, written because of --force: {first}{more}")
+
+    if not route_report.ok:
+        refuse(route_report, "the route")
+    mission = build_mission(city, poses, frame, limits, cfg, cap)
+    reports = check_mission(city, mission, obstacles)
+    for k, r in enumerate(reports):
+        if not r.ok:
+            refuse(r, f"mission file {k + 1}")
+    expanded = expand_items([(it.command, it.xyz, it.params) for f in mission.files for it in f.items], frame,
+                            tuple(int(v) for v in poses[0]))
+    seen_route = set(table.cells_seen(poses[1:]).tolist()) - {-1}
+    seen_mission = set(table.cells_seen(expanded[1:]).tolist()) - {-1}
+    if seen_route != seen_mission:
+        raise MissionError(f"the mission re-expanded on the lattice sees {len(seen_mission):,} cells, the route "
+                           f"{len(seen_route):,}: a bug, please report it with the route")
+    paths = write_mission(mission, fmt, out, firmware, gimbal_pitch_deg)
+    return MissionExport(mission, paths, route_report, reports, notes)

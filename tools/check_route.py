@@ -1,0 +1,81 @@
+"""Flight-safety check of a route on the city's real geometry: clearance, field, altitudes, flight time.
+
+    python tools/check_route.py --city cities/geojson/sample_district.json --route runs/plan/route.csv
+
+Measures every straight run of the route against the buildings' polygons (not the voxels) with the
+safety radius (drone radius + position error), checks that it stays in the field and between the
+minimum and maximum altitude above take-off, and prints the flight time at the cruise speed with a stop
+per photo point. Exit status 0 when safe, 1 when unsafe (each problem on one line, the step named, first
+first), 2 on bad input (one line).
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import tyro
+
+from taichi_city.city import CityError, load_city
+from taichi_city.config import EnvConfig
+from taichi_city.mission import photo_rows, view_table
+from taichi_city.routes import RouteError, poses_to_actions, read_route_csv
+from taichi_city.safety import LimitError, SafetyLimits, check_route
+
+
+@dataclass
+class Args:
+    city: Path
+    """City file (JSON)."""
+    route: Path
+    """Route CSV of that city."""
+    drone_radius: float = SafetyLimits.drone_radius_m
+    """Drone radius including propellers, m."""
+    position_error: float = SafetyLimits.position_error_m
+    """Position error to allow for, m (safety radius = drone radius + position error)."""
+    min_altitude: float = SafetyLimits.min_altitude_m
+    """Lowest altitude above take-off, m (the take-off column is exempt)."""
+    max_altitude: float = SafetyLimits.max_altitude_m
+    """Highest altitude above take-off, m."""
+    speed: float = SafetyLimits.speed_m_s
+    """Cruise speed, m/s."""
+    max_speed: float = SafetyLimits.max_speed_m_s
+    """Top speed of the aircraft, m/s."""
+    photo_stop: float = SafetyLimits.photo_stop_s
+    """Hover per photo point, s."""
+    inspect_distance: float = EnvConfig.inspect_distance
+    """Inspect distance the route was planned with, m (which poses are photo points)."""
+    max_problems: int = 20
+    """Problems printed at most (all are counted)."""
+    force: bool = False
+    """Check a route that names another city anyway."""
+
+
+def run(args: Args) -> int:
+    city = load_city(args.city)
+    limits = SafetyLimits(args.drone_radius, args.position_error, args.min_altitude, args.max_altitude,
+                          args.speed, args.max_speed, args.photo_stop)
+    poses = read_route_csv(args.route, city, force=args.force)
+    poses_to_actions(city, poses, source=str(args.route))
+    photos = int(photo_rows(city, poses, table=view_table(city, EnvConfig(inspect_distance=args.inspect_distance))).sum())
+    report = check_route(city, poses, limits, photos)
+    for problem in report.problems[:args.max_problems]:
+        print(f"{args.route}: {problem}")
+    if len(report.problems) > args.max_problems:
+        print(f"{args.route}: ... and {len(report.problems) - args.max_problems} more problem(s)")
+    print(f"{city.name}: {args.route}: {report.text()}")
+    return 0 if report.ok else 1
+
+
+def main() -> None:
+    args = tyro.cli(Args, description=__doc__.split("\n\n")[0])
+    try:
+        sys.exit(run(args))
+    except (CityError, RouteError, LimitError, ValueError, OSError) as e:
+        print(f"check_route: error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

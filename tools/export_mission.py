@@ -1,0 +1,99 @@
+"""Export a route as mission files a pilot can fly: QGroundControl .plan, QGC WPL 110, KML or Litchi CSV.
+
+    python tools/export_mission.py --city cities/geojson/sample_district.json --route runs/plan/route.csv \
+        --format plan --out runs/plan/mission.plan
+
+The route is checked first (`taichi_city.safety`, also run by `tools/check_route.py`), then the mission as
+flown (take-off, transits, returns); an unsafe one is refused with the step named unless `--force`.
+Geo-referencing uses the city's `origin_lonlat`; generated cities need `--origin LON LAT`. More files than
+one (`--max-waypoints`) are numbered `NAME_01.plan`, `NAME_02.plan`, ... Bad input ends with one line and
+exit status 2; a refused unsafe route with exit status 1.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import tyro
+
+from taichi_city.city import CityError, load_city
+from taichi_city.config import EnvConfig
+from taichi_city.geo import GeoError
+from taichi_city.mission import MissionError, city_frame, export_route_mission
+from taichi_city.routes import RouteError, poses_to_actions, read_route_csv
+from taichi_city.safety import LimitError, SafetyError, SafetyLimits
+
+
+@dataclass
+class Args:
+    city: Path
+    """City file (JSON)."""
+    route: Path
+    """Route CSV of that city (header step,x,y,z,yaw_deg)."""
+    format: Literal["plan", "wpl", "kml", "litchi"]
+    """QGroundControl .plan JSON, QGC WPL 110 text (ArduPilot, Mission Planner), KML, Litchi waypoint CSV."""
+    out: Path
+    """File to write (numbered beside it when the mission needs several files)."""
+    origin: tuple[float, float] | None = None
+    """Longitude and latitude (WGS84 degrees) of the field corner (0, 0); default: the city's origin_lonlat."""
+    rotation: float = 0.0
+    """Degrees the field's x axis is turned counter-clockwise from east."""
+    drone_radius: float = SafetyLimits.drone_radius_m
+    """Drone radius including propellers, m."""
+    position_error: float = SafetyLimits.position_error_m
+    """Position error to allow for, m (safety radius = drone radius + position error)."""
+    min_altitude: float = SafetyLimits.min_altitude_m
+    """Lowest altitude above take-off, m (the take-off column is exempt)."""
+    max_altitude: float = SafetyLimits.max_altitude_m
+    """Highest altitude above take-off, m."""
+    speed: float = SafetyLimits.speed_m_s
+    """Cruise speed, m/s."""
+    max_speed: float = SafetyLimits.max_speed_m_s
+    """Top speed of the aircraft, m/s (a faster --speed is refused)."""
+    photo_stop: float = SafetyLimits.photo_stop_s
+    """Hover per photo at a waypoint, s (for the flight time)."""
+    max_waypoints: int = 200
+    """Waypoints per file at most (Litchi: 99 at most)."""
+    inspect_distance: float = EnvConfig.inspect_distance
+    """Inspect distance the route was planned with, m (plan_route.py --standoff raises it)."""
+    firmware: Literal["ardupilot", "px4"] = "ardupilot"
+    """firmwareType of the .plan file."""
+    gimbal_pitch: float = 0.0
+    """Litchi gimbal pitch, degrees (0 = horizontal, facing the walls)."""
+    force: bool = False
+    """Write the mission even if the safety check fails, or the route names another city."""
+
+
+def run(args: Args) -> int:
+    city = load_city(args.city)
+    limits = SafetyLimits(args.drone_radius, args.position_error, args.min_altitude, args.max_altitude,
+                          args.speed, args.max_speed, args.photo_stop)
+    frame = city_frame(city, args.origin, args.rotation)
+    poses = read_route_csv(args.route, city, force=args.force)
+    poses_to_actions(city, poses, source=str(args.route))  # the route fits this city, one move at a time
+    cfg = EnvConfig(inspect_distance=args.inspect_distance)
+    done = export_route_mission(city, poses, args.out, args.format, frame, limits, cfg, args.max_waypoints,
+                                args.force, args.firmware, args.gimbal_pitch)
+    for note in done.notes:
+        print(f"export_mission: {note}", file=sys.stderr)
+    print(f"{city.name}: {done.text()}")
+    return 0
+
+
+def main() -> None:
+    args = tyro.cli(Args, description=__doc__.split("\n\n")[0])
+    try:
+        sys.exit(run(args))
+    except SafetyError as e:
+        print(f"export_mission: refused: {e}", file=sys.stderr)
+        sys.exit(1)
+    except (CityError, RouteError, MissionError, GeoError, LimitError, ValueError, OSError) as e:
+        print(f"export_mission: error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()
