@@ -500,10 +500,14 @@ def _check_budget(field_xy: np.ndarray, height_z: int, solids: list[_Solid], pla
                  f"the limit of {MAX_VOXELS:,}")
     spans = [max(b[2] - b[0], b[3] - b[1]) for b in shapely.bounds(plans)]
     k = int(np.argmax(spans))
+    if spans[k] ** 2 * height_z > MAX_VOXELS:
+        why = f"{solids[k].label} alone is {spans[k]:,.0f} m across"
+    else:
+        tall = max(solids, key=lambda s: s.top)
+        why = f"the footprints span {float(np.max(field_xy)):,.0f} m; the tallest, {tall.label}, is {tall.top} m"
     rep.fail(f"the footprints need a {field_xy[0]:,.0f} x {field_xy[1]:,.0f} x {height_z} m field, "
-             f"{n_voxels:,.0f} voxels, over the limit of {MAX_VOXELS:,} ({solids[k].label} alone is "
-             f"{spans[k]:,.0f} m across); pass --size X Y Z to clip a field about their centre, "
-             f"--max-height to lower the ceiling, or cut the file")
+             f"{n_voxels:,.0f} voxels, over the limit of {MAX_VOXELS:,} ({why}); pass --size X Y Z to clip a "
+             f"field about their centre, --max-height to lower the ceiling, or cut the file")
 
 
 def _clip_to_field(solids: list[_Solid], size: tuple[int, int, int], margin: int, rep: _Report) -> list[_Solid]:
