@@ -1,0 +1,159 @@
+"""Flight safety on the real geometry: clearances against hand-computed distances, the planners'
+inflation and standoff, the checks' messages and the check_route CLI."""
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from taichi_city.city import EMPTY, city_from_dict
+from taichi_city.planners import PlanInput, plan_route
+from taichi_city.routes import write_route_csv
+from taichi_city.safety import LimitError, Obstacles, SafetyLimits, check_path, check_route
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def city(buildings, size=(40, 30, 12), **extra):
+    return city_from_dict({"name": "safety", "size": list(size), "cell": [1, 2], "start": [0.5, 0.5, 0.5],
+                           "buildings": buildings, **extra})
+
+
+BOX = {"min": [10, 10, 0], "max": [20, 15, 6]}
+COURTYARD = {"footprint": [[5.3, 5.3], [25.7, 5.3], [25.7, 22.2], [5.3, 22.2]],
+             "holes": [[[11.4, 10.5], [19.6, 10.5], [19.6, 16.5], [11.4, 16.5]]], "height": 9, "bottom": 2}
+
+
+def test_clearance_matches_hand_geometry():
+    obs = Obstacles(city([BOX]))
+    a = np.array([[10.0, 9.7, 1.0],  # along the south wall, 0.3 m from it
+                  [15.0, 12.0, 8.0],  # across the roof, 2 m above it
+                  [21.5, 12.0, 0.5],  # vertical, 1.5 m east of the east wall
+                  [23.0, 16.0, 3.0]])  # diagonal past the north-east corner (20, 15), foot (22, 17)
+    b = np.array([[20.0, 9.7, 1.0], [15.0, 14.0, 8.0], [21.5, 12.0, 9.0], [17.0, 22.0, 3.0]])
+    d, near = obs.clearance(a, b)
+    corner = abs(20 + 15 - 39) / math.sqrt(2)  # distance from the corner to the line x + y = 39
+    assert d == pytest.approx([0.3, 2.0, 1.5, corner])
+    assert near.tolist() == [0, 0, 0, 0]
+    far, none = obs.clearance(np.array([[35.0, 25.0, 1.0]]), np.array([[36.0, 25.0, 1.0]]), within_m=5)
+    assert far[0] == np.inf and none[0] == -1
+
+
+def test_clearance_of_a_footprint_with_a_hole_and_a_bottom():
+    obs = Obstacles(city([COURTYARD], size=(32, 28, 14)))
+    inside = obs.clearance(np.array([[12.4, 13.0, 4.0]]), np.array([[18.6, 13.0, 4.0]]))[0][0]
+    assert inside == pytest.approx(min(12.4 - 11.4, 19.6 - 18.6, 16.5 - 13.0, 13.0 - 10.5))
+    under = obs.clearance(np.array([[15.0, 8.0, 0.5]]), np.array([[15.0, 9.0, 0.5]]))[0][0]
+    assert under == pytest.approx(1.5)  # below the part that starts at 2 m
+
+
+def test_free_voxels_keep_the_radius():
+    c = city([BOX])
+    free = Obstacles(c).free_voxels(c.size, 1.2)
+    centres = np.argwhere(free) + 0.5
+    d = np.hypot(np.maximum.reduce([10 - centres[:, 0], centres[:, 0] - 20, np.zeros(len(centres))]),
+                 np.maximum.reduce([10 - centres[:, 1], centres[:, 1] - 15, np.zeros(len(centres))]))
+    d = np.hypot(d, np.maximum(centres[:, 2] - 6, 0))
+    assert d.min() >= 1.2
+    blocked = np.argwhere(~free) + 0.5
+    assert len(blocked) > (20 - 10) * (15 - 10) * 6  # more than the building itself
+    assert free[9, 12, 3] == False and free[8, 12, 3] == True  # 0.5 m and 1.5 m west of the wall  # noqa: E712
+    assert free[15, 12, 7] == True and free[15, 12, 6] == False  # 1.5 m and 0.5 m above the roof  # noqa: E712
+
+
+def test_check_path_names_each_problem():
+    c = city([BOX])
+    limits = SafetyLimits(drone_radius_m=0.5, position_error_m=0.5, min_altitude_m=2.0, max_altitude_m=9.0)
+    pts = np.array([[2.5, 2.5, 0.5], [2.5, 2.5, 3.5], [12.5, 9.5, 3.5], [12.5, 9.5, 10.5], [45.0, 9.5, 10.5],
+                    [35.5, 25.5, 1.5]])
+    labels = [f"leg {k}" for k in range(len(pts) - 1)]
+    exempt = np.array([True, False, False, False, False])
+    r = check_path(c, pts, labels, limits, 0.5, exempt)
+    assert not r.ok
+    text = "\n".join(r.problems)
+    assert "leg 1" in text and "closer than the safety radius 1.00 m" in text
+    assert "leg 3" in text and "leaves the field" in text
+    assert "leg 2" in text and "above the maximum altitude 9 m" in text
+    assert "leg 4" in text and "below the minimum altitude 2 m" in text
+    assert "leg 0" not in text  # the take-off climb is exempt from the minimum altitude
+    assert r.length_m == pytest.approx(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+    assert r.flight_time_s == pytest.approx(r.length_m / limits.speed_m_s)
+
+
+@pytest.mark.parametrize("kw, option", [({"drone_radius_m": -1}, "--drone-radius"), ({"speed_m_s": 20}, "--speed"),
+                                         ({"min_altitude_m": 5, "max_altitude_m": 4}, "--max-altitude"),
+                                         ({"yaw_rate_deg_s": float("nan")}, "--yaw-rate")])
+def test_limits_are_checked(kw, option):
+    with pytest.raises(LimitError, match=option):
+        SafetyLimits(**kw)
+
+
+def district():
+    return city([BOX, {"footprint": [[26.3, 6.2], [33.6, 6.2], [33.6, 21.7], [26.3, 21.7]], "height": 9}],
+                size=(42, 30, 14))
+
+
+def test_paper_route_fails_and_pilot_route_passes():
+    c = district()
+    limits = SafetyLimits()  # 1 m safety radius, 1 m minimum altitude
+    paper = check_route(c, plan_route(c, "2opt").poses, limits)
+    assert not paper.ok and paper.min_clearance_m < 1.0
+    assert any("closer than the safety radius" in p for p in paper.problems)
+    inp = PlanInput.build(c, safety_radius_m=1.0, min_altitude_m=1.0)
+    pilot = plan_route(c, "2opt", inp=inp)
+    report = check_route(c, pilot.poses, limits)
+    assert report.ok, report.problems[:3]
+    assert report.min_clearance_m >= 1.0 and pilot.coverage == 1.0
+
+
+def test_standoff_sweeps_from_that_far():
+    from taichi_city.config import EnvConfig
+    from taichi_city.mission import photo_rows
+
+    c = city([BOX], size=(40, 30, 12))
+    cfg = EnvConfig(inspect_distance=3.5)
+    inp = PlanInput.build(c, cfg, standoff_m=3.0)
+    assert inp.sweep_standoff == 4  # 3.5 m from the wall: the first lattice distance of at least 3 m
+    plan = plan_route(c, "2opt", inp=inp)
+    assert plan.coverage == 1.0
+    rows = np.flatnonzero(photo_rows(c, plan.poses, cfg))
+    p = plan.poses[rows, :3] + 0.5
+    d, _ = Obstacles(c).clearance(p, p)
+    assert np.mean(d >= 3.0) > 0.9, np.sort(d)[:10]
+    with pytest.raises(ValueError, match="inspect distance"):
+        PlanInput.build(c, EnvConfig(), standoff_m=5.0)
+
+
+def test_inflated_plan_never_enters_the_radius():
+    c = district()
+    inp = PlanInput.build(c, safety_radius_m=1.5)
+    poses = plan_route(c, "nn", inp=inp).poses
+    assert (c.grid[poses[:, 0], poses[:, 1], poses[:, 2]] == EMPTY).all()
+    assert check_route(c, poses, SafetyLimits(drone_radius_m=1.5, position_error_m=0, min_altitude_m=0)).ok
+
+
+def tool(*args):
+    return subprocess.run([sys.executable, str(ROOT / "tools" / "check_route.py"), *map(str, args)],
+                          capture_output=True, text=True, timeout=120, cwd=ROOT)
+
+
+def test_check_route_cli(tmp_path):
+    import json
+
+    c = district()
+    path = tmp_path / "city.json"
+    path.write_text(json.dumps(c.to_json()))
+    write_route_csv(tmp_path / "paper.csv", plan_route(c, "2opt").poses, city=c)
+    write_route_csv(tmp_path / "pilot.csv", plan_route(c, "2opt", inp=PlanInput.build(
+        c, safety_radius_m=1.0, min_altitude_m=1.0)).poses, city=c)
+    bad = tool("--city", path, "--route", tmp_path / "paper.csv")
+    assert bad.returncode == 1 and "Traceback" not in bad.stderr
+    assert "route step" in bad.stdout and "UNSAFE" in bad.stdout.splitlines()[-1]
+    good = tool("--city", path, "--route", tmp_path / "pilot.csv")
+    assert good.returncode == 0, good.stdout + good.stderr
+    assert "safe:" in good.stdout and "flight time" in good.stdout
+    limits = tool("--city", path, "--route", tmp_path / "pilot.csv", "--speed", "30")
+    assert limits.returncode == 2 and "--speed 30 m/s is above --max-speed" in limits.stderr.strip().splitlines()[-1]
