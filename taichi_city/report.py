@@ -28,6 +28,8 @@ import json
 import os
 import re
 import tempfile
+import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from importlib import resources
@@ -381,7 +383,7 @@ def read_route_files(city: City, paths: Iterable[str | Path]) -> list[tuple[Path
 
     loaded = []
     for p in paths:
-        poses = read_route_csv(p)
+        poses = read_route_csv(p, city=city)  # a file that names another city is refused here
         if len(poses) < 2:
             raise RouteError(f"{p}: only the start pose, nothing was flown")
         inside = np.all((poses[:, :3] >= 0) & (poses[:, :3] < np.array(city.size)), axis=1)
@@ -424,3 +426,77 @@ def _route_names(paths: list[Path]) -> list[str]:
     if len(set(names)) < len(names):
         names = [f"{n} ({i + 1})" for i, n in enumerate(names)]
     return names
+
+
+# ------------------------------------------------------------------------------------------ headless browser
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMEDRIVER = Path("/usr/bin/chromedriver")
+CHROMIUM_FLAGS = ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--hide-scrollbars", "--use-angle=swiftshader", "--enable-unsafe-swiftshader")
+"""Headless Chromium as root with no GPU: WebGL 2 runs on SwiftShader (ANGLE), which must be opted into."""
+
+
+def missing_browser() -> str | None:
+    """Why `headless_chromium` cannot start here (a sentence), or None when it can."""
+    missing = [str(p) for p in (CHROMIUM, CHROMEDRIVER) if not p.exists()]
+    if missing:
+        return f"headless Chromium is not installed: missing {', '.join(missing)} (Debian packages chromium, chromium-driver)"
+    try:
+        import selenium  # noqa: F401
+    except ImportError:
+        return "selenium is not installed (the extra `test`: pip install selenium)"
+    return None
+
+
+@contextmanager
+def headless_chromium(width: int = 1400, height: int = 860):
+    """A selenium Chrome driver on headless Chromium with a fresh profile and the console log kept."""
+    reason = missing_browser()
+    if reason:
+        raise ReportError(reason)
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    with tempfile.TemporaryDirectory(prefix="report_chromium_") as profile:
+        opts = webdriver.ChromeOptions()
+        opts.binary_location = str(CHROMIUM)
+        for flag in (*CHROMIUM_FLAGS, f"--user-data-dir={profile}", f"--window-size={width},{height}"):
+            opts.add_argument(flag)
+        opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+        driver = webdriver.Chrome(options=opts, service=Service(str(CHROMEDRIVER)))
+        try:
+            driver.set_page_load_timeout(120)
+            driver.execute_cdp_cmd("Emulation.setDeviceMetricsOverride",  # the page gets exactly width x height
+                                   {"width": width, "height": height, "deviceScaleFactor": 1, "mobile": False})
+            yield driver
+        finally:
+            driver.quit()
+
+
+def open_report(driver, html_path: str | Path, timeout_s: float = 60.0) -> None:
+    """Load a report and wait for its first frame; `ReportError` on a console error or a timeout."""
+    driver.get(Path(html_path).resolve().as_uri())
+    end = time.monotonic() + timeout_s
+    while not driver.execute_script("return !!(window.report && window.report.ready)"):
+        if time.monotonic() > end:
+            raise ReportError(f"{html_path}: the page was not ready after {timeout_s:g} s")
+        time.sleep(0.1)
+    errors = [e["message"] for e in driver.get_log("browser") if e["level"] == "SEVERE"]
+    if errors:
+        raise ReportError(f"{html_path}: the page logged an error: {errors[0]}")
+
+
+def screenshot(html_path: str | Path, png_path: str | Path, *, size: tuple[int, int] = (1600, 900),
+               at: float = 1.0, view: str = "oblique") -> None:
+    """A PNG of the report in headless Chromium, the slider at fraction `at` of the flight, from `view`."""
+    if not 0.0 <= at <= 1.0:
+        raise ReportError(f"the slider position must be in [0, 1], got {at}")
+    with headless_chromium(*size) as driver:
+        open_report(driver, html_path)
+        driver.execute_script(f"window.report.view({json.dumps(view)});"
+                              f"window.report.setTime({at} * Number(document.getElementById('time').max));")
+        time.sleep(0.5)  # two frames: the one asked for and the compositor's
+        if not driver.save_screenshot(str(png_path)):
+            raise OSError(f"{png_path}: cannot write the screenshot")

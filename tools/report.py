@@ -19,7 +19,8 @@ import tyro
 from tqdm import tqdm
 
 from taichi_city.city import CityError, load_city
-from taichi_city.report import DEFAULT_SPEED_M_S, DEFAULT_TURN_S, ReportError, check_writable, read_route_files
+from taichi_city.report import (DEFAULT_SPEED_M_S, DEFAULT_TURN_S, ReportError, check_writable, missing_browser,
+                                read_route_files, screenshot)
 
 
 @dataclass
@@ -30,6 +31,8 @@ class Args:
     """The HTML file to write (its folder must exist)."""
     route: Annotated[list[Path], tyro.conf.UseAppendAction] = field(default_factory=list)
     """Route CSV (header step,x,y,z,yaw_deg) starting at the city's start pose; repeat for several routes."""
+    name: Annotated[list[str], tyro.conf.UseAppendAction] = field(default_factory=list)
+    """Name of each --route on the page, in order (default: the file names)."""
     speed: float = DEFAULT_SPEED_M_S
     """Cruise speed for the flight time, m/s (the page can change it)."""
     turn_seconds: float = DEFAULT_TURN_S
@@ -43,6 +46,14 @@ class Args:
     """Title of the page (default: "Inspection report: CITY")."""
     device: Literal["cpu", "cuda"] = "cpu"
     """Taichi backend for the replay."""
+    screenshot: Path | None = None
+    """Also save a PNG of the report as headless Chromium shows it (needs chromium, chromedriver, selenium)."""
+    screenshot_at: float = 1.0
+    """Slider position of the screenshot, as a fraction of the flight (0: take-off, 1: the end)."""
+    screenshot_view: Literal["oblique", "top"] = "oblique"
+    """Camera preset of the screenshot."""
+    screenshot_size: tuple[int, int] = (1600, 900)
+    """Width and height of the screenshot's browser window, pixels."""
 
 
 def run(args: Args) -> int:
@@ -52,6 +63,15 @@ def run(args: Args) -> int:
         raise ReportError(f"--speed must be > 0 m/s, got {args.speed}")
     if not args.turn_seconds >= 0:
         raise ReportError(f"--turn-seconds must be >= 0, got {args.turn_seconds}")
+    if args.name and len(args.name) != len(args.route):
+        raise ReportError(f"{len(args.name)} --name for {len(args.route)} --route; give one name per route or none")
+    if args.screenshot is not None:
+        if not 0.0 <= args.screenshot_at <= 1.0:
+            raise ReportError(f"--screenshot-at must be in [0, 1], got {args.screenshot_at}")
+        check_writable(args.screenshot)
+        reason = missing_browser()
+        if reason:
+            raise ReportError(f"--screenshot: {reason}")
     out = check_writable(args.out)
     city = load_city(args.city)
     loaded = read_route_files(city, args.route)  # bad files fail here, before Taichi starts
@@ -68,6 +88,8 @@ def run(args: Args) -> int:
         city.cells  # noqa: B018  (built once, shared by the replay, the bound and the page)
         init_taichi(args.device)
         routes = replay_routes(city, loaded, one_building=args.one_building, progress=stage)
+        for route, name in zip(routes, args.name):
+            route.name = name
         stage("lower bound")
         bound = compute_lower_bound(city) if args.lower_bound else None
         stage("write")
@@ -75,6 +97,9 @@ def run(args: Args) -> int:
                                title=args.title)
         bar.update()
     print(summary.text())
+    if args.screenshot is not None:
+        screenshot(out, args.screenshot, size=args.screenshot_size, at=args.screenshot_at, view=args.screenshot_view)
+        print(f"wrote {args.screenshot}")
     return 0
 
 

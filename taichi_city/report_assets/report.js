@@ -180,10 +180,10 @@
       const geo = new THREE.LineSegmentsGeometry();
       geo.setPositions(pos);
       rt.lineGeo = geo;
-      rt.line = new THREE.LineSegments2(geo, new THREE.LineMaterial({ vertexColors: true, linewidth: 2.5, worldUnits: false }));
+      rt.line = new THREE.LineSegments2(geo, new THREE.LineMaterial({ vertexColors: true, linewidth: Number($("line-width").value), worldUnits: false }));
       rt.line.frustumCulled = false;
       scene.add(rt.line);
-      const cone = new THREE.ConeGeometry(marker * 0.7, marker * 2.2, 16);
+      const cone = new THREE.ConeGeometry(marker, marker * 3, 16);
       cone.rotateZ(-Math.PI / 2); // the cone points along +x: yaw 0
       rt.drone = new THREE.Mesh(cone, new THREE.MeshBasicMaterial({ color: new THREE.Color(...unit(rt.colour)) }));
       scene.add(rt.drone);
@@ -226,7 +226,7 @@
     function frame(lo, hi, view) {
       // Aim from the direction `view` so the box's 8 corners fill FILL of the picture: start from its bounding
       // sphere, then a few rounds move the aim point (the far side projects smaller) and the distance.
-      const FILL = 0.92;
+      const FILL = 0.92, LIFT = 0.06; // share of the picture the box spans; its centre a little up, clear of the bar
       const corners = [];
       for (let k = 0; k < 8; k++) corners.push(new THREE.Vector3(k & 1 ? hi[0] : lo[0], k & 2 ? hi[1] : lo[1], k & 4 ? hi[2] : lo[2]));
       const target = new THREE.Vector3((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, (lo[2] + hi[2]) / 2);
@@ -247,8 +247,8 @@
           x0 = Math.min(x0, x); x1 = Math.max(x1, x); y0 = Math.min(y0, y); y1 = Math.max(y1, y);
         }
         if (!(x1 > x0)) break;
-        target.addScaledVector(right, ((x0 + x1) / 2) * tanH * dist).addScaledVector(up, ((y0 + y1) / 2) * tanV * dist);
-        dist *= Math.max((x1 - x0) / 2, (y1 - y0) / 2) / FILL;
+        target.addScaledVector(right, ((x0 + x1) / 2) * tanH * dist).addScaledVector(up, ((y0 + y1) / 2 - LIFT) * tanV * dist);
+        dist *= Math.max((x1 - x0) / 2, (y1 - y0) / 2 + LIFT) / FILL;
       }
       camera.position.copy(target).addScaledVector(view, dist);
       camera.near = Math.max(0.1, dist / 2000);
@@ -534,6 +534,10 @@
     });
     $("path-colour").value = d.routes.length > 1 ? "route" : "time";
     $("path-colour").addEventListener("change", (ev) => { if (view) view.setPathColours(ev.target.value); requestRender(); });
+    $("line-width").addEventListener("change", (ev) => {
+      for (const rt of d.routes) if (rt.line) rt.line.material.linewidth = Number(ev.target.value);
+      requestRender();
+    });
     $("show-paths").addEventListener("change", (ev) => { state.showPaths = ev.target.checked; requestRender(); });
     $("roof-tint").addEventListener("change", (ev) => { state.roofTint = ev.target.checked; changed(); });
     const pressed = (id) => { for (const b of ["view-oblique", "view-top"]) $(b).classList.toggle("on", b === id); };
