@@ -3,9 +3,18 @@
 The grid stores, per voxel, its Chebyshev clearance: 0 for a building voxel, otherwise the distance in
 voxels to the nearest building voxel (capped). From a free voxel `v` with clearance `D`, every voxel
 within Chebyshev distance `D - 1` is free, so the ray can leave the whole box
-`[v - (D - 1), v + D)` in one step. With `D = 1` this is one step of the classic DDA. The time at which
-the ray enters a voxel is always computed as `(boundary - origin) / direction` from integer voxel
-bounds, exactly as the plain DDA of the numpy reference does, so both agree on hit distances.
+`[v - (D - 1), v + D)` in one step. With `D = 1` this is one step of the classic DDA.
+
+Times are float32 and always computed the same way, `(plane - origin) * (1 / direction)` from an
+integer plane, so a voxel's entry time is the same number in the skipping march here and in the numpy
+reference's unit-step DDA, and the two agree on every hit distance.
+
+Tie rule (a ray through an exact voxel edge or corner): a ray hits a building voxel only by entering
+its interior. When the times at which the ray crosses planes of two or three axes are equal, it crosses
+them all at that time and enters the diagonal voxel directly, touching the side neighbours at that edge
+or corner in one point only: they are not hit. Equal means equal as float32 times, which is what both
+marchers compare. Example: a 45-degree ray from a voxel centre passes through a corner at every voxel;
+with buildings on both sides of that corner and none diagonally, it passes between them.
 """
 
 
@@ -70,22 +79,37 @@ class VoxelGrid:
                 break
             # Leave the free box [v - (c - 1), v + c) through its nearest face.
             t_next = ti.f32(MISS)
-            axis = -1
             for a in ti.static(range(3)):
-                ta = ti.f32(MISS)
                 if d[a] > 0:
-                    ta = (ti.cast(v[a] + c, ti.f32) - o[a]) * inv_d[a]
+                    t_next = ti.min(t_next, plane_time(v[a] + c, o[a], inv_d[a]))
                 elif d[a] < 0:
-                    ta = (ti.cast(v[a] - c + 1, ti.f32) - o[a]) * inv_d[a]
-                if ta < t_next:
-                    t_next, axis = ta, a
+                    t_next = ti.min(t_next, plane_time(v[a] - c + 1, o[a], inv_d[a]))
             if t_next > max_t:
                 break
             t = t_next
             for a in ti.static(range(3)):
-                if a == axis:
-                    v[a] += ti.select(d[a] > 0, c, -c)
-                else:
-                    fa = ti.cast(ti.floor(o[a] + t * d[a]), ti.i32)
-                    v[a] = ti.min(ti.max(fa, v[a] - c + 1), v[a] + c - 1)
+                if d[a] != 0:
+                    v[a] = voxel_at(t, o[a], d[a], inv_d[a])
         return result_t, hit_v
+
+
+@ti.func
+def plane_time(plane, o, inv_d) -> ti.f32:
+    """Time (m) at which the ray reaches integer plane `plane` on one axis: the one formula for it."""
+    return (ti.cast(plane, ti.f32) - o) * inv_d
+
+
+@ti.func
+def voxel_at(t, o, d, inv_d) -> ti.i32:
+    """Voxel index on one axis (d != 0) at time `t`, every plane reached by `t` crossed (the tie rule).
+
+    `floor(o + t d)` is off by at most one near a plane; the result is corrected against `plane_time`,
+    so it is exactly the unit-step DDA's index whatever the rounding."""
+    k = ti.cast(ti.floor(o + t * d), ti.i32)
+    step = 1 if d > 0 else -1
+    entry = k if d > 0 else k + 1  # the plane through which the ray enters voxel k
+    if plane_time(entry + step, o, inv_d) <= t:
+        k += step
+    elif plane_time(entry, o, inv_d) > t:
+        k -= step
+    return k

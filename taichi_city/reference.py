@@ -28,7 +28,8 @@ F32 = np.float32
 
 def march(grid: np.ndarray, start: np.ndarray, d: np.ndarray, max_t: float) -> tuple[float, np.ndarray | None]:
     """Plain DDA from the centre of voxel `start` along unit `d`: (entry distance, voxel) of the first
-    building voxel within `max_t` metres, or (inf, None). Ties go to the lowest axis."""
+    building voxel within `max_t` metres, or (inf, None). Axes whose next planes are reached at the same
+    time are crossed together (the tie rule of `rays`)."""
     inv = inverse_directions(d)
     o = [F32(c) + F32(0.5) for c in start]
     v = [int(c) for c in start]
@@ -40,17 +41,14 @@ def march(grid: np.ndarray, start: np.ndarray, d: np.ndarray, max_t: float) -> t
             return float("inf"), None
         if grid[v[0], v[1], v[2]] != EMPTY:
             return float(t), np.array(v)
-        best, axis = F32(np.inf), -1
-        for a in range(3):
-            if step[a]:
-                boundary = v[a] + 1 if step[a] > 0 else v[a]
-                ta = (F32(boundary) - o[a]) * inv[a]
-                if ta < best:
-                    best, axis = ta, a
-        if best > limit:
+        times = [(F32(v[a] + 1 if step[a] > 0 else v[a]) - o[a]) * inv[a] if step[a] else F32(np.inf)
+                 for a in range(3)]
+        t = min(times)
+        if t > limit:
             return float("inf"), None
-        t = best
-        v[axis] += step[axis]
+        for a in range(3):
+            if times[a] == t:
+                v[a] += step[a]
 
 
 class ReferenceEnv:
