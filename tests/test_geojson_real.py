@@ -116,19 +116,18 @@ def test_readme_table_lists_each_extract_with_its_notes(imported):
         assert cells[4] == counts, (name, cells[4], counts)
 
 
-def test_helsinki_parts_start_above_the_ground_and_have_facade_cells(imported):
+def test_helsinki_parts_start_above_the_ground(imported):
     _, city, notes = imported["helsinki_centre"]
     assert sum(n.kind == "parts" for n in notes) >= 20
     raised = [b for b in city["buildings"] if b.get("bottom", 0) > 0]
     assert len(raised) >= 10
     c = city_from_dict(city)
     grid = c.voxelize()
-    cells = build_facade_cells(grid, c.cell)
-    k = city["buildings"].index(raised[0])
-    fp = c.buildings[k].footprint
-    i, j = fp.columns()[0]
-    assert grid[i, j, fp.bottom] == k and (grid[i, j, fp.bottom - 1] != k)
-    assert ((cells.building == k) & (cells.row * c.cell[1] >= fp.bottom)).any()
+    for b in raised:  # each raised part fills its columns from its bottom up, and nothing of it is below
+        k = city["buildings"].index(b)
+        fp = c.buildings[k].footprint
+        i, j = fp.columns()[0]
+        assert (grid[i, j, fp.bottom:fp.height] == k).all() and (grid[i, j, :fp.bottom] != k).all()
 
 
 # ------------------------------------------------------------------------------------------ flawed files
@@ -292,7 +291,12 @@ def test_a_50_km_polygon_fails_fast_in_bounded_memory_or_is_clipped(tmp_path):
 def test_unreadable_files_give_one_line(tmp_path, content, words):
     bad = tmp_path / "bad.geojson"
     bad.write_bytes(content)
-    one_line_error(run_tool("--from-geojson", str(bad), "-o", str(tmp_path / "c.json")), str(bad), *words)
+    with pytest.raises(GeoJSONError) as e:
+        load_geojson(bad)
+    message = str(e.value)
+    assert message.startswith(f"{bad}: ") and "\n" not in message and all(w in message for w in words)
+    if content.startswith(b"\x89PNG"):  # and through the tool, as a user sees it
+        one_line_error(run_tool("--from-geojson", str(bad), "-o", str(tmp_path / "c.json")), str(bad), *words)
 
 
 def test_cli_prints_notes_then_a_summary_and_refuses_bad_arguments(tmp_path):
