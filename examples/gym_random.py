@@ -21,12 +21,15 @@ class Args:
     """vector steps to run"""
     device: Literal["cpu", "cuda"] = "cpu"
     """where Taichi and the env's tensors run"""
+    array_type: Literal["numpy", "torch"] = "numpy"
+    """numpy: fresh arrays every step (one copy); torch: the env's own tensors (no copy)"""
     seed: int = 0
     """seed of the action sampling"""
 
 
 def main(args: Args) -> None:
-    envs = gym.make_vec("taichi_city/Inspection-v0", num_envs=args.num_envs, city=args.city, device=args.device)
+    envs = gym.make_vec("taichi_city/Inspection-v0", num_envs=args.num_envs, city=args.city, device=args.device,
+                        array_type=args.array_type)
     envs.action_space.seed(args.seed)
     envs.reset(seed=args.seed)
     envs.step(envs.action_space.sample())  # compiles the step kernel, outside the timing
@@ -37,12 +40,12 @@ def main(args: Args) -> None:
         obs, rewards, terminations, truncations, infos = envs.step(envs.action_space.sample())
         if "final_info" in infos:  # same-step autoreset: the finished episodes' statistics
             done = infos["_final_info"]
-            returns.extend(infos["final_info"]["return"][done])
-            coverage.extend(infos["final_info"]["coverage"][done])
+            returns.extend(infos["final_info"]["return"][done].tolist())
+            coverage.extend(infos["final_info"]["coverage"][done].tolist())
     sps = args.steps * args.num_envs / (time.perf_counter() - start)
     envs.close()
     print(f"{len(returns)} episodes finished, mean return {np.mean(returns or [0]):.6f}, "
-          f"mean coverage {np.mean(coverage or [0]):.2%}; {sps:,.0f} env-steps/s with numpy arrays")
+          f"mean coverage {np.mean(coverage or [0]):.2%}; {sps:,.0f} env-steps/s with {args.array_type} arrays")
 
 
 if __name__ == "__main__":

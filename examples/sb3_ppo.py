@@ -16,7 +16,7 @@ from taichi_city.sb3 import InspectionVecEnv
 class Args:
     city: str = "cities/curriculum/01_1_building.json"
     """city file"""
-    total_timesteps: int = 200_000
+    total_timesteps: int = 100_000
     """env steps to train for"""
     num_envs: int = 16
     """parallel drones (one batched Taichi env)"""
@@ -28,8 +28,8 @@ class Args:
     """episode step budget per facade cell (the env's truncation)"""
     n_steps: int = 128
     """steps per env per rollout (PPO's n_steps)"""
-    hidden: int = 256
-    """units per hidden layer of the policy and value networks"""
+    hidden: int = 64
+    """units per hidden layer of the policy and value networks (SB3's default size)"""
     layers: int = 2
     """hidden layers"""
     normalize_reward: bool = True

@@ -45,8 +45,8 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from .city import City, load_city
-from .config import FINAL_STATS, EnvConfig, RewardScales
-from .env import ACTIONS, InspectionEnv
+from .config import ACTIONS, FINAL_STATS, EnvConfig, RewardScales
+from .env import InspectionEnv
 from .runtime import DEVICES, init_taichi
 
 ENV_ID = "taichi_city/Inspection-v0"
@@ -150,15 +150,18 @@ class InspectionVectorEnv(VectorEnv):
 
     def actions_tensor(self, actions) -> torch.Tensor:
         """Check a batch of actions and copy it into the env's int32 action tensor (on its device)."""
-        a = actions if isinstance(actions, torch.Tensor) else torch.from_numpy(np.asarray(actions))
+        a = actions if isinstance(actions, torch.Tensor) else np.asarray(actions)
+        n = len(ACTIONS)
         if tuple(a.shape) != (self.num_envs,):
             raise ValueError(f"{ENV_ID}: actions must have shape ({self.num_envs},), got {tuple(a.shape)}")
-        if a.dtype.is_floating_point or a.dtype.is_complex or a.dtype == torch.bool:
-            raise TypeError(f"{ENV_ID}: actions must be integers in [0, {len(ACTIONS)}), got dtype {a.dtype}")
-        if bool(((a < 0) | (a >= len(ACTIONS))).any()):
-            bad = a[(a < 0) | (a >= len(ACTIONS))][0].item()
-            raise ValueError(f"{ENV_ID}: actions must be in [0, {len(ACTIONS)}) ({', '.join(ACTIONS)}), got {bad}")
-        self._actions.copy_(a)
+        integer = (not (a.dtype.is_floating_point or a.dtype.is_complex or a.dtype == torch.bool)
+                   if isinstance(a, torch.Tensor) else np.issubdtype(a.dtype, np.integer))
+        if not integer:
+            raise TypeError(f"{ENV_ID}: actions must be integers in [0, {n}), got dtype {a.dtype}")
+        bad = (a < 0) | (a >= n)
+        if bool(bad.any()):
+            raise ValueError(f"{ENV_ID}: actions must be in [0, {n}) ({', '.join(ACTIONS)}), got {a[bad][0].item()}")
+        self._actions.copy_(a if isinstance(a, torch.Tensor) else torch.from_numpy(a))
         return self._actions
 
     # ------------------------------------------------------------------------------------ helpers
@@ -172,16 +175,16 @@ class InspectionVectorEnv(VectorEnv):
 
     def _final_infos(self, final_obs: torch.Tensor, final: torch.Tensor, done) -> dict[str, Any]:
         if self.array_type == "torch":
-            where, mask = torch.where, (lambda: done.clone())
+            where, copy = torch.where, torch.clone
         else:
             final_obs, final = final_obs.numpy(force=True), final.numpy(force=True)
-            where, mask = np.where, (lambda: done.copy())
-        stats: dict[str, Any] = {}
+            where, copy = np.where, np.copy
+        stats = where(done[:, None], final, 0)  # a fresh array; the columns below are views of it
+        info: dict[str, Any] = {}
         for k, name in enumerate(FINAL_STATS):
-            stats[name] = where(done, final[:, k], 0)
-            stats[f"_{name}"] = mask()
-        return {"final_obs": where(done[:, None], final_obs, 0), "_final_obs": mask(),
-                "final_info": stats, "_final_info": mask()}
+            info[name], info[f"_{name}"] = stats[:, k], copy(done)
+        return {"final_obs": where(done[:, None], final_obs, 0), "_final_obs": copy(done),
+                "final_info": info, "_final_info": copy(done)}
 
 
 if ENV_ID not in gym.registry:

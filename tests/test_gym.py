@@ -1,6 +1,7 @@
 """The Gymnasium and Stable-Baselines3 adapters: creation by name, Gymnasium's checks, the same-step
 final data, torch mode, SB3's info conventions, PPO through the adapter, the examples and `import taichi_city`."""
 
+import re
 import subprocess
 import sys
 import warnings
@@ -16,8 +17,7 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.wrappers.vector import RecordEpisodeStatistics
 
 import taichi_city
-from taichi_city.config import FINAL_STATS
-from taichi_city.env import ACTIONS
+from taichi_city.config import ACTIONS, FINAL_STATS
 from taichi_city.gym import ENV_ID, InspectionVectorEnv
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -294,11 +294,12 @@ def test_example_gym_random_loop():
     assert "episodes finished" in r.stdout
 
 
-def test_example_sb3_ppo():
-    r = run("examples/sb3_ppo.py", "--city", ONE, "--num-envs", "4", "--total-timesteps", "512",
-            "--n-steps", "64", "--out", "")
+def test_example_sb3_ppo(tmp_path):
+    r = run("examples/sb3_ppo.py", "--city", ONE, "--num-envs", "4", "--total-timesteps", "128",
+            "--n-steps", "32", "--hidden", "16", "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr
-    assert "ep_rew_mean" in r.stdout
+    assert "ep_rew_mean" in r.stdout and re.search(r"last \d+ episodes: success 0%, coverage", r.stdout)
+    assert (tmp_path / "model.zip").is_file() and any((tmp_path / "tb").iterdir())
 
 
 def test_import_taichi_city_is_cheap_and_exposes_the_api():
