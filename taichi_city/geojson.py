@@ -15,9 +15,9 @@ The rules, in the order they are applied (the README lists them with the figures
 4. Coordinates become local metres, x east and y north, in the `LocalFrame` (transverse Mercator, pyproj)
    about the field's (0, 0) corner `origin_lonlat`; vertices under 1 cm apart are merged and every vertex
    is snapped to the centimetre (shapely `remove_repeated_points`, `set_precision`).
-5. `--size` clips the footprints to a field of that size centred on `--start` (or on the footprints);
-   `max_height` cuts every building
-   at that altitude. The field's extent is checked against the voxel budget before anything is rasterised.
+5. `size` clips the footprints to a field of that size centred on `start` (or on the footprints);
+   `max_height` cuts every building at that altitude. The field's extent is checked against the voxel
+   budget before anything is rasterised.
 6. An outline (a feature without `building:part`) that holds `building:part` features is replaced by its
    parts, as in OSM's Simple 3D Buildings; what no part covers stays at the outline's height.
 7. Overlaps, taken from the tallest building down: where two solids overlap in plan and in height, the
@@ -208,7 +208,8 @@ def city_from_geojson(
     solids = _read_features(features, default_height, rep)
     solids = _drop_duplicates(solids, rep)
     if not solids:
-        rep.fail(f"none of the {len(features)} features is a usable building polygon; nothing to import", explained_by_notes=True)
+        rep.fail(f"none of the {len(features)} features is a usable building polygon; nothing to import",
+                 explained_by_notes=True)
 
     if max_height is not None:
         if all(s.top > max_height for s in solids):

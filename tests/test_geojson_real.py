@@ -218,7 +218,8 @@ def test_a_tower_part_stands_on_its_podium():
     )
     city, notes = city_from_geojson(data, "t", "t.geojson")
     text = [str(n) for n in notes]
-    assert text[0] == "features[0] (id 'outline'): outline replaced by its 3 building:part(s); the parts cover all of it"
+    assert text[0] == ("features[0] (id 'outline'): outline replaced by its 3 building:part(s); the parts cover "
+                       "all of it")
     assert any(t.startswith("features[3] (id 'annex'): stands inside features[1] (id 'podium'): its bottom is "
                             "raised to that roof, 10 m") for t in text)
     entries = sorted((b.get("bottom", 0), b["height"]) for b in city["buildings"])
@@ -301,7 +302,8 @@ def test_unreadable_files_give_one_line(tmp_path, content, words):
 
 def test_cli_prints_notes_then_a_summary_and_refuses_bad_arguments(tmp_path):
     src = tmp_path / "d.geojson"
-    src.write_text(json.dumps(fc(feature(rect(0, 0, 10, 10), "a", height=0), feature(rect(10.5, 0, 9, 9), "b", height=12))))
+    src.write_text(json.dumps(fc(feature(rect(0, 0, 10, 10), "a", height=0),
+                                 feature(rect(10.5, 0, 9, 9), "b", height=12))))
     out = tmp_path / "d.json"
     west = str(LON0 - 5 / M_PER_DEG_LON)
     r = run_tool("--from-geojson", str(src), "-o", str(out), "--max-height", "10", "--start", west, str(LAT0))
