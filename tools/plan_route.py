@@ -54,6 +54,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--renderer", choices=RENDERERS, default="auto",
                    help="pictures of the export: Open3D (matplotlib if it cannot start), one of them, or none")
     p.add_argument("--no-env-replay", action="store_true", help="skip the Taichi env replay (numpy rule only)")
+    p.add_argument("--report", default=None, help="also write the inspection report here (one HTML file, taichi_city.report)")
     p.add_argument("--standoff", type=positive_float, default=None,
                    help="sweep the walls from at least this far, m (pilots fly 3-10; default: the paper's 0.5 m "
                         "slots); raises the inspect distance to reach")
@@ -160,6 +161,16 @@ def main(argv=None) -> int:
         except (ExportError, OSError) as e:
             print(f"plan_route: error: the export failed ({e}); wrote only {', '.join(written)} in {out}",
                   file=sys.stderr)
+            return 2
+    if args.report:
+        from taichi_city.report import ReportError, ReportRoute, write_report
+
+        route = ReportRoute(f"sweep + {args.order}", plan.poses, inspected_step,
+                            summary.get("env_replay", {}).get("collisions", 0), {"planner": f"sweep + {args.order}"})
+        try:
+            write_report(args.report, city, [route], cells=inp.cells, grid=inp.grid, lower_bound=bound)
+        except (ReportError, OSError) as e:
+            print(f"plan_route: error: the report failed ({e}); the plan's files are in {out}", file=sys.stderr)
             return 2
     env_cov = summary.get("env_replay", {}).get("coverage", plan.coverage)
     seen = summary["cells_seen"] / max(inp.cells.n, 1)
