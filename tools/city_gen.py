@@ -91,11 +91,11 @@ class Args:
     margin: int = DEFAULTS.margin
     """minimum distance from a building to the field's sides (at least 1; also used around imported
     footprints)"""
-    width: Annotated[tuple[int, ...], tyro.conf.arg(metavar="M")] = tuple(sorted(set(DEFAULTS.width)))
+    width: Annotated[tuple[int, ...], tyro.conf.arg(metavar="M [M]")] = tuple(sorted(set(DEFAULTS.width)))
     """footprint along x: one value (fixed) or MIN MAX (drawn uniformly)"""
-    depth: Annotated[tuple[int, ...], tyro.conf.arg(metavar="M")] = tuple(sorted(set(DEFAULTS.depth)))
+    depth: Annotated[tuple[int, ...], tyro.conf.arg(metavar="M [M]")] = tuple(sorted(set(DEFAULTS.depth)))
     """footprint along y: one value or MIN MAX"""
-    height: Annotated[tuple[int, ...], tyro.conf.arg(metavar="M")] = tuple(sorted(set(DEFAULTS.height)))
+    height: Annotated[tuple[int, ...], tyro.conf.arg(metavar="M [M]")] = tuple(sorted(set(DEFAULTS.height)))
     """building height: one value or MIN MAX"""
     shapes: tuple[Shape, ...] = tuple(DEFAULTS.shapes)
     """shapes drawn uniformly per building; L, U and courtyard are unions of boxes inside the footprint and need
