@@ -62,7 +62,8 @@ DEFAULT_HEADROOM_M = 10
 MAX_FILE_BYTES = 256 * 2**20
 """Largest GeoJSON file read."""
 MAX_RING_POINTS = 5_000
-"""Rings with more vertices are simplified (the city validator's self-intersection test is quadratic)."""
+"""Rings with more vertices are simplified, with a note: building outlines have a few hundred at most, and the
+city format refuses buildings of over `city.MAX_POINTS_PER_BUILDING` points."""
 PART_SHARE = 0.5
 """A `building:part` belongs to the outline that holds at least this share of its area."""
 
