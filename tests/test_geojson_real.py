@@ -322,3 +322,12 @@ def test_cli_prints_notes_then_a_summary_and_refuses_bad_arguments(tmp_path):
     link.symlink_to(victim)
     one_line_error(run_tool("--from-geojson", str(src), "-o", str(link)), "symbolic link")
     assert victim.read_text() == "keep me"
+
+
+def test_a_ring_of_too_many_vertices_is_simplified_with_a_note():
+    t = np.linspace(0, 2 * np.pi, 6001)[:-1]
+    ring = [[LON0 + (30 + 20 * np.cos(a)) / M_PER_DEG_LON, LAT0 + (30 + 20 * np.sin(a)) / M_PER_DEG_LAT] for a in t]
+    city, notes = city_from_geojson(fc(feature(ring + ring[:1], "round", height=12)), "t", "t.geojson")
+    assert [n.kind for n in notes] == ["repaired"] and "simplified" in str(notes[0])
+    disc = Polygon(city["buildings"][0]["footprint"])
+    assert len(city["buildings"][0]["footprint"]) <= 5_000 and abs(disc.area - np.pi * 400) < 0.01 * np.pi * 400
