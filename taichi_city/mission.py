@@ -186,6 +186,39 @@ def facing_leg_poses(start: tuple[int, int, int, int], target: tuple[int, int], 
     return out
 
 
+PARALLEL_DEG = 20.0
+"""A wall edge within this angle of a leg's direction counts as the wall the leg runs along."""
+
+
+def _edges(obstacles: Obstacles, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Start and end points of every edge of obstacle `k`'s rings (cached on the obstacles)."""
+    cache = obstacles.__dict__.setdefault("_edges", {})
+    if k not in cache:
+        g = obstacles.geoms[k]
+        rings = [np.asarray(g.exterior.coords)] + [np.asarray(r.coords) for r in g.interiors]
+        cache[k] = (np.concatenate([r[:-1] for r in rings]), np.concatenate([r[1:] for r in rings]))
+    return cache[k]
+
+
+def wall_angle(obstacles: Obstacles, a: np.ndarray, b: np.ndarray) -> float | None:
+    """Local angle (degrees) a drone flying from `a` to `b` (ground points) faces to look straight at the
+    nearest wall edge running along the leg (within `PARALLEL_DEG`), or None when there is none."""
+    leg = shapely.linestrings([a, b])
+    p0, p1 = _edges(obstacles, int(obstacles.tree.query_nearest(leg)[0]))
+    e, u = p1 - p0, b - a
+    sin = np.abs(e[:, 0] * u[1] - e[:, 1] * u[0]) / (np.linalg.norm(e, axis=1) * np.linalg.norm(u))
+    along = sin < math.sin(math.radians(PARALLEL_DEG))
+    if not along.any():
+        return None
+    d = shapely.distance(leg, shapely.linestrings(np.stack([p0[along], p1[along]], axis=1)))
+    k = int(np.argmin(d))
+    e0, e1 = p0[along][k], p1[along][k]
+    n = np.array([-(e1 - e0)[1], (e1 - e0)[0]])
+    if np.dot(n, e0 - (a + b) / 2) < 0:
+        n = -n
+    return math.degrees(math.atan2(n[1], n[0])) % 360.0
+
+
 MIN_FACING_ROWS = 4
 """A facing leg replaces at least this many lattice rows."""
 FACING_MARGIN_DEG = 1.0
@@ -225,15 +258,18 @@ def _facing_legs(city: City, p: np.ndarray, table, obstacles: Obstacles, radius_
                 break
             end = e
         found = None
-        if len(yaws) == 2 and end - t >= MIN_FACING_ROWS:
+        # the wall along the whole stretch: off the lattice, or no facing leg starts here
+        whole = wall_angle(obstacles, p[t, :2] + 0.5, p[end, :2] + 0.5) if p[t, 0] != p[end, 0] and \
+            p[t, 1] != p[end, 1] else None
+        if whole is not None and min(whole % 90.0, 90.0 - whole % 90.0) >= FACING_MARGIN_DEG and \
+                len(yaws) == 2 and end - t >= MIN_FACING_ROWS:
             for e in range(end, t + MIN_FACING_ROWS - 1, -1):
                 a, b = p[t], p[e]
                 if a[0] == b[0] or a[1] == b[1] or len({int(v) for v in p[t:e + 1, 3]}) < 2:
                     continue
-                mid = shapely.points((a[0] + b[0]) / 2 + 0.5, (a[1] + b[1]) / 2 + 0.5)
-                g = obstacles.geoms[obstacles.tree.query_nearest(mid)[0]]
-                near = shapely.get_coordinates(shapely.shortest_line(mid, g.boundary))
-                phi = math.degrees(math.atan2(near[1, 1] - near[0, 1], near[1, 0] - near[0, 0])) % 360.0
+                phi = wall_angle(obstacles, a[:2] + 0.5, b[:2] + 0.5)
+                if phi is None:
+                    continue
                 pair = facing_pair(phi)
                 off = min(phi % 90.0, 90.0 - phi % 90.0)
                 if off < FACING_MARGIN_DEG or int(a[3]) not in pair or set(p[t:e + 1, 3].tolist()) != set(pair):
@@ -468,9 +504,11 @@ def mission_path(mission: Mission, f: MissionFile) -> tuple[np.ndarray, list[str
             labels.append(f"item {n + 1} ({it.label})")
             exempt.append(it.command == NAV_TAKEOFF)
         elif it.command == NAV_RETURN_TO_LAUNCH:
-            pts.append(np.array([home[0], home[1], pts[-1][2]]))
-            labels.append(f"item {n + 1} (return to launch)")
-            exempt.append(False)
+            above = np.array([home[0], home[1], pts[-1][2]])
+            if np.any(above != pts[-1]):
+                pts.append(above)
+                labels.append(f"item {n + 1} (return to launch)")
+                exempt.append(False)
             pts.append(home)
             labels.append(f"item {n + 1} (landing)")
             exempt.append(True)
@@ -637,21 +675,19 @@ LITCHI_COLUMNS = (["latitude", "longitude", "altitude(m)", "heading(deg)", "curv
 
 
 def _litchi(mission: Mission, f: MissionFile, gimbal_pitch_deg: float) -> str:
-    """Litchi waypoint CSV: a row per waypoint, its on-the-spot turns (one 90 degree rotate action each,
-    so the direction is kept) and photos as actions, distance triggers as the row's photo_distinterval.
+    """Litchi waypoint CSV: a row per waypoint, its on-the-spot turns (a rotate action per 90 degrees, so
+    the direction is kept) and photos as actions, distance triggers as the row's photo_distinterval.
     Altitudes above take-off (altitudemode 0); Litchi flies home itself after the last row."""
     rows: list[dict] = []
-    current_heading = 0.0
     for it in f.items:
         if it.command in POSITIONAL:
             lat, lon, alt = _geo(mission, it)
-            current_heading = it.params[3]
-            rows.append({"lat": lat, "lon": lon, "alt": alt, "heading": current_heading, "actions": [], "dist": -1})
+            rows.append({"lat": lat, "lon": lon, "alt": alt, "heading": it.params[3], "actions": [], "dist": -1})
         elif it.command == CONDITION_YAW:
-            quarter = round(((it.params[0] - current_heading) * it.params[2]) % 360 / 90)
-            for _ in range(quarter):
-                current_heading = (current_heading + 90 * it.params[2]) % 360
-                rows[-1]["actions"].append((LITCHI_ROTATE_AIRCRAFT, round(current_heading, 2)))
+            target = it.params[0]
+            if it.turn_deg == 180:  # through the heading 90 degrees before, so the direction is kept
+                rows[-1]["actions"].append((LITCHI_ROTATE_AIRCRAFT, round((target - 90 * it.params[2]) % 360, 2)))
+            rows[-1]["actions"].append((LITCHI_ROTATE_AIRCRAFT, round(target % 360, 2)))
         elif it.command == IMAGE_START_CAPTURE:
             rows[-1]["actions"].append((LITCHI_TAKE_PHOTO, 0))
         elif it.command == DO_SET_CAM_TRIGG_DIST and it.params[0] > 0:

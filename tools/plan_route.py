@@ -62,7 +62,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="keep every move this far from the real footprints, m (drone radius + position error)")
     p.add_argument("--min-altitude", type=float, default=0.0, help="fly at least this high above take-off, m")
     p.add_argument("--mission", choices=FORMATS, default=None,
-                   help="also write a mission file (tools/export_mission.py with the same safety radius)")
+                   help="also write a mission file (tools/export_mission.py; checked with --safety-radius and "
+                        "--min-altitude, 1 m each when not given)")
     p.add_argument("--mission-out", default=None, help="mission file (default: OUT/mission.<format suffix>)")
     p.add_argument("--origin", type=float, nargs=2, metavar=("LON", "LAT"), default=None,
                    help="WGS84 origin of the field corner for --mission (default: the city's origin_lonlat)")
@@ -186,14 +187,20 @@ def main(argv=None) -> int:
 
 
 def write_mission_files(args: argparse.Namespace, city, plan, cfg: EnvConfig, out: Path) -> int:
-    """`--mission`: the planned route as a mission file, checked with the planning's safety radius."""
+    """`--mission`: the planned route as a mission file, checked with the planning's safety radius and
+    minimum altitude (the export's defaults, 1 m each, where the plan did not set them)."""
+    from dataclasses import replace
+
     from taichi_city.mission import SUFFIX, city_frame, export_route_mission
     from taichi_city.safety import SafetyLimits
 
     path = Path(args.mission_out) if args.mission_out else out / f"mission{SUFFIX[args.mission]}"
     try:
-        limits = SafetyLimits(drone_radius_m=args.safety_radius, position_error_m=0.0,
-                              min_altitude_m=args.min_altitude)
+        limits = SafetyLimits()  # the export's defaults, or what the route was planned for
+        if args.safety_radius > 0:
+            limits = replace(limits, drone_radius_m=args.safety_radius, position_error_m=0.0)
+        if args.min_altitude > 0:
+            limits = replace(limits, min_altitude_m=args.min_altitude)
         frame = city_frame(city, tuple(args.origin) if args.origin else None, args.rotation)
         done = export_route_mission(city, plan.poses, path, args.mission, frame, limits, cfg)
     except SafetyError as e:

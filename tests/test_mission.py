@@ -1,0 +1,341 @@
+"""Mission files: geo-referencing, legs and photo points, the four formats read back by independent readers
+(json for .plan, pymavlink for WPL, fastkml for KML, csv for Litchi), re-expanded on the lattice to the
+route's inspected cells (the Taichi env's replay), file splitting, the export and plan_route CLIs, and the
+two judged cities."""
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from taichi_city.city import city_from_dict, load_city
+from taichi_city.config import EnvConfig
+from taichi_city.geo import LocalFrame
+from taichi_city.mission import (CONDITION_YAW, DO_CHANGE_SPEED, FORMATS, IMAGE_START_CAPTURE, NAV_RETURN_TO_LAUNCH,
+                                 NAV_TAKEOFF, NAV_WAYPOINT, SUFFIX, build_mission, city_frame, check_mission,
+                                 expand_items, export_route_mission, line_cells, on_lattice)
+from taichi_city.planners import PlanInput, plan_route
+from taichi_city.routes import write_route_csv
+from taichi_city.safety import SafetyError, SafetyLimits
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def turned_square(cx, cy, side, deg):
+    a = math.radians(deg)
+    return [[round(cx + x * math.cos(a) - y * math.sin(a), 2), round(cy + x * math.sin(a) + y * math.cos(a), 2)]
+            for x, y in ((-side / 2, -side / 2), (side / 2, -side / 2), (side / 2, side / 2), (-side / 2, side / 2))]
+
+
+TOWN = {"name": "mission_town", "size": [56, 44, 14], "cell": [1, 2], "start": [1.5, 1.5, 0.5],
+        "origin_lonlat": [8.5417, 47.3769],
+        "buildings": [{"min": [6, 6, 0], "max": [16, 14, 6]},
+                      {"footprint": turned_square(36, 24, 11, 30), "height": 8},
+                      {"footprint": [[8.4, 24.3], [20.6, 24.3], [20.6, 36.7], [15.2, 36.7], [15.2, 30.1], [8.4, 30.1]],
+                       "height": 5}]}
+"""A box, a tower turned 30 degrees and an L with a concave corner, geo-referenced in Zurich."""
+
+
+@pytest.fixture(scope="module")
+def town():
+    c = city_from_dict(TOWN)
+    plan = plan_route(c, "2opt", inp=PlanInput.build(c, safety_radius_m=1.0, min_altitude_m=1.0))
+    return c, plan.poses
+
+
+# ------------------------------------------------------------------------------------------ readers
+
+
+def read_plan(path, frame, z0):
+    plan = json.loads(Path(path).read_text())
+    items = []
+    for it in plan["mission"]["items"]:
+        p = it["params"]
+        xyz = None
+        if it["command"] in (NAV_WAYPOINT, NAV_TAKEOFF):
+            x, y = frame.to_local(p[5], p[4])
+            xyz = (float(x), float(y), p[6] + z0)
+        items.append((it["command"], xyz, tuple(p[:4])))
+    return plan, items
+
+
+def read_wpl(path, frame, z0):
+    from pymavlink import mavwp
+
+    loader = mavwp.MAVWPLoader()
+    loader.load(str(path))
+    items = []
+    for k in range(1, loader.count()):  # item 0 is home
+        w = loader.wp(k)
+        xyz = None
+        if w.command in (NAV_WAYPOINT, NAV_TAKEOFF):
+            assert w.frame == 3
+            x, y = frame.to_local(w.y, w.x)
+            xyz = (float(x), float(y), w.z + z0)
+        items.append((w.command, xyz, (w.param1, w.param2, w.param3, w.param4)))
+    return loader, items
+
+
+def read_kml(path, frame, z0):
+    from fastkml import kml
+    from fastkml.enums import AltitudeMode
+
+    doc = list(kml.KML.parse(str(path)).features)[0]
+    feats = {f.name: f for f in doc.features}
+    line = next(f for f in doc.features if type(f).__name__ == "Placemark")
+    assert line.kml_geometry.altitude_mode == AltitudeMode.relative_to_ground
+    photos = list(feats["photo points"].features)
+    items = []
+    for pm in feats["mission items"].features:
+        data = {d.name: d.value for d in pm.extended_data.elements}
+        command, heading = int(data["command"]), float(data["heading_deg"])
+        lon, lat, alt = pm.geometry.coords[0]
+        x, y = frame.to_local(lon, lat)
+        if command in (NAV_WAYPOINT, NAV_TAKEOFF):
+            items.append((command, (float(x), float(y), alt + z0), (0, 0, 0, heading)))
+        elif command == CONDITION_YAW:
+            items.append((command, None, (heading, 0, int(data["direction"]), 0)))
+        else:
+            items.append((command, None, (0, 0, 0, 0)))
+    return line.geometry.coords, photos, items
+
+
+def read_litchi(path, frame, z0):
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    items = []
+    for r in rows:
+        x, y = frame.to_local(float(r["longitude"]), float(r["latitude"]))
+        items.append((NAV_WAYPOINT, (float(x), float(y), float(r["altitude(m)"]) + z0), (0, 0, 0, float(r["heading(deg)"]))))
+        for n in range(1, 16):
+            if int(r[f"actiontype{n}"]) == 4:  # rotate aircraft: the short way, one 90 degree step at a time
+                items.append((CONDITION_YAW, None, (float(r[f"actionparam{n}"]), 0, 0, 0)))
+    items.append((NAV_RETURN_TO_LAUNCH, None, (0, 0, 0, 0)))  # Litchi's finish action: fly home, land
+    return rows, items
+
+
+READERS = {"plan": read_plan, "wpl": read_wpl, "kml": read_kml, "litchi": read_litchi}
+
+
+def read_back(fmt, paths, frame, z0):
+    """All files of a mission read back in order by the format's own reader, as (command, xyz, params)."""
+    items = []
+    for p in paths:
+        items += READERS[fmt](p, frame, z0)[-1]
+    return items
+
+
+_ENVS = {}
+
+
+def inspected(city, poses):
+    """The Taichi env's replay: every cell in view counts (what a camera records). One env per city."""
+    from taichi_city.env import InspectionEnv
+    from taichi_city.routes import replay_route
+
+    if city.name not in _ENVS:
+        _ENVS[city.name] = InspectionEnv(city, 1, EnvConfig(one_building=False))
+    return set(np.flatnonzero(replay_route(_ENVS[city.name], poses).inspected).tolist())
+
+
+# ------------------------------------------------------------------------------------------ tests
+
+
+@pytest.mark.parametrize("lonlat, rotation", [((8.5417, 47.3769), 0.0), ((139.7001, 35.6800), 17.0),
+                                              ((-70.6, -33.45), -40.0), ((24.94, 60.17), 90.0)])
+def test_round_trip_within_a_centimetre_over_2_km(lonlat, rotation):
+    frame = LocalFrame(lonlat, rotation)
+    xy = np.random.default_rng(0).uniform(0, 2000, size=(2000, 2))
+    lon, lat = frame.to_lonlat(xy[:, 0], xy[:, 1])
+    x, y = frame.to_local(lon, lat)
+    assert np.hypot(x - xy[:, 0], y - xy[:, 1]).max() < 0.01
+    assert frame.compass_heading_deg([0, 90, 180, 270]).tolist() == pytest.approx(
+        [(90 - rotation) % 360, (-rotation) % 360, (270 - rotation) % 360, (180 - rotation) % 360])
+
+
+def test_straight_moves_merge_into_legs():
+    c = city_from_dict({"name": "open", "size": [30, 30, 10], "cell": [1, 2], "start": [0.5, 0.5, 0.5],
+                        "origin_lonlat": [0, 0], "buildings": [{"min": [20, 20, 0], "max": [24, 24, 4]}]})
+    poses = [(0, 0, 0, 0)] + [(0, 0, k, 0) for k in range(1, 3)] + [(i, 0, 2, 0) for i in range(1, 11)]
+    poses += [(10, 0, 2, 1)] + [(10, j, 2, 1) for j in range(1, 6)]
+    m = build_mission(c, np.array(poses), city_frame(c), facing_legs=False)
+    items = m.files[0].items
+    nav = [it for it in items if it.command in (NAV_TAKEOFF, NAV_WAYPOINT)]
+    # take-off (the climb), 2 legs, the climb to the transit altitude and the return above take-off
+    assert [it.command for it in nav] == [NAV_TAKEOFF, NAV_WAYPOINT, NAV_WAYPOINT, NAV_WAYPOINT, NAV_WAYPOINT]
+    assert nav[0].xyz == (0.5, 0.5, 2.5) and nav[1].xyz == (10.5, 0.5, 2.5) and nav[2].xyz == (10.5, 5.5, 2.5)
+    yaw = [it for it in items if it.command == CONDITION_YAW]
+    assert len(yaw) == 1 and yaw[0].params[0] == pytest.approx(0.0) and yaw[0].params[2] == -1  # a left turn
+    assert items[-1].command == NAV_RETURN_TO_LAUNCH
+    assert np.array_equal(expand_items([(i.command, i.xyz, i.params) for i in items], m.frame, c.start_pose)[:len(poses)],
+                          np.array(poses))
+
+
+def test_line_cells_follow_the_line():
+    cells = line_cells((0, 0), (7, 3))
+    assert cells[-1] == (7, 3) and len(cells) == 10
+    assert all(abs(a - b) + abs(c - d) == 1 for (a, c), (b, d) in zip([(0, 0)] + cells[:-1], cells))
+    assert max(abs(3 * x - 7 * y) / math.hypot(7, 3) for x, y in cells) < 1.0
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_formats_read_back_and_re_expand_to_the_same_cells(town, tmp_path, fmt):
+    c, poses = town
+    frame = city_frame(c)
+    done = export_route_mission(c, poses, tmp_path / f"town{SUFFIX[fmt]}", fmt, frame, max_waypoints=40)
+    m, paths = done.mission, done.paths
+    assert len(paths) == len(m.files) > 1 and all(p.exists() for p in paths)
+    z0 = m.home[2]
+    lon0, lat0 = m.lonlat(m.home)
+    items = []
+    for path, f in zip(paths, m.files):
+        read = READERS[fmt](path, frame, z0)
+        its = read[-1]
+        items += its
+        if fmt == "plan":
+            plan = read[0]
+            assert (plan["fileType"], plan["version"], plan["mission"]["version"]) == ("Plan", 1, 2)
+            assert (plan["mission"]["firmwareType"], plan["mission"]["vehicleType"]) == (3, 2)
+            assert plan["mission"]["plannedHomePosition"][:2] == pytest.approx([lat0, lon0], abs=1e-9)
+            raw = plan["mission"]["items"]
+            assert all(it["type"] == "SimpleItem" for it in raw)
+            assert [it["doJumpId"] for it in raw] == list(range(1, len(raw) + 1))
+            assert all(it["frame"] == 3 for it in raw if it["command"] in (NAV_WAYPOINT, NAV_TAKEOFF))
+            assert all(it["params"][:4] == [0, 0, 1, 0] for it in raw if it["command"] == IMAGE_START_CAPTURE)
+            fence = plan["geoFence"]["polygons"][0]
+            assert fence["inclusion"] and fence["polygon"][0] == pytest.approx([TOWN["origin_lonlat"][1],
+                                                                               TOWN["origin_lonlat"][0]], abs=1e-9)
+            far = frame.to_lonlat(*c.size[:2])
+            assert fence["polygon"][2] == pytest.approx([float(far[1]), float(far[0])], abs=1e-9)
+            assert {DO_CHANGE_SPEED, NAV_TAKEOFF, NAV_WAYPOINT, NAV_RETURN_TO_LAUNCH} <= {it["command"] for it in raw}
+        elif fmt == "wpl":
+            assert path.read_text().startswith("QGC WPL 110\n")
+            loader = read[0]
+            assert loader.count() == len(f.items) + 1
+            assert (loader.wp(0).x, loader.wp(0).y) == pytest.approx((lat0, lon0), abs=1e-9)
+        elif fmt == "kml":
+            coords, photos = read[0], read[1]
+            assert len(photos) == len(f.photos)
+            assert len(coords) == sum(it[0] in (NAV_TAKEOFF, NAV_WAYPOINT) for it in its) + 2  # + home, landing
+        else:
+            rows = read[0]
+            assert list(rows[0])[:8] == ["latitude", "longitude", "altitude(m)", "heading(deg)", "curvesize(m)",
+                                         "rotationdir", "gimbalmode", "gimbalpitchangle"]
+            assert len(rows) <= 99 and all(0 <= float(r["heading(deg)"]) < 360 for r in rows)
+        # every file starts and ends at the take-off point
+        nav = [it for it in its if it[0] in (NAV_TAKEOFF, NAV_WAYPOINT)]
+        assert np.allclose(nav[0][1][:2], m.home[:2], atol=1e-3) and np.allclose(nav[-1][1][:2], m.home[:2], atol=1e-3)
+        assert f.waypoints <= 40
+    assert inspected(c, expand_items(items, frame, c.start_pose)) == inspected(c, poses)
+
+
+def test_mission_structure_and_limits(town):
+    c, poses = town
+    m = build_mission(c, poses, city_frame(c), max_waypoints=40)
+    assert sum(len(f.photos) for f in m.files) == m.photo_points  # every first sighting has its photo
+    one = build_mission(c, poses, city_frame(c))  # one file: no transits between files
+    assert len(one.files) == 1 and one.per_km(one.waypoints) * 5 <= one.per_km(one.lattice_poses)
+    facing = [it for f in m.files for it in f.items if it.command == NAV_WAYPOINT and not on_lattice(m.frame, it.params[3])]
+    assert facing, "the turned tower is flown with legs along its walls"
+    walls = {round((90 - a) % 90) for a in (30, 120, 210, 300)}  # the tower's facing headings, modulo 90
+    assert {round(it.params[3]) % 90 for it in facing} <= walls | {(w + 1) % 90 for w in walls} | {(w - 1) % 90 for w in walls}
+    for r in check_mission(c, m):
+        assert r.ok, r.problems[:3]
+        assert r.min_clearance_m >= 1.0
+    limits = SafetyLimits(max_altitude_m=4.0)
+    with pytest.raises(Exception, match="transit altitude"):
+        build_mission(c, poses, city_frame(c), limits)
+
+
+def test_unsafe_routes_are_refused_and_forced(town, tmp_path):
+    c, _ = town
+    paper = plan_route(c, "2opt").poses
+    with pytest.raises(SafetyError, match=r"route step.*closer than the safety radius|below the minimum"):
+        export_route_mission(c, paper, tmp_path / "x.plan", "plan", city_frame(c))
+    done = export_route_mission(c, paper, tmp_path / "x.plan", "plan", city_frame(c), force=True)
+    assert done.notes and "UNSAFE" in done.notes[0] and done.paths[0].exists()
+
+
+def tool(name, *args):
+    return subprocess.run([sys.executable, str(ROOT / "tools" / name), *map(str, args)], capture_output=True,
+                          text=True, timeout=300, cwd=ROOT)
+
+
+@pytest.fixture(scope="module")
+def files(town, tmp_path_factory):
+    c, poses = town
+    d = tmp_path_factory.mktemp("cli")
+    (d / "town.json").write_text(json.dumps(c.to_json()))
+    bare = {k: v for k, v in c.to_json().items() if k != "origin_lonlat"}
+    (d / "bare.json").write_text(json.dumps(bare))
+    other = dict(c.to_json(), name="elsewhere", buildings=c.to_json()["buildings"][:1])
+    (d / "other.json").write_text(json.dumps(other))
+    write_route_csv(d / "route.csv", poses, city=c)
+    write_route_csv(d / "paper.csv", plan_route(c, "2opt").poses, city=c)
+    return d
+
+
+@pytest.mark.parametrize("city, route, extra, status, message", [
+    ("other.json", "route.csv", [], 2, "the route was flown in city 'mission_town'"),
+    ("bare.json", "route.csv", ["--force"], 2, "has no origin_lonlat (a generated city): give --origin LON LAT"),
+    ("bare.json", "route.csv", ["--force", "--origin", "200", "95"], 2, "is outside WGS84"),
+    ("town.json", "paper.csv", [], 1, "fails the safety check: route step"),
+    ("town.json", "route.csv", ["--speed", "12"], 2, "--speed 12 m/s is above --max-speed"),
+])
+def test_export_cli_refusals_are_one_line(files, city, route, extra, status, message):
+    run = tool("export_mission.py", "--city", files / city, "--route", files / route, "--format", "plan",
+               "--out", files / "out.plan", *extra)
+    assert run.returncode == status, run.stdout + run.stderr
+    assert "Traceback" not in run.stderr
+    assert message in run.stderr.strip().splitlines()[-1], run.stderr
+
+
+def test_export_cli_writes_numbered_files(files):
+    run = tool("export_mission.py", "--city", files / "town.json", "--route", files / "route.csv", "--format", "litchi",
+               "--out", files / "litchi" / "town.csv", "--max-waypoints", "30")
+    assert run.returncode == 0, run.stderr
+    assert "waypoints" in run.stdout and "per km" in run.stdout
+    written = sorted((files / "litchi").iterdir())
+    assert len(written) > 1 and written[0].name == "town_01.csv"
+
+
+def test_plan_route_writes_a_mission(files):
+    out = files / "plan"
+    run = tool("plan_route.py", "--city", files / "bare.json", "--out", out, "--safety-radius", "1", "--min-altitude", "1",
+               "--mission", "kml", "--origin", "8.5417", "47.3769", "--no-export", "--no-env-replay")
+    assert run.returncode == 0, run.stderr
+    assert (out / "mission.kml").exists() and "mission:" in run.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["safety_radius_m"] == 1.0 and summary["sweep_standoff_voxels"] == 1
+    refused = tool("plan_route.py", "--city", files / "town.json", "--out", files / "plan_paper", "--mission", "plan",
+                   "--no-export", "--no-env-replay")
+    assert refused.returncode == 1 and "the mission was refused" in refused.stderr.strip().splitlines()[-1]
+
+
+# ------------------------------------------------------------------------------------------ judged cities
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path, origin", [("cities/paper60.json", (139.7, 35.68)),
+                                          ("cities/geojson/sample_district.json", None)])
+def test_judged_cities(tmp_path, path, origin):
+    """Planner routes (1 m safety radius, 1 m minimum altitude) exported to all four formats, read back,
+    re-expanded to the same inspected cells and safe; the imported district at least 5x fewer waypoints."""
+    c = load_city(ROOT / path)
+    poses = plan_route(c, "2opt", inp=PlanInput.build(c, safety_radius_m=1.0, min_altitude_m=1.0)).poses
+    frame = city_frame(c, origin)
+    want = inspected(c, poses)
+    for fmt in FORMATS:
+        done = export_route_mission(c, poses, tmp_path / f"m{SUFFIX[fmt]}", fmt, frame)
+        assert done.route_report.ok and all(r.ok for r in done.file_reports)
+        assert done.route_report.safety_radius_m == 1.0
+        items = read_back(fmt, done.paths, frame, done.mission.home[2])
+        assert inspected(c, expand_items(items, frame, c.start_pose)) == want, fmt
+    m = done.mission
+    if "geojson" in path:
+        assert m.per_km(m.waypoints) * 5 <= m.per_km(m.lattice_poses)
