@@ -259,6 +259,7 @@
     }
     const az = (D.view.azimuth_deg * Math.PI) / 180, el = (D.view.elevation_deg * Math.PI) / 180;
     const oblique = new THREE.Vector3(Math.cos(el) * Math.cos(az), Math.cos(el) * Math.sin(az), Math.sin(el));
+    const topDown = new THREE.Vector3(0, -1e-3, 1).normalize(); // north up on the screen
     const sceneBox = () => {
       const lo = [Infinity, Infinity, 0], hi = [-Infinity, -Infinity, 1];
       const add = (x, y, z) => {
@@ -272,21 +273,10 @@
     };
     const views = {
       oblique() { frame(...sceneBox(), oblique); },
-      top() {
-        const [lo, hi] = sceneBox();
-        const vfov = (camera.fov * Math.PI) / 180, t = Math.tan(vfov / 2);
-        const dist = 1.06 * Math.max((hi[0] - lo[0]) / 2 / (t * camera.aspect), (hi[1] - lo[1]) / 2 / t) + hi[2];
-        const c = new THREE.Vector3((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, 0);
-        camera.position.set(c.x, c.y - dist * 1e-4, dist);
-        camera.near = Math.max(0.1, dist / 2000);
-        camera.far = dist * 4;
-        camera.updateProjectionMatrix();
-        controls.target.copy(c);
-        controls.update();
-      },
+      top() { frame(...sceneBox(), topDown); },
       building(b) {
-        const k = 6 * b;
-        frame([d.box[k], d.box[k + 1], 0], [d.box[k + 3], d.box[k + 4], d.box[k + 5]], oblique);
+        const k = 6 * b, m = 3 + 0.75 * Math.max(d.box[k + 3] - d.box[k], d.box[k + 4] - d.box[k + 1], d.box[k + 5]);
+        frame([d.box[k] - m, d.box[k + 1] - m, 0], [d.box[k + 3] + m, d.box[k + 4] + m, d.box[k + 5]], oblique);
       },
     };
 
