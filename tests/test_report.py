@@ -5,10 +5,8 @@ import gzip
 import io
 import json
 import re
-import shutil
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -27,13 +25,15 @@ from taichi_city.report import (
     replay_route_files,
     roof_instances,
     wall_instances,
+    headless_chromium,
+    missing_browser,
+    open_report,
     write_report,
 )
 from taichi_city.routes import write_route_csv
 
 ROOT = Path(__file__).resolve().parents[1]
 CLI = ROOT / "tools" / "report.py"
-CHROMIUM, CHROMEDRIVER = Path("/usr/bin/chromium"), Path("/usr/bin/chromedriver")
 
 CITY = {
     "name": "two_boxes", "size": [20, 20, 10], "cell": [1, 2], "start": [0.5, 0.5, 0.5],
@@ -74,6 +74,7 @@ def files(tmp_path_factory):
     (d / "city.json").write_text(json.dumps(CITY))
     (d / "other.json").write_text(json.dumps(OTHER_CITY))
     write_route_csv(d / "wall.csv", wall_poses())
+    write_route_csv(d / "tagged.csv", wall_poses(), city=city_from_dict(CITY))  # names its city
     (d / "empty.csv").write_text("step,x,y,z,yaw_deg\n")
     return d
 
@@ -173,11 +174,12 @@ def run_cli(*args, timeout=120):
     return subprocess.run([sys.executable, str(CLI), *map(str, args)], capture_output=True, text=True, timeout=timeout)
 
 
-@pytest.mark.parametrize("case", ["other_city", "empty_route", "unwritable", "folder_missing"])
+@pytest.mark.parametrize("case", ["other_city", "tagged_other_city", "empty_route", "unwritable", "folder_missing"])
 def test_cli_bad_input_one_line(files, case):
     city, route, out = files / "city.json", files / "wall.csv", files / "out.html"
     expect = {
         "other_city": ("starts at", dict(city=files / "other.json")),
+        "tagged_other_city": ("was flown in city 'two_boxes'", dict(city=files / "other.json", route=files / "tagged.csv")),
         "empty_route": ("no poses after the header", dict(route=files / "empty.csv")),
         "unwritable": ("is a folder", dict(out=files)),
         "folder_missing": ("does not exist", dict(out=files / "missing" / "r.html")),
@@ -207,36 +209,11 @@ def count_colour(img, colours, tol=3):
 
 @pytest.fixture(scope="module")
 def browser():
-    missing = [str(p) for p in (CHROMIUM, CHROMEDRIVER) if not p.exists()]
-    if missing:
-        pytest.skip(f"headless Chromium is not installed here: missing {', '.join(missing)} "
-                    "(Debian packages chromium and chromium-driver)")
-    webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is not installed (pip install selenium)")
-    from selenium.webdriver.chrome.service import Service
-
-    profile = tempfile.mkdtemp(prefix="report_chromium_")
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = str(CHROMIUM)
-    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                 f"--user-data-dir={profile}", "--window-size=1200,800", "--hide-scrollbars",
-                 "--use-angle=swiftshader", "--enable-unsafe-swiftshader"):  # WebGL 2 in software, no GPU
-        opts.add_argument(flag)
-    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    driver = webdriver.Chrome(options=opts, service=Service(str(CHROMEDRIVER)))
-    driver.set_page_load_timeout(60)
-    yield driver
-    driver.quit()
-    shutil.rmtree(profile, ignore_errors=True)
-
-
-def wait_ready(driver, timeout=30.0):
-    end = time.time() + timeout
-    while time.time() < end:
-        if driver.execute_script("return !!(window.report && window.report.ready)"):
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"the report was not ready after {timeout} s; console: {driver.get_log('browser')}")
+    reason = missing_browser()
+    if reason:
+        pytest.skip(reason)
+    with headless_chromium(1200, 800) as driver:  # the flags tools/report.py --screenshot uses
+        yield driver
 
 
 def screenshot(driver):
@@ -252,10 +229,7 @@ def test_report_in_headless_chromium(files, browser, tmp_path):
     res = run_cli("--city", files / "city.json", "--route", files / "wall.csv", "--out", out)
     assert res.returncode == 0, res.stderr
     assert "coverage" in res.stdout and str(out) in res.stdout
-    browser.get(out.as_uri())
-    wait_ready(browser)
-    errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
-    assert not errors, errors
+    open_report(browser, out)  # fails on any console error
 
     img = screenshot(browser)
     canvas = browser.execute_script("const r = document.querySelector('canvas').getBoundingClientRect();"
