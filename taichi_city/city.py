@@ -48,6 +48,8 @@ EMPTY = -1
 
 MAX_VOXELS = 400_000_000
 """Largest field (in 1 m voxels) we agree to voxelise: about 1.2 GB for the id and clearance grids."""
+MAX_COORDINATE = 1e9
+"""Largest magnitude of any number in a city's vectors (metres); beyond it nothing can be in a field."""
 MAX_FILE_BYTES = 64 * 2**20
 """Largest JSON file read (city or manifest): parsed, it takes about 20 times its size in memory."""
 MAX_POINTS_PER_BUILDING = 100_000
@@ -437,12 +439,12 @@ class _Validator:
         for c in value:
             if isinstance(c, bool) or not isinstance(c, (int, float)):
                 self.fail(where, f"must hold numbers, got {show(c)}", building)
-            try:
-                out.append(float(c))
-            except OverflowError:
-                self.fail(where, f"must hold finite numbers, got an integer of {len(str(abs(c)))} digits", building)
-            if not math.isfinite(out[-1]):
+            if isinstance(c, float) and not math.isfinite(c):
                 self.fail(where, f"must hold finite numbers, got {c!r}", building)
+            if not -MAX_COORDINATE <= c <= MAX_COORDINATE:  # also keeps huge integers out of float()
+                self.fail(where, f"must hold numbers from -{MAX_COORDINATE:,.0f} to {MAX_COORDINATE:,.0f}, got "
+                          f"{show(c)}", building)
+            out.append(float(c))
         return tuple(out)
 
     def whole(self, where: str, value: Any, building: int | None, rule: str) -> int:

@@ -101,7 +101,7 @@ class LayoutParams:
         except CityError as e:
             raise CityGenError(str(e)) from None
         if self.seed < 0:
-            raise CityGenError(f"the seed must be 0 or more, got {self.seed}")
+            raise CityGenError(f"the seed must be at least 0, got {self.seed}")
         if min(self.cell) < 1:
             raise CityGenError(f"cell width and height must be at least 1 m, got {list(self.cell)}")
         if self.style not in STYLES:

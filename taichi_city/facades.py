@@ -11,6 +11,7 @@ Directions are numbered like the drone's yaw: 0 = +x (east), 1 = +y (north), 2 =
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,46 +54,77 @@ class FacadeCells:
         return len(self.first)
 
 
+FACE_CHUNK_VOXELS = 1 << 24
+"""Voxels scanned at once for exposed faces: the scan's temporaries stay near 50 MB on any field."""
+
+
 def exposed_faces(grid: np.ndarray) -> list[np.ndarray]:
-    """Per direction, the `(m, 3)` voxel indices of occupied voxels whose neighbour that way is free."""
-    occupied = grid != EMPTY
-    faces = []
-    for dx, dy in DIRECTIONS:
-        neighbour_free = np.zeros_like(occupied)
-        sx = slice(max(dx, 0), grid.shape[0] + min(dx, 0))  # voxels whose neighbour is in the field
-        sy = slice(max(dy, 0), grid.shape[1] + min(dy, 0))
-        tx = slice(max(-dx, 0), grid.shape[0] + min(-dx, 0))
-        ty = slice(max(-dy, 0), grid.shape[1] + min(-dy, 0))
-        neighbour_free[tx, ty] = ~occupied[sx, sy]
-        faces.append(np.argwhere(occupied & neighbour_free))
-    return faces
+    """Per direction, the `(m, 3)` voxel indices of occupied voxels whose neighbour that way is free.
+
+    Scanned in slabs of x (one voxel of overlap each side) with occupancy packed 8 voxels of z to a byte,
+    so the memory beyond the grid does not grow with the field and the scan reads an eighth of the
+    voxels; the result is in `np.argwhere` order (sorted by i, j, k).
+    """
+    sx, sy = grid.shape[:2]
+    step = max(1, FACE_CHUNK_VOXELS // max(1, grid[0].size))
+    faces: list[list[np.ndarray]] = [[] for _ in DIRECTIONS]
+    for x0 in range(0, sx, step):
+        x1 = min(x0 + step, sx)
+        lo, hi = max(x0 - 1, 0), min(x1 + 1, sx)
+        packed = np.packbits(grid[lo:hi] != EMPTY, axis=2)  # bit 7 of byte b is voxel k = 8 b
+        own = packed[x0 - lo:x0 - lo + (x1 - x0)]
+        for d, (dx, dy) in enumerate(DIRECTIONS):
+            free = np.zeros_like(own)  # neighbour inside the field and free, 8 voxels a byte
+            nx = np.arange(x0, x1) + dx
+            inside = (nx >= 0) & (nx < sx)
+            ys, yt = slice(max(dy, 0), sy + min(dy, 0)), slice(max(-dy, 0), sy + min(-dy, 0))
+            free[inside, yt] = ~packed[nx[inside] - lo][:, ys]
+            hit = own & free
+            fi, fj, fb = np.nonzero(hit)
+            row, bit = np.nonzero(np.unpackbits(hit[fi, fj, fb][:, None], axis=1))
+            faces[d].append(np.stack([fi[row] + x0, fj[row], fb[row] * 8 + bit], axis=1).astype(np.int64))
+    return [np.concatenate(f) if f else np.zeros((0, 3), np.int64) for f in faces]
 
 
 def build_facade_cells(grid: np.ndarray, cell: tuple[int, int]) -> FacadeCells:
-    """Cut the exposed faces of a building-id grid into cells of `cell = (width, height)` metres."""
+    """Cut the exposed faces of a building-id grid into cells of `cell = (width, height)` metres.
+
+    Keys are packed into one int64 (mixed radix, same order as the key tuples) when they fit, so grouping
+    millions of faces is one 1-D sort.
+    """
     cell_w, cell_h = cell
     n_buildings = int(grid.max()) + 1
-    rows = []  # per face: building, direction, plane, u, row, i, j, k
-    for d, vox in enumerate(exposed_faces(grid)):
-        i, j, k = vox.T
-        b = grid[i, j, k].astype(np.int64)
-        across_x = DIRECTIONS[d, 0] != 0
-        plane, along = (i, j) if across_x else (j, i)
-        rows.append(np.stack([b, np.full_like(b, d), plane, along // cell_w, k // cell_h, i, j, k], axis=1))
-    faces = np.concatenate(rows)
-    keys, face_cell = np.unique(faces[:, :5], axis=0, return_inverse=True)
-    face_cell = face_cell.reshape(-1)
+    faces = exposed_faces(grid)
+    # Per face (int32: every index fits): voxel i, j, k and direction d.
+    i, j, k = (np.concatenate([f[:, a] for f in faces]).astype(np.int32) for a in range(3))
+    d = np.repeat(np.arange(4, dtype=np.int32), [len(f) for f in faces])
+    del faces
+    b = grid[i, j, k].astype(np.int32)
+    across_x = DIRECTIONS[d, 0] != 0
+    plane, along = np.where(across_x, i, j), np.where(across_x, j, i)
+    u, row = along // cell_w, k // cell_h
+    del across_x, along
+    radix = [n_buildings, 4, max(grid.shape[:2]), max(grid.shape[:2]) // cell_w + 1, grid.shape[2] // cell_h + 1]
+    if math.prod(radix) < 2**62:
+        packed = b.astype(np.int64)
+        for c, r in zip((d, plane, u, row), radix[1:]):
+            packed *= r
+            packed += c
+        _, first_face, face_cell = np.unique(packed, return_index=True, return_inverse=True)
+        del packed
+        keys = np.stack([c[first_face] for c in (b, d, plane, u, row)], axis=1).astype(np.int64)
+    else:
+        keys, face_cell = np.unique(np.stack([b, d, plane, u, row], axis=1).astype(np.int64), axis=0,
+                                    return_inverse=True)
+    del b, plane, u, row
+    face_cell = face_cell.reshape(-1).astype(np.int32)
     n = len(keys)
 
-    # Cell centre: the mean of the centres of its faces (metres).
-    i, j, k, d = faces[:, 5], faces[:, 6], faces[:, 7], faces[:, 1]
-    face_centre = np.stack([i + 0.5, j + 0.5, k + 0.5], axis=1) + 0.5 * np.concatenate(
-        [DIRECTIONS[d], np.zeros((len(d), 1), np.int64)], axis=1
-    )
-    sums = np.zeros((n, 3))
-    np.add.at(sums, face_cell, face_centre)
+    # Cell centre: the mean of the centres of its faces (metres), summed in face order.
     counts = np.bincount(face_cell, minlength=n)
-    centre = (sums / counts[:, None]).astype(np.float32)
+    centre_axes = [i + 0.5 + 0.5 * DIRECTIONS[d, 0], j + 0.5 + 0.5 * DIRECTIONS[d, 1], k + 0.5]
+    centre = np.stack([np.bincount(face_cell, weights=c, minlength=n) for c in centre_axes], axis=1)
+    centre = (centre / counts[:, None]).astype(np.float32)
     normal = np.concatenate([DIRECTIONS[keys[:, 1]], np.zeros((n, 1), np.int64)], axis=1).astype(np.float32)
 
     building = keys[:, 0].astype(np.int32)
@@ -101,10 +133,13 @@ def build_facade_cells(grid: np.ndarray, cell: tuple[int, int]) -> FacadeCells:
 
     # Face lookup: each (column, direction) with exposed faces reserves slots for k = 0 .. top.
     column_base = np.full((grid.shape[0], grid.shape[1], 4), -1, dtype=np.int32)
-    col_key = (i * grid.shape[1] + j) * 4 + d
-    uniq_cols, col_of_face = np.unique(col_key, return_inverse=True)
-    col_top = np.zeros(len(uniq_cols), np.int64)
-    np.maximum.at(col_top, col_of_face, k)
+    col_key = (i.astype(np.int64) * grid.shape[1] + j) * 4 + d
+    order = np.lexsort((k, col_key))
+    sorted_key = col_key[order]
+    last = np.flatnonzero(np.append(sorted_key[1:] != sorted_key[:-1], True))  # the top face of each column
+    uniq_cols, col_top = sorted_key[last], k[order][last]
+    col_of_face = np.empty(len(col_key), np.int64)
+    col_of_face[order] = np.repeat(np.arange(len(last)), np.diff(np.append(-1, last)))
     col_start = np.cumsum(col_top + 1) - (col_top + 1)
     ci, rest = np.divmod(uniq_cols, grid.shape[1] * 4)
     cj, cd = np.divmod(rest, 4)
