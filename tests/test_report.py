@@ -192,6 +192,17 @@ def test_cli_bad_input_one_line(files, case):
     assert "Traceback" not in res.stderr
 
 
+def test_plan_route_writes_a_report(files, tmp_path):
+    res = subprocess.run([sys.executable, str(ROOT / "tools" / "plan_route.py"), "--city", str(files / "city.json"),
+                          "--out", str(tmp_path / "plan"), "--no-export", "--no-env-replay", "--report",
+                          str(tmp_path / "plan" / "report.html")], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    data = page_data(tmp_path / "plan" / "report.html")
+    (r,) = data["routes"]
+    assert r["coverage"] == 1.0 and r["gap"] is not None and data["lower_bound_m"] > 0
+    assert r["path_length_m"] == json.loads((tmp_path / "plan" / "summary.json").read_text())["path_length_m"]
+
+
 # ------------------------------------------------------------------------------------------ the page in a browser
 
 
