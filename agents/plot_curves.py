@@ -1,11 +1,15 @@
 """Learning curves from TensorBoard scalars into a PNG.
 
-    python agents/plot_curves.py runs/RUN [runs/RUN2 ...] --out docs/ppo_one_building.png
+    python agents/plot_curves.py --runs runs/RUN [runs/RUN2 ...] --out docs/ppo_one_building.png
+    python agents/plot_curves.py --runs runs/A runs/B --labels "1 process" "2 processes" --x minutes
 """
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
 
 import matplotlib
 
@@ -34,10 +38,15 @@ class PlotArgs:
     """figure title"""
     labels: list[str] = field(default_factory=list)
     """legend label per run (default: folder names)"""
+    x: Literal["steps", "minutes"] = "steps"
+    """horizontal axis: env steps, or wall-clock minutes since each run's first logged iteration"""
 
 
 def main() -> None:
     a = tyro.cli(PlotArgs)
+    for run in a.runs:
+        if not Path(run).is_dir() or not any(Path(run).glob("events.out.tfevents.*")):
+            sys.exit(f"--runs {run}: not a folder with TensorBoard event files")
     fig, axes = plt.subplots(2, 3, figsize=(13, 6.5), sharex=True)
     for r, run in enumerate(a.runs):
         ea = EventAccumulator(run, size_guidance={"scalars": 0}).Reload()
@@ -46,11 +55,13 @@ def main() -> None:
             tag = next((t for t in tags if t in ea.Tags()["scalars"]), None)
             if tag:
                 ev = ea.Scalars(tag)
-                ax.plot([e.step / 1e6 for e in ev], [e.value for e in ev], lw=1, label=label)
+                t0 = ea.Scalars("charts/SPS")[0].wall_time if "charts/SPS" in ea.Tags()["scalars"] else ev[0].wall_time
+                xs = [e.step / 1e6 for e in ev] if a.x == "steps" else [(e.wall_time - t0) / 60 for e in ev]
+                ax.plot(xs, [e.value for e in ev], lw=1, label=label)
             ax.set_title(name, fontsize=10)
             ax.grid(alpha=0.3)
     for ax in axes[1]:
-        ax.set_xlabel("env steps (millions)")
+        ax.set_xlabel("env steps (millions)" if a.x == "steps" else "wall-clock minutes")
     if len(a.runs) > 1:
         axes[0, 0].legend(fontsize=8)
     fig.suptitle(a.title or "PPO on the Taichi inspection env")

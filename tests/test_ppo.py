@@ -357,3 +357,27 @@ def test_city_mix_steps_each_city_in_its_slice(city_file, tmp_path):
             ref = env.step(act[k * N:(k + 1) * N].contiguous())
             for name in ("obs", "reward", "terminated", "truncated", "final", "pose", "cell"):
                 torch.testing.assert_close(getattr(out, name)[k * N:(k + 1) * N], getattr(ref, name))
+
+
+def test_plot_curves_of_a_run(trained, tmp_path):
+    out = tmp_path / "curve.png"
+    r = subprocess.run([sys.executable, str(ROOT / "agents" / "plot_curves.py"), "--runs", str(trained.parent),
+                        "--out", str(out), "--x", "minutes"], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert out.stat().st_size > 10_000
+    r = subprocess.run([sys.executable, str(ROOT / "agents" / "plot_curves.py"), "--runs", str(tmp_path)],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode != 0 and "not a folder with TensorBoard event files" in r.stderr
+
+
+def test_bench_ppo_tiny(tmp_path):
+    """tools/bench_ppo.py at a tiny size: every row, PPO end to end as a subprocess of the training file."""
+    r = subprocess.run([sys.executable, str(ROOT / "tools" / "bench_ppo.py"), "--num-envs", "16", "--num-steps", "8",
+                        "--iterations", "1", "--hidden", "16", "--no-compare-one-thread"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    rows = {ln[:32].strip(): ln[32:] for ln in r.stdout.splitlines()}
+    for row in ("env only (random actions)", "rollout (env + inference)", "update networks alone"):
+        assert float(rows[row].split()[0].replace(",", "")) > 0, row
+    (ppo_row,) = [v for k, v in rows.items() if k.startswith("PPO end to end")]
+    assert "of the ceiling" in ppo_row and "update" in ppo_row

@@ -1,43 +1,46 @@
-"""End-to-end PPO throughput at 4,096 envs, with the env / inference / update split.
+"""End-to-end PPO throughput, with the env / inference / update split, in one process or several.
 
     python tools/bench_ppo.py                       # CPU, the paper's network, one-building city
+    python tools/bench_ppo.py --processes 1 2       # also data-parallel PPO over 2 processes (torchrun)
     python tools/bench_ppo.py --device cuda --num-envs 65536
 
-Prints one table; the baselines are measured in the same run, because this shared host's speed drifts by
-up to 2x between runs: the env alone with random actions, the rollout (env + policy inference, no
-learning), the update's network work alone (forward, backward and Adam on one fixed minibatch, no env:
-the ceiling of end-to-end PPO), then full PPO iterations from `agents/ppo_taichi.py` (its own loop, first
-iteration dropped as warm-up) with the chosen torch threads and, for comparison, with one.
+Prints one table; the baselines are measured in the same run, because a shared host's speed drifts
+between runs: the env alone with random actions, the rollout (env + policy inference, no learning), the
+update's network work alone (forward, backward and Adam on one fixed minibatch, no env: the ceiling of
+end-to-end PPO), then full PPO runs of `agents/ppo_taichi.py` as a user starts it (a subprocess, or
+torchrun for several processes), timed from its TensorBoard log with the first iteration dropped as
+warm-up: with the chosen torch threads, with one, and at each `--processes` count (same global batch).
 """
 
 from __future__ import annotations
 
-import dataclasses
-import importlib.util
+import subprocess
 import sys
 import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import torch
 import tyro
 
-ROOT = Path(__file__).resolve().parent.parent
-_spec = importlib.util.spec_from_file_location("ppo_taichi", ROOT / "agents" / "ppo_taichi.py")
-ppo = importlib.util.module_from_spec(_spec)
-sys.modules["ppo_taichi"] = ppo
-_spec.loader.exec_module(ppo)
+from taichi_city.city import CityError, load_city
+from taichi_city.config import ACTIONS, EnvConfig
+from taichi_city.env import InspectionEnv
+from taichi_city.rl.agent import Agent, UpdateConfig, make_optimizer
+
+SCRIPT = Path(__file__).resolve().parents[1] / "agents" / "ppo_taichi.py"
 
 
 @dataclass
 class BenchArgs:
     city: str = "cities/curriculum/01_1_building.json"
     """city to step"""
-    device: str = "cpu"
-    """cpu or cuda"""
+    device: Literal["cpu", "cuda"] = "cpu"
+    """where Taichi and the networks run"""
     num_envs: int = 4096
-    """parallel drones"""
+    """parallel drones (in all: several processes share them)"""
     num_steps: int = 32
     """rollout length"""
     iterations: int = 4
@@ -46,6 +49,12 @@ class BenchArgs:
     """torch CPU threads (0: torch's default, the training default)"""
     compare_one_thread: bool = True
     """also run PPO end to end with one torch thread (CPU only)"""
+    processes: tuple[int, ...] = ()
+    """also run PPO end to end over each of these process counts with torchrun (same global batch)"""
+    hidden: int = 256
+    """hidden units per layer (the training default)"""
+    layers: int = 2
+    """hidden layers"""
 
 
 def sync(device: str) -> None:
@@ -56,19 +65,37 @@ def sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
+def check(b: BenchArgs) -> None:
+    for name in ("num_envs", "num_steps", "iterations", "hidden"):
+        if getattr(b, name) < 1:
+            sys.exit(f"--{name.replace('_', '-')} {getattr(b, name)}: must be at least 1")
+    if b.threads < 0:
+        sys.exit(f"--threads {b.threads}: must be 0 (torch's default) or more")
+    for p in b.processes:
+        if p < 1 or b.num_envs % p or (b.num_envs * b.num_steps) % (UpdateConfig.num_minibatches * p):
+            sys.exit(f"--processes {p}: must divide --num-envs {b.num_envs} and the batch's "
+                     f"{UpdateConfig.num_minibatches} minibatches")
+
+
 def main() -> None:
+    from taichi_city.runtime import init_taichi
+
     b = tyro.cli(BenchArgs)
-    args = ppo.Args(city=str(ppo.resolve(b.city)), device=b.device, num_envs=b.num_envs, num_steps=b.num_steps,
-                    threads=b.threads, progress=False, checkpoint_every=10**9,
-                    total_timesteps=(b.iterations + 1) * b.num_envs * b.num_steps)
-    args = ppo.setup(args)
-    env = ppo.make_env(args.city, b.num_envs, ppo.env_config(args), b.device, None)
-    agent = ppo.Agent(env.obs_dim, len(ppo.ACTIONS), args.hidden, args.layers).to(b.device)
+    check(b)
+    try:
+        city = load_city(b.city)
+    except CityError as e:
+        sys.exit(str(e))
+    if b.threads:
+        torch.set_num_threads(b.threads)
+    init_taichi(b.device)
+    env = InspectionEnv(city, b.num_envs, cfg=EnvConfig(obs_preset="body"), device=b.device)
+    agent = Agent(env.obs_dim, len(ACTIONS), b.hidden, b.layers).to(b.device)
     n_steps = b.num_envs * b.num_steps
     rows = []
 
     # env alone, random actions drawn beforehand
-    actions = torch.randint(0, len(ppo.ACTIONS), (b.num_steps, b.num_envs), dtype=torch.int32, device=b.device)
+    actions = torch.randint(0, len(ACTIONS), (b.num_steps, b.num_envs), dtype=torch.int32, device=b.device)
     env.step(actions[0])
     sync(b.device)
     t0 = time.perf_counter()
@@ -91,54 +118,82 @@ def main() -> None:
     rows.append(("rollout (env + inference)", n_steps / (time.perf_counter() - t0), ""))
 
     # the update's network work alone: the same minibatch over and over, no gathers, no env
-    ceiling = network_ceiling(args, obs.shape[1])
+    ceiling = network_ceiling(b, env.obs_dim)
     rows.append(("update networks alone", ceiling, "ceiling of PPO end to end"))
 
-    # full PPO from the training file
+    # full PPO, as a user runs it
     threads = torch.get_num_threads()
-    runs_for = [threads] + ([1] if b.compare_one_thread and b.device == "cpu" and threads != 1 else [])
-    for n_threads in runs_for:
-        torch.set_num_threads(n_threads)
-        with tempfile.TemporaryDirectory() as runs:
-            result = ppo.train(dataclasses.replace(args, runs_dir=runs))
-        (s0, w0, p0), (s1, w1, p1) = result["history"][0], result["history"][-1]
-        wall = w1 - w0
-        split = {k: p1[k] - p0[k] for k in p1}
-        shares = ", ".join(f"{k} {v / wall:.0%} ({(s1 - s0) / v:,.0f} SPS)" for k, v in split.items())
-        sps = (s1 - s0) / wall
-        rows.append((f"PPO end to end, {n_threads} thr", sps, f"{sps / ceiling:.0%} of the ceiling; {shares}"))
+    runs = [(1, b.threads, f"PPO end to end, {threads} thr")]
+    if b.compare_one_thread and b.device == "cpu" and threads != 1:
+        runs.append((1, 1, "PPO end to end, 1 thr"))
+    runs += [(p, 0, f"PPO end to end, {p} processes") for p in b.processes if p > 1]
+    for procs, n_threads, label in runs:
+        sps, split = ppo_sps(b, procs, n_threads)
+        shares = ", ".join(f"{k} {v:.0%}" for k, v in split.items())
+        rows.append((label, sps, f"{sps / ceiling:.0%} of the ceiling; rank 0's wall time: {shares}"))
 
-    print(f"\n{b.num_envs} envs x {b.num_steps} steps on {b.device}, network {args.layers}x{args.hidden}, "
-          f"{args.update_epochs} epochs x {args.num_minibatches} minibatches, torch threads {threads}")
-    print(f"{'what':<28}{'SPS':>12}  notes")
+    cfg = UpdateConfig()
+    print(f"\n{b.num_envs} envs x {b.num_steps} steps on {b.device}, network {b.layers}x{b.hidden}, "
+          f"{cfg.update_epochs} epochs x {cfg.num_minibatches} minibatches, torch threads {threads}")
+    print(f"{'what':<32}{'SPS':>12}  notes")
     for name, sps, note in rows:
-        print(f"{name:<28}{sps:>12,.0f}  {note}")
+        print(f"{name:<32}{sps:>12,.0f}  {note}")
 
 
-def network_ceiling(args: ppo.Args, obs_dim: int, repeats: int = 12) -> float:
+def ppo_sps(b: BenchArgs, processes: int, threads: int) -> tuple[float, dict[str, float]]:
+    """Env steps per second of `agents/ppo_taichi.py` between its first and last iteration (from the
+    wall times of its TensorBoard scalars), and rank 0's split of that time."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    launcher = [sys.executable] if processes == 1 else [
+        sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(processes)]
+    with tempfile.TemporaryDirectory() as runs:
+        cmd = [*launcher, str(SCRIPT), "--city", b.city, "--device", b.device, "--num-envs", str(b.num_envs),
+               "--num-steps", str(b.num_steps), "--total-timesteps", str((b.iterations + 1) * b.num_envs * b.num_steps),
+               "--hidden", str(b.hidden), "--layers", str(b.layers), "--threads", str(threads), "--runs-dir", runs,
+               "--checkpoint-every", str(10**6), "--no-progress"]
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode != 0:  # the trainer's own one-line message, not torchrun's summary around it
+            lines = [ln for ln in res.stderr.splitlines() if ln.strip() and not ln.startswith(("[Taichi]", "W", "="))]
+            sys.exit(f"bench_ppo: the PPO run ({processes} processes) failed: {(lines or ['no message'])[-1]}\n"
+                     f"  command: {' '.join(cmd)}")
+        (run_dir,) = Path(runs).iterdir()
+        ea = EventAccumulator(str(run_dir), size_guidance={"scalars": 0}).Reload()
+        sps_events = ea.Scalars("charts/SPS")
+        (s0, w0), (s1, w1) = (sps_events[0].step, sps_events[0].wall_time), (sps_events[-1].step, sps_events[-1].wall_time)
+        split = {}
+        for part in ("env", "inference", "update"):
+            ev = ea.Scalars(f"perf/{part}_s")
+            split[part] = (ev[-1].value - ev[0].value) / (w1 - w0)
+    return (s1 - s0) / (w1 - w0), split
+
+
+def network_ceiling(b: BenchArgs, obs_dim: int, repeats: int = 12) -> float:
     """Env steps per second if PPO did nothing but the update's matrix work: `update_epochs` forward +
     backward + Adam steps of one minibatch per `minibatch_size` env steps."""
-    agent = ppo.Agent(obs_dim, len(ppo.ACTIONS), args.hidden, args.layers).to(args.device)
-    optimizer = ppo.make_optimizer(agent, args)
-    obs = torch.randn(args.minibatch_size, obs_dim, device=args.device)
-    act = torch.randint(0, len(ppo.ACTIONS), (args.minibatch_size,), device=args.device)
-    target = torch.randn(args.minibatch_size, device=args.device)
+    cfg = UpdateConfig()
+    size = b.num_envs * b.num_steps // cfg.num_minibatches
+    agent = Agent(obs_dim, len(ACTIONS), b.hidden, b.layers).to(b.device)
+    optimizer = make_optimizer(agent, 3e-4)
+    obs = torch.randn(size, obs_dim, device=b.device)
+    act = torch.randint(0, len(ACTIONS), (size,), device=b.device)
+    target = torch.randn(size, device=b.device)
 
     def step() -> None:
         logp, entropy, value = agent.evaluate(obs, act)
-        loss = -logp.mean() - args.ent_coef * entropy.mean() + args.vf_coef * ((value - target) ** 2).mean()
+        loss = -logp.mean() - cfg.ent_coef * entropy.mean() + cfg.vf_coef * ((value - target) ** 2).mean()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
 
     for _ in range(2):
         step()
-    sync(args.device)
+    sync(b.device)
     t0 = time.perf_counter()
     for _ in range(repeats):
         step()
-    sync(args.device)
-    return args.minibatch_size / (args.update_epochs * (time.perf_counter() - t0) / repeats)
+    sync(b.device)
+    return size / (cfg.update_epochs * (time.perf_counter() - t0) / repeats)
 
 
 if __name__ == "__main__":

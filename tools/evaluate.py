@@ -4,8 +4,9 @@
     python tools/evaluate.py --city cities/paper60.json --checkpoint runs/.../agent.pt --flights 10 --out DIR
 
 Flights per column:
-- RL only / RL + SA (with `--checkpoint`): `agents/ppo_taichi.py --eval --stochastic --episodes N`, without
-  and with `--building-order` (the SA order of seed 0); what varies is the policy's sampled actions.
+- RL only / RL + SA (with `--checkpoint`): N sampled flights of the policy (`taichi_city.rl.evaluation`,
+  as `agents/ppo_taichi.py --eval --stochastic`), without and with the SA order of seed 0; what varies is
+  the policy's sampled actions.
 - Sweep + SA: N flights with SA seeds 0..N-1 (the seed is what varies).
 - Sweep + NN, + 2-opt, + OR-Tools: deterministic, so one route, flown once; its N flights would be
   identical, and the table says so (n = 1).
@@ -18,20 +19,18 @@ cells read "-". Errors (bad city, missing checkpoint, failed PPO evaluation) pri
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
-import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
+import tyro
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from taichi_city.city import CityError, load_city  # noqa: E402
-from taichi_city.planners import PlanInput, lower_bound, plan_route  # noqa: E402
+from taichi_city.city import CityError, load_city
+from taichi_city.planners import PlanInput, lower_bound, plan_route
 
 PAPER = {
     "RL only (A)": (18392.11, 17758.23, 18932.02),
@@ -43,62 +42,56 @@ PAPER_FLIGHTS = 10
 PAPER_REF = "RL only (A)"
 """The paper column its ratios divide by."""
 
+CLASSICAL = (("Sweep + NN", "nn"), ("Sweep + SA", "sa"), ("Sweep + 2-opt", "2opt"), ("Sweep + OR-Tools", "ortools"))
+
 
 class EvalError(Exception):
     """A failed step of the evaluation, with a one-line message for the CLI."""
 
 
-def at_least_one(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {text}")
-    return value
+@dataclass
+class EvalArgs:
+    city: str
+    """city file to fly"""
+    out: str
+    """folder for figure12.md / .csv / .png, the SA order and the RL flights (rl_only/, rl_sa/)"""
+    checkpoint: str | None = None
+    """PPO checkpoint; without it only the classical rows run"""
+    flights: int = 10
+    """flights per column, at least 1"""
+    device: Literal["cpu", "cuda"] = "cpu"
+    """where Taichi and the policy run"""
+    time_limit: float | None = None
+    """OR-Tools search time in s, > 0 (default: the planner's)"""
+    export: bool = True
+    """write each RL flight's coverage export (coverage_XX/ beside its route)"""
+    progress: bool = True
+    """show the RL flights' progress"""
 
 
-def positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return value
-
-CLASSICAL = (("Sweep + NN", "nn"), ("Sweep + SA", "sa"), ("Sweep + 2-opt", "2opt"), ("Sweep + OR-Tools", "ortools"))
-
-
-def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--city", required=True)
-    p.add_argument("--checkpoint", default=None, help="PPO checkpoint; without it only the classical rows run")
-    p.add_argument("--flights", type=at_least_one, default=10, help="flights per column, at least 1")
-    p.add_argument("--out", required=True)
-    p.add_argument("--device", default="cpu", help="device of the PPO evaluation")
-    p.add_argument("--time-limit", type=positive_float, default=None, help="OR-Tools search time in s, > 0")
-    args = p.parse_args(argv)
+def check_args(args: EvalArgs) -> None:
+    """One line naming the argument for each refusal, before any work."""
+    if args.flights < 1:
+        raise EvalError(f"--flights {args.flights}: must be at least 1")
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise EvalError(f"--time-limit {args.time_limit}: must be > 0")
     if args.checkpoint is not None and not Path(args.checkpoint).is_file():
-        p.error(f"--checkpoint {args.checkpoint}: no such file")
-    return args
+        raise EvalError(f"--checkpoint {args.checkpoint}: no such file")
 
 
-def rl_flights(args, out: Path, order_file: Path | None, name: str) -> list[dict]:
-    """Run the PPO evaluation in a subprocess; its summary.json lists the episodes."""
-    folder = out / name
-    cmd = [sys.executable, str(ROOT / "agents" / "ppo_taichi.py"), "--eval", "--stochastic", "--checkpoint",
-           args.checkpoint, "--city", args.city, "--episodes", str(args.flights), "--out", str(folder),
-           "--device", args.device]
-    if order_file is not None:
-        cmd += ["--building-order", str(order_file)]
-    print("+", " ".join(cmd), flush=True)
-    res = subprocess.run(cmd, stderr=subprocess.PIPE, text=True)
-    lines = [ln.strip() for ln in res.stderr.splitlines() if ln.strip()]
-    if res.returncode != 0:
-        last = lines[-1] if lines else "no message"
-        raise EvalError(f"the PPO evaluation ({name}) exited with status {res.returncode}: {last}")
-    sys.stderr.write(res.stderr)
+def rl_flights(args: EvalArgs, out: Path, order: list[int] | None, name: str) -> list[dict]:
+    """Fly the checkpoint's sampled policy `flights` times (in parallel); its summary lists the episodes."""
+    from taichi_city.rl.checkpoint import CheckpointError
+    from taichi_city.rl.evaluation import EvaluationError, evaluate
+
+    print(f"{name}: {args.flights} sampled flights of {args.checkpoint}", flush=True)
     try:
-        summary = json.loads((folder / "summary.json").read_text())
-        return [{"path_length_m": float(e["path_length_m"]), "coverage": float(e["coverage"]),
-                 "success": bool(e["success"])} for e in summary["episodes"]]
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise EvalError(f"cannot read the PPO evaluation's {folder / 'summary.json'}: {e!r}") from None
+        summary = evaluate(args.checkpoint, args.city, args.flights, out / name, stochastic=True, device=args.device,
+                           building_order=order, export=args.export, progress=args.progress)
+    except (CheckpointError, EvaluationError, CityError, OSError) as e:
+        raise EvalError(f"the PPO evaluation ({name}) failed: {e}") from None
+    return [{"path_length_m": e["path_length_m"], "coverage": e["coverage"], "success": e["success"]}
+            for e in summary["episodes"]]
 
 
 def classical_flights(city, inp, method: str, flights: int, env, time_limit) -> tuple[list[dict], list[int], str]:
@@ -124,9 +117,10 @@ def column(flights: list[dict]) -> dict:
             "success": float(np.mean([f["success"] for f in flights]))}
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
+def main(argv: list[str] | None = None) -> int:
+    args = tyro.cli(EvalArgs, args=argv, description=__doc__.split("\n\n")[0])
     try:
+        check_args(args)
         return run(args)
     except CityError as e:
         print(e, file=sys.stderr)
@@ -135,17 +129,17 @@ def main(argv=None) -> int:
     return 2
 
 
-def run(args) -> int:
-    city = load_city(args.city)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+def run(args: EvalArgs) -> int:
     from taichi_city.env import InspectionEnv
     from taichi_city.runtime import init_taichi
 
-    init_taichi("cpu")
+    city = load_city(args.city)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    init_taichi(args.device)
     inp = PlanInput.build(city)
     bound = lower_bound(inp)
-    env = InspectionEnv(city, 1)
+    env = InspectionEnv(city, 1, device=args.device)
     cols: dict[str, dict] = {}
     varies: dict[str, str] = {}
     sa_order = None
@@ -155,11 +149,10 @@ def run(args) -> int:
         if method == "sa":
             sa_order = order
         print(f"{label}: {cols[label]['average']:,.1f} m over {cols[label]['n']} flight(s)", flush=True)
-    order_file = out / "sa_order.json"
-    order_file.write_text(json.dumps({"order": sa_order}))
+    (out / "sa_order.json").write_text(json.dumps({"order": sa_order}))
     if args.checkpoint:
         cols = {"RL only (A)": column(rl_flights(args, out, None, "rl_only")),
-                "RL + SA (B)": column(rl_flights(args, out, order_file, "rl_sa")), **cols}
+                "RL + SA (B)": column(rl_flights(args, out, sa_order, "rl_sa")), **cols}
         varies["RL only (A)"] = varies["RL + SA (B)"] = "sampled actions (stochastic policy)"
     write_table(out, city.name, cols, varies, bound.total_m, args.flights)
     return 0

@@ -142,7 +142,7 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
     eps = []
     for e in range(episodes):
         route = out_dir / f"route_{e:02d}.csv"
-        write_route_csv(route, flights.route(e))
+        write_route_csv(route, flights.route(e), city=city_obj)
         f = flights.final[e]
         eps.append({"episode": e, "success": bool(f[STAT["success"]]), "coverage": float(f[STAT["coverage"]]),
                     "path_length_m": float(f[STAT["path_length_m"]]), "steps": int(f[STAT["steps"]]),
@@ -151,17 +151,17 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
     if export:
         from ..export import export_coverage
 
-        grid = city_obj.voxelize()
         for e in range(episodes):
             step = flights.inspected_step(e, env.n_cells)
             folder = out_dir / f"coverage_{e:02d}"
-            export_coverage(folder, city_obj, step >= 0, flights.route(e), cells=env.cells, grid=grid,
+            export_coverage(folder, city_obj, step >= 0, flights.route(e), cells=city_obj.cells, grid=city_obj.grid,
                             inspected_step=step, renderer="auto" if export_pictures else "none", log=lambda *a: None)
             eps[e]["export"] = folder.name
 
     ok = [ep for ep in eps if ep["success"]]
     summary = {
         "checkpoint": str(checkpoint), "city": str(city) if not isinstance(city, City) else city.name,
+        "city_name": city_obj.name, "city_hash": city_obj.content_hash,
         "policy": "stochastic" if stochastic else "greedy", "building_order": order, "max_steps": env.max_steps,
         "n_cells": env.n_cells, "episodes": eps, "successes": len(ok),
         "mean_coverage": float(np.mean([ep["coverage"] for ep in eps])),
