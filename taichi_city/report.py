@@ -326,11 +326,17 @@ def check_writable(out_path: str | Path) -> Path:
     out = Path(out_path)
     if out.is_dir():
         raise OSError(f"{out}: is a folder, give a file name such as {out / 'report.html'}")
-    parent = out.parent if str(out.parent) else Path(".")
+    parent = out.parent
     if not parent.is_dir():
         raise OSError(f"{out}: the folder {parent} does not exist")
-    if not os.access(parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
+    if out.exists() and not os.access(out, os.W_OK):
         raise OSError(f"{out}: cannot write there (permission denied)")
+    try:  # what the final write does: a temporary file beside the output
+        fd, probe = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".probe", dir=parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise OSError(f"{out}: cannot write in {parent} ({e.strerror or e})") from None
     return out
 
 
@@ -353,12 +359,18 @@ def write_report(out_path: str | Path, city: City, routes: Iterable[ReportRoute]
     data, figures = report_data(city, routes, grid=grid, cells=cells, lower_bound=lower_bound, speed_m_s=speed_m_s,
                                 turn_s=turn_s, title=title)
     page = render_html(data).encode("utf-8")
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent if str(out.parent) else ".")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
+    except OSError as e:
+        raise OSError(f"{out}: cannot write in {out.parent} ({e.strerror or e})") from None
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(page)
         os.chmod(tmp, 0o644)
         os.replace(tmp, out)
+    except OSError as e:
+        Path(tmp).unlink(missing_ok=True)
+        raise OSError(f"{out}: cannot write the report ({e.strerror or e})") from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

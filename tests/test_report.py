@@ -174,14 +174,16 @@ def run_cli(*args, timeout=120):
     return subprocess.run([sys.executable, str(CLI), *map(str, args)], capture_output=True, text=True, timeout=timeout)
 
 
-@pytest.mark.parametrize("case", ["other_city", "tagged_other_city", "empty_route", "unwritable", "folder_missing"])
+@pytest.mark.parametrize("case", ["other_city", "tagged_other_city", "empty_route", "unwritable", "a_folder",
+                                  "folder_missing"])
 def test_cli_bad_input_one_line(files, case):
     city, route, out = files / "city.json", files / "wall.csv", files / "out.html"
     expect = {
         "other_city": ("starts at", dict(city=files / "other.json")),
         "tagged_other_city": ("was flown in city 'two_boxes'", dict(city=files / "other.json", route=files / "tagged.csv")),
         "empty_route": ("no poses after the header", dict(route=files / "empty.csv")),
-        "unwritable": ("is a folder", dict(out=files)),
+        "unwritable": ("cannot write in /proc", dict(out=Path("/proc/report.html"))),  # no new files there, even for root
+        "a_folder": ("is a folder", dict(out=files)),
         "folder_missing": ("does not exist", dict(out=files / "missing" / "r.html")),
     }[case]
     kw = {"city": city, "route": route, "out": out, **expect[1]}
