@@ -231,6 +231,14 @@ def _facing_legs(city: City, p: np.ndarray, table, obstacles: Obstacles, radius_
     replaced by the straight leg between its ends when that leg keeps the safety radius from the real
     walls, its lattice re-expansion (`facing_leg_poses`) stays in free voxels, sees every cell the stretch
     saw, and sees no cell the whole route does not."""
+    slanted = set()
+    for k in range(len(obstacles.geoms)):  # obstacles with an edge off the lattice
+        p0, p1 = _edges(obstacles, k)
+        a = np.degrees(np.arctan2(p1[:, 1] - p0[:, 1], p1[:, 0] - p0[:, 0])) % 90.0
+        if np.any(np.minimum(a, 90.0 - a) >= FACING_MARGIN_DEG):
+            slanted.add(k)
+    if not slanted:
+        return {}
     seen = table.cells_seen(p)
     seen_all = set(seen.tolist()) - {-1}
     grid = city.grid
@@ -259,8 +267,10 @@ def _facing_legs(city: City, p: np.ndarray, table, obstacles: Obstacles, radius_
             end = e
         found = None
         # the wall along the whole stretch: off the lattice, or no facing leg starts here
-        whole = wall_angle(obstacles, p[t, :2] + 0.5, p[end, :2] + 0.5) if p[t, 0] != p[end, 0] and \
-            p[t, 1] != p[end, 1] else None
+        whole = None
+        if p[t, 0] != p[end, 0] and p[t, 1] != p[end, 1] and len(yaws) == 2 and end - t >= MIN_FACING_ROWS and \
+                int(obstacles.tree.query_nearest(shapely.points(p[t, :2] + 0.5))[0]) in slanted:
+            whole = wall_angle(obstacles, p[t, :2] + 0.5, p[end, :2] + 0.5)
         if whole is not None and min(whole % 90.0, 90.0 - whole % 90.0) >= FACING_MARGIN_DEG and \
                 len(yaws) == 2 and end - t >= MIN_FACING_ROWS:
             for e in range(end, t + MIN_FACING_ROWS - 1, -1):
@@ -854,3 +864,50 @@ def export_route_mission(city: City, poses: np.ndarray, out: str | Path, fmt: st
                            f"{len(seen_route):,}: a bug, please report it with the route")
     paths = write_mission(mission, fmt, out, firmware, gimbal_pitch_deg)
     return MissionExport(mission, paths, route_report, reports, notes)
+
+
+def plot_mission(city: City, mission: Mission, path: str | Path, title: str = "") -> Path:
+    """A PNG of the mission in longitude / latitude over the city's footprints: each file's flight path,
+    its waypoints, and the photo points with a tick towards their heading."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    obstacles = Obstacles(city)
+    fig, ax = plt.subplots(figsize=(11, 8), dpi=120)
+    for g in obstacles.geoms:
+        for ring in [g.exterior, *g.interiors]:
+            xy = np.asarray(ring.coords)
+            lon, lat = mission.frame.to_lonlat(xy[:, 0], xy[:, 1])
+            ax.fill(lon, lat, color="0.75", zorder=1) if ring is g.exterior else ax.fill(lon, lat, color="white", zorder=1)
+            ax.plot(lon, lat, color="0.35", lw=0.6, zorder=2)
+    colours = plt.cm.viridis(np.linspace(0, 0.9, max(len(mission.files), 1)))
+    m_per_deg = 111_320.0
+    for k, (f, col) in enumerate(zip(mission.files, colours)):
+        pts, _, _ = mission_path(mission, f)
+        lon, lat = mission.frame.to_lonlat(pts[:, 0], pts[:, 1])
+        ax.plot(lon, lat, color=col, lw=0.8, zorder=3, label=f"file {k + 1}: {f.waypoints} waypoints")
+        ax.scatter(lon[1:-1], lat[1:-1], s=7, color=col, zorder=4)
+        if f.photos:
+            p = np.array([xyz for xyz, _, _ in f.photos])
+            h = np.radians([hdg for _, hdg, _ in f.photos])
+            plon, plat = mission.frame.to_lonlat(p[:, 0], p[:, 1])
+            tick = 1.2 / m_per_deg  # a 1.2 m tick towards the heading
+            ax.quiver(plon, plat, np.sin(h) * tick / np.cos(np.radians(plat)), np.cos(h) * tick, color="tab:red",
+                      angles="xy", scale_units="xy", scale=1, width=0.0012, zorder=5)
+    ax.scatter([], [], marker=">", color="tab:red", label=f"{mission.photo_points:,} photo points (heading)")
+    hlon, hlat = mission.lonlat(mission.home)
+    ax.scatter([hlon], [hlat], marker="*", s=120, color="black", zorder=6, label="take-off")
+    ax.set_aspect(1.0 / math.cos(math.radians(hlat)))
+    ax.set_xlabel("longitude (deg)")
+    ax.set_ylabel("latitude (deg)")
+    ax.ticklabel_format(useOffset=False)
+    ax.set_title(title or f"{city.name}: {mission.summary()}", fontsize=8)
+    ax.legend(fontsize=7, loc="upper right")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path

@@ -65,6 +65,8 @@ class Args:
     """Litchi gimbal pitch, degrees (0 = horizontal, facing the walls)."""
     force: bool = False
     """Write the mission even if the safety check fails, or the route names another city."""
+    plot: Path | None = None
+    """Also draw the mission over the footprints in longitude / latitude into this PNG."""
 
 
 def run(args: Args) -> int:
@@ -77,6 +79,10 @@ def run(args: Args) -> int:
     cfg = EnvConfig(inspect_distance=args.inspect_distance)
     done = export_route_mission(city, poses, args.out, args.format, frame, limits, cfg, args.max_waypoints,
                                 args.force, args.firmware, args.gimbal_pitch)
+    if args.plot:
+        from taichi_city.mission import plot_mission
+
+        plot_mission(city, done.mission, args.plot)
     for note in done.notes:
         print(f"export_mission: {note}", file=sys.stderr)
     print(f"{city.name}: {done.text()}")
