@@ -157,6 +157,12 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
             export_coverage(folder, city_obj, step >= 0, flights.route(e), cells=city_obj.cells, grid=city_obj.grid,
                             inspected_step=step, renderer="auto" if export_pictures else "none", log=lambda *a: None)
             eps[e]["export"] = folder.name
+        from ..report import ReportRoute, write_report  # report.html: every flight on one page (taichi_city.report)
+
+        write_report(out_dir / "report.html", city_obj, [
+            ReportRoute(f"episode {e}", flights.route(e), flights.inspected_step(e, env.n_cells), eps[e]["collisions"],
+                        {"policy": "stochastic" if stochastic else "greedy", "success": eps[e]["success"]})
+            for e in range(episodes)], title=f"PPO evaluation: {city_obj.name}")
 
     ok = [ep for ep in eps if ep["success"]]
     summary = {
