@@ -3,8 +3,8 @@ replayed on a slider, the figures per route and per building.
 
 The file opens offline from disk in a current browser (WebGL 2, `DecompressionStream`): three.js (MIT,
 vendored in `report_assets/`, see `build_three.sh`) and the page's own script are inlined, and the data is
-one JSON block of gzip + base64 typed arrays (no list of objects per cell), so the district's 110,604 cells
-load in well under a second. The scene is a handful of draw calls whatever the city:
+one JSON block of gzip + base64 typed arrays (no list of objects per cell). The scene is a handful of draw
+calls whatever the city:
 - walls: one instanced quad per facade cell (one per exposed 1 m voxel face where a cell's faces do not fill
   its rectangle), one `InstancedBufferGeometry` for the whole city; the shader colours each quad from its
   cell's inspection step and the slider time (uniform), so replaying a flight changes one number per frame;

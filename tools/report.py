@@ -19,8 +19,9 @@ import tyro
 from tqdm import tqdm
 
 from taichi_city.city import CityError, load_city
-from taichi_city.report import (DEFAULT_SPEED_M_S, DEFAULT_TURN_S, ReportError, check_writable, missing_browser,
-                                read_route_files, screenshot)
+from taichi_city.report import (DEFAULT_SPEED_M_S, DEFAULT_TURN_S, ReportError, check_writable, compute_lower_bound,
+                                missing_browser, read_route_files, replay_routes, screenshot, write_report)
+from taichi_city.routes import RouteError
 
 
 @dataclass
@@ -75,8 +76,7 @@ def run(args: Args) -> int:
     out = check_writable(args.out)
     city = load_city(args.city)
     loaded = read_route_files(city, args.route)  # bad files fail here, before Taichi starts
-    from taichi_city.report import compute_lower_bound, replay_routes, write_report
-    from taichi_city.runtime import init_taichi
+    from taichi_city.runtime import init_taichi  # imports Taichi: only once the input is known to be good
 
     with tqdm(total=len(args.route) + 3, desc="report", unit="stage", disable=None, leave=False) as bar:
 
@@ -105,8 +105,6 @@ def run(args: Args) -> int:
 
 def main() -> None:
     args = tyro.cli(Args, description=__doc__.split("\n\n")[0])
-    from taichi_city.routes import RouteError
-
     try:
         sys.exit(run(args))
     except (CityError, RouteError, ReportError, OSError) as e:
