@@ -266,10 +266,17 @@ def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
             save_checkpoint(path, checkpoint_dict(agent, optimizer, args, cfg, global_step, iteration, curriculum.stage, exact))
 
     # Ctrl-C, `kill -INT` (also for a background run, which starts with SIGINT ignored) and `kill -TERM`
-    # ask every rank to stop after the current iteration (agreed on by an all-reduce) and save
+    # ask every rank to stop after the current iteration (agreed on by an all-reduce) and save; a second
+    # one stops at once, without saving
     stop_asked = torch.zeros((), device=device)
+
+    def ask_stop(*_) -> None:
+        if stop_asked.item():
+            raise KeyboardInterrupt
+        stop_asked.fill_(1)
+
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop_asked.fill_(1))
+        signal.signal(sig, ask_stop)
     timer = Timer(args.device)
     stats: dict = {}
     history: list[tuple[int, float, dict]] = []  # (global step, wall time, timer totals) per iteration
@@ -410,6 +417,8 @@ def main() -> None:
             sys.exit(1)
     except (CityError, CheckpointError, EvaluationError) as e:
         sys.exit(str(e))
+    except KeyboardInterrupt:
+        sys.exit("interrupted" + ("" if args.eval else " at once (a second signal): the last checkpoint written is kept"))
     finally:
         distributed.close()
 

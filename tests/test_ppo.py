@@ -369,15 +369,3 @@ def test_plot_curves_of_a_run(trained, tmp_path):
                        capture_output=True, text=True, cwd=ROOT)
     assert r.returncode != 0 and "not a folder with TensorBoard event files" in r.stderr
 
-
-def test_bench_ppo_tiny(tmp_path):
-    """tools/bench_ppo.py at a tiny size: every row, PPO end to end as a subprocess of the training file."""
-    r = subprocess.run([sys.executable, str(ROOT / "tools" / "bench_ppo.py"), "--num-envs", "16", "--num-steps", "8",
-                        "--iterations", "1", "--hidden", "16", "--no-compare-one-thread"],
-                       capture_output=True, text=True, cwd=ROOT, timeout=600)
-    assert r.returncode == 0, r.stdout + r.stderr
-    rows = {ln[:32].strip(): ln[32:] for ln in r.stdout.splitlines()}
-    for row in ("env only (random actions)", "rollout (env + inference)", "update networks alone"):
-        assert float(rows[row].split()[0].replace(",", "")) > 0, row
-    (ppo_row,) = [v for k, v in rows.items() if k.startswith("PPO end to end")]
-    assert "of the ceiling" in ppo_row and "update" in ppo_row

@@ -222,5 +222,8 @@ class CityMix:
 
     def step(self, actions: torch.Tensor, out) -> None:
         """Step every city's env into its slice of `out` (a `StepOutputs` over all `num_envs`)."""
+        if len(self.parts) == 1:
+            self.parts[0][0].step(actions, out)
+            return
         for env, lo, hi in self.parts:
             env.step(actions[lo:hi], type(out)(**{f.name: getattr(out, f.name)[lo:hi] for f in fields(out)}))
