@@ -269,6 +269,14 @@ def test_report_in_headless_chromium(files, browser, tmp_path):
     img1 = screenshot(browser)[y : y + h, x : x + w]
     assert browser.execute_script("return window.report.state.selected") == 1
     assert count_colour(img1, palette(INSPECTED_RGB)) < inspected / 4  # building 0 (all the green) is faded
+    # a click on building 1 in the view picks it (and again clears it)
+    from selenium.webdriver.common.action_chains import ActionChains
+
+    browser.execute_script("window.report.select(-1)")
+    cx, cy = browser.execute_script("return window.report.screenOf(13.5, 12.5, 6)")  # building 1's roof centre
+    canvas_el = browser.find_element("css selector", "canvas")
+    ActionChains(browser).move_to_element_with_offset(canvas_el, cx - x - w / 2, cy - y - h / 2).click().perform()
+    assert browser.execute_script("return window.report.state.selected") == 1
     browser.execute_script("window.report.view('top')")
     screenshot(browser)
     errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]

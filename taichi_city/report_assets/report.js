@@ -305,7 +305,34 @@
       }
     }
 
-    return { render: () => renderer.render(scene, camera), update, views, setPathColours, renderer };
+    function pick(clientX, clientY) {
+      // the building whose bounding box the ray under the pointer meets first (slab test), or -1
+      const rect = renderer.domElement.getBoundingClientRect();
+      const ndc = new THREE.Vector3(((clientX - rect.left) / rect.width) * 2 - 1, -((clientY - rect.top) / rect.height) * 2 + 1, 0.5);
+      const o = camera.position, dir = ndc.unproject(camera).sub(o).normalize();
+      let best = -1, bestT = Infinity;
+      for (let b = 0; b < d.nB; b++) {
+        let t0 = 0, t1 = Infinity;
+        for (let a = 0; a < 3; a++) {
+          const lo = a === 2 ? 0 : d.box[6 * b + a], hi = d.box[6 * b + 3 + a];
+          const inv = 1 / dir.getComponent(a);
+          let ta = (lo - o.getComponent(a)) * inv, tb = (hi - o.getComponent(a)) * inv;
+          if (ta > tb) [ta, tb] = [tb, ta];
+          t0 = Math.max(t0, ta);
+          t1 = Math.min(t1, tb);
+        }
+        if (t0 <= t1 && t0 < bestT) { bestT = t0; best = b; }
+      }
+      return best;
+    }
+
+    function screenOf(x, y, z) {
+      // client coordinates of a point in metres (for tests and scripts)
+      const rect = renderer.domElement.getBoundingClientRect(), p = new THREE.Vector3(x, y, z).project(camera);
+      return [rect.left + ((p.x + 1) / 2) * rect.width, rect.top + ((1 - p.y) / 2) * rect.height];
+    }
+
+    return { render: () => renderer.render(scene, camera), update, views, setPathColours, renderer, pick, screenOf };
   }
 
   // ---------------------------------------------------------------------------------------- page
@@ -484,10 +511,11 @@
       }
       $("building-note").textContent = `(visible routes, at step ${fmt(state.time)})`;
     }
-    function select(b) {
+    function select(b, scroll = false) {
       if (state.selected >= 0) rows[state.selected].classList.remove("sel");
       state.selected = b;
       if (b >= 0) rows[b].classList.add("sel");
+      if (b >= 0 && scroll) rows[b].scrollIntoView({ block: "nearest" });
       $("view-building").disabled = b < 0;
       requestRender();
     }
@@ -538,6 +566,16 @@
       $("roof-tint").checked = state.roofTint = true;
       changed();
     });
+    if (view) {  // a click (not a drag) on a building picks it, as its table row does
+      let down = null;
+      const canvas = view.renderer.domElement;
+      canvas.addEventListener("pointerdown", (ev) => { down = [ev.clientX, ev.clientY]; });
+      canvas.addEventListener("pointerup", (ev) => {
+        if (!down || Math.hypot(ev.clientX - down[0], ev.clientY - down[1]) > 4 || ev.button !== 0) return;
+        const b = view.pick(ev.clientX, ev.clientY);
+        select(b === state.selected ? -1 : b, true);
+      });
+    }
     $("view-building").addEventListener("click", () => { if (view && state.selected >= 0) view.views.building(state.selected); });
 
     function draw(now) {
@@ -581,6 +619,8 @@
     setTime(Number(slider.max));
     hook.setTime = setTime;
     hook.select = select;
+    hook.pick = (x, y) => (view ? view.pick(x, y) : -1);
+    hook.screenOf = (x, y, z) => (view ? view.screenOf(x, y, z) : null);
     hook.setVisible = setVisible;
     hook.view = (name) => $("view-" + name).click();
   }
