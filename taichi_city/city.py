@@ -47,7 +47,17 @@ EMPTY = -1
 """Voxel value of free space in the building-id grid."""
 
 MAX_VOXELS = 400_000_000
-"""Largest field (in 1 m voxels) we agree to voxelise: about 1.2 GB for the id and clearance grids."""
+"""Largest field (in 1 m voxels) we agree to voxelise; what it costs is measured in the README (Reliability)."""
+BASE_BYTES = 100 * 2**20
+"""Memory of the interpreter with numpy and shapely, before any city (measured)."""
+ENV_BASE_BYTES = 350 * 2**20
+"""The same with torch and Taichi started, as for training (measured)."""
+CHECK_BYTES_PER_VOXEL = 2
+"""`check` per voxel: the int16 id grid (the face scan works in slabs); measured 0.82 GiB at the limit."""
+CHECK_BYTES_PER_FACE = 130
+"""`check` per exposed voxel face, grouping faces into cells; measured 2.1 GiB with 10 M faces at the limit."""
+ENV_BYTES_PER_VOXEL = 15
+"""One `InspectionEnv` per voxel (id grid, clearance grid, Taichi fields); measured 5.9 GiB at the limit."""
 MAX_COORDINATE = 1e9
 """Largest magnitude of any number in a city's vectors (metres); beyond it nothing can be in a field."""
 MAX_FILE_BYTES = 64 * 2**20
@@ -66,6 +76,8 @@ RASTER_CHUNK_CELLS = 1 << 22
 
 EDGE_MARGIN_M = 1
 """Minimum free space between a building and the field's sides and ceiling, in metres."""
+MAX_COLUMNS = MAX_VOXELS // (2 * EDGE_MARGIN_M + 1)
+"""Most voxel columns of any field (its smallest height is 3 m): a footprint spanning more fits in none."""
 
 TOP_KEYS = {"name", "size", "cell", "start", "buildings"}
 OPTIONAL_TOP_KEYS = {"start_yaw_deg", "origin_lonlat", "description"}
@@ -111,7 +123,7 @@ class Footprint:
     height: int = DEFAULT_FOOTPRINT_HEIGHT_M
     bottom: int = 0
 
-    def columns(self, max_columns: int = MAX_VOXELS) -> np.ndarray:
+    def columns(self, max_columns: int = MAX_COLUMNS) -> np.ndarray:
         """`(m, 2)` int64 voxel columns `(i, j)` whose centre `(i + .5, j + .5)` is inside, sorted.
 
         A scanline per row of centres: each edge crossing the row (half-open in y, so a vertex counts once)
@@ -350,17 +362,33 @@ def load_city(path: str | Path) -> City:
     return city_from_dict(read_json(path, "city"), source=str(path))
 
 
-def check_field_size(size: tuple[int, ...], source: str = "<city>", where: str = "size") -> int:
-    """The voxel count of a field `size`, or `CityError` naming `where` if it is over `MAX_VOXELS`.
+def field_memory_bytes(size: tuple[int, ...], training: bool = False) -> int:
+    """Peak memory (bytes) of a field `size` before its facades: `check`, or one training env if `training`.
+
+    From the per-voxel figures measured at the limit (README, Reliability); a city's exposed faces add
+    about `CHECK_BYTES_PER_FACE` each on top.
+    """
+    base, per_voxel = (ENV_BASE_BYTES, ENV_BYTES_PER_VOXEL) if training else (BASE_BYTES, CHECK_BYTES_PER_VOXEL)
+    return int(base + per_voxel * math.prod(int(c) for c in size))
+
+
+def check_field_size(size: tuple[int, ...], source: str = "<city>", where: str = "size",
+                     max_bytes: int | None = None, training: bool = False) -> int:
+    """The voxel count of a field `size`, or `CityError` naming `where` if it is over `MAX_VOXELS` (or, with
+    `max_bytes`, if `field_memory_bytes(size, training)` is over it).
 
     Call it before allocating anything of the field's size (city files, the generator, the env); an empty
     `source` or `where` is left out of the message.
     """
     n_voxels = math.prod(int(c) for c in size)
+    need = field_memory_bytes(size, training)
+    at = ": ".join(p for p in (source, where) if p)
     if n_voxels > MAX_VOXELS:
-        at = ": ".join(p for p in (source, where) if p)
-        raise CityError(f"{at}: {list(size)} is {n_voxels:,} voxels, more than the limit "
-                        f"{MAX_VOXELS:,} (see the README's Reliability section for the memory it takes)")
+        raise CityError(f"{at}: {list(size)} is {n_voxels:,} voxels, more than the limit {MAX_VOXELS:,} (it would "
+                        f"take about {need / 2**30:,.1f} GB{' to train on' if training else ''})")
+    if max_bytes is not None and need > max_bytes:
+        raise CityError(f"{at}: {list(size)} would take about {need / 2**30:.1f} GB"
+                        f"{' to train on' if training else ''}, more than the {max_bytes / 2**30:.1f} GB allowed")
     return n_voxels
 
 

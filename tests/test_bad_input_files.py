@@ -135,7 +135,8 @@ BAD_CITIES: dict[str, tuple[dict | str | bytes, str]] = {
                        "buildings[0].boxes: 100,001 boxes, more than the 100,000"),
     "too_many_buildings": (city([{"min": [2, 2, 0], "max": [3, 3, 1]}] * 32_768), "buildings: 32768 buildings"),
     "holes_overlap": (city([{"footprint": [[10, 10], [30, 10], [30, 30], [10, 30]],
-                             "holes": [[[12, 12], [20, 12], [20, 20], [12, 20]], [[15, 15], [25, 15], [25, 25], [15, 25]]]}]),
+                             "holes": [[[12, 12], [20, 12], [20, 20], [12, 20]],
+                                       [[15, 15], [25, 15], [25, 25], [15, 25]]]}]),
                       "buildings[0].holes: overlap each other or the footprint's outline"),
     "hole_outside": (city([{"footprint": [[10, 10], [20, 10], [20, 20], [10, 20]],
                             "holes": [[[15, 15], [25, 15], [25, 18]]]}]), "buildings[0].holes[0]: is not inside"),
@@ -229,6 +230,22 @@ def test_manifest_with_a_number_for_a_name_and_a_latin1_manifest(tmp_path):
     assert res.returncode == 1 and "1 buildings" in res.stdout
     assert errors["name"] == f"error: {bad_name}: stages[0].name: must be a non-empty string, got 5"
     assert errors["latin1"].startswith(f"error: {latin1}: not UTF-8 text (byte 0xe9")
+
+
+def test_check_stays_within_the_documented_memory_per_voxel(tmp_path):
+    from taichi_city.city import field_memory_bytes
+
+    size = (1000, 500, 100)  # 50 M voxels: the grid dominates the interpreter
+    path = tmp_path / "wide.json"
+    path.write_text(json.dumps(city([{"min": [10, 10, 0], "max": [20, 20, 8]}], size=size)))
+    probe = ("import resource, runpy, sys; sys.argv = ['taichi_city', 'check', sys.argv[1]]\n"
+             "try:\n    runpy.run_module('taichi_city', run_name='__main__')\nexcept SystemExit as e:\n"
+             "    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, e.code)")
+    res = subprocess.run([sys.executable, "-c", probe, str(path)], capture_output=True, text=True, cwd=ROOT,
+                         timeout=TIME_LIMIT_S, preexec_fn=limit_memory)
+    peak, code = res.stdout.split()[-2:]
+    assert code == "0", res.stderr[-2000:]
+    assert int(peak) < 1.25 * field_memory_bytes(size), f"{int(peak) / 2**20:.0f} MiB"
 
 
 # ------------------------------------------------------------------------------------------ routes

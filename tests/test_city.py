@@ -143,3 +143,32 @@ def test_cli_checks_multi_city_stages(tmp_path):
     assert res.returncode == 1 and "Traceback" not in res.stderr
     assert "nope.json" in res.stderr and "1 of 2 files refused" in res.stderr
     assert "train_mix.json: curriculum manifest, 1 stages: mixed" in res.stdout
+
+
+def test_content_hash_names_the_geometry_not_the_labels(tmp_path):
+    city = load_city(write(tmp_path, GOOD))
+    renamed = load_city(write(tmp_path, edited(name="other", description="notes"), "b.json"))
+    moved = load_city(write(tmp_path, building(1, max=[21, 9, 5]), "c.json"))
+    assert len(city.content_hash) == 12 and int(city.content_hash, 16) >= 0
+    assert city.content_hash == renamed.content_hash != moved.content_hash
+
+
+def test_route_names_its_city_and_old_readers_still_read_it(tmp_path):
+    import csv
+
+    from taichi_city.routes import RouteError, read_route, read_route_csv, write_route_csv
+
+    city, other = load_city(write(tmp_path, GOOD)), load_city(write(tmp_path, building(1, max=[21, 9, 5]), "o.json"))
+    poses = np.array([city.start_pose, (1, 0, 0, 0), (1, 0, 0, 1)])
+    path = tmp_path / "route.csv"
+    write_route_csv(path, poses, extra={"note": np.array(["a", "b", "c"])}, city=city)
+    rows = list(csv.reader(path.open()))
+    assert rows[0] == ["step", "x", "y", "z", "yaw_deg", "city", "city_hash", "note"]
+    assert rows[1][5:] == ["two", city.content_hash, "a"] and rows[2][5:] == ["", "", "b"]
+    route = read_route(path)
+    assert (route.poses == poses).all() and (route.city_name, route.city_hash) == ("two", city.content_hash)
+    assert (read_route_csv(path, city=city) == poses).all()
+    with pytest.raises(RouteError, match=r"line 2: the route was flown in city 'two' \(.*pass --force"):
+        read_route_csv(path, city=other)
+    with pytest.warns(UserWarning, match="flown in city 'two'"):
+        read_route_csv(path, city=other, force=True)
