@@ -1,0 +1,293 @@
+"""Fly a checkpoint over a suite of cities and judge it against the classical sweep on each (issue 10, section 4).
+
+Per city: one greedy flight and `flights` sampled ones, flown together as the envs of one env (one kernel
+launch and one network call per step, `evaluation.fly`); the facade sweep with the 2-opt building order
+(`planners.plan_route`) and the lower bound (`planners.lower_bound`) on the same city; and the verdict:
+the greedy flight inspects every cell, at least `PASS_SAMPLED` of the sampled flights do, and their mean
+path is at most `PASS_RATIO` times the sweep's. Writes `suite.md`, `suite.csv`, `suite.json` (every
+flight) and `routes/NN_CITY/*.csv` (every flight's route, for `tools/report.py`) into the output folder and
+prints the table.
+
+    python tools/evaluate_suite.py --checkpoint checkpoints/generalist.pt --cities cities/heldout cities/eval \
+        cities/paper60.json cities/geojson/sample_district.json --out runs/suite
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from ..city import City, CityError, load_city, read_json
+from .curriculum import is_manifest
+
+PASS_RATIO = 1.10
+"""The mean path of the sampled full flights may be at most this many times the sweep's."""
+PASS_SAMPLED = 0.9
+"""Share of the sampled flights that must inspect every cell."""
+DEFAULT_STEPS_PER_CELL = 3
+"""Episode budget per facade cell when flying the suite: a sweep needs under 2, and a flight that loops ends
+sooner than with training's 5."""
+
+
+class SuiteError(Exception):
+    """Suite input that cannot be used (a missing folder, no city in it); one line."""
+
+
+@dataclass
+class CityResult:
+    """One row of the table; paths in metres, coverage in [0, 1]."""
+
+    city: str
+    file: str
+    buildings: int
+    cells: int
+    greedy_coverage: float
+    greedy_path_m: float
+    sampled_full: int
+    flights: int
+    sampled_mean_coverage: float
+    sampled_full_mean_path_m: float | None
+    sweep_path_m: int
+    sweep_coverage: float
+    lower_bound_m: int
+    greedy_over_sweep: float | None
+    sampled_over_sweep: float | None
+    passed: bool
+    fly_s: float
+    plan_s: float
+
+
+def city_files(paths: Sequence[str | Path]) -> list[Path]:
+    """The city files named, folders expanded to their `*.json` files (sorted; manifests left out)."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            found = [f for f in sorted(p.glob("*.json")) if not is_manifest(read_json(f))]
+            if not found:
+                raise SuiteError(f"{p}: no city file (*.json) in the folder")
+            out += found
+        elif p.is_file():
+            out.append(p)
+        else:
+            raise SuiteError(f"{p}: no such file or folder")
+    return list(dict.fromkeys(out))
+
+
+class MixedPolicy:
+    """The agent flying its first `greedy` envs greedily and the others sampled, in one network call."""
+
+    def __init__(self, agent: torch.nn.Module, greedy: int):
+        self.agent, self.greedy = agent, greedy
+
+    def policy_action(self, obs: torch.Tensor, stochastic: bool = True) -> torch.Tensor:
+        logits = self.agent.actor(obs)
+        action = torch.multinomial(torch.softmax(logits, -1), 1).squeeze(-1)
+        action[: self.greedy] = logits[: self.greedy].argmax(-1)
+        return action
+
+
+def judge(greedy_coverage: float, sampled_full: int, flights: int, sampled_path: float | None, sweep: int) -> bool:
+    """The issue's bar on one city (see the module docstring)."""
+    return (greedy_coverage >= 1.0 and sampled_full >= math.ceil(PASS_SAMPLED * flights - 1e-9)
+            and sampled_path is not None and sampled_path <= PASS_RATIO * sweep)
+
+
+def fly_city(agent, cfg, city: City, path: Path, flights: int, device: str, seed: int, progress: bool,
+             routes: Path | None = None) -> tuple[CityResult, dict]:
+    """Greedy + sampled flights and the sweep on one city: its table row and every flight's figures; with
+    `routes`, each flight's route CSV in it (`greedy.csv`, `sampled_00.csv`, ...)."""
+    from ..config import STAT
+    from ..env import InspectionEnv
+    from ..planners import PlanInput, lower_bound, plan_route
+    from ..routes import write_route_csv
+    from .evaluation import EvaluationError, fly
+
+    t0 = time.perf_counter()
+    env = InspectionEnv(city, 1 + flights, cfg=cfg, device=device)
+    if env.obs_dim != agent.obs_dim:
+        raise EvaluationError(f"the checkpoint expects {agent.obs_dim} observation floats, {city.name} gives {env.obs_dim}")
+    torch.manual_seed(seed)
+    got = fly(MixedPolicy(agent, 1), env, stochastic=True, progress=progress)
+    names = ["greedy"] + [f"sampled_{e:02d}" for e in range(flights)]
+    if routes is not None:
+        for e, name in enumerate(names):
+            write_route_csv(routes / f"{name}.csv", got.route(e), city=city)
+    t1 = time.perf_counter()
+    inp = PlanInput.build(city, cfg)
+    plan = plan_route(city, "2opt", inp=inp)
+    bound = lower_bound(inp)
+    t2 = time.perf_counter()
+
+    f = got.final
+    coverage, path_m, success = f[:, STAT["coverage"]], f[:, STAT["path_length_m"]], f[:, STAT["success"]] > 0
+    sampled_ok = success[1:]
+    full_path = float(path_m[1:][sampled_ok].mean()) if sampled_ok.any() else None
+    sweep = plan.path_length_m
+    row = CityResult(
+        city=city.name, file=str(path), buildings=len(city.buildings), cells=env.n_cells,
+        greedy_coverage=float(coverage[0]), greedy_path_m=float(path_m[0]),
+        sampled_full=int(sampled_ok.sum()), flights=flights, sampled_mean_coverage=float(coverage[1:].mean()),
+        sampled_full_mean_path_m=full_path, sweep_path_m=sweep, sweep_coverage=plan.coverage,
+        lower_bound_m=bound.total_m,
+        greedy_over_sweep=float(path_m[0]) / sweep if success[0] and sweep else None,
+        sampled_over_sweep=full_path / sweep if full_path is not None and sweep else None,
+        passed=judge(float(coverage[0]), int(sampled_ok.sum()), flights, full_path, sweep),
+        fly_s=t1 - t0, plan_s=t2 - t1)
+    detail = {"city": city.name, "file": str(path), "city_hash": city.content_hash, "max_steps": env.max_steps,
+              "flights": [{"route": f"{name}.csv" if routes is not None else None, "success": bool(success[e]),
+                           "coverage": float(coverage[e]), "path_length_m": float(path_m[e]),
+                           "steps": int(f[e, STAT["steps"]]), "collisions": int(f[e, STAT["collisions"]])}
+                          for e, name in enumerate(names)],
+              "sweep": {"order": "2opt", "path_length_m": sweep, "coverage": plan.coverage, "turns": plan.turns},
+              "lower_bound": bound.as_dict()}
+    return row, detail
+
+
+def run_suite(checkpoint: str | Path, paths: Sequence[str | Path], out: str | Path, flights: int = 10,
+              steps_per_cell: int | None = DEFAULT_STEPS_PER_CELL, device: str = "cpu", seed: int = 0,
+              progress: bool = True, log: Callable[[str], None] = print) -> list[CityResult]:
+    """Fly `checkpoint` over every city of `paths` (files or folders); write and print the table.
+    Taichi must be started. Raises `SuiteError`, `CityError`, `CheckpointError` or `EvaluationError`."""
+    from tqdm import tqdm
+
+    from .evaluation import load_policy
+
+    if flights < 1:
+        raise SuiteError(f"flights must be at least 1, got {flights}")
+    files = city_files(paths)
+    cities = [load_city(p) for p in files]  # every file checked before the first flight
+    agent, cfg = load_policy(checkpoint, device, steps_per_cell)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows, details = [], []
+    bar = tqdm(list(zip(files, cities)), desc="suite", unit="city", disable=not progress, dynamic_ncols=True)
+    for path, city in bar:
+        bar.set_postfix(city=city.name, refresh=True)
+        routes = out / "routes" / f"{len(rows):02d}_{city.name}"
+        row, detail = fly_city(agent, cfg, city, path, flights, device, seed, progress, routes)
+        detail["routes"] = str(routes.relative_to(out))
+        rows.append(row)
+        details.append(detail)
+        bar.write(f"{city.name}: greedy {row.greedy_coverage:.1%}, sampled {row.sampled_full}/{flights} full, "
+                  f"sweep {row.sweep_path_m:,} m ({row.fly_s:.0f} s flying, {row.plan_s:.0f} s planning)")
+    bar.close()
+    meta = {"checkpoint": str(checkpoint), "flights": flights, "steps_per_cell": cfg.steps_per_cell,
+            "obs_preset": cfg.obs_preset, "seed": seed, "device": device}
+    text = write_tables(out, rows, details, meta)
+    log(text)
+    return rows
+
+
+def _fmt(v, kind: str) -> str:
+    if v is None:
+        return "-"
+    if kind == "pct":
+        return f"{v:.1%}"
+    if kind == "m":
+        return f"{v:,.0f}"
+    if kind == "x":
+        return f"{v:.3f}"
+    return str(v)
+
+
+def write_tables(out: Path, rows: list[CityResult], details: list[dict], meta: dict) -> str:
+    """suite.md, suite.csv and suite.json in `out`; returns the markdown."""
+    n = meta["flights"]
+    header = ["city", "buildings", "cells", "greedy coverage", "greedy path (m)", f"sampled at 100% (of {n})",
+              "sampled mean coverage", "sampled full mean path (m)", "sweep 2-opt (m)", "lower bound (m)",
+              "greedy / sweep", "sampled / sweep", "pass"]
+    lines = [f"# Suite: `{meta['checkpoint']}`", "",
+             f"{len(rows)} cities; per city 1 greedy and {n} sampled flights ({meta['steps_per_cell']} steps per cell, "
+             f"seed {meta['seed']}); the sweep with the 2-opt order and the lower bound on the same city. Pass: greedy "
+             f"100%, at least {math.ceil(PASS_SAMPLED * n - 1e-9)}/{n} sampled at 100%, their mean path at most "
+             f"{PASS_RATIO:.2f} x the sweep.", "",
+             "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for r in rows:
+        cells = [f"`{r.city}`", str(r.buildings), f"{r.cells:,}", _fmt(r.greedy_coverage, "pct"), _fmt(r.greedy_path_m, "m"),
+                 f"{r.sampled_full}/{r.flights}", _fmt(r.sampled_mean_coverage, "pct"), _fmt(r.sampled_full_mean_path_m, "m"),
+                 _fmt(r.sweep_path_m, "m"), _fmt(r.lower_bound_m, "m"), _fmt(r.greedy_over_sweep, "x"),
+                 _fmt(r.sampled_over_sweep, "x"), "yes" if r.passed else "no"]
+        lines.append("| " + " | ".join(cells) + " |")
+    passed = sum(r.passed for r in rows)
+    lines += ["", f"**{passed} of {len(rows)} cities pass.** Flying took {sum(r.fly_s for r in rows):,.0f} s, planning "
+              f"{sum(r.plan_s for r in rows):,.0f} s."]
+    text = "\n".join(lines) + "\n"
+    (out / "suite.md").write_text(text)
+    with (out / "suite.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        names = list(asdict(rows[0])) if rows else []
+        w.writerow(names)
+        for r in rows:
+            w.writerow(["" if v is None else v for v in asdict(r).values()])
+    (out / "suite.json").write_text(json.dumps({**meta, "cities": details, "rows": [asdict(r) for r in rows]}, indent=1))
+    return text
+
+
+# ------------------------------------------------------------------------------------------ CLI
+
+
+@dataclass
+class SuiteArgs:
+    """Fly a checkpoint over a suite of cities and compare each with the classical sweep."""
+
+    checkpoint: str
+    """PPO checkpoint to fly"""
+    cities: tuple[str, ...]
+    """city files and folders of city files (*.json)"""
+    out: str = "runs/suite"
+    """folder for suite.md, suite.csv and suite.json"""
+    flights: int = 10
+    """sampled flights per city (beside the one greedy flight)"""
+    steps_per_cell: int = DEFAULT_STEPS_PER_CELL
+    """episode budget per facade cell"""
+    device: Literal["cpu", "cuda"] = "cpu"
+    """where Taichi and the policy run"""
+    seed: int = 0
+    """seed of the sampled flights (the same for every city)"""
+    progress: bool = True
+    """progress bars"""
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The CLI: one line on stderr and exit status 2 for any bad input."""
+    import tyro
+
+    from ..routes import RouteError
+    from .checkpoint import CheckpointError
+    from .evaluation import EvaluationError
+
+    args = tyro.cli(SuiteArgs, args=argv, description=__doc__.split("\n\n")[0])
+    try:
+        if args.flights < 1:
+            raise SuiteError(f"--flights {args.flights}: must be at least 1")
+        if args.steps_per_cell < 1:
+            raise SuiteError(f"--steps-per-cell {args.steps_per_cell}: must be at least 1")
+        if not Path(args.checkpoint).is_file():
+            raise SuiteError(f"--checkpoint {args.checkpoint}: no such file")
+        city_files(args.cities)  # before Taichi starts
+        from ..runtime import init_taichi
+
+        try:
+            init_taichi(args.device)
+        except RuntimeError as e:  # CUDA asked for but missing
+            raise SuiteError(f"--device {args.device}: {e}") from None
+        run_suite(args.checkpoint, args.cities, args.out, args.flights, args.steps_per_cell, args.device, args.seed,
+                  args.progress)
+        return 0
+    except (CityError, SuiteError, CheckpointError, EvaluationError, RouteError, OSError) as e:
+        print(f"evaluate suite: error: {e}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

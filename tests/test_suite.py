@@ -1,0 +1,105 @@
+"""The suite evaluation's CLI on two tiny cities with a bundled checkpoint: the table's figures against an
+independent numpy replay of the written routes and the planners run here, and one-line refusals."""
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import random_city
+
+from taichi_city.citygen import dumps_rows
+from taichi_city.city import load_city
+from taichi_city.config import EnvConfig
+from taichi_city.planners import PlanInput, lower_bound, plan_route
+from taichi_city.reference import ReferenceEnv
+from taichi_city.rl.suite import PASS_RATIO, judge, main
+from taichi_city.routes import poses_to_actions, read_route_csv
+
+ROOT = Path(__file__).resolve().parents[1]
+CHECKPOINT = ROOT / "checkpoints" / "ppo_body_one_building.pt"
+TOOL = [sys.executable, str(ROOT / "tools" / "evaluate_suite.py")]
+
+
+def run_tool(*args, timeout=300):
+    return subprocess.run([*TOOL, *map(str, args)], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+
+
+def replay(city, route_csv: Path) -> tuple[float, int]:
+    """Coverage and path of a route flown by the numpy reference (the one-building rule, no step budget)."""
+    poses = read_route_csv(route_csv, city)
+    env = ReferenceEnv(city, 1, EnvConfig(obs_preset="body", max_steps=10**9))
+    seen = set()
+    for a in poses_to_actions(city, poses):
+        out = env.step(np.array([a]))
+        seen.update(out["cell"][out["cell"] >= 0].tolist())
+        if out["terminated"][0]:
+            break
+    return len(seen) / city.cells.n, int(np.abs(np.diff(poses[:, :3], axis=0)).sum())
+
+
+@pytest.fixture(scope="module")
+def suite(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("cities")
+    (folder / "one.json").write_text((ROOT / "cities/curriculum/01_1_building.json").read_text())
+    (folder / "tiny.json").write_text(dumps_rows(random_city(3, n_buildings=2).to_json()))
+    out = tmp_path_factory.mktemp("suite")
+    r = run_tool("--checkpoint", CHECKPOINT, "--cities", folder, "--out", out, "--flights", 2, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    return folder, out, r.stdout
+
+
+def test_table_matches_an_independent_replay_and_the_planners(suite):
+    folder, out, stdout = suite
+    rows = list(csv.DictReader((out / "suite.csv").open()))
+    detail = json.loads((out / "suite.json").read_text())
+    assert [r["file"] for r in rows] == [str(folder / "one.json"), str(folder / "tiny.json")]
+    md = (out / "suite.md").read_text()
+    assert md in stdout and md.count("\n| `") == 2
+    for row, d in zip(rows, detail["cities"]):
+        city = load_city(row["file"])
+        assert int(row["cells"]) == city.cells.n and int(row["buildings"]) == len(city.buildings)
+        inp = PlanInput.build(city)
+        assert int(row["sweep_path_m"]) == plan_route(city, "2opt", inp=inp).path_length_m
+        assert int(row["lower_bound_m"]) == lower_bound(inp).total_m
+        routes = out / d["routes"]
+        assert sorted(p.name for p in routes.iterdir()) == ["greedy.csv", "sampled_00.csv", "sampled_01.csv"]
+        cov, path = replay(city, routes / "greedy.csv")
+        assert float(row["greedy_coverage"]) == pytest.approx(cov) and float(row["greedy_path_m"]) == path
+        full = []
+        for name, flight in zip(["sampled_00.csv", "sampled_01.csv"], d["flights"][1:]):
+            cov, path = replay(city, routes / name)
+            assert (flight["coverage"], flight["path_length_m"]) == (pytest.approx(cov), path)
+            if cov == 1.0:
+                full.append(path)
+        assert int(row["sampled_full"]) == len(full)
+        if full:
+            mean = float(row["sampled_full_mean_path_m"])
+            assert mean == pytest.approx(np.mean(full))
+            assert float(row["sampled_over_sweep"]) == pytest.approx(mean / int(row["sweep_path_m"]))
+        assert (row["passed"] == "True") == judge(float(row["greedy_coverage"]), len(full), 2,
+                                                  np.mean(full) if full else None, int(row["sweep_path_m"]))
+    # the one-building checkpoint flies its own city greedy to 100% (tests/test_ppo.py pins it too)
+    assert float(rows[0]["greedy_coverage"]) == 1.0
+
+
+def test_judge():
+    assert judge(1.0, 9, 10, 110.0, 100)
+    assert not judge(0.99, 10, 10, 100.0, 100)
+    assert not judge(1.0, 8, 10, 100.0, 100)
+    assert not judge(1.0, 10, 10, PASS_RATIO * 100 + 0.5, 100)
+    assert not judge(1.0, 0, 1, None, 100)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--cities", "no/such/folder"], "no/such/folder: no such file or folder"),
+    (["--cities", "cities/eval", "--flights", "0"], "--flights 0: must be at least 1"),
+    (["--cities", "tests"], "tests: no city file (*.json) in the folder"),
+    (["--cities", "cities/eval", "--checkpoint", "no.pt"], "--checkpoint no.pt: no such file"),
+])
+def test_bad_input_is_one_line(args, message, tmp_path, capsys):
+    assert main(["--checkpoint", str(CHECKPOINT), "--out", str(tmp_path), *args]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [f"evaluate suite: error: {message}"]
