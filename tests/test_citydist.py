@@ -2,11 +2,14 @@
 train / held-out separation."""
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from taichi_city.city import EMPTY, city_from_dict
+from taichi_city.city import EMPTY, city_from_dict, load_city
 from taichi_city.citydist import (
     GENERATOR_SEED_BASE,
     RECIPES,
@@ -108,3 +111,15 @@ def test_bad_parameters_are_one_line():
             CityDistribution(**kwargs)
     with pytest.raises(CityDistError, match="seed must be a whole number >= 0"):
         CityDistribution().draw(-1)
+
+
+def test_the_bundled_heldout_suite_regenerates(tmp_path):
+    """`cities/heldout/*.json` are what tools/heldout_suite.py writes, byte for byte, and all held-out."""
+    r = subprocess.run([sys.executable, "tools/heldout_suite.py", "--out", str(tmp_path), "--no-png"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    bundled = sorted(Path("cities/heldout").glob("*.json"))
+    assert [p.name for p in bundled] == sorted(p.name for p in tmp_path.glob("*.json"))
+    for p in bundled:
+        assert (tmp_path / p.name).read_bytes() == p.read_bytes(), p.name
+        assert split_of(load_city(p)) == "heldout"
