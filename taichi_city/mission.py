@@ -19,6 +19,7 @@ into lattice poses again, so the env can replay it; `tools/export_mission.py` is
 
 from __future__ import annotations
 
+import bisect
 import csv
 import json
 import math
@@ -27,8 +28,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-
 import shapely
+from tqdm import tqdm
 
 from .city import EMPTY, City
 from .config import EnvConfig
@@ -225,81 +226,130 @@ FACING_MARGIN_DEG = 1.0
 """A wall within this angle of a lattice direction is flown on the lattice."""
 
 
+PROGRESS_POSES = 20_000
+"""Routes with this many poses show a progress bar while their legs are chosen."""
+MAX_TRIES = 24
+"""Ends tried per start of a diagonal leg, from the farthest: all of them on short stretches, spread
+evenly over long ones (a long wall is usually flown in one leg or in a few)."""
+
+
+def _candidates(t: int, end: int) -> list[int]:
+    ends = list(range(end, t + MIN_FACING_ROWS - 1, -1))
+    if len(ends) <= MAX_TRIES:
+        return ends
+    return sorted({ends[round(k * (len(ends) - 1) / (MAX_TRIES - 1))] for k in range(MAX_TRIES)}, reverse=True)
+
+
 def _facing_legs(city: City, p: np.ndarray, table, obstacles: Obstacles, radius_m: float) -> dict[int, tuple]:
-    """Start row -> (end row, local facing angle) of the legs along walls off the lattice (module
-    docstring): a horizontal, monotone stretch of the route that looks only along two neighbouring yaws,
+    """Start row -> (end row, local facing angle or None) of the diagonal legs (module docstring): a
+    horizontal, monotone stretch of the route that looks only along two neighbouring yaws beside a wall
+    off the lattice (a facing leg), or along one yaw (a staircase flown straight at that yaw, angle None),
     replaced by the straight leg between its ends when that leg keeps the safety radius from the real
-    walls, its lattice re-expansion (`facing_leg_poses`) stays in free voxels, sees every cell the stretch
-    saw, and sees no cell the whole route does not."""
+    walls, its lattice re-expansion (`facing_leg_poses`, or `line_cells` at the one yaw) stays in free
+    voxels, sees every cell the stretch saw, and sees no cell the whole route does not."""
     slanted = set()
     for k in range(len(obstacles.geoms)):  # obstacles with an edge off the lattice
         p0, p1 = _edges(obstacles, k)
         a = np.degrees(np.arctan2(p1[:, 1] - p0[:, 1], p1[:, 0] - p0[:, 0])) % 90.0
         if np.any(np.minimum(a, 90.0 - a) >= FACING_MARGIN_DEG):
             slanted.add(k)
-    if not slanted:
-        return {}
     seen = table.cells_seen(p)
     seen_all = set(seen.tolist()) - {-1}
     grid = city.grid
     n = len(p)
     d = np.diff(p, axis=0)
+    yaw_changes = np.r_[0, np.cumsum(d[:, 3] != 0)]  # turns before each row
     legs: dict[int, tuple] = {}
-    t = 0
-    while t < n - MIN_FACING_ROWS:
-        yaws = {int(p[t, 3])}
-        signs = [0, 0]
-        end = t
-        for e in range(t + 1, n):
-            if p[e, 2] != p[t, 2]:
-                break
-            yaws.add(int(p[e, 3]))
-            if len(yaws) > 2 or (len(yaws) == 2 and (max(yaws) - min(yaws)) % 2 == 0):
-                break
-            ok = True
-            for axis in (0, 1):
-                m = int(d[e - 1, axis])
-                if m and signs[axis] and m != signs[axis]:
-                    ok = False
-                signs[axis] = signs[axis] or m
-            if not ok:
-                break
-            end = e
-        found = None
-        # the wall along the whole stretch: off the lattice, or no facing leg starts here
-        whole = None
-        if p[t, 0] != p[end, 0] and p[t, 1] != p[end, 1] and len(yaws) == 2 and end - t >= MIN_FACING_ROWS and \
-                int(obstacles.tree.query_nearest(shapely.points(p[t, :2] + 0.5))[0]) in slanted:
-            whole = wall_angle(obstacles, p[t, :2] + 0.5, p[end, :2] + 0.5)
-        if whole is not None and min(whole % 90.0, 90.0 - whole % 90.0) >= FACING_MARGIN_DEG and \
-                len(yaws) == 2 and end - t >= MIN_FACING_ROWS:
-            for e in range(end, t + MIN_FACING_ROWS - 1, -1):
-                a, b = p[t], p[e]
-                if a[0] == b[0] or a[1] == b[1] or len({int(v) for v in p[t:e + 1, 3]}) < 2:
+    bar = tqdm(total=2 * n, desc="mission legs", unit="pose", leave=False, disable=n < PROGRESS_POSES)
+    for diagonal_pass in (False, True):  # facing legs first, then staircases at one yaw between them
+        starts = sorted(legs)
+        t = 0
+        no_wall_until = -1  # the stretch from an earlier start ended here along no wall off the lattice
+        while t < n - MIN_FACING_ROWS:
+            bar.n = t + diagonal_pass * n
+            bar.refresh() if t % 512 == 0 else None
+            cap = n - 1
+            if diagonal_pass:
+                k = bisect.bisect_right(starts, t)
+                if k and t < legs[starts[k - 1]][0]:  # inside a facing leg
+                    t = legs[starts[k - 1]][0]
                     continue
-                phi = wall_angle(obstacles, a[:2] + 0.5, b[:2] + 0.5)
-                if phi is None:
-                    continue
-                pair = facing_pair(phi)
-                off = min(phi % 90.0, 90.0 - phi % 90.0)
-                if off < FACING_MARGIN_DEG or int(a[3]) not in pair or set(p[t:e + 1, 3].tolist()) != set(pair):
-                    continue
-                ex = np.array(facing_leg_poses(tuple(a), (int(b[0]), int(b[1])), pair), dtype=np.int64)
-                if np.any(grid[ex[:, 0], ex[:, 1], ex[:, 2]] != EMPTY):
-                    continue
-                clear, _ = obstacles.clearance(a[None, :3] + 0.5, b[None, :3] + 0.5)
-                if clear[0] < radius_m:
-                    continue
-                s_ex = set(table.cells_seen(ex).tolist()) - {-1}
-                s_or = set(seen[t + 1:e + 1].tolist()) - {-1}
-                if s_or <= s_ex <= seen_all:
-                    found = (e, phi)
+                cap = starts[k] if k < len(starts) else n - 1
+            yaws = {int(p[t, 3])}
+            signs = [0, 0]
+            end = end1 = t  # the stretch, and its part at the first yaw
+            for e in range(t + 1, cap + 1):
+                if p[e, 2] != p[t, 2]:
                     break
-        if found:
-            legs[t] = found
-            t = found[0]
-        else:
-            t += 1
+                if len(yaws) == 1 and p[e, 3] != p[t, 3]:
+                    end1 = e - 1
+                yaws.add(int(p[e, 3]))
+                if len(yaws) > 2 or (len(yaws) == 2 and (max(yaws) - min(yaws)) % 2 == 0):
+                    break
+                ok = True
+                for axis in (0, 1):
+                    m = int(d[e - 1, axis])
+                    if m and signs[axis] and m != signs[axis]:
+                        ok = False
+                    signs[axis] = signs[axis] or m
+                if not ok:
+                    break
+                end = e
+            if len(yaws) == 1:
+                end1 = end
+            found = None
+            # the wall along the whole stretch: off the lattice, or no facing leg starts here
+            whole = None
+            if not diagonal_pass and p[t, 0] != p[end, 0] and p[t, 1] != p[end, 1] and len(yaws) == 2 and \
+                    end - t >= MIN_FACING_ROWS and end != no_wall_until and \
+                    int(obstacles.tree.query_nearest(shapely.points(p[t, :2] + 0.5))[0]) in slanted:
+                whole = wall_angle(obstacles, p[t, :2] + 0.5, p[end, :2] + 0.5)
+                if whole is None or min(whole % 90.0, 90.0 - whole % 90.0) < FACING_MARGIN_DEG:
+                    no_wall_until = end
+            if whole is not None and min(whole % 90.0, 90.0 - whole % 90.0) >= FACING_MARGIN_DEG:
+                for e in _candidates(t, end):
+                    a, b = p[t], p[e]
+                    if a[0] == b[0] or a[1] == b[1] or yaw_changes[e] == yaw_changes[t]:
+                        continue
+                    phi = wall_angle(obstacles, a[:2] + 0.5, b[:2] + 0.5)
+                    if phi is None:
+                        continue
+                    pair = facing_pair(phi)
+                    off = min(phi % 90.0, 90.0 - phi % 90.0)
+                    if off < FACING_MARGIN_DEG or int(a[3]) not in pair or set(p[t:e + 1, 3].tolist()) != set(pair):
+                        continue
+                    ex = np.array(facing_leg_poses(tuple(a), (int(b[0]), int(b[1])), pair), dtype=np.int64)
+                    if np.any(grid[ex[:, 0], ex[:, 1], ex[:, 2]] != EMPTY):
+                        continue
+                    clear, _ = obstacles.clearance(a[None, :3] + 0.5, b[None, :3] + 0.5)
+                    if clear[0] < radius_m:
+                        continue
+                    s_ex = set(table.cells_seen(ex).tolist()) - {-1}
+                    s_or = set(seen[t + 1:e + 1].tolist()) - {-1}
+                    if s_or <= s_ex <= seen_all:
+                        found = (e, phi)
+                        break
+            if diagonal_pass and end1 - t >= MIN_FACING_ROWS:  # a staircase at one yaw: one diagonal leg
+                for e in _candidates(t, end1):
+                    a, b = p[t], p[e]
+                    if a[0] == b[0] or a[1] == b[1]:
+                        continue
+                    ex = np.array([(i, j, int(a[2]), int(a[3])) for i, j in line_cells((int(a[0]), int(a[1])),
+                                                                                       (int(b[0]), int(b[1])))])
+                    if np.any(grid[ex[:, 0], ex[:, 1], ex[:, 2]] != EMPTY):
+                        continue
+                    if obstacles.clearance(a[None, :3] + 0.5, b[None, :3] + 0.5)[0][0] < radius_m:
+                        continue
+                    s_ex = set(table.cells_seen(ex).tolist()) - {-1}
+                    if set(seen[t + 1:e + 1].tolist()) - {-1} <= s_ex <= seen_all:
+                        found = (e, None)
+                        break
+            if found:
+                legs[t] = found
+                t = found[0]
+            else:
+                t += 1
+    bar.close()
     return legs
 
 
@@ -346,17 +396,23 @@ def _stops(poses: np.ndarray, photo: np.ndarray, facing: dict[int, tuple] | None
                 add(t, int(p[t, 3]), int(d[t - 1, 3]) if turn_end else 0, bool(ph[t]))
 
     u = 0
+    diagonal = set()
     for t0 in sorted(facing):
         e, phi = facing[t0]
         lattice(u, t0)  # ends with a stop at t0
-        ex = facing_leg_poses(tuple(p[t0]), (int(p[e, 0]), int(p[e, 1])), facing_pair(phi))
-        add(e, int(ex[-1][3]), 0, False, phi)
+        if phi is None:  # a staircase at one yaw
+            add(e, int(p[e, 3]), 0, False)
+            diagonal.add(len(stops) - 1)
+        else:
+            ex = facing_leg_poses(tuple(p[t0]), (int(p[e, 0]), int(p[e, 1])), facing_pair(phi))
+            add(e, int(ex[-1][3]), 0, False, phi)
         a = stops[-2]
         n_ph = int(ph[t0 + 1:e + 1].sum())
         if n_ph:
             length = float(np.linalg.norm(p[e, :2] - p[t0, :2]))
             a.trigger_m = length / n_ph
-            a.leg_photos = [(tuple(a.xyz + (p[e, :3] + 0.5 - a.xyz) * (q + 1) / n_ph), phi, int(idx[t0]))
+            angle = 90.0 * int(p[t0, 3]) if phi is None else phi
+            a.leg_photos = [(tuple(a.xyz + (p[e, :3] + 0.5 - a.xyz) * (q + 1) / n_ph), angle, int(idx[t0]))
                             for q in range(n_ph)]
         if int(p[e, 3]) != stops[-1].yaw:
             diff = (int(p[e, 3]) - stops[-1].yaw) % 4
@@ -365,7 +421,7 @@ def _stops(poses: np.ndarray, photo: np.ndarray, facing: dict[int, tuple] | None
     lattice(u, len(p) - 1)
     for k in range(len(stops) - 1):  # distance triggers for photos inside lattice legs
         a, ka, kb = stops[k], at[k], at[k + 1]
-        if stops[k + 1].facing_deg is not None:
+        if stops[k + 1].facing_deg is not None or k + 1 in diagonal:
             continue
         inner = [q for q in range(ka + 1, kb) if ph[q]]
         if inner:
@@ -746,8 +802,9 @@ def heading_to_yaw(frame: LocalFrame, heading_deg: float) -> int:
 def expand_items(items, frame: LocalFrame, start_pose: tuple[int, int, int, int]) -> np.ndarray:
     """Lattice poses `(T, 4)` of mission items `(command, local xyz or None, params 1-4)` flown from
     `start_pose` (the take-off), e.g. read back from any of the four files:
-    - a positional item moves one axis at a time (z, x, y when climbing; x, y, z otherwise); one whose
-      heading is off the lattice is a facing leg (`facing_leg_poses`);
+    - a positional item at the drone's altitude flies the straight line (`line_cells`); one whose heading
+      is off the lattice is a facing leg (`facing_leg_poses`); others move one axis at a time (z, x, y
+      when climbing; x, y, z otherwise);
     - CONDITION_YAW on the lattice turns in 90 degree steps in its direction (param 3; 0: the short way);
       off the lattice (facing a wall before a facing leg) it changes no lattice pose;
     - return to launch flies home at its altitude and lands.
@@ -772,6 +829,9 @@ def expand_items(items, frame: LocalFrame, start_pose: tuple[int, int, int, int]
                 poses = facing_leg_poses((i, j, k, yaw), target[:2], facing_pair(local_angle(frame, params[3])))
                 out += poses
                 i, j, k, yaw = poses[-1]
+            elif target[2] == k and target[0] != i and target[1] != j:  # a straight diagonal leg
+                out += [(x, y, k, yaw) for x, y in line_cells((i, j), target[:2])]
+                i, j = target[:2]
             else:
                 go(target)
         elif command == CONDITION_YAW and on_lattice(frame, params[0]):
