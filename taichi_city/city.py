@@ -49,19 +49,19 @@ EMPTY = -1
 MAX_VOXELS = 400_000_000
 """Largest field (in 1 m voxels) we agree to voxelise; what it costs is measured in the README (Reliability)."""
 BASE_BYTES = 100 * 2**20
-"""Memory of the interpreter with numpy and shapely, before any city (measured)."""
+"""Memory of the interpreter with numpy and shapely, before any city (measured: README, Reliability)."""
 ENV_BASE_BYTES = 350 * 2**20
 """The same with torch and Taichi started, as for training (measured)."""
 CHECK_BYTES_PER_VOXEL = 2
-"""`check` per voxel: the int16 id grid (the face scan works in slabs); measured 0.82 GiB at the limit."""
+"""`check` per voxel: the int16 id grid (the face scan works in slabs)."""
 CHECK_BYTES_PER_FACE = 130
-"""`check` per exposed voxel face, grouping faces into cells; measured 2.1 GiB with 10 M faces at the limit."""
+"""`check` per exposed voxel face, grouping faces into cells."""
 ENV_BYTES_PER_VOXEL = 15
-"""One `InspectionEnv` per voxel (id grid, clearance grid, Taichi fields); measured 5.9 GiB at the limit."""
+"""One `InspectionEnv` per voxel (id grid, clearance grid, Taichi fields)."""
 MAX_COORDINATE = 1e9
 """Largest magnitude of any number in a city's vectors (metres); beyond it nothing can be in a field."""
 MAX_FILE_BYTES = 64 * 2**20
-"""Largest JSON file read (city or manifest): parsed, it takes about 20 times its size in memory."""
+"""Largest JSON file read (city or manifest); parsed JSON takes many times its size in memory."""
 MAX_POINTS_PER_BUILDING = 100_000
 """Footprint points per building, outline and holes together."""
 MAX_BOXES_PER_BUILDING = 100_000
@@ -71,6 +71,8 @@ MAX_BOXES = 1_000_000
 PAIR_CHUNK = 1 << 18
 """Box pairs compared at once in the separation check."""
 
+SMALL_RASTER_CELLS = 1 << 15
+"""Footprints with at most this many (edge, voxel column) pairs in their bounding box take the small path."""
 RASTER_CHUNK_CELLS = 1 << 22
 """Voxel columns a footprint is rasterised in at once (bounds the scanline's memory to tens of MB)."""
 
@@ -132,12 +134,21 @@ class Footprint:
         """
         rings = [np.asarray(r, dtype=np.float64) for r in (self.outer, *self.holes)]
         p0 = np.concatenate(rings)
-        p1 = np.concatenate([np.roll(r, -1, axis=0) for r in rings])
+        p1 = np.concatenate([np.concatenate([r[1:], r[:1]]) for r in rings])
         lo, hi = np.floor(p0.min(axis=0)), np.ceil(p0.max(axis=0))
         if not (hi - lo).prod() <= max_columns:
             raise CityError(f"spans {hi[0] - lo[0]:g} x {hi[1] - lo[1]:g} m, more than {max_columns:,} voxel columns")
         lo, hi = lo.astype(np.int64), hi.astype(np.int64)
         xc, ys = np.arange(lo[0], hi[0]) + 0.5, np.arange(lo[1], hi[1]) + 0.5
+        if len(p0) * len(xc) * len(ys) <= SMALL_RASTER_CELLS:
+            # The same rule over every (edge, row, column) at once: fewer numpy calls for small footprints.
+            y0, y1 = np.minimum(p0[:, 1], p1[:, 1])[:, None], np.maximum(p0[:, 1], p1[:, 1])[:, None]
+            crosses = (y0 <= ys) & (ys < y1)  # (edge, row)
+            dy = np.where(p1[:, 1] == p0[:, 1], 1.0, p1[:, 1] - p0[:, 1])[:, None]
+            x_cross = p0[:, :1] + (ys - p0[:, 1:]) * (p1[:, :1] - p0[:, :1]) / dy
+            flips = crosses[:, :, None] & (xc < x_cross[:, :, None])  # (edge, row, column)
+            c, r = np.nonzero((flips.sum(axis=0) % 2).T)
+            return np.stack([c + lo[0], r + lo[1]], axis=1).astype(np.int64)
         # Rows each edge crosses: centres y with min(y0, y1) <= y < max(y0, y1).
         first = np.searchsorted(ys, np.minimum(p0[:, 1], p1[:, 1]), side="left")
         n_rows = np.maximum(np.searchsorted(ys, np.maximum(p0[:, 1], p1[:, 1]), side="left") - first, 0)
@@ -385,10 +396,10 @@ def check_field_size(size: tuple[int, ...], source: str = "<city>", where: str =
     at = ": ".join(p for p in (source, where) if p)
     if n_voxels > MAX_VOXELS:
         raise CityError(f"{at}: {list(size)} is {n_voxels:,} voxels, more than the limit {MAX_VOXELS:,} (it would "
-                        f"take about {need / 2**30:,.1f} GB{' to train on' if training else ''})")
+                        f"take about {need / 2**30:,.1f} GiB{' to train on' if training else ''})")
     if max_bytes is not None and need > max_bytes:
-        raise CityError(f"{at}: {list(size)} would take about {need / 2**30:.1f} GB"
-                        f"{' to train on' if training else ''}, more than the {max_bytes / 2**30:.1f} GB allowed")
+        raise CityError(f"{at}: {list(size)} would take about {need / 2**30:.1f} GiB"
+                        f"{' to train on' if training else ''}, more than the {max_bytes / 2**30:.1f} GiB allowed")
     return n_voxels
 
 

@@ -20,10 +20,10 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 MEMORY_LIMIT_BYTES = 3 * 2**30
-"""Address space of a checked child: torch-free, numpy, shapely and the interpreter fit well inside."""
+"""Address space of a checked child (numpy, shapely, and torch for a manifest, fit inside)."""
 TIME_LIMIT_S = 60
 SCALE_TIME_LIMIT_S = 30
-"""A valid city at the scale of issue 14 item 2 (checked in 2 to 6 s here) must check within this."""
+"""A valid city at the scale of issue 14 item 2 must check within this (README, Reliability: the timings)."""
 
 
 def city(buildings: list, size=(60, 50, 40), **top) -> dict:
@@ -54,6 +54,9 @@ def scale_cases() -> dict[str, dict]:
                                              for k in range(n_row)], size=(6, 3 * n_row + 4, 5)),
         "buildings_20000_east_west": city([{"min": [2 + 3 * k, 2, 0], "max": [4 + 3 * k, 4, 3]}
                                            for k in range(n_row)], size=(3 * n_row + 4, 6, 5)),
+        # Terraced houses: footprints that touch their neighbours, rasterised one by one.
+        "footprints_20000_terraced": city([{"footprint": [[2, y], [4, y], [4, y + 2], [2, y + 2]], "height": 3}
+                                           for y in range(2, 2 + 2 * n_row, 2)], size=(6, 2 * n_row + 4, 5)),
     }
 
 
