@@ -62,6 +62,8 @@ MAX_COORDINATE = 1e9
 """Largest magnitude of any number in a city's vectors (metres); beyond it nothing can be in a field."""
 MAX_FILE_BYTES = 64 * 2**20
 """Largest JSON file read (city or manifest); parsed JSON takes many times its size in memory."""
+MAX_NAME_CHARS = 200
+"""Longest city name (it is printed by `check` and written into every route of the city)."""
 MAX_POINTS_PER_BUILDING = 100_000
 """Footprint points per building, outline and holes together."""
 MAX_BOXES_PER_BUILDING = 100_000
@@ -332,6 +334,8 @@ def read_json(path: str | Path, what: str = "city") -> Any:
     """
     path = Path(path)
     try:
+        if path.exists() and not path.is_file() and not path.is_dir():  # a FIFO would block, a device never end
+            raise CityError(f"{path}: not a regular file")
         with path.open("rb") as f:
             raw = f.read(MAX_FILE_BYTES + 1)
     except OSError as e:
@@ -410,8 +414,8 @@ def city_from_dict(data: Any, source: str = "<city>") -> City:
         v.fail("top level", "must be a JSON object")
     v.keys("top level", data, TOP_KEYS, OPTIONAL_TOP_KEYS)
     name = data["name"]
-    if not isinstance(name, str) or not name:
-        v.fail("name", f"must be a non-empty string, got {show(name)}")
+    if not isinstance(name, str) or not name or len(name) > MAX_NAME_CHARS:
+        v.fail("name", f"must be a string of 1 to {MAX_NAME_CHARS} characters, got {show(name)}")
     size = v.int_vector("size", data["size"], 3)
     if min(size) < 2 * EDGE_MARGIN_M + 1:
         v.fail("size", f"every side must be at least {2 * EDGE_MARGIN_M + 1} m, got {list(size)}")

@@ -153,7 +153,9 @@ BAD_CITIES: dict[str, tuple[dict | str | bytes, str]] = {
     "empty": ("", "not valid JSON (line 1, column 1"),
     "truncated": (json.dumps(GOOD)[:57], "not valid JSON"),
     "top_level_list": ("[1, 2, 3]", "top level: must be a JSON object"),
-    "name_a_number": (city([SQUARE], name=5), "name: must be a non-empty string, got 5"),
+    "name_a_number": (city([SQUARE], name=5), "name: must be a string of 1 to 200 characters, got 5"),
+    "name_of_a_million_characters": (city([SQUARE], name="x" * 1_000_000), "name: must be a string of 1 to 200 "
+                                                                           "characters, got 'xxxxxxxxxxxxxxxxx"),
 }
 """Every case of issue 14 items 1 to 3 for city files, and our own."""
 
@@ -184,9 +186,11 @@ def checked_bad_cities(tmp_path_factory) -> tuple[subprocess.CompletedProcess, d
     folder = tmp_path_factory.mktemp("bad_cities")
     paths = write_cases(folder, {k: v for k, (v, _) in BAD_CITIES.items()} | GOOD_CITIES)
     (folder / "a_folder.json").mkdir()
+    with (folder / "huge_file.json").open("wb") as f:  # sparse: 65 MiB of nothing on disk
+        f.truncate(65 * 2**20)
     t0 = time.perf_counter()
     res = run_cli("check", *map(str, paths.values()), str(folder / "a_folder.json"), str(folder / "missing.json"),
-                  "/dev/zero")
+                  "/dev/zero", str(folder / "huge_file.json"))
     return res, paths, time.perf_counter() - t0
 
 
@@ -203,10 +207,10 @@ def test_check_reports_every_file_and_goes_on(checked_bad_cities):
     res, paths, seconds = checked_bad_cities
     errors = error_lines(res)
     assert res.returncode == 1
-    n_bad = len(BAD_CITIES) + 3
+    n_bad = len(BAD_CITIES) + 4
     assert res.stderr.strip().splitlines()[-1] == f"{n_bad} of {n_bad + len(GOOD_CITIES)} files refused"
     assert "Is a directory" in errors["a_folder"] and "No such file" in errors["missing"]
-    assert "larger than 64 MiB" in errors["zero"]
+    assert "not a regular file" in errors["zero"] and "larger than 64 MiB" in errors["huge_file"]
     for name in GOOD_CITIES:  # read after the failures, and accepted
         assert f"{paths[name]}: 'bad', " in res.stdout or f"{paths[name]}: 'Zürich', " in res.stdout
     assert "2 buildings, " in res.stdout  # the tower on its podium
