@@ -11,13 +11,15 @@ Taichi kernel does: a finished env is reset inside the step that ends its episod
 returned for it is already its next episode's first. What the reset erased is where Gymnasium's same-step
 convention (its `SyncVectorEnv(autoreset_mode=SAME_STEP)`) puts it, only on steps where an env finished:
 - `infos["final_obs"]`, with the mask `infos["_final_obs"]`: the observation of the state the action
-  reached. One array `(num_envs, obs_dim)` (zeros in rows that did not finish) rather than
-  `SyncVectorEnv`'s object array of rows, so that it is one tensor in torch mode and can be used
-  vectorised (`np.where(infos["_final_obs"][:, None], infos["final_obs"], obs)`); `infos["final_obs"][i]`
-  reads the same either way.
+  reached. One array `(num_envs, obs_dim)` rather than `SyncVectorEnv`'s object array of rows, so that
+  it is one tensor in torch mode and can be used vectorised
+  (`np.where(infos["_final_obs"][:, None], infos["final_obs"], obs)`); `infos["final_obs"][i]` reads the
+  same either way.
 - `infos["final_info"]`, with the mask `infos["_final_info"]`: the finished episode's statistics
   (`config.FINAL_STATS`: success, coverage, path_length_m, steps, collisions, return, the return per
-  reward term), one `(num_envs,)` array per name, each with its own `_name` mask, zeros elsewhere.
+  reward term), one `(num_envs,)` array per name, each with its own `_name` mask.
+Rows outside the masks are zeros with numpy arrays, and whatever the env's buffers held (earlier
+episodes) with torch tensors.
 Gymnasium's `wrappers.vector.RecordEpisodeStatistics` works on top (it reads the autoreset mode);
 wrappers that refuse same-step envs (`VectorObservationWrapper`) refuse this one.
 
@@ -174,17 +176,16 @@ class InspectionVectorEnv(VectorEnv):
         return a.copy() if t.device.type == "cpu" else a
 
     def _final_infos(self, final_obs: torch.Tensor, final: torch.Tensor, done) -> dict[str, Any]:
-        if self.array_type == "torch":
-            where, copy = torch.where, torch.clone
-        else:
-            final_obs, final = final_obs.numpy(force=True), final.numpy(force=True)
-            where, copy = np.where, np.copy
-        stats = where(done[:, None], final, 0)  # a fresh array; the columns below are views of it
+        if self.array_type == "torch":  # the env's own buffers, valid in the masked rows
+            copy = torch.clone
+        else:  # fresh arrays, zeros outside the masked rows (the columns are views of one array)
+            copy = np.copy
+            final_obs = np.where(done[:, None], final_obs.numpy(force=True), 0)
+            final = np.where(done[:, None], final.numpy(force=True), 0)
         info: dict[str, Any] = {}
         for k, name in enumerate(FINAL_STATS):
-            info[name], info[f"_{name}"] = stats[:, k], copy(done)
-        return {"final_obs": where(done[:, None], final_obs, 0), "_final_obs": copy(done),
-                "final_info": info, "_final_info": copy(done)}
+            info[name], info[f"_{name}"] = final[:, k], copy(done)
+        return {"final_obs": final_obs, "_final_obs": copy(done), "final_info": info, "_final_info": copy(done)}
 
 
 if ENV_ID not in gym.registry:

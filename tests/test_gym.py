@@ -35,22 +35,38 @@ def safe_actions(n, steps, seed=0):
     return np.random.default_rng(seed).choice(SAFE, size=(steps, n))
 
 
+# Each env compiles its own kernels (about a second of CPU), so the tests share a few.
+
+
 @pytest.fixture(scope="module")
 def truncating():
     """4 drones that are truncated after T steps (numpy mode)."""
     return make(4, max_steps=T)
 
 
-def test_make_vec_by_name_with_env_config_options():
-    envs = make(3, obs_preset="body", steps_per_cell=2, device="cpu")
-    assert isinstance(envs, InspectionVectorEnv) and envs.spec.id == ENV_ID
-    assert envs.num_envs == 3 and envs.cfg.obs_preset == "body" and envs.env.max_steps == 2 * 160
-    assert envs.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
-    assert envs.single_observation_space.shape == (22,) and envs.observation_space.shape == (3, 22)
-    assert envs.single_action_space == gym.spaces.Discrete(8)
-    assert envs.action_space == gym.spaces.MultiDiscrete([8, 8, 8])
-    obs, info = envs.reset()
-    assert obs.shape == (3, 22) and obs.dtype == np.float32 and info == {}
+@pytest.fixture(scope="module")
+def single():
+    """One drone, the body preset, 2 steps per cell."""
+    return make(1, obs_preset="body", steps_per_cell=2, device="cpu")
+
+
+@pytest.fixture(scope="module")
+def sb3_env():
+    from taichi_city.sb3 import InspectionVecEnv
+
+    return InspectionVecEnv(16, ONE, obs_preset="body", max_steps=8)
+
+
+def test_make_vec_by_name_with_env_config_options(single, truncating):
+    assert isinstance(single, InspectionVectorEnv) and single.spec.id == ENV_ID
+    assert single.num_envs == 1 and single.cfg.obs_preset == "body" and single.env.max_steps == 2 * 160
+    assert single.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+    assert single.single_observation_space.shape == (22,) and truncating.observation_space.shape == (4, 22)
+    assert single.single_action_space == gym.spaces.Discrete(8)
+    assert truncating.action_space == gym.spaces.MultiDiscrete([8] * 4)
+    assert truncating.cfg.obs_preset == "paper" and truncating.env.max_steps == T
+    obs, info = truncating.reset()
+    assert obs.shape == (4, 22) and obs.dtype == np.float32 and info == {}
 
 
 def test_bad_arguments_get_one_line_errors(truncating):
@@ -81,17 +97,19 @@ def test_bad_arguments_get_one_line_errors(truncating):
         truncating.reset(options={"reset_mask": np.ones(4, bool)})
 
 
-@pytest.mark.parametrize("n", [1, 4])
-def test_gymnasium_checks(n):
+@pytest.mark.parametrize("which", ["single", "truncating"])
+def test_gymnasium_checks(which, request):
     """Gymnasium's own checks that apply to a vector env, with every warning turned into a failure."""
-    envs = make(n, steps_per_cell=1)
+    envs = request.getfixturevalue(which)
+    n = envs.num_envs
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        for space, kind in ((envs.single_observation_space, "observation"), (envs.single_action_space, "action")):
-            passive_env_checker.check_space(space, kind, lambda box: None)
-            env_checker.check_space_limit(space, kind)
-        passive_env_checker.check_observation_space(envs.observation_space)
-        passive_env_checker.check_action_space(envs.action_space)
+        for obs_space, act_space in ((envs.single_observation_space, envs.single_action_space),
+                                     (envs.observation_space, envs.action_space)):
+            passive_env_checker.check_observation_space(obs_space)
+            passive_env_checker.check_action_space(act_space)
+            env_checker.check_space_limit(obs_space, "observation")
+            env_checker.check_space_limit(act_space, "action")
         env_checker.check_reset_return_type(envs)
         env_checker.check_reset_seed_determinism(envs)
         env_checker.check_reset_options(envs)
@@ -200,24 +218,22 @@ def test_torch_mode_returns_the_env_tensors_without_a_copy(truncating):
 # ------------------------------------------------------------------------------------ Stable-Baselines3
 
 
-def test_sb3_infos_follow_dummy_vec_env_and_monitor():
+def test_sb3_infos_follow_dummy_vec_env_and_monitor(sb3_env):
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from taichi_city.sb3 import InspectionVecEnv
-
-    venv = InspectionVecEnv(8, ONE, max_steps=6)
-    assert venv.env_is_wrapped(Monitor) == [True] * 8 and venv.get_attr("num_envs", [0]) == [8]
+    venv = sb3_env
+    assert venv.env_is_wrapped(Monitor) == [True] * 16 and venv.get_attr("num_envs", [0]) == [16]
     obs = venv.reset()
-    assert obs.shape == (8, 22) and obs.dtype == np.float32
+    assert obs.shape == (16, 22) and obs.dtype == np.float32
     rng = np.random.default_rng(0)
-    returns, lengths = np.zeros(8), np.zeros(8, dtype=int)
+    returns, lengths = np.zeros(16), np.zeros(16, dtype=int)
     seen = {"terminated": 0, "truncated": 0}
-    for _ in range(60):
-        obs, rewards, dones, infos = venv.step(rng.integers(0, 8, 8))
+    for _ in range(40):
+        obs, rewards, dones, infos = venv.step(rng.integers(0, 8, 16))
         returns += rewards
         lengths += 1
-        assert len(infos) == 8
+        assert len(infos) == 16
         for i, info in enumerate(infos):
             if not dones[i]:
                 assert info == {}
@@ -225,7 +241,7 @@ def test_sb3_infos_follow_dummy_vec_env_and_monitor():
             assert info["terminal_observation"].shape == (22,) and info["episode"]["l"] == lengths[i]
             assert info["episode"]["r"] == pytest.approx(returns[i], rel=1e-5, abs=1e-9)
             out_of_range = info["episode"]["reward_out_of_range"] < 0
-            assert info["TimeLimit.truncated"] == (lengths[i] == 6 and not out_of_range and not info["is_success"])
+            assert info["TimeLimit.truncated"] == (lengths[i] == 8 and not out_of_range and not info["is_success"])
             seen["truncated" if info["TimeLimit.truncated"] else "terminated"] += 1
             returns[i], lengths[i] = 0, 0
     assert seen["terminated"] > 0 and seen["truncated"] > 0
@@ -234,15 +250,13 @@ def test_sb3_infos_follow_dummy_vec_env_and_monitor():
         venv.set_attr("render_mode", None, indices=[0])
 
 
-def test_sb3_ppo_trains_through_the_adapter():
+def test_sb3_ppo_trains_through_the_adapter(sb3_env, monkeypatch):
     """A few thousand steps of SB3's PPO on the one-building city: it runs to the step count, its
     rollouts hold the terminal observations, and it counts exactly the episodes the env finished."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from taichi_city.sb3 import InspectionVecEnv
-
-    venv = InspectionVecEnv(16, ONE, obs_preset="body", max_steps=32)
+    venv = sb3_env
     env_finished = []
     gym_step = venv.gym_env.step
 
@@ -251,7 +265,7 @@ def test_sb3_ppo_trains_through_the_adapter():
         env_finished.append(int((result[2] | result[3]).sum()))
         return result
 
-    venv.gym_env.step = counting_step
+    monkeypatch.setattr(venv.gym_env, "step", counting_step)
 
     class Seen(BaseCallback):
         def __init__(self):
@@ -278,7 +292,7 @@ def test_sb3_ppo_trains_through_the_adapter():
     assert seen.terminal == seen.episodes == seen.dones
     assert seen.truncated > 0 and seen.changed > 0
     assert len(model.ep_info_buffer) == min(seen.dones, model._stats_window_size)
-    assert all(ep["l"] <= 32 for ep in model.ep_info_buffer)
+    assert all(ep["l"] <= 8 for ep in model.ep_info_buffer)
 
 
 # ------------------------------------------------------------------------------------ examples, package
@@ -292,6 +306,14 @@ def test_example_gym_random_loop():
     r = run("examples/gym_random.py", "--city", ONE, "--num-envs", "8", "--steps", "200")
     assert r.returncode == 0, r.stderr
     assert "episodes finished" in r.stdout
+
+
+@pytest.mark.slow  # about 6 s of CPU for three env compiles; the adapters themselves are tested above
+def test_example_bench_adapters():
+    r = run("examples/bench_adapters.py", "--city", ONE, "--num-envs", "8", "--steps", "5")
+    assert r.returncode == 0, r.stderr
+    rows = [line for line in r.stdout.splitlines() if line.startswith("| 8 |")]
+    assert len(rows) == 4 and rows[0].endswith("| 1.00 |")
 
 
 def test_example_sb3_ppo(tmp_path):
