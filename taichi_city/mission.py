@@ -220,6 +220,8 @@ def wall_angle(obstacles: Obstacles, a: np.ndarray, b: np.ndarray) -> float | No
     return math.degrees(math.atan2(n[1], n[0])) % 360.0
 
 
+PARALLEL_TOL_DEG = 3.0
+"""A straight leg at one lattice yaw runs within this angle of the wall beside it."""
 MIN_FACING_ROWS = 4
 """A facing leg replaces at least this many lattice rows."""
 FACING_MARGIN_DEG = 1.0
@@ -334,6 +336,10 @@ def _facing_legs(city: City, p: np.ndarray, table, obstacles: Obstacles, radius_
                     a, b = p[t], p[e]
                     if a[0] == b[0] or a[1] == b[1]:
                         continue
+                    phi = wall_angle(obstacles, a[:2] + 0.5, b[:2] + 0.5)
+                    heading = math.degrees(math.atan2(b[1] - a[1], b[0] - a[0]))
+                    if phi is None or abs((heading - phi) % 180.0 - 90.0) > PARALLEL_TOL_DEG:
+                        continue  # only along a wall, parallel to it
                     ex = np.array([(i, j, int(a[2]), int(a[3])) for i, j in line_cells((int(a[0]), int(a[1])),
                                                                                        (int(b[0]), int(b[1])))])
                     if np.any(grid[ex[:, 0], ex[:, 1], ex[:, 2]] != EMPTY):
