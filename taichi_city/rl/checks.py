@@ -19,7 +19,7 @@ from dataclasses import MISSING, fields
 from pathlib import Path
 from typing import Any
 
-from ..city import City, CityError
+from ..city import City, CityError, field_memory_bytes
 from ..config import FINAL_STATS, REWARD_TERMS, EnvConfig, obs_dim
 from .checkpoint import CheckpointError, env_config_from_dict, load_checkpoint, run_name_of, safe_name
 
@@ -223,28 +223,36 @@ def env_bytes_per_drone(city: City, cfg: EnvConfig) -> int:
     return fields_b + outputs_b
 
 
+def _voxel_bytes(city: City) -> int:
+    """An env's memory that grows with the city's field (its voxel grids), from `city.field_memory_bytes`."""
+    return field_memory_bytes(city.size, training=True) - field_memory_bytes((0, 0, 0), training=True)
+
+
 def estimate_train_bytes(args: Any, stages: Sequence[Any], cfg: EnvConfig) -> int:
-    """Peak bytes of a training run, per process: the envs of its largest stage, their voxel grids, the
-    rollout storage `(num_steps, num_envs, ...)`, the update's batch temporaries and activations."""
+    """Peak bytes of a training run, per process: the runtime, the envs of its largest stage with their
+    voxel grids, the rollout storage `(num_steps, num_envs, ...)`, the update's batch temporaries and
+    activations, and a checkpoint's copy of the envs' state while it is written."""
     n = max(1, args.num_envs // max(1, getattr(args, "world_size", 1)))
     t, d, f = args.num_steps, obs_dim(cfg), len(FINAL_STATS)
     per_stage = []
     for stage in stages:
         cities = list(stage.cities)
         share = math.ceil(n / len(cities))
-        per_stage.append(sum(share * env_bytes_per_drone(c, cfg) + 4 * math.prod(c.size) for c in cities))
+        drones = sum(share * env_bytes_per_drone(c, cfg) for c in cities)
+        per_stage.append(3 * drones + sum(_voxel_bytes(c) for c in cities))  # x 3: the state, its copy, its file
     rollout = (t + 1) * n * 4 * d + t * n * 4 * d + t * n * (4 * 4 + 2 + 4 * f)
     update = t * n * (4 * 6 + 8) + t * n * 4 * f  # rewards, dones, advantages, returns, ..., episode sums
     minibatch = max(1, t * n // max(1, args.num_minibatches))
     activations = 2 * (n + minibatch) * 4 * (args.hidden * max(args.layers, 1) * 3 + d)
-    return max(per_stage) + rollout + update + activations
+    return field_memory_bytes((0, 0, 0), training=True) + max(per_stage) + rollout + update + activations
 
 
 def estimate_eval_bytes(episodes: int, city: City, cfg: EnvConfig) -> int:
-    """Peak bytes of `--eval`: the env of `episodes` drones and the recorded flights (poses and cells per
-    step of the episode budget)."""
+    """Peak bytes of `--eval`: the runtime, the env of `episodes` drones and the recorded flights (poses
+    and cells per step of the episode budget)."""
     max_steps = cfg.episode_steps(_cells(city))
-    return episodes * (env_bytes_per_drone(city, cfg) + (max_steps + 1) * (16 + 4)) + 4 * math.prod(city.size)
+    return (field_memory_bytes(city.size, training=True)
+            + episodes * (env_bytes_per_drone(city, cfg) + (max_steps + 1) * (16 + 4)))
 
 
 def check_memory(flag: str, value: int, needed: int, device: str) -> None:
