@@ -263,7 +263,7 @@ def check_memory(flag: str, value: int, needed: int, device: str) -> None:
 
 
 def _gb(n: float) -> str:
-    return f"{n / 2**30:.1f} GB" if n >= 2**27 else f"{n / 2**20:.0f} MB"
+    return f"{n / 2**30:,.1f} GB" if n >= 2**27 else f"{n / 2**20:.0f} MB"
 
 
 # ------------------------------------------------------------------------------------------ the checks
