@@ -220,8 +220,9 @@ def wall_angle(obstacles: Obstacles, a: np.ndarray, b: np.ndarray) -> float | No
     return math.degrees(math.atan2(n[1], n[0])) % 360.0
 
 
-PARALLEL_TOL_DEG = 3.0
-"""A straight leg at one lattice yaw runs within this angle of the wall beside it."""
+PARALLEL_TOL_DEG = 5.0
+"""A diagonal leg runs within this angle of the wall beside it (a staircase of 1 m steps between two
+voxel centres is within atan(1 / length) of the line)."""
 MIN_FACING_ROWS = 4
 """A facing leg replaces at least this many lattice rows."""
 FACING_MARGIN_DEG = 1.0
@@ -316,6 +317,9 @@ def _facing_legs(city: City, p: np.ndarray, table, obstacles: Obstacles, radius_
                     phi = wall_angle(obstacles, a[:2] + 0.5, b[:2] + 0.5)
                     if phi is None:
                         continue
+                    heading = math.degrees(math.atan2(b[1] - a[1], b[0] - a[0]))
+                    if abs((heading - phi) % 180.0 - 90.0) > PARALLEL_TOL_DEG:
+                        continue  # the leg runs parallel to the wall
                     pair = facing_pair(phi)
                     off = min(phi % 90.0, 90.0 - phi % 90.0)
                     if off < FACING_MARGIN_DEG or int(a[3]) not in pair or set(p[t:e + 1, 3].tolist()) != set(pair):

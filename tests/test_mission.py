@@ -17,11 +17,11 @@ from taichi_city.city import city_from_dict, load_city
 from taichi_city.config import EnvConfig
 from taichi_city.geo import LocalFrame
 from taichi_city.mission import (CONDITION_YAW, DO_CHANGE_SPEED, FORMATS, IMAGE_START_CAPTURE, NAV_RETURN_TO_LAUNCH,
-                                 NAV_TAKEOFF, NAV_WAYPOINT, SUFFIX, build_mission, city_frame, check_mission,
-                                 expand_items, export_route_mission, line_cells, on_lattice)
+                                 NAV_TAKEOFF, NAV_WAYPOINT, PARALLEL_TOL_DEG, SUFFIX, build_mission, city_frame,
+                                 check_mission, expand_items, export_route_mission, line_cells, on_lattice, wall_angle)
 from taichi_city.planners import PlanInput, plan_route
 from taichi_city.routes import write_route_csv
-from taichi_city.safety import SafetyError, SafetyLimits
+from taichi_city.safety import Obstacles, SafetyError, SafetyLimits
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -244,6 +244,19 @@ def test_mission_structure_and_limits(town):
     assert facing, "the turned tower is flown with legs along its walls"
     walls = {round((90 - a) % 90) for a in (30, 120, 210, 300)}  # the tower's facing headings, modulo 90
     assert {round(it.params[3]) % 90 for it in facing} <= walls | {(w + 1) % 90 for w in walls} | {(w - 1) % 90 for w in walls}
+    obstacles = Obstacles(c)
+    for f in m.files:  # every diagonal leg of the route runs along a wall, parallel to it
+        prev = None
+        for it in f.items:
+            if it.command not in (NAV_WAYPOINT, NAV_TAKEOFF):
+                continue
+            if prev is not None and it.label.startswith("route") and it.xyz[2] == prev[2] and \
+                    it.xyz[0] != prev[0] and it.xyz[1] != prev[1]:
+                a, b = np.array(prev[:2]), np.array(it.xyz[:2])
+                facing = wall_angle(obstacles, a, b)
+                heading = math.degrees(math.atan2(b[1] - a[1], b[0] - a[0]))
+                assert facing is not None and abs((heading - facing) % 180 - 90) <= PARALLEL_TOL_DEG
+            prev = it.xyz
     for r in check_mission(c, m):
         assert r.ok, r.problems[:3]
         assert r.min_clearance_m >= 1.0
