@@ -302,6 +302,17 @@ def run(*args, timeout=120):
     return subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
 
 
+def test_readme_gymnasium_snippet(capsys):
+    """The README's random-action loop, as printed there."""
+    readme = (ROOT / "README.md").read_text()
+    section = readme[readme.index("### Gymnasium: `taichi_city/gym.py`"):]
+    start = section.index("```python\n") + 10
+    code = section[start:section.index("\n```", start)]
+    exec(compile(code, "README.md", "exec"), {})
+    out = capsys.readouterr().out
+    assert re.fullmatch(r"\d+ episodes, mean coverage \d+\.\d+%\n", out), out
+
+
 def test_example_gym_random_loop():
     r = run("examples/gym_random.py", "--city", ONE, "--num-envs", "8", "--steps", "200")
     assert r.returncode == 0, r.stderr
