@@ -211,19 +211,23 @@ def test_plot_curves_on_a_tiny_run(uninterrupted, tmp_path):
 
 
 def test_bench_env_tiny():
-    r = run(str(ROOT / "tools" / "bench_env.py"), "--city", CITY, "--envs", "1", str(N), "--seconds", "0.2",
-            "--reference-envs", "2")
+    r = run(str(ROOT / "tools" / "bench_env.py"), "--city", CITY, "--envs", "1", str(N), "--seconds", "0.1",
+            "--repeats", "1", "--workloads", "random", "--profile-envs", "0", "--reference-envs", "2")
     assert r.returncode == 0, r.stdout + r.stderr
-    rows = [line for line in r.stdout.splitlines() if line.strip().split("|")[0].strip() in ("1", str(N))]
-    assert len(rows) == 2, r.stdout
-    for row in rows:
-        sps = float(row.split("|")[1].replace(",", ""))
-        assert sps > 0
+    rows = {}
+    for line in r.stdout.splitlines():
+        cols = [c.strip() for c in line.split("|")]
+        if len(cols) > 3 and cols[1] in ("1", str(N)):
+            rows[cols[1]] = cols
+    assert rows.keys() == {"1", str(N)}, r.stdout
+    for cols in rows.values():  # a table row: steps/s figures, all positive
+        figures = [float(c.replace(",", "")) for c in cols[2:] if c.replace(",", "").replace(".", "").isdigit()]
+        assert figures and all(f > 0 for f in figures), cols
 
 
 def test_bench_ppo_tiny():
     r = run(str(ROOT / "tools" / "bench_ppo.py"), "--city", CITY, "--num-envs", str(N), "--num-steps", str(T),
-            "--iterations", "2", "--hidden", "32", "--no-compare-one-thread")
+            "--iterations", "1", "--hidden", "32", "--no-compare-one-thread")
     assert r.returncode == 0, r.stdout + r.stderr
     table = {line[:32].strip(): line[32:].split()[0] for line in r.stdout.splitlines() if len(line) > 32}
     for row in ("env only (random actions)", "rollout (env + inference)", "update networks alone"):
