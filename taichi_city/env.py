@@ -42,7 +42,10 @@ from .config import (  # the action table lives in config; re-exported here for 
 from .facades import DIRECTIONS, FacadeCells
 from .rays import MISS, VoxelGrid
 
-__all__ = ["ACTIONS", "MOVE_BODY", "STAY", "TURN", "FacadeIndex", "InspectionEnv", "StepOutputs"]
+__all__ = ["ACTIONS", "MOVE_BODY", "PROFILE_PARTS", "STAY", "TURN", "FacadeIndex", "InspectionEnv", "StepOutputs"]
+
+PROFILE_PARTS = ("rays", "inspection", "target", "observation", "reset")
+"""Parts of the step that `tools/bench_env.py` times by switching each off (`InspectionEnv.profile_off`)."""
 
 
 @dataclass(frozen=True)
@@ -104,6 +107,16 @@ class FacadeIndex:
 class InspectionEnv:
     """`num_envs` drones inspecting the facades of one city; see the module docstring for the contract."""
 
+    legacy: bool = False
+    """True: every ray marched for every observation written, as up to commit 8894f93 (same outputs);
+    kept so that `tools/bench_env.py` compares the two steps in one run. False: each drone's ray readings
+    are kept until its pose changes, the start pose's are computed once, and a drone whose free box
+    reaches past the ray range reads 1.0 on every ray without marching."""
+    profile_off: frozenset[str] = frozenset()
+    """Parts of `PROFILE_PARTS` replaced by stand-ins that do nothing, for `tools/bench_env.py`'s profile
+    only (the outputs are then wrong): rays not marched, no inspection, the target kept, no observation
+    written, a reset that only puts the drone back at the start."""
+
     def __init__(
         self,
         city: City,
@@ -131,6 +144,7 @@ class InspectionEnv:
         rays = ray_directions(cfg)
         self.ray_dir.from_numpy(rays)
         self.ray_inv.from_numpy(inverse_directions(rays))
+        self.start_rays = ti.field(ti.f32, shape=(1, cfg.n_rays))  # readings at the start pose, / ray_range
         self.move_body = ti.Vector.field(3, ti.i32, shape=len(MOVE_BODY))
         self.move_body.from_numpy(MOVE_BODY)
         self.turn = ti.field(ti.i32, shape=len(TURN))
@@ -162,6 +176,8 @@ class InspectionEnv:
         self.collisions = ti.field(ti.i32, shape=n)
         self.ep_return = ti.field(ti.f32, shape=n)
         self.term_sum = ti.field(ti.f32, shape=(n, len(REWARD_TERMS)))
+        self.rays = ti.field(ti.f32, shape=(n, cfg.n_rays))  # ray readings / ray_range at the current pose
+        self.rays_stale = ti.field(ti.u8, shape=n)  # 1: the pose changed since `rays` was written
 
         kw = dict(device=self.device)
         self.outputs = StepOutputs(
@@ -174,6 +190,7 @@ class InspectionEnv:
             cell=torch.zeros(n, dtype=torch.int32, **kw),
             final_obs=torch.zeros(n, self.obs_dim, dtype=torch.float32, **kw),
         )
+        self._march_start_rays()
         self.reset()
 
     # ------------------------------------------------------------------------------------ public API
@@ -245,6 +262,12 @@ class InspectionEnv:
     # ------------------------------------------------------------------------------------ kernels
 
     @ti.kernel
+    def _march_start_rays(self):
+        for _ in range(1):
+            start = ti.math.ivec3(self.start_pose[0], self.start_pose[1], self.start_pose[2])
+            self.march_rays(start, self.start_pose[3], self.start_rays, 0, 0)
+
+    @ti.kernel
     def _reset_all(self, obs: ti.types.ndarray()):
         for e in range(self.num_envs):
             self.reset_env(e)
@@ -284,7 +307,11 @@ class InspectionEnv:
                 final[e, STAT["return"]] = self.ep_return[e]
                 for t in ti.static(range(len(REWARD_TERMS))):
                     final[e, FIRST_TERM_STAT + t] = self.term_sum[e, t]
-                self.reset_env(e)
+                if ti.static("reset" in self.profile_off):
+                    self.pos[e] = ti.math.ivec3(self.start_pose[0], self.start_pose[1], self.start_pose[2])
+                    self.yaw[e], self.steps[e] = self.start_pose[3], 0
+                else:
+                    self.reset_env(e)
             # --- observation
             self.write_obs(e, obs)
 
@@ -317,6 +344,8 @@ class InspectionEnv:
         mb = self.move_body[a]
         delta = ti.math.ivec3(mb[0] * f[0] + mb[1] * left[0], mb[0] * f[1] + mb[1] * left[1], mb[2])
         self.yaw[e] = (self.yaw[e] + self.turn[a] + 4) % 4
+        if self.turn[a] != 0:
+            self.rays_stale[e] = 1
         out_of_range = 0
         moved = 0
         if delta.any():
@@ -329,6 +358,7 @@ class InspectionEnv:
                 self.pos[e] = new
                 self.path[e] += 1
                 moved = 1
+                self.rays_stale[e] = 1
         self.steps[e] += 1
         r = self.add_reward(e, TERM["per_step"], ti.f32(self.cfg.rewards.per_step))
         if moved:
@@ -342,7 +372,8 @@ class InspectionEnv:
             r += self.add_reward(e, TERM["out_of_range"], ti.f32(self.cfg.rewards.out_of_range))
         else:
             # --- inspect with the forward ray
-            cell = self.cell_in_view(e)
+            if ti.static("inspection" not in self.profile_off):
+                cell = self.cell_in_view(e)
             if cell >= 0:
                 r += self.add_reward(e, TERM["cells"], self.inspect(e, cell))
                 if self.remaining[e] == 0:
@@ -384,6 +415,10 @@ class InspectionEnv:
             self.b_remaining[e, b] = self.index.count[b]
         for t in ti.static(range(len(REWARD_TERMS))):
             self.term_sum[e, t] = 0.0
+        if ti.static(not self.legacy):
+            for r in range(self.n_rays):
+                self.rays[e, r] = self.start_rays[0, r]
+            self.rays_stale[e] = 0
         self.remaining[e] = self.n_cells
         self.steps[e] = 0
         self.path[e] = 0
@@ -407,6 +442,8 @@ class InspectionEnv:
             lo = self.index.first[b]
             hi = lo + self.index.count[b]
         best, best_d2 = -1, ti.f32(MISS)
+        if ti.static("target" in self.profile_off):
+            lo, hi, best = 0, 0, self.target[e]
         for c in range(lo, hi):
             if not self.is_inspected(e, c):
                 q = self.index.centre[c] - p
@@ -479,7 +516,9 @@ class InspectionEnv:
         target = self.target[e]
         to_target = self.index.centre[target] - p
         yaw = self.yaw[e]
-        if ti.static(self.cfg.obs_preset == "paper"):
+        if ti.static("observation" in self.profile_off):
+            pass
+        elif ti.static(self.cfg.obs_preset == "paper"):
             for a in ti.static(range(3)):
                 obs[e, ti.static(self.slot["position"] + a)] = p[a] / self.field_size[a]
                 obs[e, ti.static(self.slot["to_target"] + a)] = to_target[a] / self.field_size[a]
@@ -497,7 +536,29 @@ class InspectionEnv:
             obs[e, ti.static(self.slot["target_normal"])] = rel[0]
             obs[e, ti.static(self.slot["target_normal"] + 1)] = rel[1]
             obs[e, ti.static(self.slot["altitude"])] = p[2] / self.field_size[2]
+        rays = ti.static(self.slot["rays"])
+        if ti.static(self.legacy):
+            self.march_rays(self.pos[e], yaw, obs, e, rays)
+        else:
+            if self.rays_stale[e]:
+                if ti.static("rays" not in self.profile_off):
+                    self.march_rays(self.pos[e], yaw, self.rays, e, 0)
+                self.rays_stale[e] = 0
+            if ti.static("observation" not in self.profile_off):
+                for r in range(self.n_rays):
+                    obs[e, rays + r] = self.rays[e, r]
+
+    @ti.func
+    def march_rays(self, v, yaw, out: ti.template(), row, first: ti.template()):
+        """Every ray's reading from voxel `v` with yaw index `yaw` (distance / ray_range, 1.0 for none)
+        into `out[row, first + r]`."""
         rng = ti.f32(self.cfg.ray_range)
+        all_miss = False
+        if ti.static(not self.legacy):
+            all_miss = self.voxels.all_miss(v, rng)
         for r in range(self.n_rays):
-            t, _v = self.voxels.march(self.pos[e], self.ray_dir[yaw, r], self.ray_inv[yaw, r], rng)
-            obs[e, ti.static(self.slot["rays"]) + r] = ti.min(t, rng) / rng
+            reading = ti.f32(1.0)
+            if not all_miss:
+                t, _v = self.voxels.march(v, self.ray_dir[yaw, r], self.ray_inv[yaw, r], rng)
+                reading = ti.min(t, rng) / rng
+            out[row, first + r] = reading

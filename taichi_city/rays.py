@@ -58,6 +58,13 @@ class VoxelGrid:
         return self.clearance[v] == 0
 
     @ti.func
+    def all_miss(self, start, max_t) -> ti.i32:
+        """Whether every ray from the centre of free voxel `start` meets no building within `max_t`
+        metres, read from the clearance alone: `march`'s first box face is at least `D - 0.5` metres away
+        on each axis (`|1 / d| >= 1` in float32 too), so `march` stops there when `D - 0.5 > max_t`."""
+        return ti.cast(self.clearance[start], ti.f32) - 0.5 > max_t
+
+    @ti.func
     def march(self, start, d, inv_d, max_t):
         """First building voxel along the ray from the centre of voxel `start` in unit direction `d`.
 

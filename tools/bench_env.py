@@ -1,94 +1,199 @@
-"""Env-steps per second of the Taichi env on a city with random actions, beside the numpy reference.
+"""Env-steps per second of the Taichi env, the step before and after the ray cache, and where a step's time goes.
 
-    python tools/bench_env.py [--city cities/paper60.json] [--envs 1 256 4096 16384] [--seconds 3]
+    python tools/bench_env.py                                   # paper60, 1 to 16,384 envs, profile at 4,096
+    python tools/bench_env.py --envs 4096 --repeats 3 --device cuda
 
-Prints one row per env count: steps/s, the speed-up over the numpy reference (measured in the same
-run), and the env's memory per drone. Random actions from the start pose: drones leave the field
-often, so resets are part of the figure.
+Two workloads: `random` (uniform random actions from the start pose: drones leave the field often, so
+resets are part of the figure, and they stay in the open corner of the field) and `route` (every drone
+flies the classical planner's route, each from a different point of it: near walls, inspecting on most
+steps). For each env count it prints the legacy step (`InspectionEnv.legacy`: every ray marched for every
+observation) beside the current one, measured in the same run and interleaved window by window (best of
+`--repeats`), because a shared host's speed drifts. The profile times the step with one part at a time
+replaced by a stand-in that does nothing (`InspectionEnv.profile_off`) and reports the time saved, so a
+part's cost includes what it causes (no inspection: no target search either); the rest is what no part
+covers (kernel launch, moves, rewards, dones, outputs).
 """
 
-import argparse
+from __future__ import annotations
+
 import sys
 import time
+from dataclasses import dataclass
+from typing import Callable, Literal
 
 import numpy as np
 import torch
+import tyro
 
-from taichi_city.city import CityError, load_city
-from taichi_city.config import EnvConfig
-from taichi_city.runtime import init_taichi
+from taichi_city.city import City, CityError, load_city
+from taichi_city.config import STAY, EnvConfig
+
+WORKLOADS = ("random", "route")
+
+
+@dataclass
+class Args:
+    city: str = "cities/paper60.json"
+    """city file"""
+    envs: tuple[int, ...] = (1, 256, 4096, 16384)
+    """env counts, one row each"""
+    seconds: float = 2.0
+    """timing window per measurement"""
+    repeats: int = 2
+    """windows per figure, legacy and current interleaved; the best is reported"""
+    workloads: tuple[Literal["random", "route"], ...] = WORKLOADS
+    """which workloads to time"""
+    profile_envs: int = 4096
+    """env count of the profile (0: no profile)"""
+    warmup_steps: int = 500
+    """`route`: steps flown before timing, while the drones' start points along the route spread out"""
+    reference_envs: int = 16
+    """env count of the numpy reference run"""
+    device: Literal["cpu", "cuda"] = "cpu"
+    """where Taichi runs"""
 
 
 def memory_per_env_bytes(env) -> int:
     """Bytes of per-env state: Taichi fields with the env axis first, plus the step's torch tensors."""
     fields = [env.pos, env.yaw, env.inspected, env.epoch, env.remaining, env.b_remaining, env.current,
               env.order_pos, env.target, env.last_cell, env.steps, env.path, env.collisions, env.ep_return,
-              env.term_sum]
+              env.term_sum, env.rays, env.rays_stale]
     total = 0
     for f in fields:
-        per_elem = f.dtype.to_string()  # e.g. "i32", "u8", "f32"
-        bits = int("".join(c for c in per_elem if c.isdigit()))
-        n = int(np.prod(f.shape)) * (f.n if hasattr(f, "n") else 1)
-        total += n * bits // 8
-    tensors = [getattr(env.outputs, k) for k in env.outputs.__dataclass_fields__]
-    total += sum(t.element_size() * t.numel() for t in tensors)
+        bits = int("".join(c for c in f.dtype.to_string() if c.isdigit()))  # "i32", "u8", "f32"
+        total += int(np.prod(f.shape)) * (f.n if hasattr(f, "n") else 1) * bits // 8
+    total += sum(t.element_size() * t.numel() for t in vars(env.outputs).values())
     return total // env.num_envs
 
 
-def time_steps(step, seconds: float) -> tuple[int, float]:
-    step(0)  # compile / warm up
+class Workload:
+    """Actions for one env instance: `next()` gives this step's, after the previous step's outputs."""
+
+    def __init__(self, kind: str, env, route: np.ndarray | None, warmup_steps: int, seed: int = 0):
+        n, dev = env.num_envs, env.device
+        self.env, self.kind = env, kind
+        g = torch.Generator().manual_seed(seed)
+        if kind == "random":
+            self.table = torch.randint(0, 8, (64, n), generator=g, dtype=torch.int32).to(dev)
+            self.t = 0
+            return
+        self.route = torch.as_tensor(route, dtype=torch.int32, device=dev)
+        # Drone e waits at the start for its first `delay[e]` steps, so the drones spread along the route.
+        self.ptr = -torch.randint(0, max(warmup_steps, 1), (n,), generator=g).to(dev)
+        self.stay = torch.full((n,), STAY, dtype=torch.int32, device=dev)
+        for _ in range(warmup_steps):
+            env.step(self.next())
+
+    def next(self) -> torch.Tensor:
+        if self.kind == "random":
+            self.t += 1
+            return self.table[self.t % 64]
+        out = self.env.outputs
+        self.ptr = torch.where(out.terminated | out.truncated, 0, self.ptr + 1)
+        return torch.where(self.ptr >= 0, self.route[self.ptr.clamp(0, len(self.route) - 1)], self.stay)
+
+
+def timed(step: Callable[[], None], seconds: float, sync: Callable[[], None]) -> float:
+    """Steps per second of `step` over a window of `seconds` (after one untimed step)."""
+    step()
+    sync()
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        step(n)
+        step()
         n += 1
-    return n, time.perf_counter() - t0
+        if n % 32 == 0:
+            sync()
+    sync()
+    return n / (time.perf_counter() - t0)
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--city", default="cities/paper60.json", help="city file")
-    parser.add_argument("--envs", type=int, nargs="+", default=[1, 256, 4096, 16384], help="env counts")
-    parser.add_argument("--seconds", type=float, default=3.0, help="timing window per row")
-    parser.add_argument("--reference-envs", type=int, default=16, help="env count of the numpy reference run")
-    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    args = parser.parse_args()
+def make_env(city: City, num_envs: int, cfg: EnvConfig, device: str, order, legacy=False, off=frozenset()):
+    from taichi_city.env import InspectionEnv
+
+    cls = InspectionEnv
+    if legacy or off:
+        cls = type("BenchEnv", (InspectionEnv,), {"legacy": legacy, "profile_off": frozenset(off)})
+    return cls(city, num_envs, cfg, device=device, building_order=order)
+
+
+def main(args: Args) -> int:
     try:
         city = load_city(args.city)
     except CityError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
+    for name, value in (("--seconds", args.seconds), ("--repeats", args.repeats), ("--reference-envs",
+                                                                                   args.reference_envs)):
+        if not value > 0:
+            print(f"error: {name} must be positive, got {value}", file=sys.stderr)
+            return 1
+    if not args.envs or min(args.envs) < 1 or args.profile_envs < 0:
+        print("error: --envs must list positive counts and --profile-envs be >= 0", file=sys.stderr)
+        return 1
+    if args.device == "cuda" and not torch.cuda.is_available():
+        print("error: --device cuda: no CUDA device is visible to torch", file=sys.stderr)
+        return 1
+    from taichi_city.runtime import init_taichi
+
     init_taichi(args.device)
-    from taichi_city.env import InspectionEnv
+    from taichi_city.env import PROFILE_PARTS
+    from taichi_city.planners import plan_route
     from taichi_city.reference import ReferenceEnv
+    from taichi_city.routes import poses_to_actions
 
     cfg = EnvConfig()
-    rng = np.random.default_rng(0)
+    sync = torch.cuda.synchronize if args.device == "cuda" else (lambda: None)
+    route, order = None, None
+    if "route" in args.workloads:
+        plan = plan_route(city, "2opt")
+        route, order = poses_to_actions(city, plan.poses), plan.order
+        print(f"route: the planner's {plan.steps:,} steps (coverage {plan.coverage:.0%}), with its building order")
+    orders = {"random": None, "route": order}
     ref = ReferenceEnv(city, args.reference_envs, cfg)
-    ref_actions = rng.integers(0, 8, (64, args.reference_envs))
-    n, dt = time_steps(lambda i: ref.step(ref_actions[i % 64]), args.seconds)
-    ref_sps = n * args.reference_envs / dt
-    print(f"city {city.name}: {len(city.buildings)} buildings, field {city.size}, {cfg.n_rays} rays of "
-          f"{cfg.ray_range:g} m, device {args.device}, torch threads {torch.get_num_threads()}")
-    print(f"numpy reference ({args.reference_envs} envs): {ref_sps:,.0f} env-steps/s")
-    print(f"{'envs':>7} | {'env-steps/s':>13} | {'x reference':>11} | {'memory/env':>10}")
-    print(f"{'-' * 7}-+-{'-' * 13}-+-{'-' * 11}-+-{'-' * 10}")
-    for num_envs in args.envs:
-        env = InspectionEnv(city, num_envs, cfg, device=args.device)
-        actions = [torch.randint(0, 8, (num_envs,), dtype=torch.int32, device=args.device) for _ in range(64)]
-        sync = torch.cuda.synchronize if args.device == "cuda" else (lambda: None)
+    ref_actions = np.random.default_rng(0).integers(0, 8, (64, args.reference_envs))
+    steps = iter(range(1 << 62))
+    ref_sps = timed(lambda: ref.step(ref_actions[next(steps) % 64]), args.seconds, lambda: None) * args.reference_envs
+    print(f"city {city.name}: {len(city.buildings)} buildings, {city.cells.n:,} cells, field {city.size}, "
+          f"{cfg.n_rays} rays of {cfg.ray_range:g} m, device {args.device}, torch threads {torch.get_num_threads()}")
+    print(f"numpy reference ({args.reference_envs} envs, random actions): {ref_sps:,.0f} env-steps/s")
 
-        def step(i):
-            env.step(actions[i % 64])
-            if i % 64 == 63:
-                sync()
+    def sps(env, work: Workload) -> float:
+        return timed(lambda: env.step(work.next()), args.seconds, sync) * env.num_envs
 
-        n, dt = time_steps(step, args.seconds)
-        sync()
-        sps = n * num_envs / dt
-        mem = memory_per_env_bytes(env)
-        print(f"{num_envs:>7} | {sps:>13,.0f} | {sps / ref_sps:>10,.0f}x | {mem / 1024:>7.1f} KB")
+    print(f"\n{'workload':>8} | {'envs':>6} | {'legacy steps/s':>14} | {'current steps/s':>15} | {'ratio':>5} | "
+          f"{'x reference':>11} | {'memory/env':>10}")
+    print("-" * 93)
+    for kind in args.workloads:
+        for n in args.envs:
+            old, new = (make_env(city, n, cfg, args.device, orders[kind], legacy=legacy) for legacy in (True, False))
+            w_old, w_new = Workload(kind, old, route, args.warmup_steps), Workload(kind, new, route, args.warmup_steps)
+            best_old = best_new = 0.0
+            for _ in range(args.repeats):
+                best_old = max(best_old, sps(old, w_old))
+                best_new = max(best_new, sps(new, w_new))
+            print(f"{kind:>8} | {n:>6} | {best_old:>14,.0f} | {best_new:>15,.0f} | {best_new / best_old:>4.2f}x | "
+                  f"{best_new / ref_sps:>10,.0f}x | {memory_per_env_bytes(new) / 1024:>7.1f} KB")
+
+    if args.profile_envs:
+        n = args.profile_envs
+        print(f"\nprofile at {n} envs (ms per step; a part's cost = the step's time minus the time with that "
+              f"part replaced by a stand-in that does nothing; best of {args.repeats} windows):")
+        for kind in args.workloads:
+            envs = {part: make_env(city, n, cfg, args.device, orders[kind], off={part} if part else ())
+                    for part in (None, *PROFILE_PARTS)}
+            works = {part: Workload(kind, env, route, args.warmup_steps) for part, env in envs.items()}
+            ms = {part: 0.0 for part in envs}
+            for _ in range(args.repeats):
+                for part, env in envs.items():
+                    ms[part] = max(ms[part], sps(env, works[part]) / n)
+            ms = {part: 1e3 / best for part, best in ms.items()}
+            full = ms[None]
+            saved = {part: full - ms[part] for part in PROFILE_PARTS}
+            cells = [f"{part} {saved[part]:.3f} ({saved[part] / full:.0%})" for part in PROFILE_PARTS]
+            rest = full - sum(saved.values())
+            print(f"  {kind:>6}: step {full:.3f} ms = " + ", ".join(cells) + f", rest {rest:.3f} ({rest / full:.0%})")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(tyro.cli(Args, description=__doc__)))
