@@ -45,7 +45,7 @@ def main(args: Args) -> None:
     env = InspectionVecEnv(args.num_envs, args.city, device=args.device, obs_preset=args.obs_preset,
                            steps_per_cell=args.steps_per_cell)
     venv = VecNormalize(env, norm_obs=False, norm_reward=True) if args.normalize_reward else env
-    model = PPO("MlpPolicy", venv, n_steps=args.n_steps, batch_size=args.n_steps * args.num_envs // 4,
+    model = PPO("MlpPolicy", venv, n_steps=args.n_steps, batch_size=max(1, args.n_steps * args.num_envs // 4),
                 ent_coef=0.01, policy_kwargs={"net_arch": [args.hidden] * args.layers}, seed=args.seed,
                 device=args.device, tensorboard_log=str(Path(args.out) / "tb") if args.out else None, verbose=1)
     model.learn(total_timesteps=args.total_timesteps, progress_bar=False)

@@ -4,7 +4,8 @@
     envs = gym.make_vec("taichi_city/Inspection-v0", num_envs=64, city="cities/paper60.json", obs_preset="body")
 
 Every keyword besides `num_envs`, `city`, `device`, `array_type`, `building_order` and `config` is an
-`EnvConfig` field (`steps_per_cell=3`, `target_method="B"`, `rewards={"all_done": 2.0}`, ...).
+`EnvConfig` field (`steps_per_cell=3`, `target_method="B"`, `rewards={"all_done": 2.0}`, ...). Only
+`make_vec` builds it (`num_envs=1` for one drone): the env is batched, `gymnasium.make` has no entry point.
 
 Autoreset: `AutoresetMode.SAME_STEP`, declared in `metadata["autoreset_mode"]`, because that is what the
 Taichi kernel does: a finished env is reset inside the step that ends its episode, so the observation
@@ -37,6 +38,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -129,7 +131,7 @@ class InspectionVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._actions = torch.zeros(self.num_envs, dtype=torch.int32, device=self.env.device)
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
         """Restart every env from the city's start pose. The env has no randomness: `seed` only seeds
         `np_random`. Returns `(obs, {})`."""
         super().reset(seed=seed)
@@ -138,7 +140,7 @@ class InspectionVectorEnv(VectorEnv):
                              f"pose), got {sorted(options)}")
         return self._out(self.env.reset()), {}
 
-    def step(self, actions):
+    def step(self, actions: np.ndarray | torch.Tensor | Sequence[int]) -> tuple[Any, Any, Any, Any, dict]:
         """One action per env (ints in [0, 8): `env.ACTIONS`), numpy, torch or a list.
         Returns `(obs, rewards, terminations, truncations, infos)`; see the module docstring."""
         out = self.env.step(self.actions_tensor(actions))
@@ -150,7 +152,7 @@ class InspectionVectorEnv(VectorEnv):
             infos = self._final_infos(out.final_obs, out.final, done)
         return obs, reward, terminated, truncated, infos
 
-    def actions_tensor(self, actions) -> torch.Tensor:
+    def actions_tensor(self, actions: np.ndarray | torch.Tensor | Sequence[int]) -> torch.Tensor:
         """Check a batch of actions and copy it into the env's int32 action tensor (on its device)."""
         a = actions if isinstance(actions, torch.Tensor) else np.asarray(actions)
         n = len(ACTIONS)

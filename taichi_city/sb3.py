@@ -56,7 +56,7 @@ class InspectionVecEnv(VecEnv):
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = actions
 
-    def step_wait(self):
+    def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
         if self._actions is None:
             raise RuntimeError("InspectionVecEnv: step_wait() called without step_async(actions)")
         obs, rewards, terminated, truncated, infos = self.gym_env.step(self._actions)

@@ -82,6 +82,8 @@ def test_bad_arguments_get_one_line_errors(truncating):
         make(0)
     with pytest.raises(ValueError, match="device"):
         make(2, device="tpu")
+    with pytest.raises(ValueError, match="already runs on x64"):  # the test session started Taichi on the CPU
+        make(2, device="cuda")
     with pytest.raises(ValueError, match="obs_preset"):
         make(2, obs_preset="pixels")
     truncating.reset()
