@@ -21,7 +21,7 @@ from taichi_city.routes import poses_to_actions, read_route_csv
 
 ROOT = Path(__file__).resolve().parents[1]
 CHECKPOINT = ROOT / "checkpoints" / "ppo_body_one_building.pt"
-TOOL = [sys.executable, str(ROOT / "tools" / "evaluate_suite.py")]
+TOOL = [sys.executable, str(ROOT / "tools" / "evaluate.py"), "suite"]
 
 
 def run_tool(*args, timeout=300):

@@ -2,6 +2,7 @@
 
     python tools/evaluate.py --city cities/paper60.json --flights 10 --out runs/eval_paper60
     python tools/evaluate.py --city cities/paper60.json --checkpoint runs/.../agent.pt --flights 10 --out DIR
+    python tools/evaluate.py suite --checkpoint CKPT --cities cities/heldout cities/eval --out DIR   # see rl/suite.py
 
 Flights per column:
 - RL only / RL + SA (with `--checkpoint`): N sampled flights of the policy (`taichi_city.rl.evaluation`,
@@ -118,6 +119,11 @@ def column(flights: list[dict]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["suite"]:  # the suite mode: a checkpoint over a folder of cities (taichi_city.rl.suite)
+        from taichi_city.rl.suite import main as suite_main
+
+        return suite_main(argv[1:])
     args = tyro.cli(EvalArgs, args=argv, description=__doc__.split("\n\n")[0])
     try:
         check_args(args)

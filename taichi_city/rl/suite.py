@@ -8,7 +8,7 @@ path is at most `PASS_RATIO` times the sweep's. Writes `suite.md`, `suite.csv`, 
 flight) and `routes/NN_CITY/*.csv` (every flight's route, for `tools/report.py`) into the output folder and
 prints the table.
 
-    python tools/evaluate_suite.py --checkpoint checkpoints/generalist.pt --cities cities/heldout cities/eval \
+    python tools/evaluate.py suite --checkpoint checkpoints/generalist.pt --cities cities/heldout cities/eval \
         cities/paper60.json cities/geojson/sample_district.json --out runs/suite
 """
 
