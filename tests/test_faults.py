@@ -25,7 +25,7 @@ SCRIPT = ROOT / "agents" / "ppo_taichi.py"
 CITY = str(ROOT / "cities" / "curriculum" / "01_1_building.json")
 N, T, K, EVERY = 8, 4, 20, 2  # envs, steps, iterations, checkpoint every
 TINY = ["--city", CITY, "--num-envs", str(N), "--num-steps", str(T), "--num-minibatches", "2", "--hidden", "32",
-        "--no-progress", "--seed", "0", "--checkpoint-every", str(EVERY), "--total-timesteps", str(K * N * T)]
+        "--no-progress", "--seed", "0", "--threads", "1", "--checkpoint-every", str(EVERY), "--total-timesteps", str(K * N * T)]
 
 FILL_UP = r"""
 set -u
@@ -125,3 +125,64 @@ def test_file_size_limit_every_save_fails_and_the_resumed_checkpoint_survives(tm
     assert ckpt.read_bytes() == before
     assert not list(ckpt.parent.glob(".*.tmp"))
     check_resumes(ckpt, tmp_path)
+
+
+# ------------------------------------------------------------------------------------------ in-process
+
+
+def test_runs_started_together_get_their_own_folders(tmp_path):
+    """A sweep: 32 runs claim a folder with the same prefix at the same moment (threads released by one
+    barrier); each gets its own."""
+    import threading
+
+    from taichi_city.rl.checkpoint import claim_run_dir
+
+    barrier, got = threading.Barrier(32), []
+
+    def claim() -> None:
+        barrier.wait()
+        got.append(claim_run_dir(tmp_path, "city__exp__1"))
+
+    threads = [threading.Thread(target=claim) for _ in range(32)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(set(got)) == 32 and all(p.is_dir() and p.parent == tmp_path for p in got)
+
+
+def test_concurrent_writers_never_leave_a_mixed_checkpoint(tmp_path):
+    """Eight writers save different states to one path at once: the file afterwards is one of them whole,
+    and no temporary file is left."""
+    import threading
+
+    from taichi_city.rl.checkpoint import save_checkpoint
+
+    path = tmp_path / "checkpoint.pt"
+    barrier = threading.Barrier(8)
+    results = []
+
+    def write(i: int) -> None:
+        barrier.wait()
+        results.append(save_checkpoint(path, {"who": i, "w": torch.full((50_000,), float(i))}))
+
+    threads = [threading.Thread(target=write, args=(i,)) for i in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert results == [True] * 8
+    state = torch.load(path, weights_only=True)
+    assert torch.equal(state["w"], torch.full((50_000,), float(state["who"])))
+    assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]
+
+
+def test_a_failed_write_warns_once_and_returns_false(tmp_path):
+    from taichi_city.rl.checkpoint import save_checkpoint
+
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    said: list[str] = []
+    assert save_checkpoint(blocker / "run" / "checkpoint.pt", {"x": 1}, say=said.append) is False
+    assert len(said) == 1 and str(blocker / "run" / "checkpoint.pt") in said[0] and "Not a directory" in said[0]
+    assert "there is no earlier checkpoint" in said[0]

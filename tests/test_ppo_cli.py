@@ -3,7 +3,8 @@ resume, `--init-from` with `--start-stage` and a curriculum advance at a non-zer
 scripts around it (agents/plot_curves.py, tools/bench_env.py, tools/bench_ppo.py).
 
 Every training run uses the bundled one-building city, 8 envs and the body observation, so Taichi's
-offline cache compiles the env once for all of them.
+offline cache compiles the env once for all of them, and one torch thread (tiny networks on a shared
+host: more threads only wait for each other).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ TRAINED = ROOT / "checkpoints" / "ppo_body_one_building.pt"  # learned this city
 N, T = 8, 4
 ITERATIONS = 30
 TINY = ["--city", CITY, "--num-envs", str(N), "--num-steps", str(T), "--num-minibatches", "2", "--hidden", "32",
-        "--no-progress", "--seed", "0", "--checkpoint-every", "1", "--total-timesteps", str(ITERATIONS * N * T)]
+        "--no-progress", "--seed", "0", "--threads", "1", "--checkpoint-every", "1", "--total-timesteps", str(ITERATIONS * N * T)]
 
 
 def run(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
@@ -139,6 +140,7 @@ def test_init_from_at_a_later_stage_then_advance_at_a_threshold(tmp_path):
     steps = 64
     r = run(str(SCRIPT), "--curriculum", str(manifest), "--start-stage", "1", "--init-from", str(TRAINED),
             "--num-envs", str(N), "--num-steps", str(steps), "--num-minibatches", "2", "--no-progress", "--seed", "0",
+            "--threads", "1",
             "--curriculum-threshold", "0.5", "--curriculum-min-episodes", "4", "--learning-rate", "1e-9",
             "--total-timesteps", str(5 * N * steps), "--checkpoint-every", "100", "--runs-dir", str(runs))
     assert r.returncode == 0, r.stdout + r.stderr
@@ -227,7 +229,7 @@ def test_bench_env_tiny():
 
 def test_bench_ppo_tiny():
     r = run(str(ROOT / "tools" / "bench_ppo.py"), "--city", CITY, "--num-envs", str(N), "--num-steps", str(T),
-            "--iterations", "1", "--hidden", "32", "--no-compare-one-thread")
+            "--iterations", "1", "--hidden", "32", "--threads", "1", "--no-compare-one-thread")
     assert r.returncode == 0, r.stdout + r.stderr
     table = {line[:32].strip(): line[32:].split()[0] for line in r.stdout.splitlines() if len(line) > 32}
     for row in ("env only (random actions)", "rollout (env + inference)", "update networks alone"):
