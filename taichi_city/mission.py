@@ -52,7 +52,7 @@ LITCHI_TAKE_PHOTO, LITCHI_ROTATE_AIRCRAFT = 1, 4
 TRANSIT_MARGIN_M = 2.0
 """Transit altitude: this far above the tallest roof plus the safety radius."""
 TURN_LEFT, TURN_RIGHT = -1, 1
-"""CONDITION_YAW param 3: -1 counter-clockwise (a left turn seen from above), 1 clockwise."""
+"""CONDITION_YAW param 3: -1 counter-clockwise (a left turn seen from above), 1 clockwise, 0 the short way."""
 
 
 class MissionError(ValueError):
@@ -488,7 +488,7 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
     hold = limits.photo_stop_s
 
     def on_spot(g: list[_Stop], skip_first_move: bool) -> tuple[list[Item], list]:
-        """Items after arriving at group `g` (turns, photos, the trigger of the leg that leaves it)."""
+        """Items after arriving at group `g`: its turns on the spot and photos (and their photo points)."""
         items, photos = [], []
         for n, s in enumerate(g):
             label = f"route step {s.row}"
@@ -530,8 +530,7 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
             items.insert(0, Item(NAV_TAKEOFF, (home[0], home[1], transit_z), (0, 0, 0, heading(yaw)), "take-off"))
             items += [Item(NAV_WAYPOINT, (xyz[0], xyz[1], transit_z), (0, acceptance_m, 0, heading(yaw)), "transit"),
                       Item(NAV_WAYPOINT, tuple(xyz), (hold, acceptance_m, 0, heading(yaw)), "transit"),
-                      Item(CONDITION_YAW, None, (heading(yaw), limits.yaw_rate_deg_s, TURN_LEFT, 0), "transit",
-                           0.0)]
+                      Item(CONDITION_YAW, None, (heading(yaw), limits.yaw_rate_deg_s, 0, 0), "transit", 0.0)]
         budget = max_waypoints - 2  # the climb and the return above the take-off point
         while gi < len(groups) and sum(it.command in POSITIONAL for it in items) < budget:
             g = groups[gi]

@@ -31,6 +31,7 @@ from taichi_city.mission import FORMATS, MissionError
 from taichi_city.planners import ORDERS, PlanInput, lower_bound, plan_route
 from taichi_city.planners.plan import standoff_voxels
 from taichi_city.routes import RouteError, write_route_csv
+from taichi_city.runtime import DEVICES
 from taichi_city.safety import LimitError, SafetyError
 
 
@@ -54,6 +55,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--renderer", choices=RENDERERS, default="auto",
                    help="pictures of the export: Open3D (matplotlib if it cannot start), one of them, or none")
     p.add_argument("--no-env-replay", action="store_true", help="skip the Taichi env replay (numpy rule only)")
+    p.add_argument("--device", choices=DEVICES, default="cpu", help="Taichi backend of the env replay")
     p.add_argument("--report", default=None, help="also write the inspection report here (one HTML file, taichi_city.report)")
     p.add_argument("--standoff", type=positive_float, default=None,
                    help="sweep the walls from at least this far, m (pilots fly 3-10; default: the paper's 0.5 m "
@@ -122,8 +124,8 @@ def plan_and_replay(args: argparse.Namespace, city, out: Path, written: list[str
         from taichi_city.runtime import init_taichi
 
         t0 = time.perf_counter()
-        init_taichi("cpu")
-        env = InspectionEnv(city, 1, cfg, building_order=plan.order)
+        init_taichi(args.device)
+        env = InspectionEnv(city, 1, cfg, device=args.device, building_order=plan.order)
         replay = replay_route(env, plan.poses)
         stats = env.episode_stats(0)
         summary["env_replay"] = {"coverage": replay.coverage, "path_length_m": replay.path_length_m,
@@ -148,7 +150,7 @@ def main(argv=None) -> int:
     written: list[str] = []
     try:
         summary, plan, bound, inp, inspected_step = plan_and_replay(args, city, out, written)
-    except (RouteError, OSError) as e:
+    except (RouteError, ValueError, RuntimeError, OSError) as e:
         done = f"; wrote only {', '.join(written)} in {out}" if written else ""
         print(f"plan_route: error: {e}{done}", file=sys.stderr)
         return 2
