@@ -4,6 +4,9 @@ From lattice poses (`routes`) to a mission:
 - Legs: consecutive moves in one direction at one yaw become one straight leg (the sweep's sideways
   moves keep the yaw, so a leg along a wall runs parallel to it, facing it); a heading change happens on
   the spot, as a MAVLink CONDITION_YAW with its turning direction, one per turn kept by the route.
+  Beside a wall off the lattice, where the route zig-zags and turns at every step, a stretch becomes one
+  straight leg facing the wall's real normal (a facing leg), and a staircase at one yaw one straight leg,
+  each within `PARALLEL_TOL_DEG` of parallel to the wall and re-expanding to the cells the stretch saw.
 - Photo points: every pose that sees a facade cell first (the env's rule with every cell in view
   counting) takes one photo facing that wall. A photo at a waypoint is IMAGE_START_CAPTURE; photos
   inside a leg are a distance-triggered capture (DO_SET_CAM_TRIGG_DIST with the greatest common spacing
@@ -96,7 +99,6 @@ class Mission:
     route_length_m: float
     transit_z: float
     photo_points: int
-    notes: list[str] = field(default_factory=list)
 
     @property
     def waypoints(self) -> int:
@@ -472,7 +474,8 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
     positional items; `facing_legs=False` keeps every leg on the lattice."""
     limits = limits or SafetyLimits()
     if max_waypoints < 8:
-        raise MissionError(f"max waypoints per file must be at least 8 (take-off, transits and one leg), got {max_waypoints}")
+        raise MissionError(f"max waypoints per file must be at least 8 (take-off, transits and one leg), "
+                           f"got {max_waypoints}")
     poses = np.asarray(poses, dtype=np.int64)
     table = view_table(city, cfg)
     obstacles = Obstacles(city)
@@ -509,7 +512,8 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
         photos: list = []
         if first_file:
             g0 = groups[0]
-            climb = len(groups) > 1 and np.all(groups[1][0].xyz[:2] == g0[0].xyz[:2]) and groups[1][0].xyz[2] > g0[0].xyz[2]
+            nxt = groups[1][0].xyz if len(groups) > 1 else None
+            climb = nxt is not None and np.all(nxt[:2] == g0[0].xyz[:2]) and nxt[2] > g0[0].xyz[2]
             top = groups[1] if climb else g0
             alt = top[0].xyz[2] - home[2] if climb else max(limits.min_altitude_m, 1.0)
             items.insert(0, Item(NAV_TAKEOFF, (home[0], home[1], home[2] + alt), (0, 0, 0, heading(g0[0].yaw)),
@@ -883,8 +887,8 @@ class MissionExport:
         minutes = sum(r.flight_time_s for r in self.file_reports) / 60
         files = ", ".join(str(p) for p in self.paths[:3]) + (" ..." if len(self.paths) > 3 else "")
         verdict = "safe" if self.route_report.ok else "UNSAFE"
-        return (f"{self.mission.summary()}; route {verdict} (closest approach {self.route_report.min_clearance_m:.2f} m, "
-                f"safety radius {self.route_report.safety_radius_m:.2f} m); as flown with transits: closest approach "
+        return (f"{self.mission.summary()}; route {verdict} (closest approach "
+                f"{self.route_report.min_clearance_m:.2f} m, safety radius {self.route_report.safety_radius_m:.2f} m); as flown with transits: closest approach "
                 f"{worst:.2f} m, {minutes:.1f} min of flight in all -> {files}")
 
 
@@ -949,7 +953,7 @@ def plot_mission(city: City, mission: Mission, path: str | Path, title: str = ""
         for ring in [g.exterior, *g.interiors]:
             xy = np.asarray(ring.coords)
             lon, lat = mission.frame.to_lonlat(xy[:, 0], xy[:, 1])
-            ax.fill(lon, lat, color="0.75", zorder=1) if ring is g.exterior else ax.fill(lon, lat, color="white", zorder=1)
+            ax.fill(lon, lat, color="0.75" if ring is g.exterior else "white", zorder=1)
             ax.plot(lon, lat, color="0.35", lw=0.6, zorder=2)
     colours = plt.cm.viridis(np.linspace(0, 0.9, max(len(mission.files), 1)))
     m_per_deg = 111_320.0

@@ -101,7 +101,8 @@ class Obstacles:
         self.building = np.array(building, dtype=np.int64)
         self.tree = STRtree(self.geoms)
 
-    def clearance(self, a: np.ndarray, b: np.ndarray, within_m: float = REPORT_DISTANCE_M) -> tuple[np.ndarray, np.ndarray]:
+    def clearance(self, a: np.ndarray, b: np.ndarray,
+                  within_m: float = REPORT_DISTANCE_M) -> tuple[np.ndarray, np.ndarray]:
         """Per segment `a[n] -> b[n]` (3D, metres), its clearance to the nearest obstacle (see the module
         docstring; `inf` when none is within `within_m`) and that obstacle's building id (-1 if none)."""
         a, b = np.atleast_2d(np.asarray(a, dtype=np.float64)), np.atleast_2d(np.asarray(b, dtype=np.float64))
@@ -260,7 +261,8 @@ def check_route(city: City, poses: np.ndarray, limits: SafetyLimits, photo_stops
         else:
             break
     for s in range(len(labels) - 1, -1, -1):
-        if np.all(points[s, :2] == start_xy) and np.all(points[s + 1, :2] == start_xy) and points[s + 1, 2] < points[s, 2]:
+        column = np.all(points[s, :2] == start_xy) and np.all(points[s + 1, :2] == start_xy)
+        if column and points[s + 1, 2] < points[s, 2]:
             exempt[s] = True
         else:
             break

@@ -111,7 +111,8 @@ def read_litchi(path, frame, z0):
     items = []
     for r in rows:
         x, y = frame.to_local(float(r["longitude"]), float(r["latitude"]))
-        items.append((NAV_WAYPOINT, (float(x), float(y), float(r["altitude(m)"]) + z0), (0, 0, 0, float(r["heading(deg)"]))))
+        xyz = (float(x), float(y), float(r["altitude(m)"]) + z0)
+        items.append((NAV_WAYPOINT, xyz, (0, 0, 0, float(r["heading(deg)"]))))
         for n in range(1, 16):
             if int(r[f"actiontype{n}"]) == 4:  # rotate aircraft: the short way, one 90 degree step at a time
                 items.append((CONDITION_YAW, None, (float(r[f"actionparam{n}"]), 0, 0, 0)))
@@ -172,8 +173,8 @@ def test_straight_moves_merge_into_legs():
     yaw = [it for it in items if it.command == CONDITION_YAW]
     assert len(yaw) == 1 and yaw[0].params[0] == pytest.approx(0.0) and yaw[0].params[2] == -1  # a left turn
     assert items[-1].command == NAV_RETURN_TO_LAUNCH
-    assert np.array_equal(expand_items([(i.command, i.xyz, i.params) for i in items], m.frame, c.start_pose)[:len(poses)],
-                          np.array(poses))
+    expanded = expand_items([(i.command, i.xyz, i.params) for i in items], m.frame, c.start_pose)
+    assert np.array_equal(expanded[:len(poses)], np.array(poses))
 
 
 def test_line_cells_follow_the_line():
@@ -240,10 +241,11 @@ def test_mission_structure_and_limits(town):
     assert sum(len(f.photos) for f in m.files) == m.photo_points  # every first sighting has its photo
     one = build_mission(c, poses, city_frame(c))  # one file: no transits between files
     assert len(one.files) == 1 and one.per_km(one.waypoints) * 5 <= one.per_km(one.lattice_poses)
-    facing = [it for f in m.files for it in f.items if it.command == NAV_WAYPOINT and not on_lattice(m.frame, it.params[3])]
+    facing = [it for f in m.files for it in f.items
+              if it.command == NAV_WAYPOINT and not on_lattice(m.frame, it.params[3])]
     assert facing, "the turned tower is flown with legs along its walls"
     walls = {round((90 - a) % 90) for a in (30, 120, 210, 300)}  # the tower's facing headings, modulo 90
-    assert {round(it.params[3]) % 90 for it in facing} <= walls | {(w + 1) % 90 for w in walls} | {(w - 1) % 90 for w in walls}
+    assert {round(it.params[3]) % 90 for it in facing} <= {(w + k) % 90 for w in walls for k in (-1, 0, 1)}
     obstacles = Obstacles(c)
     for f in m.files:  # every diagonal leg of the route runs along a wall, parallel to it
         prev = None
@@ -319,8 +321,9 @@ def test_export_cli_writes_numbered_files(files):
 
 def test_plan_route_writes_a_mission(files):
     out = files / "plan"
-    run = tool("plan_route.py", "--city", files / "bare.json", "--out", out, "--safety-radius", "1", "--min-altitude", "1",
-               "--mission", "kml", "--origin", "8.5417", "47.3769", "--no-export", "--no-env-replay")
+    run = tool("plan_route.py", "--city", files / "bare.json", "--out", out, "--safety-radius", "1",
+               "--min-altitude", "1", "--mission", "kml", "--origin", "8.5417", "47.3769", "--no-export",
+               "--no-env-replay")
     assert run.returncode == 0, run.stderr
     assert (out / "mission.kml").exists() and "mission:" in run.stdout
     summary = json.loads((out / "summary.json").read_text())

@@ -58,7 +58,8 @@ def run(args: Args) -> int:
                           args.speed, args.max_speed, args.photo_stop)
     poses = read_route_csv(args.route, city, force=args.force)
     poses_to_actions(city, poses, source=str(args.route))
-    photos = int(photo_rows(city, poses, table=view_table(city, EnvConfig(inspect_distance=args.inspect_distance))).sum())
+    table = view_table(city, EnvConfig(inspect_distance=args.inspect_distance))
+    photos = int(photo_rows(city, poses, table=table).sum())
     report = check_route(city, poses, limits, photos)
     for problem in report.problems[:args.max_problems]:
         print(f"{args.route}: {problem}")
