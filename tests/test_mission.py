@@ -235,6 +235,23 @@ def test_formats_read_back_and_re_expand_to_the_same_cells(town, tmp_path, fmt):
     assert inspected(c, expand_items(items, frame, c.start_pose)) == inspected(c, poses)
 
 
+@pytest.mark.parametrize("fmt", ["plan", "litchi"])
+def test_turned_frame_keeps_headings(town, tmp_path, fmt):
+    """With the field's x axis turned 25 degrees from east, headings and positions still re-expand to the
+    route's cells (the view table's rule, no env)."""
+    from taichi_city.mission import view_table
+
+    c, poses = town
+    frame = city_frame(c, rotation_deg=25.0)
+    done = export_route_mission(c, poses, tmp_path / f"turned{SUFFIX[fmt]}", fmt, frame)
+    first = [it for it in done.mission.files[0].items if it.command == NAV_WAYPOINT][0]
+    assert first.params[3] == pytest.approx(float(frame.compass_heading_deg(90.0 * c.start_pose[3])))
+    items = read_back(fmt, done.paths, frame, done.mission.home[2])
+    table = view_table(c)
+    seen = lambda p: set(table.cells_seen(p[1:]).tolist()) - {-1}  # noqa: E731
+    assert seen(expand_items(items, frame, c.start_pose)) == seen(poses)
+
+
 def test_mission_structure_and_limits(town):
     c, poses = town
     m = build_mission(c, poses, city_frame(c), max_waypoints=40)
