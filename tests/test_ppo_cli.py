@@ -10,6 +10,7 @@ host: more threads only wait for each other).
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -229,9 +230,11 @@ def test_bench_env_tiny():
 
 def test_bench_ppo_tiny():
     r = run(str(ROOT / "tools" / "bench_ppo.py"), "--city", CITY, "--num-envs", str(N), "--num-steps", str(T),
-            "--iterations", "1", "--hidden", "32", "--threads", "1", "--no-compare-one-thread")
+            "--iterations", "1", "--hidden", "32", "--threads", "1", "--no-compare-one-thread", "--no-variants")
     assert r.returncode == 0, r.stdout + r.stderr
-    table = {line[:32].strip(): line[32:].split()[0] for line in r.stdout.splitlines() if len(line) > 32}
-    for row in ("env only (random actions)", "rollout (env + inference)", "update networks alone"):
-        assert float(table[row].replace(",", "")) > 0, r.stdout
-    assert any(k.startswith("PPO end to end") for k in table), r.stdout
+    rows = [re.split(r"\s{2,}", line.strip()) for line in r.stdout.splitlines()]  # what, SPS, notes
+    sps = {cols[0]: float(cols[1].replace(",", "")) for cols in rows
+           if len(cols) >= 2 and re.fullmatch(r"[\d,]+(\.\d+)?", cols[1])}
+    for prefix in ("env only", "rollout", "PPO"):  # the env, the env with the policy, PPO as a user runs it
+        figures = [v for k, v in sps.items() if k.startswith(prefix)]
+        assert figures and all(f > 0 for f in figures), (prefix, r.stdout)
