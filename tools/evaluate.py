@@ -60,6 +60,8 @@ class EvalArgs:
     """PPO checkpoint; without it only the classical rows run"""
     flights: int = 10
     """flights per column, at least 1"""
+    seed: int = 1
+    """seed of the RL flights' sampled actions (each RL column starts from it, as `ppo_taichi.py --eval --seed`)"""
     device: Literal["cpu", "cuda"] = "cpu"
     """where Taichi and the policy run"""
     time_limit: float | None = None
@@ -74,6 +76,8 @@ def check_args(args: EvalArgs) -> None:
     """One line naming the argument for each refusal, before any work."""
     if args.flights < 1:
         raise EvalError(f"--flights {args.flights}: must be at least 1")
+    if not 0 <= args.seed < 2**63:
+        raise EvalError(f"--seed {args.seed}: must be between 0 and 2**63 - 1")
     if args.time_limit is not None and not args.time_limit > 0:
         raise EvalError(f"--time-limit {args.time_limit}: must be > 0")
     if args.checkpoint is not None and not Path(args.checkpoint).is_file():
@@ -88,7 +92,7 @@ def rl_flights(args: EvalArgs, out: Path, order: list[int] | None, name: str) ->
     print(f"{name}: {args.flights} sampled flights of {args.checkpoint}", flush=True)
     try:
         summary = evaluate(args.checkpoint, args.city, args.flights, out / name, stochastic=True, device=args.device,
-                           building_order=order, export=args.export, progress=args.progress)
+                           building_order=order, export=args.export, progress=args.progress, seed=args.seed)
     except (CheckpointError, EvaluationError, CityError, OSError) as e:
         raise EvalError(f"the PPO evaluation ({name}) failed: {e}") from None
     return [{"path_length_m": e["path_length_m"], "coverage": e["coverage"], "success": e["success"]}

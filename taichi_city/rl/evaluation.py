@@ -116,16 +116,19 @@ def _path_summary(eps: list[dict]) -> dict | None:
 def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10, out: str | Path = "out/eval", *,
              stochastic: bool = False, device: str = "cpu", steps_per_cell: int | None = EnvConfig.steps_per_cell,
              building_order: str | Path | list[int] | None = None, export: bool = True,
-             export_pictures: bool = True, progress: bool = True, log=print) -> dict:
+             export_pictures: bool = True, progress: bool = True, seed: int | None = None, log=print) -> dict:
     """Fly `episodes` drones with the checkpoint's policy over `city`; write route_XX.csv, summary.json
     and (with `export`) coverage_XX/ into `out`; return the summary. Taichi must be started.
 
-    `steps_per_cell`: the episode budget (None: the checkpoint's); `building_order`: a file or a list.
+    `steps_per_cell`: the episode budget (None: the checkpoint's); `building_order`: a file or a list;
+    `seed`: seeds torch first (the sampled actions), as `ppo_taichi.py --eval --seed` does; None leaves it.
     Raises `CheckpointError` (checkpoint), `CityError` (city), `ManifestError` (order file) or
     `EvaluationError` (a checkpoint that does not fit the city).
     """
     from ..routes import write_route_csv
 
+    if seed is not None:
+        torch.manual_seed(seed)
     agent, cfg = load_policy(checkpoint, device, steps_per_cell)
     city_obj = city if isinstance(city, City) else load_city(city)
     order = building_order if isinstance(building_order, list) or building_order is None else load_building_order(building_order)
