@@ -411,8 +411,12 @@ class InspectionEnv:
             for c in range(self.n_cells):
                 self.inspected[e, c] = ti.u8(0)
             self.epoch[e] = 1
-        for b in range(self.n_buildings):
-            self.b_remaining[e, b] = self.index.count[b]
+        restore = self.remaining[e] != self.n_cells  # nothing inspected: b_remaining holds the counts still
+        if ti.static(self.legacy):
+            restore = True
+        if restore:
+            for b in range(self.n_buildings):
+                self.b_remaining[e, b] = self.index.count[b]
         for t in ti.static(range(len(REWARD_TERMS))):
             self.term_sum[e, t] = 0.0
         if ti.static(not self.legacy):
