@@ -28,14 +28,19 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-import torch
-import tyro
+
+from taichi_city.threads import ThreadTuner, configure_openmp
+
+configure_openmp()  # before torch loads libgomp: waiting threads yield instead of spinning (see threads.py)
+import torch  # noqa: E402
+import tyro  # noqa: E402
 
 from taichi_city.city import CityError
 from taichi_city.config import FINAL_STATS, REWARD_TERMS, EnvConfig
 from taichi_city.env import ACTIONS, STAT, StepOutputs
 from taichi_city.rl import distributed
-from taichi_city.rl.agent import Agent, Batch, UpdateConfig, compute_gae, make_optimizer, minibatch_plan, ppo_update
+from taichi_city.rl.agent import (Agent, Batch, UpdateConfig, autocast, bf16_is_fast, compute_gae, make_optimizer,
+                                  minibatch_plan, ppo_update)
 from taichi_city.rl.checkpoint import (CheckpointError, SafeWriter, checkpoint_dict, claim_run_dir, load_checkpoint,
                                        restore_resume_state, resume_run_dir, resume_state, run_name_of, sanitise,
                                        save_checkpoint)
@@ -55,8 +60,13 @@ class Args:
     device: Literal["cpu", "cuda"] = "cpu"
     """where the env and the networks run (under torchrun with cuda: each rank its own GPU)"""
     threads: int = 0
-    """torch CPU threads per process (0: torch's default, one per core); the env and the networks take
-    turns, so both use every core (on a host busy with other work, 1 can be faster: see tools/bench_ppo.py)"""
+    """torch CPU threads per process (0: chosen while training from measured iteration times, one or every
+    core, measured again as other processes come and go; see taichi_city/threads.py)"""
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
+    """matrix products of the networks: bf16 autocast (float32 weights and Adam state) or float32; auto:
+    bf16 where the hardware has it (CPU: AMX or AVX512-BF16)"""
+    adam: Literal["fused", "foreach", "for-loop"] = "fused"
+    """torch's Adam kernel (the same maths)"""
     progress: bool = True
     """show a tqdm progress bar"""
 
@@ -160,6 +170,8 @@ class Args:
     """env steps per iteration, all processes"""
     minibatch_size: int = 0
     """samples per minibatch, all processes"""
+    bf16: bool = False
+    """bf16 autocast on (from --precision)"""
     num_iterations: int = 0
     run_name: str = ""
 
@@ -219,7 +231,7 @@ def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
     env = CityMix(curriculum.current.cities, args.local_num_envs, cfg, args.device, order)
     N, T, D = args.local_num_envs, args.num_steps, env.obs_dim
     agent = Agent(D, len(ACTIONS), args.hidden, args.layers).to(device)
-    optimizer = make_optimizer(agent, args.learning_rate)
+    optimizer = make_optimizer(agent, args.learning_rate, args.adam)
     global_step, iteration = 0, 0
     if resume:
         agent.load_state_dict(resume["agent"])
@@ -278,6 +290,8 @@ def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, ask_stop)
     timer = Timer(args.device)
+    # torch threads: --threads, or the count with the shortest measured iterations (CPU; taichi_city/threads.py)
+    tuner = ThreadTuner(args.threads, cores=distributed.cores_per_process()) if device.type == "cpu" else None
     stats: dict = {}
     history: list[tuple[int, float, dict]] = []  # (global step, wall time, timer totals) per iteration
     start_step, start_time = global_step, time.time()
@@ -286,6 +300,7 @@ def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
     stop_reason = "done"
     while global_step < args.total_timesteps:
         iteration += 1
+        iteration_start = time.perf_counter()
         if args.anneal_lr:
             optimizer.param_groups[0]["lr"] = args.learning_rate * max(0.0, 1.0 - global_step / args.total_timesteps)
 
@@ -293,7 +308,8 @@ def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
         with torch.no_grad():
             for t in range(T):
                 timer.start()
-                action, logp_buf[t], val_buf[t] = agent.act(obs_buf[t])
+                with autocast(device, args.bf16):
+                    action, logp_buf[t], val_buf[t] = agent.act(obs_buf[t])
                 act_buf[t].copy_(action)
                 timer.stop("inference")
                 env.step(act_buf[t], outs[t])
@@ -303,7 +319,7 @@ def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
         # bootstrap value: GAE from the next rollout's first observation; a truncated episode is
         # bootstrapped with the value of its final observation (the env hands it out before the reset)
         timer.start()
-        with torch.no_grad():
+        with torch.no_grad(), autocast(device, args.bf16):
             rewards = rew_buf * args.reward_scale
             rewards[trunc_buf] += args.gamma * agent.value(final_obs_buf[trunc_buf])
             dones = (term_buf | trunc_buf).float()
@@ -348,10 +364,13 @@ def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
             writer.add_scalar("charts/success_rate_stage", rate, global_step)
             for part, secs in timer.total.items():
                 writer.add_scalar(f"perf/{part}_s", secs, global_step)
+            writer.add_scalar("perf/torch_threads", torch.get_num_threads(), global_step)
         bar.update(args.batch_size)
         bar.set_postfix(SPS=sps, stage=f"{curriculum.stage}/{len(stages) - 1}", success=f"{rate:.2f}",
                         cov=f"{stats.get('coverage', 0):.2f}", refresh=False)
         history.append((global_step, time.time(), dict(timer.total)))
+        if tuner:
+            tuner.record(time.perf_counter() - iteration_start, args.batch_size)
 
         # curriculum and checkpoints
         obs_buf[0].copy_(obs_buf[T])
@@ -394,6 +413,7 @@ def main() -> None:
     args.batch_size = args.num_envs * args.num_steps
     args.minibatch_size = args.batch_size // max(args.num_minibatches, 1)
     args.num_iterations = math.ceil(args.total_timesteps / max(args.batch_size, 1))
+    args.bf16 = args.precision == "bf16" or (args.precision == "auto" and bf16_is_fast(args.device))
     try:  # every argument, folder, input file and the memory needed, before any work (one line each)
         stages = [] if args.eval else check_train_args(args, ROOT, world.size)
         if args.eval:

@@ -38,11 +38,11 @@ def usable_cores() -> int:
 class ThreadTuner:
     """Chooses torch's thread count from measured update times; `fixed` > 0 pins it instead."""
 
-    def __init__(self, fixed: int = 0, recheck: int = 25, trials: int = 1, warmup: int = 1):
+    def __init__(self, fixed: int = 0, cores: int | None = None, recheck: int = 25, trials: int = 1, warmup: int = 1):
         import torch
 
         self._torch = torch
-        cores = usable_cores()
+        cores = max(1, cores or usable_cores())
         self.candidates = [fixed] if fixed > 0 else sorted({1, cores})
         self.recheck, self.trials = recheck, trials
         self.seconds: dict[int, float] = {}  # latest seconds per sample for each count

@@ -72,8 +72,10 @@ def trained(city_file, tmp_path_factory) -> Path:
 def test_help_lists_field_docstrings():
     r = run("--help")
     assert r.returncode == 0, r.stderr
-    assert "advance to the next stage when the success rate" in r.stdout
-    assert "split evenly over the processes" in r.stdout  # --num-envs is global
+    text = " ".join(r.stdout.replace("│", " ").split())  # tyro wraps the help in a box of the terminal's width
+    assert "advance to the next stage when the success rate" in text
+    assert "split evenly over the processes" in text  # --num-envs is global
+    assert "bf16 where the hardware has it" in text
 
 
 def test_train_writes_checkpoint_and_tensorboard(trained):

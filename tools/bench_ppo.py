@@ -2,6 +2,7 @@
 
     python tools/bench_ppo.py                       # CPU, the paper's network, one-building city
     python tools/bench_ppo.py --processes 1 2       # also data-parallel PPO over 2 processes (torchrun)
+    python tools/bench_ppo.py --background-load 1   # also with one busy process of its own on the machine
     python tools/bench_ppo.py --device cuda --num-envs 65536
 
 Prints one table; the baselines are measured in the same run, because a shared host's speed drifts
@@ -9,11 +10,15 @@ between runs: the env alone with random actions, the rollout (env + policy infer
 update's network work alone (forward, backward and Adam on one fixed minibatch, no env: the ceiling of
 end-to-end PPO), then full PPO runs of `agents/ppo_taichi.py` as a user starts it (a subprocess, or
 torchrun for several processes), timed from its TensorBoard log with the first iteration dropped as
-warm-up: with the chosen torch threads, with one, and at each `--processes` count (same global batch).
+warm-up: before (float32, for-loop Adam, every core), with today's defaults (bf16 autocast where the
+hardware has it, fused Adam, threads tuned while training), with one thread, and at each `--processes`
+count (same global batch). With `--background-load K` the PPO rows are measured again while K busy
+processes of the bench's own hold cores. The update's variants are rows of their own (network work alone).
 """
 
 from __future__ import annotations
 
+import contextlib
 import subprocess
 import sys
 import tempfile
@@ -28,7 +33,7 @@ import tyro
 from taichi_city.city import CityError, load_city
 from taichi_city.config import ACTIONS, EnvConfig
 from taichi_city.env import InspectionEnv
-from taichi_city.rl.agent import Agent, UpdateConfig, make_optimizer
+from taichi_city.rl.agent import Agent, UpdateConfig, autocast, make_optimizer
 
 SCRIPT = Path(__file__).resolve().parents[1] / "agents" / "ppo_taichi.py"
 
@@ -43,10 +48,14 @@ class BenchArgs:
     """parallel drones (in all: several processes share them)"""
     num_steps: int = 32
     """rollout length"""
-    iterations: int = 4
+    iterations: int = 8
     """timed PPO iterations (after one warm-up)"""
     threads: int = 0
-    """torch CPU threads (0: torch's default, the training default)"""
+    """torch CPU threads of the in-process rows (0: torch's default, one per core)"""
+    background_load: int = 0
+    """also measure the PPO rows while this many busy processes (one core each) run beside them"""
+    variants: bool = True
+    """rows for the update's variants: Adam kernels, bf16 autocast, larger minibatches, torch.compile"""
     compare_one_thread: bool = True
     """also run PPO end to end with one torch thread (CPU only)"""
     processes: tuple[int, ...] = ()
@@ -119,18 +128,32 @@ def main() -> None:
 
     # the update's network work alone: the same minibatch over and over, no gathers, no env
     ceiling = network_ceiling(b, env.obs_dim)
-    rows.append(("update networks alone", ceiling, "ceiling of PPO end to end"))
+    rows.append(("update: fp32, for-loop Adam", ceiling, "the update before: the ceiling of PPO end to end"))
 
-    # full PPO, as a user runs it
     threads = torch.get_num_threads()
-    runs = [(1, b.threads, f"PPO end to end, {threads} thr")]
-    if b.compare_one_thread and b.device == "cpu" and threads != 1:
-        runs.append((1, 1, "PPO end to end, 1 thr"))
-    runs += [(p, 0, f"PPO end to end, {p} processes") for p in b.processes if p > 1]
-    for procs, n_threads, label in runs:
-        sps, split = ppo_sps(b, procs, n_threads)
-        shares = ", ".join(f"{k} {v:.0%}" for k, v in split.items())
-        rows.append((label, sps, f"{sps / ceiling:.0%} of the ceiling; rank 0's wall time: {shares}"))
+    if b.variants:
+        for label, kw in VARIANTS:
+            try:
+                sps = network_ceiling(b, env.obs_dim, **kw)
+                rows.append((label, sps, f"{sps / ceiling:.2f} x the float32 ceiling"))
+            except Exception as e:  # noqa: BLE001 - a variant this torch or CPU cannot run is a row, not a crash
+                rows.append((label, float("nan"), f"not run: {type(e).__name__}: {str(e).splitlines()[0][:80]}"))
+
+    # full PPO, as a user runs it: before (float32, for-loop Adam, every core), today's defaults, one thread
+    before = ["--precision", "fp32", "--adam", "for-loop", "--threads", str(threads)]
+    runs = [(1, before, f"PPO before ({threads} thr, fp32)"), (1, [], "PPO defaults")]
+    if b.compare_one_thread and b.device == "cpu":
+        runs.append((1, ["--threads", "1"], "PPO defaults, 1 thr"))
+    runs += [(p, [], f"PPO defaults, {p} processes") for p in b.processes if p > 1]
+    loads = [0] + ([b.background_load] if b.background_load > 0 else [])
+    for load in loads:
+        with busy_processes(load):
+            for procs, flags, label in runs:
+                sps, split = ppo_sps(b, procs, flags)
+                shares = ", ".join(f"{k} {v:.0%}" for k, v in split.items() if k != "threads")
+                label = label + (f", load {load}" if load else "")
+                rows.append((label, sps, f"{sps / ceiling:.2f} x the fp32 ceiling; threads {split['threads']:.1f}; "
+                                         f"rank 0: {shares}"))
 
     cfg = UpdateConfig()
     print(f"\n{b.num_envs} envs x {b.num_steps} steps on {b.device}, network {b.layers}x{b.hidden}, "
@@ -140,7 +163,31 @@ def main() -> None:
         print(f"{name:<32}{sps:>12,.0f}  {note}")
 
 
-def ppo_sps(b: BenchArgs, processes: int, threads: int) -> tuple[float, dict[str, float]]:
+VARIANTS = (
+    ("update: fp32, foreach Adam", dict(adam="foreach")),
+    ("update: fp32, fused Adam", dict(adam="fused")),
+    ("update: bf16, for-loop Adam", dict(bf16=True)),
+    ("update: bf16, fused Adam (kept)", dict(bf16=True, adam="fused")),
+    ("update: bf16 fused, minibatch x2", dict(bf16=True, adam="fused", minibatch_factor=2)),
+    ("update: torch.compile fp32", dict(compiled=True)),
+    ("update: torch.compile bf16 fused", dict(compiled=True, bf16=True, adam="fused")),
+)
+"""Rows of the update's network work: (label, keyword arguments of `network_ceiling`)."""
+
+
+@contextlib.contextmanager
+def busy_processes(k: int):
+    """`k` processes that keep one core busy each (another user's work), stopped on exit."""
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(k)]
+    try:
+        yield
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+
+
+def ppo_sps(b: BenchArgs, processes: int, flags: list[str]) -> tuple[float, dict[str, float]]:
     """Env steps per second of `agents/ppo_taichi.py` between its first and last iteration (from the
     wall times of its TensorBoard scalars), and rank 0's split of that time."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -150,8 +197,8 @@ def ppo_sps(b: BenchArgs, processes: int, threads: int) -> tuple[float, dict[str
     with tempfile.TemporaryDirectory() as runs:
         cmd = [*launcher, str(SCRIPT), "--city", b.city, "--device", b.device, "--num-envs", str(b.num_envs),
                "--num-steps", str(b.num_steps), "--total-timesteps", str((b.iterations + 1) * b.num_envs * b.num_steps),
-               "--hidden", str(b.hidden), "--layers", str(b.layers), "--threads", str(threads), "--runs-dir", runs,
-               "--checkpoint-every", str(10**6), "--no-progress"]
+               "--hidden", str(b.hidden), "--layers", str(b.layers), "--runs-dir", runs,
+               "--checkpoint-every", str(10**6), "--no-progress", *flags]
         res = subprocess.run(cmd, capture_output=True, text=True)
         if res.returncode != 0:  # the trainer's own one-line message, not torchrun's summary around it
             lines = [ln for ln in res.stderr.splitlines() if ln.strip() and not ln.startswith(("[Taichi]", "W", "="))]
@@ -165,23 +212,33 @@ def ppo_sps(b: BenchArgs, processes: int, threads: int) -> tuple[float, dict[str
         for part in ("env", "inference", "update"):
             ev = ea.Scalars(f"perf/{part}_s")
             split[part] = (ev[-1].value - ev[0].value) / (w1 - w0)
+        threads = [e.value for e in ea.Scalars("perf/torch_threads")][1:]  # the timed iterations
+        split["threads"] = sum(threads) / max(len(threads), 1)
     return (s1 - s0) / (w1 - w0), split
 
 
-def network_ceiling(b: BenchArgs, obs_dim: int, repeats: int = 12) -> float:
+def network_ceiling(b: BenchArgs, obs_dim: int, repeats: int = 12, adam: str = "for-loop", bf16: bool = False,
+                    minibatch_factor: int = 1, compiled: bool = False) -> float:
     """Env steps per second if PPO did nothing but the update's matrix work: `update_epochs` forward +
-    backward + Adam steps of one minibatch per `minibatch_size` env steps."""
+    backward + Adam steps of one minibatch per `minibatch_size` env steps. The defaults are the update
+    before the bf16 and Adam changes (the ceiling the other rows are compared with)."""
     cfg = UpdateConfig()
-    size = b.num_envs * b.num_steps // cfg.num_minibatches
+    size = b.num_envs * b.num_steps // cfg.num_minibatches * minibatch_factor
     agent = Agent(obs_dim, len(ACTIONS), b.hidden, b.layers).to(b.device)
-    optimizer = make_optimizer(agent, 3e-4)
+    optimizer = make_optimizer(agent, 3e-4, adam)
     obs = torch.randn(size, obs_dim, device=b.device)
     act = torch.randint(0, len(ACTIONS), (size,), device=b.device)
     target = torch.randn(size, device=b.device)
 
+    def loss_of() -> torch.Tensor:
+        with autocast(b.device, bf16):
+            logp, entropy, value = agent.evaluate(obs, act)
+        return -logp.mean() - cfg.ent_coef * entropy.mean() + cfg.vf_coef * ((value - target) ** 2).mean()
+
+    loss_fn = torch.compile(loss_of) if compiled else loss_of
+
     def step() -> None:
-        logp, entropy, value = agent.evaluate(obs, act)
-        loss = -logp.mean() - cfg.ent_coef * entropy.mean() + cfg.vf_coef * ((value - target) ** 2).mean()
+        loss = loss_fn()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()

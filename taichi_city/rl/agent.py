@@ -45,18 +45,18 @@ class Agent(nn.Module):
         return self.actor[0].in_features
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.critic(obs).squeeze(-1)
+        return self.critic(obs).squeeze(-1).float()
 
     def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Sample actions (Gumbel-max); return them with their log-probabilities and the values."""
-        logp_all = torch.log_softmax(self.actor(obs), dim=-1)
+        logp_all = torch.log_softmax(self.actor(obs).float(), dim=-1)
         gumbel = -torch.log(-torch.log(torch.rand_like(logp_all).clamp_(1e-20, 1.0)))
         action = torch.argmax(logp_all + gumbel, dim=-1)
         return action, logp_all.gather(-1, action[:, None]).squeeze(-1), self.value(obs)
 
     def evaluate(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Log-probabilities of `action` (int64), entropies and values."""
-        logp_all = torch.log_softmax(self.actor(obs), dim=-1)
+        """Log-probabilities of `action` (int64), entropies and values (float32 also under autocast)."""
+        logp_all = torch.log_softmax(self.actor(obs).float(), dim=-1)
         entropy = -(logp_all.exp() * logp_all).sum(-1)
         return logp_all.gather(-1, action[:, None]).squeeze(-1), entropy, self.value(obs)
 
@@ -68,9 +68,28 @@ class Agent(nn.Module):
         return logits.argmax(-1)
 
 
-def make_optimizer(agent: nn.Module, learning_rate: float) -> torch.optim.Adam:
-    """Adam over both networks (eps 1e-5 as CleanRL)."""
-    return torch.optim.Adam(agent.parameters(), lr=learning_rate, eps=1e-5)
+ADAM_IMPLEMENTATIONS = ("fused", "foreach", "for-loop")
+"""torch's Adam kernels: one fused kernel over all parameters, per-op lists, or a loop over parameters."""
+
+
+def make_optimizer(agent: nn.Module, learning_rate: float, implementation: str = "fused") -> torch.optim.Adam:
+    """Adam over both networks (eps 1e-5 as CleanRL); `implementation` picks torch's kernel (same maths)."""
+    if implementation not in ADAM_IMPLEMENTATIONS:
+        raise ValueError(f"Adam implementation must be one of {ADAM_IMPLEMENTATIONS}, got {implementation!r}")
+    return torch.optim.Adam(agent.parameters(), lr=learning_rate, eps=1e-5, fused=implementation == "fused" or None,
+                            foreach=implementation == "foreach" if implementation != "fused" else None)
+
+
+def bf16_is_fast(device: torch.device | str) -> bool:
+    """Whether bfloat16 matrix work has hardware support here (CPU: AMX or AVX512-BF16; CUDA: Ampere+)."""
+    if torch.device(device).type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+
+
+def autocast(device: torch.device | str, bf16: bool):
+    """Matrix products in bfloat16 with float32 weights, gradients and Adam state (a no-op when off)."""
+    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=bf16)
 
 
 def compute_gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, next_value: torch.Tensor,
@@ -115,6 +134,7 @@ class UpdateConfig:
     max_grad_norm: float = 0.5
     norm_adv: bool = True
     clip_vloss: bool = False
+    bf16: bool = False
 
     @classmethod
     def of(cls, args: object) -> UpdateConfig:
@@ -147,7 +167,8 @@ def ppo_update(agent: Agent, optimizer: torch.optim.Optimizer, b: Batch, plan: l
     params = [p for p in agent.parameters()]
     clipfracs = []
     for idx in plan:
-        new_logp, entropy, new_val = agent.evaluate(b.obs[idx], b.actions[idx])
+        with autocast(b.obs.device, cfg.bf16):
+            new_logp, entropy, new_val = agent.evaluate(b.obs[idx], b.actions[idx])
         log_ratio = new_logp - b.logp[idx]
         ratio = log_ratio.exp()
         with torch.no_grad():

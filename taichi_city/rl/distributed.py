@@ -112,3 +112,10 @@ def close() -> None:
 
 def world_size() -> int:
     return dist.get_world_size() if active() else 1
+
+
+def cores_per_process() -> int:
+    """This process's share of the machine's usable cores (torchrun's LOCAL_WORLD_SIZE processes share them)."""
+    from taichi_city.threads import usable_cores
+
+    return max(1, usable_cores() // int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
