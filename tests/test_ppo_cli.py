@@ -228,6 +228,7 @@ def test_bench_env_tiny():
         assert figures and all(f > 0 for f in figures), cols
 
 
+@pytest.mark.slow  # about 35 s even at this size: it starts PPO in a subprocess twice and times the update alone
 def test_bench_ppo_tiny():
     r = run(str(ROOT / "tools" / "bench_ppo.py"), "--city", CITY, "--num-envs", str(N), "--num-steps", str(T),
             "--iterations", "1", "--hidden", "32", "--threads", "1", "--no-compare-one-thread", "--no-variants")
