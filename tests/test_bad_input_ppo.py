@@ -174,6 +174,15 @@ def files(tmp_path_factory) -> dict[str, Path]:
     write("order_not_perm.json", b'{"order": [0, 0]}')
     write("order_floats.json", b'[0.5]')
     write("a_file", b"x")
+    city = json.dumps(str(ROOT / CITY))
+    write("manifest_number_name.json", f'{{"stages": [{{"name": 5, "city": {city}}}]}}'.encode())
+    write("manifest_no_stages.json", b'{"name": "x"}')
+    write("manifest_missing_city.json", b'{"stages": [{"name": "a", "city": "no/such/city.json"}]}')
+    write("manifest_latin1.json", '{"stages": [{"name": "caf\u00e9"}]}'.encode("latin-1"))
+    write("manifest_binary.json", bytes(range(256)) * 4)
+    write("manifest_nested.json", b"[" * 100_000 + b"]" * 100_000)
+    write("manifest_huge_int.json", b'{"stages": ' + b"9" * 5000 + b"}")
+    write("manifest_size_mismatch.json", f'{{"stages": [{{"name": "a", "city": {city}, "size": [1, 2, 3]}}]}}'.encode())
     return out
 
 
@@ -286,6 +295,18 @@ def test_read_only_runs_dir(zygote, tmp_path):
 def test_bad_building_order(zygote, files, tmp_path, name, what):
     line = assert_refused(zygote.run(*base(tmp_path), "--building-order", str(files[name])), "--building-order", what)
     assert str(files[name]) in line
+
+
+MANIFESTS = [("manifest_number_name.json", "stages[0].name"), ("manifest_no_stages.json", "stages"),
+             ("manifest_missing_city.json", "no/such/city.json"), ("manifest_latin1.json", "UTF-8"),
+             ("manifest_binary.json", "UTF-8"), ("manifest_nested.json", "manifest_nested.json"),
+             ("manifest_huge_int.json", "manifest_huge_int.json"), ("manifest_size_mismatch.json", "stages[0].size")]
+
+
+@pytest.mark.parametrize("name, what", MANIFESTS, ids=[m[0] for m in MANIFESTS])
+def test_bad_curriculum_manifest(zygote, files, tmp_path, name, what):
+    argv = [a for a in base(tmp_path) if a not in ("--city", CITY)]
+    assert_refused(zygote.run(*argv, "--curriculum", str(files[name])), "--curriculum", str(files[name]), what)
 
 
 # ------------------------------------------------------------------------------------------ --eval
