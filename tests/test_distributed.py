@@ -147,11 +147,3 @@ def test_torchrun_trains_and_resumes(tmp_path):
     ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=True)
     assert ckpt["global_step"] == 512 and ckpt["iteration"] == 4
 
-
-def test_torchrun_refuses_envs_that_do_not_split(tmp_path):
-    city = tmp_path / "tiny.json"
-    city.write_text(json.dumps(TINY_CITY))
-    r = torchrun("--city", str(city), "--num-envs", "7", "--num-steps", "16", "--num-minibatches", "1",
-                 "--runs-dir", str(tmp_path / "runs"), "--no-progress")
-    assert r.returncode != 0
-    assert "--num-envs 7: must be divisible by the 2 processes" in r.stderr

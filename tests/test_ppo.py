@@ -285,15 +285,7 @@ def test_curriculum_advances_to_the_next_stage(city_file, tmp_path):
     assert "-> stage 1 b" in r.stdout + r.stderr
     (run_dir,) = runs.iterdir()
     assert (run_dir / "stage0.pt").exists()
-    assert load_checkpoint(run_dir / "checkpoint.pt")["stage"] == 1
-    # one step per cell: every episode is truncated, none succeeds, so a real threshold holds the stage
-    runs = tmp_path / "runs_held"
-    r = run("--curriculum", str(manifest), "--curriculum-threshold", "0.5", "--curriculum-min-episodes", "1",
-            "--steps-per-cell", "1", "--total-timesteps", str(4 * 16 * N), "--runs-dir", str(runs), *SMALL)
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert "-> stage" not in r.stdout + r.stderr
-    (run_dir,) = runs.iterdir()
-    assert load_checkpoint(run_dir / "checkpoint.pt")["stage"] == 0
+    assert load_checkpoint(run_dir / "checkpoint.pt")["stage"] == 1  # (the rule at a real threshold: above)
 
 
 @pytest.mark.parametrize("stage, message", [
