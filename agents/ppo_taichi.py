@@ -160,6 +160,12 @@ class Args:
     """render coverage.png in the exports (off: only the PLY files and coverage.json)"""
     stochastic: bool = False
     """sample actions in evaluation instead of taking the most likely one"""
+    mission: Literal["plan", "wpl", "kml", "litchi"] | None = None
+    """also write each complete flight as a safety-checked mission file of this format (taichi_city.mission)"""
+    origin: tuple[float, float] | None = None
+    """longitude and latitude of the field's (0, 0) corner for --mission, when the city file has none"""
+    force: bool = False
+    """with --mission: write flights that fail the safety check too (their problems become notes)"""
 
     # --- filled in after parsing
     world_size: int = 1
@@ -432,7 +438,8 @@ def main() -> None:
                 sys.exit("--eval needs --checkpoint PATH and --city FILE")
             evaluate(args.checkpoint, args.city, args.episodes, args.out, stochastic=args.stochastic, device=args.device,
                      steps_per_cell=args.steps_per_cell, building_order=args.building_order, export=args.export,
-                     export_pictures=args.export_pictures, progress=args.progress)
+                     export_pictures=args.export_pictures, progress=args.progress, mission=args.mission,
+                     origin_lonlat=args.origin, force_mission=args.force)
         elif train(args, world, stages)["stop"] == "nan":
             sys.exit(1)
     except (CityError, CheckpointError, EvaluationError) as e:

@@ -372,3 +372,21 @@ def test_judged_cities(tmp_path, path, origin):
     m = done.mission
     if "geojson" in path:
         assert m.per_km(m.waypoints) * 5 <= m.per_km(m.lattice_poses)
+
+
+def test_ppo_evaluation_writes_missions_or_says_why(tmp_path):
+    """The PPO evaluation's --mission: the policy flies the paper's standoff, so the check refuses its
+    flights (noted per episode), and with force the file is written and reads back as KML."""
+    from taichi_city.rl.evaluation import evaluate
+
+    root = Path(__file__).resolve().parents[1]
+    kw = dict(episodes=1, export=False, progress=False, mission="kml", origin_lonlat=(139.7, 35.68), log=lambda *a: None)
+    ckpt, city = root / "checkpoints/ppo_body_one_building.pt", root / "cities/curriculum/01_1_building.json"
+    refused = evaluate(ckpt, city, out=tmp_path / "a", **kw)
+    assert refused["episodes"][0]["success"]
+    assert refused["episodes"][0]["mission"].startswith("not written: the route fails the safety check")
+    assert not list((tmp_path / "a").glob("mission_*"))
+    forced = evaluate(ckpt, city, out=tmp_path / "b", force_mission=True, **kw)
+    (path,) = (tmp_path / "b").glob("mission_00*.kml")
+    assert forced["episodes"][0]["mission"] == [path.name]
+    assert "<LineString>" in path.read_text() or "LineString" in path.read_text()

@@ -116,12 +116,17 @@ def _path_summary(eps: list[dict]) -> dict | None:
 def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10, out: str | Path = "out/eval", *,
              stochastic: bool = False, device: str = "cpu", steps_per_cell: int | None = EnvConfig.steps_per_cell,
              building_order: str | Path | list[int] | None = None, export: bool = True,
-             export_pictures: bool = True, progress: bool = True, seed: int | None = None, log=print) -> dict:
+             export_pictures: bool = True, progress: bool = True, seed: int | None = None,
+             mission: str | None = None, origin_lonlat: tuple[float, float] | None = None,
+             force_mission: bool = False, log=print) -> dict:
     """Fly `episodes` drones with the checkpoint's policy over `city`; write route_XX.csv, summary.json
     and (with `export`) coverage_XX/ into `out`; return the summary. Taichi must be started.
 
     `steps_per_cell`: the episode budget (None: the checkpoint's); `building_order`: a file or a list;
     `seed`: seeds torch first (the sampled actions), as `ppo_taichi.py --eval --seed` does; None leaves it.
+    `mission`: also write each complete flight as a mission file of that format (plan, wpl, kml, litchi)
+    through `taichi_city.mission` with its safety check; a flight that fails the check is noted in the
+    summary instead (the policy flies the paper's 0.5-2.5 m standoff, closer than the check allows).
     Raises `CheckpointError` (checkpoint), `CityError` (city), `ManifestError` (order file) or
     `EvaluationError` (a checkpoint that does not fit the city).
     """
@@ -167,6 +172,9 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
                         {"policy": "stochastic" if stochastic else "greedy", "success": eps[e]["success"]})
             for e in range(episodes)], title=f"PPO evaluation: {city_obj.name}")
 
+    if mission:
+        write_missions(out_dir, city_obj, flights, eps, mission, origin_lonlat, cfg, force_mission, log)
+
     ok = [ep for ep in eps if ep["success"]]
     summary = {
         "checkpoint": str(checkpoint), "city": str(city) if not isinstance(city, City) else city.name,
@@ -181,3 +189,27 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
     log(f"{len(ok)}/{episodes} episodes at 100% coverage; mean coverage {summary['mean_coverage']:.4f}; path "
         f"mean {p['mean']:.0f} m, shortest {p['shortest']:.0f} m, longest {p['longest']:.0f} m -> {out_dir}")
     return summary
+
+
+def write_missions(out_dir: Path, city: City, flights: Flights, eps: list[dict], fmt: str,
+                   origin_lonlat: tuple[float, float] | None, cfg: EnvConfig, force: bool = False, log=print) -> None:
+    """Each complete flight as `mission_XX.<fmt>` (safety-checked); the outcome goes into `eps[e]["mission"]`."""
+    from ..geo import GeoError
+    from ..mission import SUFFIX, MissionError, city_frame, export_route_mission
+    from ..safety import SafetyError
+
+    try:
+        frame = city_frame(city, origin_lonlat)
+    except (GeoError, MissionError) as e:
+        raise EvaluationError(str(e)) from None
+    for e, ep in enumerate(eps):
+        if not ep["success"]:
+            ep["mission"] = "not written: the flight did not inspect every cell"
+            continue
+        try:
+            result = export_route_mission(city, flights.route(e), out_dir / f"mission_{e:02d}{SUFFIX[fmt]}", fmt,
+                                          frame, cfg=cfg, force=force)
+            ep["mission"] = [str(p.name) for p in result.paths]
+        except (SafetyError, MissionError) as err:
+            ep["mission"] = f"not written: {err}"
+            log(f"episode {e}: mission not written: {err}")
