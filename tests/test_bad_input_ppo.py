@@ -247,6 +247,13 @@ def test_bad_training_argument(zygote, tmp_path, extra, names):
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir()), "work started"
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a GPU")
+@pytest.mark.parametrize("mode", ["train", "eval"])
+def test_cuda_without_a_gpu(zygote, tmp_path, mode):
+    argv = base(tmp_path) if mode == "train" else eval_args(tmp_path)
+    assert_refused(zygote.run(*argv, "--device", "cuda"), "--device cuda", "--device cpu")
+
+
 def test_huge_num_envs_is_refused_before_allocating(zygote, tmp_path):
     # the env state and rollout of 10^9 drones would be tens of TB: refused from the estimate
     line = assert_refused(zygote.run(*base(tmp_path), "--num-envs", str(10**9)), "--num-envs 1000000000", "memory")

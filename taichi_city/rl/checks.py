@@ -90,6 +90,16 @@ EVAL_FROM_CHECKPOINT = ("obs_preset", "ray_azimuths_deg", "ray_elevations_deg")
 """Options `--eval` takes from the checkpoint's env config (they fix the observation the policy reads)."""
 
 
+def check_device(args: Any) -> None:
+    """`--device cuda` needs a GPU that torch can see (Taichi's own check comes later, in `init_taichi`)."""
+    if getattr(args, "device", "cpu") == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ArgsError("--device cuda: no CUDA GPU is visible here (torch.cuda.is_available() is False); "
+                            "use --device cpu")
+
+
 def _apply(args: Any, rules: Sequence[Rule]) -> None:
     for name, ok, rule in rules:
         if hasattr(args, name):
@@ -292,6 +302,7 @@ def check_train_args(args: Any, root: str | Path = ".", world_size: int = 1) -> 
     validated). `root`: the folder manifest paths may be relative to (the repository root). Raises
     ArgsError, or CheckpointError for a bad `--resume` / `--init-from` checkpoint."""
     _apply(args, TRAIN_RULES)
+    check_device(args)
     if args.total_timesteps == 0:
         raise ArgsError("--total-timesteps 0: nothing to train (give the number of env steps to train for)")
     if args.num_envs % world_size:
@@ -340,6 +351,7 @@ def check_eval_args(args: Any, ckpt: dict | None = None, argv: Sequence[str] | N
     if not args.checkpoint or not args.city:
         raise ArgsError("--eval needs --checkpoint PATH and --city FILE")
     _apply(args, EVAL_RULES)
+    check_device(args)
     if ckpt is None:
         ckpt = load_checkpoint(args.checkpoint)
     stored = env_config_from_dict(ckpt["env_config"], args.checkpoint)
