@@ -219,6 +219,7 @@ TRAIN_CASES = [
     (["--learning-rate", "inf"], ["--learning-rate inf"]),
     (["--checkpoint-every", "0"], ["--checkpoint-every 0"]),
     (["--update-epochs", "0"], ["--update-epochs 0"]),
+    (["--episodes", "0"], ["--episodes 0"]),  # an evaluation option, but checked in every mode
     (["--total-timesteps", "0"], ["--total-timesteps 0", "nothing to train"]),
     (["--total-timesteps", "-10"], ["--total-timesteps -10"]),
     (["--seed", "-1"], ["--seed -1"]),

@@ -55,6 +55,7 @@ TRAIN_RULES: tuple[Rule, ...] = (
     ("update_epochs", lambda v: _int(v) and v >= 1, "must be at least 1"),
     ("checkpoint_every", lambda v: _int(v) and v >= 1, "must be at least 1 (iterations between checkpoints)"),
     ("total_timesteps", lambda v: _int(v) and v >= 0, "must be a positive number of env steps"),
+    ("episodes", lambda v: _int(v) and v >= 1, "must be at least 1 (evaluation flights)"),
     ("hidden", lambda v: _int(v) and 1 <= v <= 65536, "must be between 1 and 65536 units"),
     ("layers", lambda v: _int(v) and 0 <= v <= 64, "must be between 0 and 64 hidden layers"),
     ("threads", lambda v: _int(v) and v >= 0, "must be 0 (torch's default) or more"),
