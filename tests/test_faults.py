@@ -85,6 +85,7 @@ def test_full_disk_training_goes_on_and_the_last_good_checkpoint_resumes(tmp_pat
     assert (out / "rc").read_text().strip() == "0", stdout + stderr
     assert "Traceback" not in stderr, stderr
     assert f"done: step {K * N * T:,}" in stdout, stdout + stderr  # reached its end
+    assert "this step's was not written" in stdout  # and does not pass the last good checkpoint off as the final
     (ckpt,) = (out / "runs").glob("*/checkpoint.pt")
     good = torch.load(ckpt, weights_only=True)  # intact: it loads
     assert 1 <= good["iteration"] < K
