@@ -277,11 +277,13 @@ def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
     if resume and world.size == 1:  # the drones, generators and success record as they were (one process only)
         restore_resume_state(resume, env, obs_buf[0], curriculum.success)
 
-    def save(path: Path) -> None:
-        """Rank 0 writes (atomically; a failed write is reported and training goes on)."""
-        if world.main:
-            exact = resume_state(env, obs_buf[0], curriculum.success) if world.size == 1 else None
-            save_checkpoint(path, checkpoint_dict(agent, optimizer, args, cfg, global_step, iteration, curriculum.stage, exact))
+    def save(path: Path) -> bool:
+        """Rank 0 writes (atomically; a failed write is reported, returns False and training goes on)."""
+        if not world.main:
+            return True
+        exact = resume_state(env, obs_buf[0], curriculum.success) if world.size == 1 else None
+        return save_checkpoint(path, checkpoint_dict(agent, optimizer, args, cfg, global_step, iteration,
+                                                     curriculum.stage, exact))
 
     # Ctrl-C, `kill -INT` (also for a background run, which starts with SIGINT ignored) and `kill -TERM`
     # ask every rank to stop after the current iteration (agreed on by an all-reduce) and save; a second
@@ -398,9 +400,10 @@ def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
         print(f"stopping: the loss is not finite at iteration {iteration} (step {global_step:,}); "
               f"the last good checkpoint is kept at {ckpt_path}", file=sys.stderr)
     else:
-        save(ckpt_path)
+        saved = save(ckpt_path)
         if world.main:
-            print(f"{stop_reason}: step {global_step:,}, stage {curriculum.stage}; checkpoint {ckpt_path}")
+            print(f"{stop_reason}: step {global_step:,}, stage {curriculum.stage}; checkpoint {ckpt_path}"
+                  + ("" if saved else " (the last good one: this step's was not written)"))
     if writer:
         writer.close()
     return {"stop": stop_reason, "global_step": global_step, "stage": curriculum.stage, "timing": timer.total,
