@@ -61,7 +61,8 @@ class Args:
     """where the env and the networks run (under torchrun with cuda: each rank its own GPU)"""
     threads: int = 0
     """torch CPU threads per process (0: chosen while training from measured iteration times, one or every
-    core, measured again as other processes come and go; see taichi_city/threads.py)"""
+    core, measured again as other processes come and go; see taichi_city/threads.py). Float sums can round
+    differently with another count, so give a fixed count to reproduce a run bit for bit"""
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     """matrix products of the networks: bf16 autocast (float32 weights and Adam state) or float32; auto:
     bf16 where the hardware has it (CPU: AMX or AVX512-BF16)"""
