@@ -14,7 +14,9 @@ From lattice poses (`routes`) to a mission:
 - Files: at most `max_waypoints` positional items each (numbered files); every file takes off at the
   take-off point (the route's first pose), flies to where the previous file stopped at a transit
   altitude above every roof, flies its part, climbs, returns above the take-off point and lands (RTL).
-- Geo-referencing through `geo.LocalFrame`; altitudes relative to the take-off point; compass headings.
+- Geo-referencing through `geo.LocalFrame`; compass headings; altitudes above the ground under the
+  take-off point (the floor of the first pose's voxel, where the drone arms and zeroes its altitude), so a
+  pose at voxel centre z = 1.5 m over take-off ground at z = 0 is written as 1.5 m.
 
 `expand_items` turns a mission (items with local positions, e.g. read back from any of the four files)
 into lattice poses again, so the env can replay it; `tools/export_mission.py` is the command line.
@@ -92,6 +94,9 @@ class Mission:
 
     frame: LocalFrame
     home: tuple[float, float, float]
+    """The take-off pose's voxel centre (local metres): where each file's take-off climbs from and lands."""
+    ground_z: float
+    """Local height of the ground under the take-off point (the take-off voxel's floor): altitude 0."""
     files: list[MissionFile]
     limits: SafetyLimits
     field_size: tuple[int, int, int]
@@ -108,8 +113,8 @@ class Mission:
         return n / (self.route_length_m / 1000.0) if self.route_length_m else math.inf
 
     def altitude(self, z: float) -> float:
-        """Altitude above the take-off point of local height `z`."""
-        return float(z) - self.home[2]
+        """Altitude of local height `z` above the ground under the take-off point (the drone's zero)."""
+        return float(z) - self.ground_z
 
     def lonlat(self, xyz) -> tuple[float, float]:
         lon, lat = self.frame.to_lonlat(xyz[0], xyz[1])
@@ -454,13 +459,13 @@ def _groups(stops: list[_Stop]) -> list[list[_Stop]]:
     return groups
 
 
-def transit_height(city: City, limits: SafetyLimits, home_z: float) -> float:
+def transit_height(city: City, limits: SafetyLimits, ground_z: float) -> float:
     """Local height of the transit legs: above the tallest roof by the safety radius and a margin, on a
     voxel centre, inside the field and under the maximum altitude; `MissionError` when there is none."""
     top = max(float(b.bounds().max[2]) for b in city.buildings)
     k = math.ceil(top + limits.safety_radius_m + TRANSIT_MARGIN_M - 0.5)
     z = k + 0.5
-    if z > city.size[2] or z - home_z > limits.max_altitude_m:
+    if z > city.size[2] or z - ground_z > limits.max_altitude_m:
         raise MissionError(f"no transit altitude: the tallest roof ({top:g} m) plus the safety radius and "
                            f"{TRANSIT_MARGIN_M:g} m is above the field's ceiling ({city.size[2]} m) or the maximum "
                            f"altitude ({limits.max_altitude_m:g} m above take-off)")
@@ -485,7 +490,8 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
     stops = _stops(poses, photo, facing)
     groups = _groups(stops)
     home = tuple(float(c) for c in poses[0, :3] + 0.5)
-    transit_z = transit_height(city, limits, home[2])
+    ground_z = float(poses[0, 2])  # the take-off voxel's floor: altitude 0
+    transit_z = transit_height(city, limits, ground_z)
     heading = lambda yaw: float(frame.compass_heading_deg(90.0 * yaw))  # noqa: E731
     compass = lambda phi: float(frame.compass_heading_deg(phi))  # noqa: E731
     hold = limits.photo_stop_s
@@ -566,7 +572,7 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
         files.append(MissionFile(items, photos))
     length = float(np.abs(np.diff(poses[:, :3], axis=0)).sum())
     n_photos = int(photo.sum())
-    return Mission(frame, home, files, limits, city.size, len(poses), length, transit_z, n_photos)
+    return Mission(frame, home, ground_z, files, limits, city.size, len(poses), length, transit_z, n_photos)
 
 
 # ------------------------------------------------------------------------------------------ checking
@@ -603,7 +609,8 @@ def check_mission(city: City, mission: Mission, obstacles: Obstacles | None = No
         labels = [f"file {k + 1}, {lb}" for lb in labels]
         stops = sum(it.command == IMAGE_START_CAPTURE for it in f.items)
         turns = sum(it.turn_deg for it in f.items)
-        reports.append(check_path(city, pts, labels, mission.limits, mission.home[2], exempt, stops, turns, obstacles))
+        reports.append(check_path(city, pts, labels, mission.limits, mission.ground_z, exempt, stops, turns,
+                                  obstacles))
     return reports
 
 

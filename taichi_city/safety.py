@@ -8,7 +8,8 @@ altitude range and the obstacle's `[bottom, top]`. That is exact for horizontal 
 (every lattice move and every mission leg is one or the other) and never more than the true distance
 for others, so a path that passes is safe.
 
-Limits are relative to the take-off point (the route's first pose), as mission files state altitudes.
+Altitude limits are measured from the ground under the take-off point (the floor of the route's first
+voxel, where the drone arms and zeroes its altitude), as the mission files state altitudes.
 The take-off climb and the landing descent in the take-off column are exempt from the minimum altitude.
 """
 
@@ -44,9 +45,9 @@ class SafetyLimits:
     position_error_m: float = 0.5
     """Horizontal and vertical position error to allow for (GNSS / RTK), metres."""
     min_altitude_m: float = 1.0
-    """Lowest altitude above the take-off point, metres (the take-off and landing column is exempt)."""
+    """Lowest altitude above the ground under the take-off point, metres (the take-off and landing column is exempt)."""
     max_altitude_m: float = 120.0
-    """Highest altitude above the take-off point, metres (120 m is the EU / US default ceiling)."""
+    """Highest altitude above the ground under the take-off point, metres (120 m is the EU / US default ceiling)."""
     speed_m_s: float = 2.0
     """Cruise speed along the legs, m/s."""
     max_speed_m_s: float = 10.0
@@ -181,7 +182,8 @@ def check_path(city: City, points: np.ndarray, labels: list[str], limits: Safety
                exempt_min_altitude: np.ndarray | None = None, photo_stops: int = 0, turn_deg: float = 0.0,
                obstacles: Obstacles | None = None) -> SafetyReport:
     """Check the polyline `points` `(n, 3)` (local metres); `labels[s]` names segment `s` (points s -> s + 1)
-    in the messages; `exempt_min_altitude[s]` marks the take-off / landing segments."""
+    in the messages; `exempt_min_altitude[s]` marks the take-off / landing segments; `takeoff_z` is the local
+    height of the ground under the take-off point (altitude 0)."""
     pts = np.asarray(points, dtype=np.float64)
     obstacles = obstacles or Obstacles(city)
     a, b = pts[:-1], pts[1:]
@@ -252,7 +254,7 @@ def check_route(city: City, poses: np.ndarray, limits: SafetyLimits, photo_stops
     """Check a lattice route (voxel poses, the first the take-off) as it would be flown, run by run."""
     poses = np.asarray(poses, dtype=np.int64)
     points, labels, turns = route_segments(poses)
-    takeoff_z = float(poses[0, 2]) + 0.5
+    takeoff_z = float(poses[0, 2])  # the take-off voxel's floor: altitude 0
     exempt = np.zeros(len(labels), dtype=bool)
     start_xy = points[0, :2]
     for s in range(len(labels)):  # the first climb from the take-off point, and the last descent to it

@@ -177,6 +177,24 @@ def test_straight_moves_merge_into_legs():
     assert np.array_equal(expanded[:len(poses)], np.array(poses))
 
 
+OPEN = {"name": "open", "size": [30, 30, 10], "cell": [1, 2], "start": [0.5, 0.5, 0.5], "origin_lonlat": [0, 0],
+        "buildings": [{"min": [20, 20, 0], "max": [24, 24, 4]}]}
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_altitudes_are_above_the_ground_under_take_off(tmp_path, fmt):
+    """The drone zeroes its altitude on the ground where it arms (z = 0 under the first pose), so a leg at
+    voxel centre z = 1.5 m is written as 1.5 m, in every format."""
+    c = city_from_dict(OPEN)
+    poses = np.array([(0, 0, 0, 0), (0, 0, 1, 0)] + [(i, 0, 1, 0) for i in range(1, 8)])
+    done = export_route_mission(c, poses, tmp_path / f"low{SUFFIX[fmt]}", fmt, city_frame(c),
+                                SafetyLimits(min_altitude_m=1.5))
+    assert done.mission.ground_z == 0.0 and done.mission.altitude(1.5) == 1.5
+    items = read_back(fmt, done.paths, city_frame(c), 0.0)  # altitudes as written, plus 0
+    legs = [it for it in items if it[0] in (NAV_TAKEOFF, NAV_WAYPOINT) and abs(it[1][0] - 7.5) < 0.01]
+    assert legs and all(it[1][2] == pytest.approx(1.5, abs=1e-3) for it in legs if it[1][2] < 5)
+
+
 def test_line_cells_follow_the_line():
     cells = line_cells((0, 0), (7, 3))
     assert cells[-1] == (7, 3) and len(cells) == 10
@@ -191,7 +209,7 @@ def test_formats_read_back_and_re_expand_to_the_same_cells(town, tmp_path, fmt):
     done = export_route_mission(c, poses, tmp_path / f"town{SUFFIX[fmt]}", fmt, frame, max_waypoints=40)
     m, paths = done.mission, done.paths
     assert len(paths) == len(m.files) > 1 and all(p.exists() for p in paths)
-    z0 = m.home[2]
+    z0 = m.ground_z
     lon0, lat0 = m.lonlat(m.home)
     items = []
     for path, f in zip(paths, m.files):
@@ -246,7 +264,7 @@ def test_turned_frame_keeps_headings(town, tmp_path, fmt):
     done = export_route_mission(c, poses, tmp_path / f"turned{SUFFIX[fmt]}", fmt, frame)
     first = [it for it in done.mission.files[0].items if it.command == NAV_WAYPOINT][0]
     assert first.params[3] == pytest.approx(float(frame.compass_heading_deg(90.0 * c.start_pose[3])))
-    items = read_back(fmt, done.paths, frame, done.mission.home[2])
+    items = read_back(fmt, done.paths, frame, done.mission.ground_z)
     table = view_table(c)
     seen = lambda p: set(table.cells_seen(p[1:]).tolist()) - {-1}  # noqa: E731
     assert seen(expand_items(items, frame, c.start_pose)) == seen(poses)
@@ -367,7 +385,7 @@ def test_judged_cities(tmp_path, path, origin):
         done = export_route_mission(c, poses, tmp_path / f"m{SUFFIX[fmt]}", fmt, frame)
         assert done.route_report.ok and all(r.ok for r in done.file_reports)
         assert done.route_report.safety_radius_m == 1.0
-        items = read_back(fmt, done.paths, frame, done.mission.home[2])
+        items = read_back(fmt, done.paths, frame, done.mission.ground_z)
         assert inspected(c, expand_items(items, frame, c.start_pose)) == want, fmt
     m = done.mission
     if "geojson" in path:

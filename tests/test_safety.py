@@ -91,6 +91,18 @@ def test_limits_are_checked(kw, option):
         SafetyLimits(**kw)
 
 
+def test_altitude_limits_count_from_the_ground_under_take_off():
+    """A route flown at voxel centre z = 1.5 m from take-off ground z = 0 is 1.5 m up: it passes a 1.5 m
+    minimum altitude and fails a 1.6 m one, naming the altitude."""
+    c = city([BOX])
+    poses = np.array([(0, 0, 0, 0), (0, 0, 1, 0)] + [(i, 0, 1, 0) for i in range(1, 6)])
+    assert check_route(c, poses, SafetyLimits(min_altitude_m=1.5)).ok
+    low = check_route(c, poses, SafetyLimits(min_altitude_m=1.6))
+    assert not low.ok and "flies at 1.50 m above take-off" in low.problems[0]
+    high = check_route(c, poses, SafetyLimits(min_altitude_m=0, max_altitude_m=1.4))
+    assert "climbs to 1.50 m above take-off" in high.problems[0]
+
+
 def district():
     return city([BOX, {"footprint": [[26.3, 6.2], [33.6, 6.2], [33.6, 21.7], [26.3, 21.7]], "height": 9}],
                 size=(42, 30, 14))

@@ -46,9 +46,9 @@ class Args:
     position_error: float = SafetyLimits.position_error_m
     """Position error to allow for, m (safety radius = drone radius + position error)."""
     min_altitude: float = SafetyLimits.min_altitude_m
-    """Lowest altitude above take-off, m (the take-off column is exempt)."""
+    """Lowest altitude above the ground under take-off, m (the take-off column is exempt)."""
     max_altitude: float = SafetyLimits.max_altitude_m
-    """Highest altitude above take-off, m."""
+    """Highest altitude above the ground under take-off, m."""
     speed: float = SafetyLimits.speed_m_s
     """Cruise speed, m/s."""
     max_speed: float = SafetyLimits.max_speed_m_s
