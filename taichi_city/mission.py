@@ -75,6 +75,9 @@ class Item:
     """What the item comes from ("route step 57", "transit"), for the safety messages."""
     turn_deg: float = 0.0
     """CONDITION_YAW: the turn the route makes here (90 or 180 degrees), for the flight time."""
+    settle: bool = False
+    """A second waypoint at the previous one's position that holds while the turn (and photo) before it
+    runs: ArduPilot executes the commands after a waypoint while flying on to the next one."""
 
 
 @dataclass
@@ -85,7 +88,13 @@ class MissionFile:
 
     @property
     def waypoints(self) -> int:
+        """Positional items (what a file's waypoint limit counts), holds after turns included."""
         return sum(it.command in POSITIONAL for it in self.items)
+
+    @property
+    def holds(self) -> int:
+        """Waypoints that repeat the previous one's position to hold during a turn on the spot."""
+        return sum(it.settle for it in self.items)
 
 
 @dataclass
@@ -109,6 +118,15 @@ class Mission:
     def waypoints(self) -> int:
         return sum(f.waypoints for f in self.files)
 
+    @property
+    def holds(self) -> int:
+        return sum(f.holds for f in self.files)
+
+    @property
+    def places(self) -> int:
+        """Waypoints at distinct places (the holds after turns on the spot not counted twice)."""
+        return self.waypoints - self.holds
+
     def per_km(self, n: int) -> float:
         return n / (self.route_length_m / 1000.0) if self.route_length_m else math.inf
 
@@ -121,9 +139,11 @@ class Mission:
         return float(lon), float(lat)
 
     def summary(self) -> str:
-        return (f"{len(self.files)} file(s), {self.waypoints:,} waypoints ({self.per_km(self.waypoints):,.1f} per km) "
+        return (f"{len(self.files)} file(s), {self.waypoints:,} waypoints ({self.per_km(self.waypoints):,.1f} per km; "
+                f"{self.places:,} places, {self.per_km(self.places):,.1f} per km, + {self.holds:,} holds after turns) "
                 f"for {self.lattice_poses:,} lattice poses ({self.per_km(self.lattice_poses):,.1f} per km, "
-                f"{self.lattice_poses / max(self.waypoints, 1):.1f}x fewer), {self.photo_points:,} photo points, "
+                f"{self.lattice_poses / max(self.waypoints, 1):.1f}x fewer waypoints, "
+                f"{self.lattice_poses / max(self.places, 1):.1f}x fewer places), {self.photo_points:,} photo points, "
                 f"route {self.route_length_m:,.0f} m")
 
 
@@ -496,6 +516,21 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
     compass = lambda phi: float(frame.compass_heading_deg(phi))  # noqa: E731
     hold = limits.photo_stop_s
 
+    def settle(items: list[Item], xyz, hdg: float, turn_deg: float | None = None) -> None:
+        """After a turn on the spot at `xyz` (and its photos): a second waypoint there holding, in whole
+        seconds, at least the turn at the yaw rate plus a photo stop per photo, so they happen at `xyz`."""
+        run = []
+        for it in reversed(items):
+            if it.command in POSITIONAL:
+                break
+            run.append(it)
+        if not any(it.command == CONDITION_YAW for it in run):
+            return
+        turn = sum(it.turn_deg for it in run if it.command == CONDITION_YAW) if turn_deg is None else turn_deg
+        seconds = turn / limits.yaw_rate_deg_s + hold * sum(it.command == IMAGE_START_CAPTURE for it in run)
+        items.append(Item(NAV_WAYPOINT, tuple(float(c) for c in xyz), (math.ceil(seconds - 1e-9), acceptance_m, 0, hdg),
+                          "hold for the turn", settle=True))
+
     def on_spot(g: list[_Stop], skip_first_move: bool) -> tuple[list[Item], list]:
         """Items after arriving at group `g`: its turns on the spot and photos (and their photo points)."""
         items, photos = [], []
@@ -531,6 +566,7 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
                 extra, ph = on_spot(groups[1], False)
                 items += extra
                 photos += ph
+            settle(items, items[0].xyz, heading(top[-1].yaw))
             gi = 2 if climb else 1
             last = (top[-1].xyz, top[-1].yaw, top[-1].trigger_m)
             leg_photos = top[-1].leg_photos
@@ -541,8 +577,9 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
             items += [Item(NAV_WAYPOINT, (xyz[0], xyz[1], transit_z), (0, acceptance_m, 0, heading(yaw)), "transit"),
                       Item(NAV_WAYPOINT, tuple(xyz), (hold, acceptance_m, 0, heading(yaw)), "transit"),
                       Item(CONDITION_YAW, None, (heading(yaw), limits.yaw_rate_deg_s, 0, 0), "transit", 0.0)]
+            settle(items, xyz, heading(yaw), 180.0)  # from wherever the transit left the nose
         budget = max_waypoints - 2  # the climb and the return above the take-off point
-        while gi < len(groups) and sum(it.command in POSITIONAL for it in items) < budget:
+        while gi < len(groups) and sum(it.command in POSITIONAL for it in items) + 3 <= budget:  # 3: a group's most
             g = groups[gi]
             xyz, yaw, trig = last
             label = f"route step {g[0].row}"
@@ -550,6 +587,7 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
             if face is not None:  # turn to the wall, fly along it
                 items.append(Item(CONDITION_YAW, None, (compass(face), limits.yaw_rate_deg_s, 0, 0), label,
                                   abs((face - 90.0 * yaw + 180.0) % 360.0 - 180.0)))
+                settle(items, xyz, compass(face))
             if trig:
                 items.append(Item(DO_SET_CAM_TRIGG_DIST, None, (trig, 0, 1, 0), label))
                 photos += [(xyz_p, compass(phi), row) for xyz_p, phi, row in leg_photos]
@@ -562,6 +600,7 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
             extra, ph = on_spot(g, False)
             items += extra
             photos += ph
+            settle(items, g[-1].xyz, heading(g[-1].yaw))
             last = (g[-1].xyz, g[-1].yaw, g[-1].trigger_m)
             leg_photos = g[-1].leg_photos
             gi += 1
@@ -584,7 +623,7 @@ def mission_path(mission: Mission, f: MissionFile) -> tuple[np.ndarray, list[str
     home = np.array(mission.home)
     pts, labels, exempt = [home], [], []
     for n, it in enumerate(f.items):
-        if it.command in POSITIONAL:
+        if it.command in POSITIONAL and not it.settle:  # a hold where the drone is adds no segment
             pts.append(np.array(it.xyz))
             labels.append(f"item {n + 1} ({it.label})")
             exempt.append(it.command == NAV_TAKEOFF)
@@ -766,6 +805,8 @@ def _litchi(mission: Mission, f: MissionFile, gimbal_pitch_deg: float) -> str:
     Altitudes above take-off (altitudemode 0); Litchi flies home itself after the last row."""
     rows: list[dict] = []
     for it in f.items:
+        if it.settle:  # Litchi runs a waypoint's actions before it flies on
+            continue
         if it.command in POSITIONAL:
             lat, lon, alt = _geo(mission, it)
             rows.append({"lat": lat, "lon": lon, "alt": alt, "heading": it.params[3], "actions": [], "dist": -1})
@@ -845,6 +886,8 @@ def expand_items(items, frame: LocalFrame, start_pose: tuple[int, int, int, int]
     for command, xyz, params in items:
         if command in POSITIONAL:
             target = tuple(int(round(c - 0.5)) for c in xyz)
+            if target == (i, j, k):  # a hold where the drone is (after a turn on the spot)
+                continue
             if command == NAV_WAYPOINT and not on_lattice(frame, params[3]) and target[2] == k:
                 poses = facing_leg_poses((i, j, k, yaw), target[:2], facing_pair(local_angle(frame, params[3])))
                 out += poses

@@ -167,9 +167,9 @@ def test_straight_moves_merge_into_legs():
     m = build_mission(c, np.array(poses), city_frame(c), facing_legs=False)
     items = m.files[0].items
     nav = [it for it in items if it.command in (NAV_TAKEOFF, NAV_WAYPOINT)]
-    # take-off (the climb), 2 legs, the climb to the transit altitude and the return above take-off
-    assert [it.command for it in nav] == [NAV_TAKEOFF, NAV_WAYPOINT, NAV_WAYPOINT, NAV_WAYPOINT, NAV_WAYPOINT]
-    assert nav[0].xyz == (0.5, 0.5, 2.5) and nav[1].xyz == (10.5, 0.5, 2.5) and nav[2].xyz == (10.5, 5.5, 2.5)
+    # take-off (the climb), a leg, the hold for the turn, a leg, the climb to the transit altitude and the return
+    assert [it.command for it in nav] == [NAV_TAKEOFF] + [NAV_WAYPOINT] * 5
+    assert nav[0].xyz == (0.5, 0.5, 2.5) and nav[1].xyz == (10.5, 0.5, 2.5) and nav[3].xyz == (10.5, 5.5, 2.5)
     yaw = [it for it in items if it.command == CONDITION_YAW]
     assert len(yaw) == 1 and yaw[0].params[0] == pytest.approx(0.0) and yaw[0].params[2] == -1  # a left turn
     assert items[-1].command == NAV_RETURN_TO_LAUNCH
@@ -193,6 +193,33 @@ def test_altitudes_are_above_the_ground_under_take_off(tmp_path, fmt):
     items = read_back(fmt, done.paths, city_frame(c), 0.0)  # altitudes as written, plus 0
     legs = [it for it in items if it[0] in (NAV_TAKEOFF, NAV_WAYPOINT) and abs(it[1][0] - 7.5) < 0.01]
     assert legs and all(it[1][2] == pytest.approx(1.5, abs=1e-3) for it in legs if it[1][2] < 5)
+
+
+def test_turns_on_the_spot_hold_at_the_waypoint():
+    """ArduPilot runs the commands after waypoint A while flying to B: a turn (and its photo) at A is followed
+    by a second waypoint at A holding at least the turn at the yaw rate, so the photo is taken at A facing
+    the wall, before the leg to B."""
+    c = city_from_dict(OPEN)
+    poses = [(0, 0, 0, 0), (0, 0, 1, 0)] + [(i, 0, 1, 0) for i in range(1, 6)] + [(5, 0, 1, 3), (5, 0, 1, 2)]
+    poses += [(i, 0, 1, 2) for i in range(4, 1, -1)]
+    limits = SafetyLimits(yaw_rate_deg_s=30.0, photo_stop_s=2.0)
+    m = build_mission(c, np.array(poses), city_frame(c), limits, facing_legs=False)
+    items = m.files[0].items
+    k = next(n for n, it in enumerate(items) if it.command == CONDITION_YAW)
+    a = items[k - 1]
+    assert a.command == NAV_WAYPOINT and a.xyz == (5.5, 0.5, 1.5)
+    after = items[k:]
+    n = next(q for q, it in enumerate(after) if it.command in (NAV_WAYPOINT, NAV_TAKEOFF))
+    hold = after[n]
+    assert all(it.command in (CONDITION_YAW, IMAGE_START_CAPTURE) for it in after[:n])
+    assert hold.xyz == a.xyz and hold.settle and hold.params[3] == pytest.approx(270.0)  # facing west
+    turn = sum(it.turn_deg for it in after[:n] if it.command == CONDITION_YAW)
+    shots = sum(it.command == IMAGE_START_CAPTURE for it in after[:n])
+    assert turn == 180 and hold.params[0] >= turn / 30.0 + 2.0 * shots
+    b = next(it for it in after[n + 1:] if it.command == NAV_WAYPOINT)
+    assert b.xyz == (2.5, 0.5, 1.5)
+    expanded = expand_items([(i.command, i.xyz, i.params) for i in items], m.frame, c.start_pose)
+    assert np.array_equal(expanded[:len(poses)], np.array(poses))
 
 
 def test_line_cells_follow_the_line():
@@ -240,7 +267,9 @@ def test_formats_read_back_and_re_expand_to_the_same_cells(town, tmp_path, fmt):
         elif fmt == "kml":
             coords, photos = read[0], read[1]
             assert len(photos) == len(f.photos)
-            assert len(coords) == sum(it[0] in (NAV_TAKEOFF, NAV_WAYPOINT) for it in its) + 2  # + home, landing
+            nav = [it[1] for it in its if it[0] in (NAV_TAKEOFF, NAV_WAYPOINT)]
+            moves = 1 + sum(not np.allclose(a, b, atol=1e-3) for a, b in zip(nav[:-1], nav[1:]))  # holds: no point
+            assert len(coords) == moves + 2  # + home, landing
         else:
             rows = read[0]
             assert list(rows[0])[:8] == ["latitude", "longitude", "altitude(m)", "heading(deg)", "curvesize(m)",
@@ -274,8 +303,9 @@ def test_mission_structure_and_limits(town):
     c, poses = town
     m = build_mission(c, poses, city_frame(c), max_waypoints=40)
     assert sum(len(f.photos) for f in m.files) == m.photo_points  # every first sighting has its photo
-    one = build_mission(c, poses, city_frame(c))  # one file: no transits between files
-    assert len(one.files) == 1 and one.per_km(one.waypoints) * 5 <= one.per_km(one.lattice_poses)
+    one = build_mission(c, poses, city_frame(c), max_waypoints=400)  # one file: no transits between files
+    assert len(one.files) == 1 and one.per_km(one.places) * 5 <= one.per_km(one.lattice_poses)
+    assert one.holds == sum(it.settle for it in one.files[0].items) > 0
     facing = [it for f in m.files for it in f.items
               if it.command == NAV_WAYPOINT and not on_lattice(m.frame, it.params[3])]
     assert facing, "the turned tower is flown with legs along its walls"
@@ -360,7 +390,7 @@ def test_plan_route_writes_a_mission(files):
                "--min-altitude", "1", "--mission", "kml", "--origin", "8.5417", "47.3769", "--no-export",
                "--no-env-replay")
     assert run.returncode == 0, run.stderr
-    assert (out / "mission.kml").exists() and "mission:" in run.stdout
+    assert list(out.glob("mission*.kml")) and "mission:" in run.stdout  # numbered past 200 waypoints
     summary = json.loads((out / "summary.json").read_text())
     assert summary["safety_radius_m"] == 1.0 and summary["sweep_standoff_voxels"] == 1
     refused = tool("plan_route.py", "--city", files / "town.json", "--out", files / "plan_paper", "--mission", "plan",
@@ -389,7 +419,7 @@ def test_judged_cities(tmp_path, path, origin):
         assert inspected(c, expand_items(items, frame, c.start_pose)) == want, fmt
     m = done.mission
     if "geojson" in path:
-        assert m.per_km(m.waypoints) * 5 <= m.per_km(m.lattice_poses)
+        assert m.per_km(m.places) * 5 <= m.per_km(m.lattice_poses)
 
 
 def test_ppo_evaluation_writes_missions_or_says_why(tmp_path):
