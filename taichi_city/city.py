@@ -448,6 +448,13 @@ def city_from_dict(data: Any, source: str = "<city>") -> City:
                    f"by building {i}")
     table = _BoxTable(tuple(buildings))
     table.check_separation(v)
+    if "origin_lonlat" in data:  # two finite numbers inside WGS84 (geo.check_lonlat's rule)
+        from .geo import GeoError, check_lonlat
+
+        try:
+            check_lonlat(*v.number_vector("origin_lonlat", data["origin_lonlat"], 2))
+        except GeoError as e:
+            v.fail("origin_lonlat", f"{e} (longitude, latitude of the field corner (0, 0))")
     extra = {k: data[k] for k in OPTIONAL_TOP_KEYS - {"start_yaw_deg"} if k in data}
     city = City(name, size, cell, start, int(yaw) % 360, tuple(buildings), extra)
     owner = table.owner_of(city.start_voxel)

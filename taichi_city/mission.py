@@ -919,7 +919,11 @@ def city_frame(city: City, origin_lonlat: tuple[float, float] | None = None, rot
     if origin is None:
         raise MissionError(f"city {city.name!r} has no origin_lonlat (a generated city): give --origin LON LAT, "
                            "the longitude and latitude of its field corner (0, 0)")
-    return LocalFrame(tuple(origin), rotation_deg)
+    what = "--origin" if origin_lonlat is not None else f"city {city.name!r} origin_lonlat"
+    if isinstance(origin, (str, bytes, dict)) or not hasattr(origin, "__len__") or len(origin) != 2:
+        raise MissionError(f"{what} must be two numbers (longitude, latitude), got {origin!r}")
+    lon, lat = origin
+    return LocalFrame((lon, lat), rotation_deg)
 
 
 @dataclass

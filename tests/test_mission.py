@@ -375,6 +375,38 @@ def test_export_cli_refusals_are_one_line(files, city, route, extra, status, mes
     assert message in run.stderr.strip().splitlines()[-1], run.stderr
 
 
+@pytest.mark.parametrize("origin, message", [([1, 2, 3], "must be a list of 2 numbers, got [1, 2, 3]"),
+                                             ({"a": 1}, "must be a list of 2 numbers"), ("abc", "got 'abc'"),
+                                             ([200, 10], "is outside WGS84"), ([8.5, "47"], "must hold numbers")])
+def test_city_origin_is_validated_on_loading(tmp_path, origin, message):
+    from taichi_city.city import CityError
+
+    path = tmp_path / "bad_origin.json"
+    path.write_text(json.dumps(dict(TOWN, origin_lonlat=origin)))
+    with pytest.raises(CityError, match=r"bad_origin\.json: origin_lonlat: ") as e:
+        load_city(path)
+    assert message in str(e.value) and "\n" not in str(e.value)
+
+
+def test_city_frame_unpacks_the_origin():
+    from taichi_city.mission import MissionError
+
+    c = city_from_dict(TOWN)
+    assert city_frame(c).lon0 == TOWN["origin_lonlat"][0] and city_frame(c, (9.0, 47.0)).lat0 == 47.0
+    with pytest.raises(MissionError, match=r"--origin must be two numbers \(longitude, latitude\), got \(1, 2, 3\)"):
+        city_frame(c, (1, 2, 3))
+
+
+def test_export_cli_says_which_city_field_is_bad(files):
+    bad = dict(json.loads((files / "town.json").read_text()), origin_lonlat={"a": 1})
+    (files / "bad_origin.json").write_text(json.dumps(bad))
+    run = tool("export_mission.py", "--city", files / "bad_origin.json", "--route", files / "route.csv", "--format",
+               "plan", "--out", files / "bad.plan")
+    assert run.returncode == 2 and "Traceback" not in run.stderr
+    last = run.stderr.strip().splitlines()
+    assert len(last) == 1 and "bad_origin.json: origin_lonlat: must be a list of 2 numbers" in last[0]
+
+
 def test_export_cli_writes_numbered_files(files):
     run = tool("export_mission.py", "--city", files / "town.json", "--route", files / "route.csv", "--format", "litchi",
                "--out", files / "litchi" / "town.csv", "--max-waypoints", "30")
