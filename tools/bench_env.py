@@ -8,7 +8,7 @@ resets are part of the figure, and they stay in the open corner of the field) an
 flies the classical planner's route, each from a different point of it: near walls, inspecting on most
 steps). For each env count it prints the legacy step (`InspectionEnv.legacy`: every ray marched for every
 observation) beside the current one, measured in the same run and interleaved window by window (best of
-`--repeats`), because a shared host's speed drifts. The profile times the step with one part at a time
+`--repeats`, every variant over the same steps), because a shared host's speed drifts. The profile times the step with one part at a time
 replaced by a stand-in that does nothing (`InspectionEnv.profile_off`) and reports the time saved, so a
 part's cost includes what it causes (no inspection: no target search either); the rest is what no part
 covers (kernel launch, moves, rewards, dones, outputs).
@@ -38,7 +38,7 @@ class Args:
     envs: tuple[int, ...] = (1, 256, 4096, 16384)
     """env counts, one row each"""
     seconds: float = 2.0
-    """timing window per measurement"""
+    """about how long each timing window lasts (a fixed step count, the same for every variant)"""
     repeats: int = 2
     """windows per figure, legacy and current interleaved; the best is reported"""
     workloads: tuple[Literal["random", "route"], ...] = WORKLOADS
@@ -93,18 +93,28 @@ class Workload:
         return torch.where(self.ptr >= 0, self.route[self.ptr.clamp(0, len(self.route) - 1)], self.stay)
 
 
-def timed(step: Callable[[], None], seconds: float, sync: Callable[[], None]) -> float:
-    """Steps per second of `step` over a window of `seconds` (after one untimed step)."""
-    step()
+def timed(step: Callable[[], None], n_steps: int, sync: Callable[[], None]) -> float:
+    """Steps per second of `step` over `n_steps` steps."""
     sync()
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
+    t0 = time.perf_counter()
+    for i in range(n_steps):
         step()
-        n += 1
-        if n % 32 == 0:
+        if i % 32 == 31:
             sync()
     sync()
-    return n / (time.perf_counter() - t0)
+    return n_steps / (time.perf_counter() - t0)
+
+
+def steps_for(step: Callable[[], None], seconds: float, sync: Callable[[], None]) -> tuple[int, int]:
+    """How many steps of `step` take about `seconds`, measured over a tenth of that after one step;
+    and how many steps that measurement took."""
+    step()
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds / 10:
+        step()
+        n += 1
+    sync()
+    return max(1, round(n * seconds / (time.perf_counter() - t0))), n + 1
 
 
 def make_env(city: City, num_envs: int, cfg: EnvConfig, device: str, order, legacy=False, off=frozenset()):
@@ -152,13 +162,23 @@ def main(args: Args) -> int:
     ref = ReferenceEnv(city, args.reference_envs, cfg)
     ref_actions = np.random.default_rng(0).integers(0, 8, (64, args.reference_envs))
     steps = iter(range(1 << 62))
-    ref_sps = timed(lambda: ref.step(ref_actions[next(steps) % 64]), args.seconds, lambda: None) * args.reference_envs
+    ref_step = lambda: ref.step(ref_actions[next(steps) % 64])  # noqa: E731
+    ref_sps = timed(ref_step, steps_for(ref_step, args.seconds, lambda: None)[0], lambda: None) * args.reference_envs
     print(f"city {city.name}: {len(city.buildings)} buildings, {city.cells.n:,} cells, field {city.size}, "
           f"{cfg.n_rays} rays of {cfg.ray_range:g} m, device {args.device}, torch threads {torch.get_num_threads()}")
     print(f"numpy reference ({args.reference_envs} envs, random actions): {ref_sps:,.0f} env-steps/s")
 
-    def sps(env, work: Workload) -> float:
-        return timed(lambda: env.step(work.next()), args.seconds, sync) * env.num_envs
+    def sps(env, work: Workload, n_steps: int) -> float:
+        return timed(lambda: env.step(work.next()), n_steps, sync) * env.num_envs
+
+    def window(env, work: Workload, others: list) -> int:
+        """Steps per window, measured on `env`; each of `others` (env, workload) flies as many steps, so
+        every variant is timed over the same steps (drones flying a route at the same points of it)."""
+        n_steps, done = steps_for(lambda: env.step(work.next()), args.seconds, sync)
+        for other, w in others:
+            for _ in range(done):
+                other.step(w.next())
+        return n_steps
 
     print(f"\n{'workload':>8} | {'envs':>6} | {'legacy steps/s':>14} | {'current steps/s':>15} | {'ratio':>5} | "
           f"{'x reference':>11} | {'memory/env':>10}")
@@ -168,9 +188,10 @@ def main(args: Args) -> int:
             old, new = (make_env(city, n, cfg, args.device, orders[kind], legacy=legacy) for legacy in (True, False))
             w_old, w_new = Workload(kind, old, route, args.warmup_steps), Workload(kind, new, route, args.warmup_steps)
             best_old = best_new = 0.0
+            n_steps = window(new, w_new, [(old, w_old)])
             for _ in range(args.repeats):
-                best_old = max(best_old, sps(old, w_old))
-                best_new = max(best_new, sps(new, w_new))
+                best_old = max(best_old, sps(old, w_old, n_steps))
+                best_new = max(best_new, sps(new, w_new, n_steps))
             print(f"{kind:>8} | {n:>6} | {best_old:>14,.0f} | {best_new:>15,.0f} | {best_new / best_old:>4.2f}x | "
                   f"{best_new / ref_sps:>10,.0f}x | {memory_per_env_bytes(new) / 1024:>7.1f} KB")
 
@@ -183,9 +204,10 @@ def main(args: Args) -> int:
                     for part in (None, *PROFILE_PARTS)}
             works = {part: Workload(kind, env, route, args.warmup_steps) for part, env in envs.items()}
             ms = {part: 0.0 for part in envs}
+            n_steps = window(envs[None], works[None], [(envs[p], works[p]) for p in PROFILE_PARTS])
             for _ in range(args.repeats):
                 for part, env in envs.items():
-                    ms[part] = max(ms[part], sps(env, works[part]) / n)
+                    ms[part] = max(ms[part], sps(env, works[part], n_steps) / n)
             ms = {part: 1e3 / best for part, best in ms.items()}
             full = ms[None]
             saved = {part: full - ms[part] for part in PROFILE_PARTS}
