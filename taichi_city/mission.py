@@ -9,8 +9,11 @@ From lattice poses (`routes`) to a mission:
   each within `PARALLEL_TOL_DEG` of parallel to the wall and re-expanding to the cells the stretch saw.
 - Photo points: every pose that sees a facade cell first (the env's rule with every cell in view
   counting) takes one photo facing that wall. A photo at a waypoint is IMAGE_START_CAPTURE; photos
-  inside a leg are a distance-triggered capture (DO_SET_CAM_TRIGG_DIST with the greatest common spacing
-  of the leg's photo points from its start, switched off at its end).
+  inside a leg evenly spaced from the leg's start are a distance trigger (DO_SET_CAM_TRIGG_DIST at that
+  spacing, param 3 = 0 so it does not shoot at the start, switched off at the leg's end) when it shoots
+  exactly those points (its last shot may be the end's photo); irregularly spaced ones a waypoint and a
+  capture each. A turn on the spot is followed by a second waypoint at the same place that holds for the
+  turn (ArduPilot runs the commands after a waypoint while flying to the next).
 - Files: at most `max_waypoints` positional items each (numbered files); every file takes off at the
   take-off point (the route's first pose), flies to where the previous file stopped at a transit
   altitude above every roof, flies its part, climbs, returns above the take-off point and lands (RTL).
@@ -85,6 +88,9 @@ class MissionFile:
     items: list[Item]
     photos: list[tuple[tuple[float, float, float], float, int]]
     """Photo points: local position, compass heading, route step."""
+    images: int = 0
+    """Images the file takes: a capture each, and every shot of its distance triggers (those past a leg's
+    last photo point included)."""
 
     @property
     def waypoints(self) -> int:
@@ -123,6 +129,10 @@ class Mission:
         return sum(f.holds for f in self.files)
 
     @property
+    def images(self) -> int:
+        return sum(f.images for f in self.files)
+
+    @property
     def places(self) -> int:
         """Waypoints at distinct places (the holds after turns on the spot not counted twice)."""
         return self.waypoints - self.holds
@@ -143,7 +153,8 @@ class Mission:
                 f"{self.places:,} places, {self.per_km(self.places):,.1f} per km, + {self.holds:,} holds after turns) "
                 f"for {self.lattice_poses:,} lattice poses ({self.per_km(self.lattice_poses):,.1f} per km, "
                 f"{self.lattice_poses / max(self.waypoints, 1):.1f}x fewer waypoints, "
-                f"{self.lattice_poses / max(self.places, 1):.1f}x fewer places), {self.photo_points:,} photo points, "
+                f"{self.lattice_poses / max(self.places, 1):.1f}x fewer places), {self.photo_points:,} photo points "
+                f"({self.images:,} images), "
                 f"route {self.route_length_m:,.0f} m")
 
 
@@ -405,6 +416,8 @@ class _Stop:
     """Distance trigger on the leg that leaves this stop (0: none)."""
     leg_photos: list = field(default_factory=list)
     """Photo points inside the leg that leaves this stop: (local xyz, local facing angle, route row)."""
+    by_trigger: bool = False
+    """This stop's photo is the last shot of the distance trigger on the leg arriving here (no capture)."""
 
 
 def _stops(poses: np.ndarray, photo: np.ndarray, facing: dict[int, tuple] | None = None) -> list[_Stop]:
@@ -456,16 +469,30 @@ def _stops(poses: np.ndarray, photo: np.ndarray, facing: dict[int, tuple] | None
             add(e, int(p[e, 3]), 1 if diff == 1 else -1, False)
         u = e
     lattice(u, len(p) - 1)
-    for k in range(len(stops) - 1):  # distance triggers for photos inside lattice legs
-        a, ka, kb = stops[k], at[k], at[k + 1]
-        if stops[k + 1].facing_deg is not None or k + 1 in diagonal:
+    out = []
+    for k in range(len(stops)):  # photos inside lattice legs: a distance trigger, or a stop each
+        out.append(stops[k])
+        if k + 1 == len(stops) or stops[k + 1].facing_deg is not None or k + 1 in diagonal:
             continue
+        a, ka, kb = stops[k], at[k], at[k + 1]
         inner = [q for q in range(ka + 1, kb) if ph[q]]
-        if inner:
-            offsets = [int(np.abs(p[q, :3] - p[ka, :3]).sum()) for q in inner]
-            a.trigger_m = float(math.gcd(*offsets))
+        if not inner:
+            continue
+        offsets = [int(np.abs(p[q, :3] - p[ka, :3]).sum()) for q in inner]
+        step, length = math.gcd(*offsets), int(np.abs(p[kb, :3] - p[ka, :3]).sum())
+        end = stops[k + 1]
+        # the trigger shoots every `step` metres from the leg's start (not at it) until it is switched off at
+        # the leg's end: every photo point when they are evenly spaced from `step` on, and past the last one
+        # a shot per `step` up to the end (the end's photo when it falls there, else images in excess)
+        even = offsets == [step * (q + 1) for q in range(len(offsets))]
+        at_end = (length - offsets[-1]) % step == 0 and end.photo and not end.turn
+        if even:
+            a.trigger_m = float(step)
             a.leg_photos = [(tuple(p[q, :3] + 0.5), 90.0 * int(p[q, 3]), int(idx[q])) for q in inner]
-    return stops
+            end.by_trigger = at_end
+        else:  # irregular spacing: a waypoint and one capture per photo point
+            out += [_Stop(int(idx[q]), p[q, :3] + 0.5, int(p[q, 3]), 0, True) for q in inner]
+    return out
 
 
 def _groups(stops: list[_Stop]) -> list[list[_Stop]]:
@@ -541,7 +568,8 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
                 items.append(Item(CONDITION_YAW, None, (heading(s.yaw), limits.yaw_rate_deg_s, direction, 0), label,
                                   90.0 * abs(s.turn)))
             if s.photo and not (n == 0 and skip_first_move):
-                items.append(Item(IMAGE_START_CAPTURE, None, (0, 0, 1, 0), label))
+                if not s.by_trigger:
+                    items.append(Item(IMAGE_START_CAPTURE, None, (0, 0, 1, 0), label))
                 photos.append((tuple(s.xyz), heading(s.yaw), s.row))
         return items, photos
 
@@ -551,6 +579,7 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
     while gi < len(groups) or first_file:
         items: list[Item] = [Item(DO_CHANGE_SPEED, None, (1, limits.speed_m_s, -1, 0), "speed")]
         photos: list = []
+        images = 0
         if first_file:
             g0 = groups[0]
             nxt = groups[1][0].xyz if len(groups) > 1 else None
@@ -589,8 +618,9 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
                                   abs((face - 90.0 * yaw + 180.0) % 360.0 - 180.0)))
                 settle(items, xyz, compass(face))
             if trig:
-                items.append(Item(DO_SET_CAM_TRIGG_DIST, None, (trig, 0, 1, 0), label))
+                items.append(Item(DO_SET_CAM_TRIGG_DIST, None, (trig, 0, 0, 0), label))  # param 3 = 0: no shot now
                 photos += [(xyz_p, compass(phi), row) for xyz_p, phi, row in leg_photos]
+                images += math.floor(float(np.linalg.norm(np.asarray(g[0].xyz) - np.asarray(xyz))) / trig + 1e-6)
             has_action = any(s.turn or s.photo for s in g)
             items.append(Item(NAV_WAYPOINT, tuple(g[0].xyz), (hold if has_action else 0, acceptance_m, 0,
                                                               compass(face) if face is not None else heading(g[0].yaw)),
@@ -608,7 +638,8 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
         items += [Item(NAV_WAYPOINT, (xyz[0], xyz[1], transit_z), (0, acceptance_m, 0, heading(yaw)), "return"),
                   Item(NAV_WAYPOINT, (home[0], home[1], transit_z), (0, acceptance_m, 0, heading(yaw)), "return"),
                   Item(NAV_RETURN_TO_LAUNCH, None, (0, 0, 0, 0), "return")]
-        files.append(MissionFile(items, photos))
+        images += sum(it.command == IMAGE_START_CAPTURE for it in items)
+        files.append(MissionFile(items, photos, images))
     length = float(np.abs(np.diff(poses[:, :3], axis=0)).sum())
     n_photos = int(photo.sum())
     return Mission(frame, home, ground_z, files, limits, city.size, len(poses), length, transit_z, n_photos)

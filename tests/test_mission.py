@@ -16,7 +16,7 @@ import pytest
 from taichi_city.city import city_from_dict, load_city
 from taichi_city.config import EnvConfig
 from taichi_city.geo import LocalFrame
-from taichi_city.mission import (CONDITION_YAW, DO_CHANGE_SPEED, FORMATS, IMAGE_START_CAPTURE, NAV_RETURN_TO_LAUNCH,
+from taichi_city.mission import (CONDITION_YAW, DO_CHANGE_SPEED, DO_SET_CAM_TRIGG_DIST, FORMATS, IMAGE_START_CAPTURE, NAV_RETURN_TO_LAUNCH,
                                  NAV_TAKEOFF, NAV_WAYPOINT, PARALLEL_TOL_DEG, SUFFIX, build_mission, city_frame,
                                  check_mission, expand_items, export_route_mission, line_cells, on_lattice, wall_angle)
 from taichi_city.planners import PlanInput, plan_route
@@ -220,6 +220,51 @@ def test_turns_on_the_spot_hold_at_the_waypoint():
     assert b.xyz == (2.5, 0.5, 1.5)
     expanded = expand_items([(i.command, i.xyz, i.params) for i in items], m.frame, c.start_pose)
     assert np.array_equal(expanded[:len(poses)], np.array(poses))
+
+
+def shots(f):
+    """Images a mission file takes: one per capture, and per distance trigger one every `d` metres from the
+    leg's start (not at it: param 3 = 0) until it is switched off at the next waypoint."""
+    n, here = 0, None
+    for q, it in enumerate(f.items):
+        if it.command in (NAV_WAYPOINT, NAV_TAKEOFF):
+            here = np.array(it.xyz)
+        elif it.command == IMAGE_START_CAPTURE:
+            n += 1
+        elif it.command == DO_SET_CAM_TRIGG_DIST and it.params[0] > 0:
+            assert it.params[2] == 0  # no shot at the leg's start
+            nxt = next(b for b in f.items[q + 1:] if b.command == NAV_WAYPOINT)
+            n += int(math.floor(np.linalg.norm(np.array(nxt.xyz) - here) / it.params[0] + 1e-6))
+    return n
+
+
+def test_distance_triggers_shoot_exactly_the_photo_points(town):
+    c, poses = town
+    m = build_mission(c, poses, city_frame(c), max_waypoints=60)
+    assert [shots(f) for f in m.files] == [f.images for f in m.files]
+    assert m.photo_points == sum(len(f.photos) for f in m.files) <= m.images
+    assert any(it.command == DO_SET_CAM_TRIGG_DIST for f in m.files for it in f.items)
+
+
+@pytest.mark.parametrize("rows, end_photo, trigger, stops", [
+    ([2, 4, 6, 8], False, 2.0, 0),  # even: a trigger
+    ([2, 4, 6, 8], True, 2.0, 0),  # even, the next shot at the end takes the end's photo
+    ([2, 3, 7], False, 0.0, 3),  # irregular: a stop and a capture per photo point
+    ([4, 6], False, 0.0, 2)])  # gcd 2 but not from the start: a stop each
+def test_irregular_photo_spacing_gets_a_capture_each(rows, end_photo, trigger, stops):
+    from taichi_city.mission import _stops
+
+    n = 10 if end_photo else 9
+    poses = np.array([(i, 5, 2, 1) for i in range(n + 1)] + [(n, 5, 2, 0)])
+    photo = np.zeros(len(poses), dtype=bool)
+    photo[rows] = True
+    photo[n] = end_photo
+    out = _stops(poses, photo)
+    assert out[0].trigger_m == trigger and len(out[0].leg_photos) == (len(rows) if trigger else 0)
+    extra = [s for s in out if s.photo and 0 < s.row < n]
+    assert len(extra) == stops and [s.row for s in extra] == (rows if stops else [])
+    end = next(s for s in out if s.row == n)
+    assert end.by_trigger == (end_photo and trigger > 0)
 
 
 def test_line_cells_follow_the_line():
