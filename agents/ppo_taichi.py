@@ -167,6 +167,10 @@ class Args:
     """longitude and latitude of the field's (0, 0) corner for --mission, when the city file has none"""
     force: bool = False
     """with --mission: write flights that fail the safety check too (their problems become notes)"""
+    safety_radius: float | None = None
+    """with --mission: the check's safety radius in m (default: drone radius 0.5 + position error 0.5)"""
+    min_altitude: float | None = None
+    """with --mission: the check's minimum altitude above the ground under take-off in m (default 1)"""
 
     # --- filled in after parsing
     world_size: int = 1
@@ -443,7 +447,8 @@ def main() -> None:
             evaluate(args.checkpoint, args.city, args.episodes, args.out, stochastic=args.stochastic, device=args.device,
                      steps_per_cell=args.steps_per_cell, building_order=args.building_order, export=args.export,
                      export_pictures=args.export_pictures, progress=args.progress, mission=args.mission,
-                     origin_lonlat=args.origin, force_mission=args.force)
+                     origin_lonlat=args.origin, force_mission=args.force,
+                     mission_safety_radius_m=args.safety_radius, mission_min_altitude_m=args.min_altitude)
         elif train(args, world, stages)["stop"] == "nan":
             sys.exit(1)
     except (CityError, CheckpointError, EvaluationError) as e:

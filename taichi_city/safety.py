@@ -16,7 +16,7 @@ The take-off climb and the landing descent in the take-off column are exempt fro
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import shapely
@@ -72,6 +72,17 @@ class SafetyLimits:
                                  ">= 0, speeds and rates > 0, the maximum altitude above the minimum)")
         if self.speed_m_s > self.max_speed_m_s:
             raise LimitError(f"--speed {self.speed_m_s:g} m/s is above --max-speed {self.max_speed_m_s:g} m/s")
+
+    @classmethod
+    def planned(cls, safety_radius_m: float | None = None, min_altitude_m: float | None = None) -> SafetyLimits:
+        """The defaults, or what a route was planned for (`--safety-radius`, `--min-altitude`): the radius as
+        the drone radius with no further position error."""
+        out = cls()
+        if safety_radius_m is not None:
+            out = replace(out, drone_radius_m=safety_radius_m, position_error_m=0.0)
+        if min_altitude_m is not None:
+            out = replace(out, min_altitude_m=min_altitude_m)
+        return out
 
     @property
     def safety_radius_m(self) -> float:

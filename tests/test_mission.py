@@ -515,3 +515,28 @@ def test_ppo_evaluation_writes_missions_or_says_why(tmp_path):
     (path,) = (tmp_path / "b").glob("mission_00*.kml")
     assert forced["episodes"][0]["mission"] == [path.name]
     assert "<LineString>" in path.read_text() or "LineString" in path.read_text()
+
+
+def test_evaluation_missions_take_the_limits_and_note_write_errors(town, tmp_path):
+    """write_missions (the PPO evaluation's --mission) checks with the limits it is given, and a file it cannot
+    write is a one-line note, not a traceback; bad limits name the PPO option."""
+    from types import SimpleNamespace
+
+    from taichi_city.rl.evaluation import EvaluationError, mission_limits, write_missions
+
+    c, poses = town
+    flights = SimpleNamespace(route=lambda e: poses)
+    eps = lambda: [{"success": True}]  # noqa: E731
+    ok, strict, blocked = eps(), eps(), eps()
+    write_missions(tmp_path / "a", c, flights, ok, "wpl", None, EnvConfig(), log=lambda *a: None,
+                   limits=mission_limits(1.0, 1.0))
+    assert ok[0]["mission"] == ["mission_00_01.waypoints", "mission_00_02.waypoints"]  # 200 a file
+    write_missions(tmp_path / "b", c, flights, strict, "wpl", None, EnvConfig(), log=lambda *a: None,
+                   limits=mission_limits(3.0, None))
+    assert strict[0]["mission"].startswith("not written: the route fails the safety check") and \
+        "safety radius 3.00 m" in strict[0]["mission"]
+    (tmp_path / "file").write_text("not a folder")
+    write_missions(tmp_path / "file", c, flights, blocked, "wpl", None, EnvConfig(), log=lambda *a: None)
+    assert blocked[0]["mission"].startswith("not written: cannot write") and "\n" not in blocked[0]["mission"]
+    with pytest.raises(EvaluationError, match="--safety-radius -1"):
+        mission_limits(-1.0)

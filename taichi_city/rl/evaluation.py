@@ -118,7 +118,8 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
              building_order: str | Path | list[int] | None = None, export: bool = True,
              export_pictures: bool = True, progress: bool = True, seed: int | None = None,
              mission: str | None = None, origin_lonlat: tuple[float, float] | None = None,
-             force_mission: bool = False, log=print) -> dict:
+             force_mission: bool = False, mission_safety_radius_m: float | None = None,
+             mission_min_altitude_m: float | None = None, log=print) -> dict:
     """Fly `episodes` drones with the checkpoint's policy over `city`; write route_XX.csv, summary.json
     and (with `export`) coverage_XX/ into `out`; return the summary. Taichi must be started.
 
@@ -126,7 +127,8 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
     `seed`: seeds torch first (the sampled actions), as `ppo_taichi.py --eval --seed` does; None leaves it.
     `mission`: also write each complete flight as a mission file of that format (plan, wpl, kml, litchi)
     through `taichi_city.mission` with its safety check; a flight that fails the check is noted in the
-    summary instead (the policy flies the paper's 0.5-2.5 m standoff, closer than the check allows).
+    summary instead (the policy flies the paper's 0.5-2.5 m standoff, closer than the check allows);
+    `mission_safety_radius_m` / `mission_min_altitude_m`: the check's limits (`SafetyLimits.planned`).
     Raises `CheckpointError` (checkpoint), `CityError` (city), `ManifestError` (order file) or
     `EvaluationError` (a checkpoint that does not fit the city).
     """
@@ -134,6 +136,7 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
 
     if seed is not None:
         torch.manual_seed(seed)
+    limits = mission_limits(mission_safety_radius_m, mission_min_altitude_m) if mission else None  # before flying
     agent, cfg = load_policy(checkpoint, device, steps_per_cell)
     city_obj = city if isinstance(city, City) else load_city(city)
     order = building_order if isinstance(building_order, list) or building_order is None else load_building_order(building_order)
@@ -173,7 +176,7 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
             for e in range(episodes)], title=f"PPO evaluation: {city_obj.name}")
 
     if mission:
-        write_missions(out_dir, city_obj, flights, eps, mission, origin_lonlat, cfg, force_mission, log)
+        write_missions(out_dir, city_obj, flights, eps, mission, origin_lonlat, cfg, force_mission, log, limits)
 
     ok = [ep for ep in eps if ep["success"]]
     summary = {
@@ -191,9 +194,21 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
     return summary
 
 
+def mission_limits(safety_radius_m: float | None = None, min_altitude_m: float | None = None):
+    """`SafetyLimits.planned` for the evaluation's missions; `EvaluationError` naming the option when invalid."""
+    from ..safety import LimitError, SafetyLimits
+
+    try:
+        return SafetyLimits.planned(safety_radius_m, min_altitude_m)
+    except LimitError as e:
+        raise EvaluationError(str(e).replace("--drone-radius", "--safety-radius")) from None
+
+
 def write_missions(out_dir: Path, city: City, flights: Flights, eps: list[dict], fmt: str,
-                   origin_lonlat: tuple[float, float] | None, cfg: EnvConfig, force: bool = False, log=print) -> None:
-    """Each complete flight as `mission_XX.<fmt>` (safety-checked); the outcome goes into `eps[e]["mission"]`."""
+                   origin_lonlat: tuple[float, float] | None, cfg: EnvConfig, force: bool = False, log=print,
+                   limits=None) -> None:
+    """Each complete flight as `mission_XX.<fmt>` (safety-checked with `limits`, a `SafetyLimits`; None: the
+    defaults); the outcome goes into `eps[e]["mission"]`, a file that cannot be written as a one-line note."""
     from ..geo import GeoError
     from ..mission import SUFFIX, MissionError, city_frame, export_route_mission
     from ..safety import SafetyError
@@ -208,8 +223,11 @@ def write_missions(out_dir: Path, city: City, flights: Flights, eps: list[dict],
             continue
         try:
             result = export_route_mission(city, flights.route(e), out_dir / f"mission_{e:02d}{SUFFIX[fmt]}", fmt,
-                                          frame, cfg=cfg, force=force)
+                                          frame, limits, cfg=cfg, force=force)
             ep["mission"] = [str(p.name) for p in result.paths]
+        except OSError as err:
+            ep["mission"] = f"not written: cannot write {err.filename or out_dir} ({err.strerror or err})"
+            log(f"episode {e}: mission {ep['mission']}")
         except (SafetyError, MissionError) as err:
             ep["mission"] = f"not written: {err}"
             log(f"episode {e}: mission not written: {err}")
