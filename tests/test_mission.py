@@ -159,6 +159,22 @@ def test_round_trip_within_a_centimetre_over_2_km(lonlat, rotation):
         [(90 - rotation) % 360, (-rotation) % 360, (270 - rotation) % 360, (180 - rotation) % 360])
 
 
+@pytest.mark.parametrize("lonlat", [(8.5417, 47.3769), (-70.6, -33.45)])
+def test_turned_frame_against_geodesics(lonlat):
+    """A round trip cannot see a wrong rotation sign or swapped axes: +100 m along the field's x axis turned
+    30 degrees counter-clockwise from east is 100 m away on the ellipsoid at azimuth 90 - 30 = 60 degrees,
+    and +100 m along its y axis at azimuth 330 (pyproj.Geod, independent of the projection)."""
+    from pyproj import Geod
+
+    frame = LocalFrame(lonlat, 30.0)
+    geod = Geod(ellps="WGS84")
+    for xy, azimuth in (((100.0, 0.0), 60.0), ((0.0, 100.0), 330.0)):
+        lon, lat = frame.to_lonlat(*xy)
+        az, _, dist = geod.inv(lonlat[0], lonlat[1], float(lon), float(lat))
+        assert dist == pytest.approx(100.0, abs=0.01) and az % 360 == pytest.approx(azimuth, abs=0.01)
+    assert float(frame.compass_heading_deg(0.0)) == pytest.approx(60.0)
+
+
 def test_straight_moves_merge_into_legs():
     c = city_from_dict({"name": "open", "size": [30, 30, 10], "cell": [1, 2], "start": [0.5, 0.5, 0.5],
                         "origin_lonlat": [0, 0], "buildings": [{"min": [20, 20, 0], "max": [24, 24, 4]}]})
