@@ -62,6 +62,7 @@ class LocalFrame:
 
     def compass_heading_deg(self, yaw_deg) -> np.ndarray:
         """Compass heading (0 = north, clockwise, [0, 360)) of a local yaw (0 = +x, counter-clockwise).
-        The grid's convergence from true north is below 0.01 degrees over a district and is ignored."""
+        The grid's convergence from true north grows with the distance east or west of the origin: about
+        0.03 degrees 2 km away at mid latitudes (0.018 at 45, 0.031 at 60 degrees); it is ignored."""
         east_ccw = np.asarray(yaw_deg, dtype=np.float64) + self.rotation_deg
         return np.mod(90.0 - east_ccw, 360.0)
