@@ -31,7 +31,6 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from .city import City
-from .facades import FacadeCells
 from .rays import clearance_grid
 
 
@@ -72,7 +71,7 @@ class CityArrays:
         cells = city.cells
         if cells.n == 0:
             raise PoolError(f"{city.name}: the city has no facade cell to inspect")
-        building, target, _ = start_choice(cells, city.start_voxel)
+        building, target, _ = start_choice(cells.centre, cells.building, cells.first, cells.count, city.start_voxel)
         return cls(
             size=tuple(int(s) for s in city.size),  # type: ignore[arg-type]
             start=tuple(int(s) for s in city.start_pose),  # type: ignore[arg-type]
@@ -97,23 +96,25 @@ class CityArrays:
                 "cells": self.n_cells, "buildings": self.n_buildings}
 
 
-def start_choice(cells: FacadeCells, start_voxel: Sequence[int], order: Sequence[int] | None = None,
+def start_choice(centre: np.ndarray, building: np.ndarray, first: np.ndarray, count: np.ndarray,
+                 start_voxel: Sequence[int], order: Sequence[int] | None = None,
                  one_building: bool = True) -> tuple[int, int, int]:
     """(current building, target cell, position in the order) at an episode's start: the cell nearest
     to the start (squared metres in float32, ties to the lower index) and its building; with a building
     order and the one-building rule, the first building of the order that has cells and its cell nearest
-    to the start. Nothing is inspected at a start, so this is the same for every episode."""
+    to the start. Nothing is inspected at a start, so this is the same for every episode. The arrays are
+    a city's cells (`FacadeCells.centre`, `.building`, `.first`, `.count`, or a `CityArrays`' own)."""
     start = np.array(start_voxel, dtype=np.float32) + np.float32(0.5)
-    q = cells.centre - start
+    q = centre - start
     d2 = q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2]
-    first = int(np.argmin(d2))
-    building, target, order_pos = int(cells.building[first]), first, 0
+    nearest = int(np.argmin(d2))
+    current, target, order_pos = int(building[nearest]), nearest, 0
     if one_building and order is not None:
-        order_pos = next(k for k, b in enumerate(order) if cells.count[b] > 0)
-        building = int(order[order_pos])
-        lo = int(cells.first[building])
-        target = lo + int(np.argmin(d2[lo:lo + int(cells.count[building])]))
-    return building, target, order_pos
+        order_pos = next(k for k, b in enumerate(order) if count[b] > 0)
+        current = int(order[order_pos])
+        lo = int(first[current])
+        target = lo + int(np.argmin(d2[lo:lo + int(count[current])]))
+    return current, target, order_pos
 
 
 @dataclass(frozen=True)

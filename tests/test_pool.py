@@ -72,7 +72,7 @@ def check_slot(pool: CityPool, slot: int, city) -> None:
         exposed = np.zeros_like(fi, bool)
         exposed[inside] = ~occupied[ni[inside], nj[inside], fk[inside]]
         assert (got[fi[exposed], fj[exposed], fk[exposed]] >= 0).all()
-    building, target, _ = start_choice(cells, city.start_voxel)
+    building, target, _ = start_choice(cells.centre, cells.building, cells.first, cells.count, city.start_voxel)
     assert (pool.start_building[slot], pool.start_target[slot]) == (building, target)
 
 
@@ -130,7 +130,8 @@ def test_start_choice_with_an_order():
     city = random_city(4, n_buildings=4)
     cells = city.cells
     order = list(reversed(range(cells.n_buildings)))
-    building, target, pos = start_choice(cells, city.start_voxel, order)
+    building, target, pos = start_choice(cells.centre, cells.building, cells.first, cells.count, city.start_voxel,
+                                         order)
     first = next(b for b in order if cells.count[b] > 0)
     assert (building, pos) == (first, order.index(first))
     assert cells.building[target] == first
