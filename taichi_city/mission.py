@@ -842,10 +842,10 @@ def _litchi(mission: Mission, f: MissionFile, gimbal_pitch_deg: float) -> str:
             lat, lon, alt = _geo(mission, it)
             rows.append({"lat": lat, "lon": lon, "alt": alt, "heading": it.params[3], "actions": [], "dist": -1})
         elif it.command == CONDITION_YAW:
-            target = it.params[0]
-            if it.turn_deg == 180:  # through the heading 90 degrees before, so the direction is kept
-                rows[-1]["actions"].append((LITCHI_ROTATE_AIRCRAFT, round((target - 90 * it.params[2]) % 360, 2)))
-            rows[-1]["actions"].append((LITCHI_ROTATE_AIRCRAFT, round(target % 360, 2)))
+            target, sense = it.params[0], it.params[2]
+            steps = int(round(it.turn_deg / 90.0)) if sense and it.turn_deg % 90 == 0 else 1
+            for k in range(steps - 1, -1, -1):  # each 90 degree step (Litchi turns the short way), in order
+                rows[-1]["actions"].append((LITCHI_ROTATE_AIRCRAFT, round((target - 90 * k * sense) % 360, 2)))
         elif it.command == IMAGE_START_CAPTURE:
             rows[-1]["actions"].append((LITCHI_TAKE_PHOTO, 0))
         elif it.command == DO_SET_CAM_TRIGG_DIST and it.params[0] > 0:

@@ -283,6 +283,29 @@ def test_irregular_photo_spacing_gets_a_capture_each(rows, end_photo, trigger, s
     assert end.by_trigger == (end_photo and trigger > 0)
 
 
+@pytest.mark.parametrize("turns", [2, 3, -3])
+def test_litchi_keeps_the_direction_of_long_turns(tmp_path, turns):
+    """A turn of 180 or 270 degrees on the spot is a rotate action per 90 degree step, so the short way of
+    each step re-expands to the route's turn from the written CSV."""
+    from taichi_city.mission import write_mission
+
+    c = city_from_dict(OPEN)
+    poses = [(5, 0, 0, 1), (5, 0, 1, 1)] + [(5, j, 1, 1) for j in range(1, 6)]
+    yaw = 1
+    for _ in range(abs(turns)):
+        yaw = (yaw + (1 if turns > 0 else -1)) % 4
+        poses.append((5, 5, 1, yaw))
+    d = {0: (1, 0), 1: (0, 1), 2: (-1, 0), 3: (0, -1)}[yaw]
+    poses += [(5 + d[0] * k, 5 + d[1] * k, 1, yaw) for k in range(1, 4)]
+    m = build_mission(c, np.array(poses), city_frame(c), facing_legs=False)
+    assert [it.turn_deg for it in m.files[0].items if it.command == CONDITION_YAW][:1] == [90.0 * abs(turns)]
+    (path,) = write_mission(m, "litchi", tmp_path / "turn.csv")
+    rows, items = read_litchi(path, m.frame, m.ground_z)
+    assert sum(int(r[f"actiontype{n}"]) == 4 for r in rows for n in range(1, 16)) >= abs(turns)
+    expanded = expand_items(items, m.frame, poses[0])
+    assert np.array_equal(expanded[:len(poses)], np.array(poses))
+
+
 def test_line_cells_follow_the_line():
     cells = line_cells((0, 0), (7, 3))
     assert cells[-1] == (7, 3) and len(cells) == 10
