@@ -32,7 +32,7 @@ import csv
 import json
 import math
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -639,6 +639,9 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
                   Item(NAV_WAYPOINT, (home[0], home[1], transit_z), (0, acceptance_m, 0, heading(yaw)), "return"),
                   Item(NAV_RETURN_TO_LAUNCH, None, (0, 0, 0, 0), "return")]
         images += sum(it.command == IMAGE_START_CAPTURE for it in items)
+        seq = iter(range(1, len(items) + 1))  # param 4 of a single capture: its sequence number from 1 in each file
+        items = [replace(it, params=(*it.params[:3], float(next(seq)))) if it.command == IMAGE_START_CAPTURE else it
+                 for it in items]
         files.append(MissionFile(items, photos, images))
     length = float(np.abs(np.diff(poses[:, :3], axis=0)).sum())
     n_photos = int(photo.sum())

@@ -336,7 +336,9 @@ def test_formats_read_back_and_re_expand_to_the_same_cells(town, tmp_path, fmt):
             assert all(it["type"] == "SimpleItem" for it in raw)
             assert [it["doJumpId"] for it in raw] == list(range(1, len(raw) + 1))
             assert all(it["frame"] == 3 for it in raw if it["command"] in (NAV_WAYPOINT, NAV_TAKEOFF))
-            assert all(it["params"][:4] == [0, 0, 1, 0] for it in raw if it["command"] == IMAGE_START_CAPTURE)
+            captures = [it["params"][:4] for it in raw if it["command"] == IMAGE_START_CAPTURE]
+            assert captures == [[0, 0, 1, n] for n in range(1, len(captures) + 1)]  # sequence numbers from 1
+            assert captures or path != paths[0]
             fence = plan["geoFence"]["polygons"][0]
             assert fence["inclusion"] and fence["polygon"][0] == pytest.approx([TOWN["origin_lonlat"][1],
                                                                                TOWN["origin_lonlat"][0]], abs=1e-9)
