@@ -983,10 +983,11 @@ class MissionExport:
 def export_route_mission(city: City, poses: np.ndarray, out: str | Path, fmt: str, frame: LocalFrame,
                          limits: SafetyLimits | None = None, cfg: EnvConfig | None = None,
                          max_waypoints: int | None = None, force: bool = False, firmware: str = "ardupilot",
-                         gimbal_pitch_deg: float = 0.0) -> MissionExport:
+                         gimbal_pitch_deg: float = 0.0, force_option: str = "--force-unsafe") -> MissionExport:
     """Check a lattice route, build its mission, check the mission as flown, check that its re-expansion
     sees the route's cells, and write it in `fmt`. Unsafe routes or missions raise `SafetyError` naming the
-    first step at fault (with `force`, they are written and the problems become notes). This is the one
+    first step at fault (with `force`, they are written and the problems become notes; `force_option` is the
+    option the message names). This is the one
     call behind `tools/export_mission.py`, `tools/plan_route.py --mission` and the PPO evaluation's."""
     from .safety import SafetyError, check_route
 
@@ -1006,8 +1007,8 @@ def export_route_mission(city: City, poses: np.ndarray, out: str | Path, fmt: st
         first = report.problems[0]
         more = f" (and {len(report.problems) - 1} more problem(s))" if len(report.problems) > 1 else ""
         if not force:
-            raise SafetyError(f"{what} fails the safety check: {first}{more}; pass --force to write it anyway")
-        notes.append(f"{what} is UNSAFE, written because of --force: {first}{more}")
+            raise SafetyError(f"{what} fails the safety check: {first}{more}; pass {force_option} to write it anyway")
+        notes.append(f"{what} is UNSAFE, written because of {force_option}: {first}{more}")
 
     if not route_report.ok:
         refuse(route_report, "the route")

@@ -452,6 +452,8 @@ def files(town, tmp_path_factory):
     ("bare.json", "route.csv", ["--force", "--origin", "200", "95"], 2, "is outside WGS84"),
     ("town.json", "paper.csv", [], 1, "fails the safety check: route step"),
     ("town.json", "route.csv", ["--speed", "12"], 2, "--speed 12 m/s is above --max-speed"),
+    ("other.json", "route.csv", ["--force-unsafe"], 2, "; pass --force-city to use it anyway"),
+    ("town.json", "paper.csv", ["--force-city"], 1, "; pass --force-unsafe to write it anyway"),
 ])
 def test_export_cli_refusals_are_one_line(files, city, route, extra, status, message):
     run = tool("export_mission.py", "--city", files / city, "--route", files / route, "--format", "plan",
@@ -491,6 +493,19 @@ def test_export_cli_says_which_city_field_is_bad(files):
     assert run.returncode == 2 and "Traceback" not in run.stderr
     last = run.stderr.strip().splitlines()
     assert len(last) == 1 and "bad_origin.json: origin_lonlat: must be a list of 2 numbers" in last[0]
+
+
+@pytest.mark.parametrize("extra", [["--force-unsafe"], ["--force"]])
+def test_export_cli_force_unsafe_writes_with_a_note(files, extra):
+    out = files / "forced" / f"{extra[0][2:]}.plan"
+    run = tool("export_mission.py", "--city", files / "town.json", "--route", files / "paper.csv", "--format", "plan",
+               "--out", out, *extra)
+    assert run.returncode == 0, run.stderr
+    assert list(out.parent.glob(f"{out.stem}*.plan")) and "the route is UNSAFE, written because of --force-unsafe" \
+        in run.stderr
+    other = tool("export_mission.py", "--city", files / "other.json", "--route", files / "route.csv", "--format",
+                 "plan", "--out", out.with_suffix(".other.plan"), *extra)
+    assert (other.returncode == 0) == (extra == ["--force"]), other.stderr  # --force is both
 
 
 def test_export_cli_writes_numbered_files(files):

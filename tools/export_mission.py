@@ -4,7 +4,9 @@
         --format plan --out runs/plan/mission.plan
 
 The route is checked first (`taichi_city.safety`, also run by `tools/check_route.py`), then the mission as
-flown (take-off, transits, returns); an unsafe one is refused with the step named unless `--force`.
+flown (take-off, transits, returns); an unsafe one is refused with the step named unless `--force-unsafe`.
+A route whose header names another city is refused unless `--force-city`; `--force` (kept for older
+scripts) means both.
 Geo-referencing uses the city's `origin_lonlat`; generated cities need `--origin LON LAT`. More files than
 one (`--max-waypoints`) are numbered `NAME_01.plan`, `NAME_02.plan`, ... Bad input ends with one line and
 exit status 2; a refused unsafe route with exit status 1.
@@ -63,8 +65,12 @@ class Args:
     """firmwareType of the .plan file."""
     gimbal_pitch: float = 0.0
     """Litchi gimbal pitch, degrees (0 = horizontal, facing the walls)."""
+    force_unsafe: bool = False
+    """Write the mission even if the route or a file as flown fails the safety check (the problems are printed)."""
+    force_city: bool = False
+    """Use a route whose header names another city (its poses must still fit this city)."""
     force: bool = False
-    """Write the mission even if the safety check fails, or the route names another city."""
+    """Both --force-unsafe and --force-city (the single option of earlier versions)."""
     plot: Path | None = None
     """Also draw the mission over the footprints in longitude / latitude into this PNG."""
 
@@ -74,11 +80,11 @@ def run(args: Args) -> int:
     limits = SafetyLimits(args.drone_radius, args.position_error, args.min_altitude, args.max_altitude,
                           args.speed, args.max_speed, args.photo_stop)
     frame = city_frame(city, args.origin, args.rotation)
-    poses = read_route_csv(args.route, city, force=args.force)
+    poses = read_route_csv(args.route, city, force=args.force_city or args.force)
     poses_to_actions(city, poses, source=str(args.route))  # the route fits this city, one move at a time
     cfg = EnvConfig(inspect_distance=args.inspect_distance)
     done = export_route_mission(city, poses, args.out, args.format, frame, limits, cfg, args.max_waypoints,
-                                args.force, args.firmware, args.gimbal_pitch)
+                                args.force_unsafe or args.force, args.firmware, args.gimbal_pitch)
     if args.plot:
         from taichi_city.mission import plot_mission
 
@@ -96,7 +102,10 @@ def main() -> None:
     except SafetyError as e:
         print(f"export_mission: refused: {e}", file=sys.stderr)
         sys.exit(1)
-    except (CityError, RouteError, MissionError, GeoError, LimitError, ValueError, OSError) as e:
+    except RouteError as e:  # this tool's option for a route of another city
+        print(f"export_mission: error: {str(e).replace('pass --force to', 'pass --force-city to')}", file=sys.stderr)
+        sys.exit(2)
+    except (CityError, MissionError, GeoError, LimitError, ValueError, OSError) as e:
         print(f"export_mission: error: {e}", file=sys.stderr)
         sys.exit(2)
 

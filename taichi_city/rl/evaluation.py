@@ -223,7 +223,7 @@ def write_missions(out_dir: Path, city: City, flights: Flights, eps: list[dict],
             continue
         try:
             result = export_route_mission(city, flights.route(e), out_dir / f"mission_{e:02d}{SUFFIX[fmt]}", fmt,
-                                          frame, limits, cfg=cfg, force=force)
+                                          frame, limits, cfg=cfg, force=force, force_option="--force")
             ep["mission"] = [str(p.name) for p in result.paths]
         except OSError as err:
             ep["mission"] = f"not written: cannot write {err.filename or out_dir} ({err.strerror or err})"
