@@ -506,6 +506,18 @@ def _groups(stops: list[_Stop]) -> list[list[_Stop]]:
     return groups
 
 
+def check_flyable(poses: np.ndarray) -> np.ndarray:
+    """`poses` as an int array `(T, 4)`, or `MissionError` when it does not fly anywhere (fewer than two
+    distinct positions: a mission of it would be a take-off and a landing, its length 0)."""
+    poses = np.asarray(poses, dtype=np.int64)
+    if poses.ndim != 2 or poses.shape[1] != 4 or len(poses) == 0:
+        raise MissionError(f"a route is (T, 4) lattice poses, got an array of shape {poses.shape}")
+    if len(np.unique(poses[:, :3], axis=0)) < 2:
+        raise MissionError(f"the route does not move ({len(poses)} pose(s), all at {tuple(poses[0, :3].tolist())}): "
+                           "no mission to write")
+    return poses
+
+
 def transit_height(city: City, limits: SafetyLimits, ground_z: float) -> float:
     """Local height of the transit legs: above the tallest roof by the safety radius and a margin, on a
     voxel centre, inside the field and under the maximum altitude; `MissionError` when there is none."""
@@ -528,7 +540,7 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
     if max_waypoints < 8:
         raise MissionError(f"max waypoints per file must be at least 8 (take-off, transits and one leg), "
                            f"got {max_waypoints}")
-    poses = np.asarray(poses, dtype=np.int64)
+    poses = check_flyable(poses)
     table = view_table(city, cfg)
     obstacles = Obstacles(city)
     photo = photo_rows(city, poses, table=table)
@@ -992,7 +1004,7 @@ def export_route_mission(city: City, poses: np.ndarray, out: str | Path, fmt: st
     from .safety import SafetyError, check_route
 
     limits = limits or SafetyLimits()
-    poses = np.asarray(poses, dtype=np.int64)
+    poses = check_flyable(poses)
     if fmt not in FORMATS:
         raise MissionError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
     cap = max_waypoints if max_waypoints is not None else 200

@@ -306,6 +306,27 @@ def test_litchi_keeps_the_direction_of_long_turns(tmp_path, turns):
     assert np.array_equal(expanded[:len(poses)], np.array(poses))
 
 
+@pytest.mark.parametrize("poses", [[(0, 0, 0, 0)], [(0, 0, 0, 0), (0, 0, 0, 1), (0, 0, 0, 2)]])
+def test_routes_that_do_not_move_are_refused(tmp_path, poses):
+    from taichi_city.mission import MissionError
+
+    c = city_from_dict(OPEN)
+    with pytest.raises(MissionError, match=r"the route does not move \(\d pose\(s\), all at \(0, 0, 0\)\)"):
+        export_route_mission(c, np.array(poses), tmp_path / "x.plan", "plan", city_frame(c))
+    assert not (tmp_path / "x.plan").exists()
+    with pytest.raises(MissionError, match="does not move"):
+        build_mission(c, np.array(poses), city_frame(c))
+
+
+def test_export_cli_refuses_a_route_that_does_not_move(files):
+    write_route_csv(files / "still.csv", np.array([(1, 1, 0, 0)]), city=city_from_dict(TOWN))
+    run = tool("export_mission.py", "--city", files / "town.json", "--route", files / "still.csv", "--format", "plan",
+               "--out", files / "still.plan")
+    assert run.returncode == 2 and "Traceback" not in run.stderr
+    assert run.stderr.strip().splitlines() == [
+        "export_mission: error: the route does not move (1 pose(s), all at (1, 1, 0)): no mission to write"]
+
+
 def test_line_cells_follow_the_line():
     cells = line_cells((0, 0), (7, 3))
     assert cells[-1] == (7, 3) and len(cells) == 10
