@@ -31,6 +31,7 @@ import bisect
 import csv
 import json
 import math
+import textwrap
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -1077,7 +1078,7 @@ def plot_mission(city: City, mission: Mission, path: str | Path, title: str = ""
     ax.set_xlabel("longitude (deg)")
     ax.set_ylabel("latitude (deg)")
     ax.ticklabel_format(useOffset=False)
-    ax.set_title(title or f"{city.name}: {mission.summary()}", fontsize=8)
+    ax.set_title("\n".join(textwrap.wrap(title or f"{city.name}: {mission.summary()}", 140)), fontsize=8)
     ax.legend(fontsize=7, loc="upper right")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
