@@ -269,7 +269,6 @@ def tiny_city_file(tmp_path_factory):
 
 
 @pytest.mark.parametrize("script, args, message", [
-    ("plan_route.py", ["--renderer", "nope"], "invalid choice"),
     ("plan_route.py", ["--time-limit", "0"], "must be > 0"),
     ("plan_route.py", ["--out", "{file}/plan"], "Not a directory"),
     ("evaluate.py", ["--flights", "0"], "at least 1"),
@@ -285,6 +284,14 @@ def test_cli_refusals_are_one_line(tmp_path, tiny_city_file, script, args, messa
     assert run.returncode != 0
     assert "Traceback" not in run.stderr
     assert message in run.stderr.strip().splitlines()[-1], run.stderr
+
+
+def test_plan_route_parse_error_names_the_argument(tmp_path, tiny_city_file):
+    """tyro's own parse errors print a box rather than one line: it must name the argument, with no traceback."""
+    run = tool("plan_route.py", "--city", tiny_city_file, "--out", tmp_path / "out", "--renderer", "nope")
+    assert run.returncode == 2
+    assert "Traceback" not in run.stderr
+    assert "'nope'" in run.stderr and "--renderer" in run.stderr, run.stderr
 
 
 def read_figure12(out):

@@ -10,17 +10,18 @@ city is the nearest-neighbour order, measured in the same run.
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+import tyro
 
-from taichi_city.city import city_from_dict, load_city  # noqa: E402
-from taichi_city.citygen import LayoutParams, generate_city  # noqa: E402
-from taichi_city.planners import ORDERS, PlanInput, lower_bound, plan_route  # noqa: E402
+from taichi_city.city import city_from_dict, load_city
+from taichi_city.citygen import LayoutParams, generate_city
+from taichi_city.planners import ORDERS, PlanInput, lower_bound, plan_route
+
+ROOT = Path(__file__).resolve().parents[1]
 
 BIG = LayoutParams(n_buildings=1000, size=(800, 800, 24), width=(8, 14), depth=(8, 14), height=(6, 16),
                    shapes=("box", "L", "U", "courtyard"), gap=6, margin=10, seed=0, name="generated1000")
@@ -29,7 +30,8 @@ SMALL = LayoutParams(n_buildings=6, size=(60, 60, 14), width=(4, 8), depth=(4, 8
                      seed=0, name="small")
 
 
-def bench(city, orders, target_s):
+def bench(city, orders: tuple[str, ...], target_s: float) -> None:
+    """One table row per order: the planning time split, path length and the gap to the lower bound."""
     t0 = time.perf_counter()
     inp = PlanInput.build(city)
     bound = lower_bound(inp)
@@ -44,10 +46,15 @@ def bench(city, orders, target_s):
               f"({t_bound:.2f} s) | {plan.path_length_m / bound.total_m - 1:+.1%} |", flush=True)
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--small", action="store_true", help="a tiny city only (smoke test)")
-    args = p.parse_args(argv)
+@dataclass
+class BenchArgs:
+    small: bool = False
+    """a tiny city only (smoke test)"""
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The planners run on numpy only (no Taichi), so there is no `--device`."""
+    args = tyro.cli(BenchArgs, args=argv, description=__doc__.split("\n\n")[0])
     print("| city | buildings | cells | order | input s | order s | route s | check s | total s | path m | "
           "coverage | lower bound m | gap |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")

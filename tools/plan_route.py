@@ -17,11 +17,14 @@ file (`tools/export_mission.py`), refused with exit status 1 when it fails the s
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
+
+import tyro
 
 from taichi_city.city import CityError, load_city
 from taichi_city.config import EnvConfig
@@ -34,51 +37,72 @@ from taichi_city.routes import RouteError, write_route_csv
 from taichi_city.runtime import DEVICES
 from taichi_city.safety import LimitError, SafetyError
 
-
-def positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return value
+Order = Literal[ORDERS]  # type: ignore[valid-type]  # the choices come from the planners' own tuple
+Renderer = Literal[RENDERERS]  # type: ignore[valid-type]
+MissionFormat = Literal[FORMATS]  # type: ignore[valid-type]
+Device = Literal[DEVICES]  # type: ignore[valid-type]
 
 
-def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--city", required=True, help="city JSON file")
-    p.add_argument("--order", choices=ORDERS, default="2opt",
-                   help="building order: nearest neighbour, simulated annealing, 2-opt + Or-opt, OR-Tools")
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--seed", type=int, default=0, help="seed of the simulated annealing")
-    p.add_argument("--time-limit", type=positive_float, default=None,
-                   help="OR-Tools search time in s, > 0 (default: by size)")
-    p.add_argument("--no-export", action="store_true", help="skip coverage.ply / coverage.png")
-    p.add_argument("--renderer", choices=RENDERERS, default="auto",
-                   help="pictures of the export: Open3D (matplotlib if it cannot start), one of them, or none")
-    p.add_argument("--no-env-replay", action="store_true", help="skip the Taichi env replay (numpy rule only)")
-    p.add_argument("--device", choices=DEVICES, default="cpu", help="Taichi backend of the env replay")
-    p.add_argument("--report", default=None, help="also write the inspection report here (one HTML file, taichi_city.report)")
-    p.add_argument("--standoff", type=positive_float, default=None,
-                   help="sweep the walls from at least this far, m (pilots fly 3-10; default: the paper's 0.5 m "
-                        "slots); raises the inspect distance to reach")
-    p.add_argument("--safety-radius", type=float, default=0.0,
-                   help="keep every move this far from the real footprints, m (drone radius + position error)")
-    p.add_argument("--min-altitude", type=float, default=0.0, help="fly at least this high above take-off, m")
-    p.add_argument("--mission", choices=FORMATS, default=None,
-                   help="also write a mission file (tools/export_mission.py; checked with --safety-radius and "
-                        "--min-altitude, 1 m each when not given)")
-    p.add_argument("--mission-out", default=None, help="mission file (default: OUT/mission.<format suffix>)")
-    p.add_argument("--origin", type=float, nargs=2, metavar=("LON", "LAT"), default=None,
-                   help="WGS84 origin of the field corner for --mission (default: the city's origin_lonlat)")
-    p.add_argument("--rotation", type=float, default=0.0,
-                   help="degrees the field's x axis is turned counter-clockwise from east, for --mission")
-    args = p.parse_args(argv)
-    for name in ("safety_radius", "min_altitude"):
-        if not getattr(args, name) >= 0:
-            p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+@dataclass
+class PlanArgs:
+    city: str
+    """city JSON file"""
+    out: str
+    """output folder"""
+    order: Order = "2opt"
+    """building order: nearest neighbour, simulated annealing, 2-opt + Or-opt, OR-Tools"""
+    seed: int = 0
+    """seed of the simulated annealing"""
+    time_limit: float | None = None
+    """OR-Tools search time in s, > 0 (default: by size)"""
+    export: bool = True
+    """write coverage.ply / coverage.png (--no-export skips them)"""
+    renderer: Renderer = "auto"
+    """pictures of the export: Open3D (matplotlib if it cannot start), one of them, or none"""
+    env_replay: bool = True
+    """replay the route in the Taichi env (--no-env-replay: the numpy rule only)"""
+    device: Device = "cpu"
+    """Taichi backend of the env replay"""
+    report: str | None = None
+    """also write the inspection report here (one HTML file, taichi_city.report)"""
+    standoff: float | None = None
+    """sweep the walls from at least this far, m, > 0 (pilots fly 3-10; default: the paper's 0.5 m slots)"""
+    safety_radius: float = 0.0
+    """keep every move this far from the real footprints, m (drone radius + position error)"""
+    min_altitude: float = 0.0
+    """fly at least this high above take-off, m"""
+    mission: MissionFormat | None = None
+    """also write a mission file (tools/export_mission.py), checked with --safety-radius, --min-altitude (or 1 m)"""
+    mission_out: str | None = None
+    """mission file (default: OUT/mission.<format suffix>)"""
+    origin: tuple[float, float] | None = None
+    """LON LAT: WGS84 origin of the field corner for --mission (default: the city's origin_lonlat)"""
+    rotation: float = 0.0
+    """degrees the field's x axis is turned counter-clockwise from east, for --mission"""
+
+
+def check_args(args: PlanArgs) -> str | None:
+    """The refusal of the values tyro cannot check, one line naming the argument; None when all are valid."""
+    for flag, value in (("--time-limit", args.time_limit), ("--standoff", args.standoff)):
+        if value is not None and not value > 0:
+            return f"{flag} {value}: must be > 0"
+    for flag, value in (("--safety-radius", args.safety_radius), ("--min-altitude", args.min_altitude)):
+        if not value >= 0:
+            return f"{flag} {value}: must be >= 0"
+    return None
+
+
+def parse_args(argv: list[str] | None = None) -> PlanArgs:
+    """The command line as PlanArgs (tyro); a value out of range exits 2 with one line naming the argument."""
+    args = tyro.cli(PlanArgs, args=argv, description=__doc__.split("\n\n")[0])
+    problem = check_args(args)
+    if problem:
+        print(f"plan_route: error: {problem}", file=sys.stderr)
+        sys.exit(2)
     return args
 
 
-def plan_and_replay(args: argparse.Namespace, city, out: Path, written: list[str]):
+def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str]):
     """Plan, write route.csv, order.json and summary.json (with the env replay unless switched off);
     `written` collects the names of the files written so far."""
     out.mkdir(parents=True, exist_ok=True)
@@ -118,7 +142,7 @@ def plan_and_replay(args: argparse.Namespace, city, out: Path, written: list[str
         "min_altitude_m": args.min_altitude,
         "cells_seen": int(len(set(inp.table.cells_seen(plan.poses[1:]).tolist()) - {-1})),
     }
-    if not args.no_env_replay:
+    if args.env_replay:
         from taichi_city.env import InspectionEnv
         from taichi_city.routes import replay_route
         from taichi_city.runtime import init_taichi
@@ -139,7 +163,7 @@ def plan_and_replay(args: argparse.Namespace, city, out: Path, written: list[str
     return summary, plan, bound, inp, inspected_step
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
         city = load_city(args.city)
@@ -154,7 +178,7 @@ def main(argv=None) -> int:
         done = f"; wrote only {', '.join(written)} in {out}" if written else ""
         print(f"plan_route: error: {e}{done}", file=sys.stderr)
         return 2
-    if not args.no_export:
+    if args.export:
         from taichi_city.export import export_coverage
 
         try:
@@ -188,7 +212,7 @@ def main(argv=None) -> int:
     return 0 if env_cov == 1.0 or (pilot and summary["cells_seen"] > 0) else 1
 
 
-def write_mission_files(args: argparse.Namespace, city, plan, cfg: EnvConfig, out: Path) -> int:
+def write_mission_files(args: PlanArgs, city, plan, cfg: EnvConfig, out: Path) -> int:
     """`--mission`: the planned route as a mission file, checked with the planning's safety radius and
     minimum altitude (the export's defaults, 1 m each, where the plan did not set them)."""
     from dataclasses import replace
