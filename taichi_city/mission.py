@@ -12,9 +12,11 @@ From lattice poses (`routes`) to a mission:
   inside a leg evenly spaced from the leg's start are a distance trigger (DO_SET_CAM_TRIGG_DIST at that
   spacing, param 3 = 0 so it does not shoot at the start, switched off at the leg's end) when it shoots
   exactly those points (its last shot may be the end's photo); irregularly spaced ones a waypoint and a
-  capture each. A turn on the spot is followed by a second waypoint at the same place that holds for the
-  turn (ArduPilot runs the commands after a waypoint while flying to the next).
-- Files: at most `max_waypoints` positional items each (numbered files); every file takes off at the
+  capture each. A turn on the spot (and its photos) is followed by a NAV_DELAY that holds the drone
+  there for the turn and the photos: ArduPilot runs the commands after a waypoint while it executes the
+  next navigation command, which then is the delay at that place instead of the flight to the next
+  waypoint (PX4 also implements NAV_DELAY's seconds).
+- Files: at most `max_waypoints` positional items (take-off and NAV_WAYPOINT) each (numbered files); every file takes off at the
   take-off point (the route's first pose), flies to where the previous file stopped at a transit
   altitude above every roof, flies its part, climbs, returns above the take-off point and lands (RTL).
 - Geo-referencing through `geo.LocalFrame`; compass headings; altitudes above the ground under the
@@ -48,7 +50,7 @@ from .safety import Obstacles, SafetyLimits, SafetyReport, check_path
 FORMATS = ("plan", "wpl", "kml", "litchi")
 SUFFIX = {"plan": ".plan", "wpl": ".waypoints", "kml": ".kml", "litchi": ".csv"}
 
-NAV_WAYPOINT, NAV_RETURN_TO_LAUNCH, NAV_TAKEOFF = 16, 20, 22
+NAV_WAYPOINT, NAV_RETURN_TO_LAUNCH, NAV_TAKEOFF, NAV_DELAY = 16, 20, 22, 93
 CONDITION_YAW, DO_CHANGE_SPEED, DO_SET_CAM_TRIGG_DIST, IMAGE_START_CAPTURE = 115, 178, 206, 2000
 POSITIONAL = (NAV_WAYPOINT, NAV_TAKEOFF)
 FRAME_GLOBAL, FRAME_MISSION, FRAME_GLOBAL_RELATIVE_ALT = 0, 2, 3
@@ -80,8 +82,8 @@ class Item:
     turn_deg: float = 0.0
     """CONDITION_YAW: the turn the route makes here (90 or 180 degrees), for the flight time."""
     settle: bool = False
-    """A second waypoint at the previous one's position that holds while the turn (and photo) before it
-    runs: ArduPilot executes the commands after a waypoint while flying on to the next one."""
+    """A NAV_DELAY that keeps the drone at the last waypoint while the turn (and photos) before it run:
+    ArduPilot executes the commands after a waypoint during the next navigation command."""
 
 
 @dataclass
@@ -95,13 +97,13 @@ class MissionFile:
 
     @property
     def waypoints(self) -> int:
-        """Positional items (what a file's waypoint limit counts), holds after turns included."""
-        return sum(it.command in POSITIONAL for it in self.items)
+        """NAV_WAYPOINT items (the figure per km; the file limit also counts the take-off)."""
+        return sum(it.command == NAV_WAYPOINT for it in self.items)
 
     @property
     def holds(self) -> int:
-        """Waypoints that repeat the previous one's position to hold during a turn on the spot."""
-        return sum(it.settle for it in self.items)
+        """NAV_DELAY items holding the drone in place during a turn on the spot and its photos."""
+        return sum(it.command == NAV_DELAY for it in self.items)
 
 
 @dataclass
@@ -133,11 +135,6 @@ class Mission:
     def images(self) -> int:
         return sum(f.images for f in self.files)
 
-    @property
-    def places(self) -> int:
-        """Waypoints at distinct places (the holds after turns on the spot not counted twice)."""
-        return self.waypoints - self.holds
-
     def per_km(self, n: int) -> float:
         return n / (self.route_length_m / 1000.0) if self.route_length_m else math.inf
 
@@ -150,11 +147,10 @@ class Mission:
         return float(lon), float(lat)
 
     def summary(self) -> str:
-        return (f"{len(self.files)} file(s), {self.waypoints:,} waypoints ({self.per_km(self.waypoints):,.1f} per km; "
-                f"{self.places:,} places, {self.per_km(self.places):,.1f} per km, + {self.holds:,} holds after turns) "
+        return (f"{len(self.files)} file(s), {self.waypoints:,} waypoints (NAV_WAYPOINT, "
+                f"{self.per_km(self.waypoints):,.1f} per km; + {self.holds:,} NAV_DELAY holds after turns) "
                 f"for {self.lattice_poses:,} lattice poses ({self.per_km(self.lattice_poses):,.1f} per km, "
-                f"{self.lattice_poses / max(self.waypoints, 1):.1f}x fewer waypoints, "
-                f"{self.lattice_poses / max(self.places, 1):.1f}x fewer places), {self.photo_points:,} photo points "
+                f"{self.lattice_poses / max(self.waypoints, 1):.1f}x fewer waypoints), {self.photo_points:,} photo points "
                 f"({self.images:,} images), "
                 f"route {self.route_length_m:,.0f} m")
 
@@ -556,20 +552,20 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
     compass = lambda phi: float(frame.compass_heading_deg(phi))  # noqa: E731
     hold = limits.photo_stop_s
 
-    def settle(items: list[Item], xyz, hdg: float, turn_deg: float | None = None) -> None:
-        """After a turn on the spot at `xyz` (and its photos): a second waypoint there holding, in whole
-        seconds, at least the turn at the yaw rate plus a photo stop per photo, so they happen at `xyz`."""
+    def settle(items: list[Item], turn_deg: float | None = None) -> None:
+        """After a turn on the spot (and its photos): a NAV_DELAY (relative: params 2-4 = -1) of, in whole
+        seconds, at least the turn at the yaw rate plus a photo stop per photo, so they happen where the
+        drone is, before it flies on."""
         run = []
         for it in reversed(items):
-            if it.command in POSITIONAL:
+            if it.command in (*POSITIONAL, NAV_DELAY):  # since the last navigation command
                 break
             run.append(it)
         if not any(it.command == CONDITION_YAW for it in run):
             return
         turn = sum(it.turn_deg for it in run if it.command == CONDITION_YAW) if turn_deg is None else turn_deg
         seconds = turn / limits.yaw_rate_deg_s + hold * sum(it.command == IMAGE_START_CAPTURE for it in run)
-        items.append(Item(NAV_WAYPOINT, tuple(float(c) for c in xyz), (math.ceil(seconds - 1e-9), acceptance_m, 0, hdg),
-                          "hold for the turn", settle=True))
+        items.append(Item(NAV_DELAY, None, (math.ceil(seconds - 1e-9), -1, -1, -1), "hold for the turn", settle=True))
 
     def on_spot(g: list[_Stop], skip_first_move: bool) -> tuple[list[Item], list]:
         """Items after arriving at group `g`: its turns on the spot and photos (and their photo points)."""
@@ -608,7 +604,7 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
                 extra, ph = on_spot(groups[1], False)
                 items += extra
                 photos += ph
-            settle(items, items[0].xyz, heading(top[-1].yaw))
+            settle(items)
             gi = 2 if climb else 1
             last = (top[-1].xyz, top[-1].yaw, top[-1].trigger_m)
             leg_photos = top[-1].leg_photos
@@ -619,9 +615,9 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
             items += [Item(NAV_WAYPOINT, (xyz[0], xyz[1], transit_z), (0, acceptance_m, 0, heading(yaw)), "transit"),
                       Item(NAV_WAYPOINT, tuple(xyz), (hold, acceptance_m, 0, heading(yaw)), "transit"),
                       Item(CONDITION_YAW, None, (heading(yaw), limits.yaw_rate_deg_s, 0, 0), "transit", 0.0)]
-            settle(items, xyz, heading(yaw), 180.0)  # from wherever the transit left the nose
+            settle(items, 180.0)  # from wherever the transit left the nose
         budget = max_waypoints - 2  # the climb and the return above the take-off point
-        while gi < len(groups) and sum(it.command in POSITIONAL for it in items) + 3 <= budget:  # 3: a group's most
+        while gi < len(groups) and sum(it.command in POSITIONAL for it in items) < budget:  # a group adds one
             g = groups[gi]
             xyz, yaw, trig = last
             label = f"route step {g[0].row}"
@@ -629,7 +625,7 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
             if face is not None:  # turn to the wall, fly along it
                 items.append(Item(CONDITION_YAW, None, (compass(face), limits.yaw_rate_deg_s, 0, 0), label,
                                   abs((face - 90.0 * yaw + 180.0) % 360.0 - 180.0)))
-                settle(items, xyz, compass(face))
+                settle(items)
             if trig:
                 items.append(Item(DO_SET_CAM_TRIGG_DIST, None, (trig, 0, 0, 0), label))  # param 3 = 0: no shot now
                 photos += [(xyz_p, compass(phi), row) for xyz_p, phi, row in leg_photos]
@@ -643,7 +639,7 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
             extra, ph = on_spot(g, False)
             items += extra
             photos += ph
-            settle(items, g[-1].xyz, heading(g[-1].yaw))
+            settle(items)
             last = (g[-1].xyz, g[-1].yaw, g[-1].trigger_m)
             leg_photos = g[-1].leg_photos
             gi += 1
@@ -670,7 +666,7 @@ def mission_path(mission: Mission, f: MissionFile) -> tuple[np.ndarray, list[str
     home = np.array(mission.home)
     pts, labels, exempt = [home], [], []
     for n, it in enumerate(f.items):
-        if it.command in POSITIONAL and not it.settle:  # a hold where the drone is adds no segment
+        if it.command in POSITIONAL:
             pts.append(np.array(it.xyz))
             labels.append(f"item {n + 1} ({it.label})")
             exempt.append(it.command == NAV_TAKEOFF)
@@ -933,8 +929,6 @@ def expand_items(items, frame: LocalFrame, start_pose: tuple[int, int, int, int]
     for command, xyz, params in items:
         if command in POSITIONAL:
             target = tuple(int(round(c - 0.5)) for c in xyz)
-            if target == (i, j, k):  # a hold where the drone is (after a turn on the spot)
-                continue
             if command == NAV_WAYPOINT and not on_lattice(frame, params[3]) and target[2] == k:
                 poses = facing_leg_poses((i, j, k, yaw), target[:2], facing_pair(local_angle(frame, params[3])))
                 out += poses

@@ -17,8 +17,9 @@ from taichi_city.city import city_from_dict, load_city
 from taichi_city.config import EnvConfig
 from taichi_city.geo import LocalFrame
 from taichi_city.mission import (CONDITION_YAW, DO_CHANGE_SPEED, DO_SET_CAM_TRIGG_DIST, FORMATS, IMAGE_START_CAPTURE, NAV_RETURN_TO_LAUNCH,
-                                 NAV_TAKEOFF, NAV_WAYPOINT, PARALLEL_TOL_DEG, SUFFIX, build_mission, city_frame,
-                                 check_mission, expand_items, export_route_mission, line_cells, on_lattice, wall_angle)
+                                 NAV_DELAY, NAV_TAKEOFF, NAV_WAYPOINT, PARALLEL_TOL_DEG, SUFFIX, build_mission,
+                                 city_frame, check_mission, expand_items, export_route_mission, line_cells,
+                                 on_lattice, wall_angle, write_mission)
 from taichi_city.planners import PlanInput, plan_route
 from taichi_city.routes import write_route_csv
 from taichi_city.safety import Obstacles, SafetyError, SafetyLimits
@@ -183,9 +184,11 @@ def test_straight_moves_merge_into_legs():
     m = build_mission(c, np.array(poses), city_frame(c), facing_legs=False)
     items = m.files[0].items
     nav = [it for it in items if it.command in (NAV_TAKEOFF, NAV_WAYPOINT)]
-    # take-off (the climb), a leg, the hold for the turn, a leg, the climb to the transit altitude and the return
-    assert [it.command for it in nav] == [NAV_TAKEOFF] + [NAV_WAYPOINT] * 5
-    assert nav[0].xyz == (0.5, 0.5, 2.5) and nav[1].xyz == (10.5, 0.5, 2.5) and nav[3].xyz == (10.5, 5.5, 2.5)
+    # take-off (the climb), a leg, a leg (the turn between them held by a NAV_DELAY), the climb to the transit
+    # altitude and the return
+    assert [it.command for it in nav] == [NAV_TAKEOFF] + [NAV_WAYPOINT] * 4
+    assert nav[0].xyz == (0.5, 0.5, 2.5) and nav[1].xyz == (10.5, 0.5, 2.5) and nav[2].xyz == (10.5, 5.5, 2.5)
+    assert sum(it.command == NAV_DELAY for it in items) == 1
     yaw = [it for it in items if it.command == CONDITION_YAW]
     assert len(yaw) == 1 and yaw[0].params[0] == pytest.approx(0.0) and yaw[0].params[2] == -1  # a left turn
     assert items[-1].command == NAV_RETURN_TO_LAUNCH
@@ -211,10 +214,11 @@ def test_altitudes_are_above_the_ground_under_take_off(tmp_path, fmt):
     assert legs and all(it[1][2] == pytest.approx(1.5, abs=1e-3) for it in legs if it[1][2] < 5)
 
 
-def test_turns_on_the_spot_hold_at_the_waypoint():
-    """ArduPilot runs the commands after waypoint A while flying to B: a turn (and its photo) at A is followed
-    by a second waypoint at A holding at least the turn at the yaw rate, so the photo is taken at A facing
-    the wall, before the leg to B."""
+def test_turns_on_the_spot_hold_at_the_waypoint(tmp_path):
+    """ArduPilot runs the commands after waypoint A during the next navigation command: a turn (and its photo)
+    at A is followed by a NAV_DELAY (relative, params 2-4 = -1) of at least the turn at the yaw rate plus the
+    photo stops, so the photo is taken at A facing the wall before the leg to B, with no extra waypoint; the
+    WPL file keeps the order for pymavlink, the delay in the mission frame (2) without a position."""
     c = city_from_dict(OPEN)
     poses = [(0, 0, 0, 0), (0, 0, 1, 0)] + [(i, 0, 1, 0) for i in range(1, 6)] + [(5, 0, 1, 3), (5, 0, 1, 2)]
     poses += [(i, 0, 1, 2) for i in range(4, 1, -1)]
@@ -225,17 +229,24 @@ def test_turns_on_the_spot_hold_at_the_waypoint():
     a = items[k - 1]
     assert a.command == NAV_WAYPOINT and a.xyz == (5.5, 0.5, 1.5)
     after = items[k:]
-    n = next(q for q, it in enumerate(after) if it.command in (NAV_WAYPOINT, NAV_TAKEOFF))
-    hold = after[n]
-    assert all(it.command in (CONDITION_YAW, IMAGE_START_CAPTURE) for it in after[:n])
-    assert hold.xyz == a.xyz and hold.settle and hold.params[3] == pytest.approx(270.0)  # facing west
+    n = next(q for q, it in enumerate(after) if it.command not in (CONDITION_YAW, IMAGE_START_CAPTURE))
+    assert [it.command for it in after[:n]] == [CONDITION_YAW]  # the about-turn (no wall here: no photo)
+    delay = after[n]
+    assert delay.command == NAV_DELAY and delay.xyz is None and delay.params[1:] == (-1, -1, -1)
+    assert after[n + 1].command == NAV_WAYPOINT and after[n + 1].xyz == (2.5, 0.5, 1.5)
     turn = sum(it.turn_deg for it in after[:n] if it.command == CONDITION_YAW)
-    shots = sum(it.command == IMAGE_START_CAPTURE for it in after[:n])
-    assert turn == 180 and hold.params[0] >= turn / 30.0 + 2.0 * shots
-    b = next(it for it in after[n + 1:] if it.command == NAV_WAYPOINT)
-    assert b.xyz == (2.5, 0.5, 1.5)
-    expanded = expand_items([(i.command, i.xyz, i.params) for i in items], m.frame, c.start_pose)
-    assert np.array_equal(expanded[:len(poses)], np.array(poses))
+    assert turn == 180 and delay.params[0] >= turn / 30.0
+    assert sum(it.command == NAV_WAYPOINT for it in items) == m.waypoints == len({it.xyz for it in items
+                                                                                 if it.command == NAV_WAYPOINT})
+    paths = write_mission(m, "wpl", tmp_path / "turn.waypoints")
+    loader, read = read_wpl(paths[0], m.frame, m.ground_z)
+    assert [it[0] for it in read] == [it.command for it in items]
+    w = loader.wp(1 + items.index(delay))
+    assert (w.command, w.frame, w.param1, w.param2, w.param3, w.param4) == (NAV_DELAY, 2, delay.params[0], -1, -1, -1)
+    assert (w.x, w.y, w.z) == (0, 0, 0)
+    for got in (expand_items([(i.command, i.xyz, i.params) for i in items], m.frame, c.start_pose),
+                expand_items(read, m.frame, c.start_pose)):
+        assert np.array_equal(got[:len(poses)], np.array(poses))
 
 
 def shots(f):
@@ -411,8 +422,23 @@ def test_mission_structure_and_limits(town):
     m = build_mission(c, poses, city_frame(c), max_waypoints=40)
     assert sum(len(f.photos) for f in m.files) == m.photo_points  # every first sighting has its photo
     one = build_mission(c, poses, city_frame(c), max_waypoints=400)  # one file: no transits between files
-    assert len(one.files) == 1 and one.per_km(one.places) * 5 <= one.per_km(one.lattice_poses)
-    assert one.holds == sum(it.settle for it in one.files[0].items) > 0
+    assert len(one.files) == 1 and one.per_km(one.waypoints) * 5 <= one.per_km(one.lattice_poses)
+    assert one.waypoints == sum(it.command == NAV_WAYPOINT for it in one.files[0].items)
+    assert one.holds == sum(it.command == NAV_DELAY for it in one.files[0].items) > 0
+    seq = [it.command for it in one.files[0].items]
+    nav = (NAV_WAYPOINT, NAV_TAKEOFF, NAV_DELAY)
+    for n in (q for q, cmd in enumerate(seq) if cmd == NAV_DELAY):  # waypoint A, turn(s), photo(s), delay, next
+        start = max(q for q in range(n) if seq[q] in nav)  # the previous navigation command
+        between = seq[start + 1:n]
+        assert CONDITION_YAW in between and set(between) <= {CONDITION_YAW, IMAGE_START_CAPTURE, DO_SET_CAM_TRIGG_DIST}
+        assert all(it.params[0] == 0 for it in one.files[0].items[start + 1:n] if it.command == DO_SET_CAM_TRIGG_DIST)
+        assert next(cmd for cmd in seq[n + 1:] if cmd in nav) in (NAV_WAYPOINT, NAV_DELAY)  # (a turn to face a wall)
+        delay = one.files[0].items[n]
+        stops = one.limits.photo_stop_s * between.count(IMAGE_START_CAPTURE)
+        turned = sum(it.turn_deg for it in one.files[0].items[start + 1:n])
+        assert delay.params[0] >= turned / one.limits.yaw_rate_deg_s + stops
+    pattern = [NAV_WAYPOINT, CONDITION_YAW, IMAGE_START_CAPTURE, NAV_DELAY, NAV_WAYPOINT]
+    assert any(seq[q:q + 5] == pattern for q in range(len(seq))), "a turn to a wall, its photo, the delay"
     facing = [it for f in m.files for it in f.items
               if it.command == NAV_WAYPOINT and not on_lattice(m.frame, it.params[3])]
     assert facing, "the turned tower is flown with legs along its walls"
@@ -573,7 +599,8 @@ def test_judged_cities(tmp_path, path, origin):
         assert inspected(c, expand_items(items, frame, c.start_pose)) == want, fmt
     m = done.mission
     if "geojson" in path:
-        assert m.per_km(m.places) * 5 <= m.per_km(m.lattice_poses)
+        assert m.waypoints == sum(it.command == NAV_WAYPOINT for f in m.files for it in f.items)
+        assert m.per_km(m.waypoints) * 5 <= m.per_km(m.lattice_poses)
 
 
 def test_ppo_evaluation_writes_missions_or_says_why(tmp_path):
@@ -607,7 +634,7 @@ def test_evaluation_missions_take_the_limits_and_note_write_errors(town, tmp_pat
     ok, strict, blocked = eps(), eps(), eps()
     write_missions(tmp_path / "a", c, flights, ok, "wpl", None, EnvConfig(), log=lambda *a: None,
                    limits=mission_limits(1.0, 1.0))
-    assert ok[0]["mission"] == ["mission_00_01.waypoints", "mission_00_02.waypoints"]  # 200 a file
+    assert ok[0]["mission"] == ["mission_00.waypoints"]  # one file: under 200 positional items
     write_missions(tmp_path / "b", c, flights, strict, "wpl", None, EnvConfig(), log=lambda *a: None,
                    limits=mission_limits(3.0, None))
     assert strict[0]["mission"].startswith("not written: the route fails the safety check") and \
