@@ -565,7 +565,8 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
             return
         turn = sum(it.turn_deg for it in run if it.command == CONDITION_YAW) if turn_deg is None else turn_deg
         seconds = turn / limits.yaw_rate_deg_s + hold * sum(it.command == IMAGE_START_CAPTURE for it in run)
-        items.append(Item(NAV_DELAY, None, (math.ceil(seconds - 1e-9), -1, -1, -1), "hold for the turn", settle=True))
+        items.append(Item(NAV_DELAY, None, (max(1, math.ceil(seconds - 1e-9)), -1, -1, -1), "hold for the turn",
+                          settle=True))  # at least 1: ArduPilot reads seconds <= 0 as a UTC time
 
     def on_spot(g: list[_Stop], skip_first_move: bool) -> tuple[list[Item], list]:
         """Items after arriving at group `g`: its turns on the spot and photos (and their photo points)."""

@@ -436,7 +436,7 @@ def test_mission_structure_and_limits(town):
         delay = one.files[0].items[n]
         stops = one.limits.photo_stop_s * between.count(IMAGE_START_CAPTURE)
         turned = sum(it.turn_deg for it in one.files[0].items[start + 1:n])
-        assert delay.params[0] >= turned / one.limits.yaw_rate_deg_s + stops
+        assert delay.params[0] >= max(1, turned / one.limits.yaw_rate_deg_s + stops)  # ArduPilot: <= 0 is UTC time
     pattern = [NAV_WAYPOINT, CONDITION_YAW, IMAGE_START_CAPTURE, NAV_DELAY, NAV_WAYPOINT]
     assert any(seq[q:q + 5] == pattern for q in range(len(seq))), "a turn to a wall, its photo, the delay"
     facing = [it for f in m.files for it in f.items
