@@ -337,11 +337,13 @@ def test_evaluate_cli_classical_rows(tmp_path):
 
 
 def test_evaluate_cli_rl_rows(tmp_path, tiny_city_file):
-    """The RL columns with the bundled one-building checkpoint on a one-building city (about 20 s)."""
+    """The RL columns with the bundled one-building checkpoint on a one-building city (about 30 s), and the
+    `--report` page of every route flown."""
     out = tmp_path / "eval"
     run = tool("evaluate.py", "--city", tiny_city_file, "--checkpoint", ROOT / "checkpoints" / "ppo_one_building.pt",
-               "--flights", "2", "--time-limit", "0.1", "--out", out)
+               "--flights", "2", "--time-limit", "0.1", "--out", out, "--report", tmp_path / "eval.html")
     assert run.returncode == 0, run.stderr
+    check_eval_report(tmp_path / "eval.html", out)
     header, rows = check_figure12(out, "RL only (A)")
     for col, folder in (("RL only (A)", "rl_only"), ("RL + SA (B)", "rl_sa")):
         episodes = json.loads((out / folder / "summary.json").read_text())["episodes"]
@@ -351,6 +353,32 @@ def test_evaluate_cli_rl_rows(tmp_path, tiny_city_file):
         assert rows["Average (m)"][k] == pytest.approx(np.mean(paths))
         assert (rows["Shortest distance (m)"][k], rows["Longest distance (m)"][k]) == (min(paths), max(paths))
         assert rows["Coverage"][k] == pytest.approx(np.mean([e["coverage"] for e in episodes]))
+
+
+def check_eval_report(page, out):
+    """The `--report` page names each RL flight (replayed from its route file) and each classical sweep."""
+    import re
+
+    m = re.search(r'<script type="application/json" id="report-data">(.*?)</script>', page.read_text(), re.S)
+    routes = {r["name"]: r for r in json.loads(m.group(1))["routes"]}
+    assert sorted(routes) == sorted([
+        "RL only (A) flight 0", "RL only (A) flight 1", "RL + SA (B) flight 0", "RL + SA (B) flight 1",
+        "Sweep + NN", "Sweep + SA seed 0", "Sweep + SA seed 1", "Sweep + 2-opt", "Sweep + OR-Tools"])
+    header, rows = read_figure12(out)
+    assert routes["Sweep + NN"]["path_length_m"] == rows["Average (m)"][header.index("Sweep + NN")]
+    for folder, label in (("rl_only", "RL only (A)"), ("rl_sa", "RL + SA (B)")):
+        for e in json.loads((out / folder / "summary.json").read_text())["episodes"]:
+            r = routes[f"{label} flight {e['episode']}"]
+            assert r["path_length_m"] == pytest.approx(e["path_length_m"])
+            assert r["coverage"] == pytest.approx(e["coverage"])
+
+
+def test_evaluate_report_refused_before_flying(tmp_path, tiny_city_file):
+    run = tool("evaluate.py", "--city", tiny_city_file, "--flights", "1", "--out", tmp_path / "eval",
+               "--report", tmp_path / "no" / "r.html")
+    assert run.returncode == 2 and "Traceback" not in run.stderr
+    assert "does not exist" in run.stderr.strip().splitlines()[-1], run.stderr
+    assert not (tmp_path / "eval" / "figure12.md").exists()
 
 
 def test_bench_plan_small():

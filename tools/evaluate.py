@@ -15,7 +15,10 @@ Every classical route is replayed in the Taichi env with its building order; pat
 come from that replay. Writes figure12.md, figure12.csv and figure12.png (bars: average, whiskers:
 shortest..longest, the lower bound as a line, the paper's two columns hatched). The paper's ratios are
 computed from its path lengths (`PAPER`); its coverage and success are not stated as numbers, so their
-cells read "-". Errors (bad city, missing checkpoint, failed PPO evaluation) print one line and exit 2.
+cells read "-". `--report FILE` writes one inspection report (`taichi_city.report`) with every route
+flown: each RL flight (its route_XX.csv, replayed with the checkpoint's env config) and each classical
+sweep (its planned poses and the env replay above). Errors (bad city, missing checkpoint, failed PPO
+evaluation) print one line and exit 2.
 """
 
 from __future__ import annotations
@@ -70,6 +73,8 @@ class EvalArgs:
     """write each RL flight's coverage export (coverage_XX/ beside its route)"""
     progress: bool = True
     """show the RL flights' progress"""
+    report: str | None = None
+    """also write one inspection report here (HTML, taichi_city.report) with every route flown"""
 
 
 def check_args(args: EvalArgs) -> None:
@@ -85,7 +90,8 @@ def check_args(args: EvalArgs) -> None:
 
 
 def rl_flights(args: EvalArgs, out: Path, order: list[int] | None, name: str) -> list[dict]:
-    """Fly the checkpoint's sampled policy `flights` times (in parallel); its summary lists the episodes."""
+    """Fly the checkpoint's sampled policy `flights` times (in parallel); its summary lists the episodes,
+    each with its route file (`out/name/route_XX.csv`)."""
     from taichi_city.rl.checkpoint import CheckpointError
     from taichi_city.rl.evaluation import EvaluationError, evaluate
 
@@ -95,11 +101,38 @@ def rl_flights(args: EvalArgs, out: Path, order: list[int] | None, name: str) ->
                            building_order=order, export=args.export, progress=args.progress, seed=args.seed)
     except (CheckpointError, EvaluationError, CityError, OSError) as e:
         raise EvalError(f"the PPO evaluation ({name}) failed: {e}") from None
-    return [{"path_length_m": e["path_length_m"], "coverage": e["coverage"], "success": e["success"]}
-            for e in summary["episodes"]]
+    return [{"path_length_m": e["path_length_m"], "coverage": e["coverage"], "success": e["success"],
+             "route_file": out / name / e["route"], "episode": e["episode"]} for e in summary["episodes"]]
 
 
-def classical_flights(city, inp, method: str, flights: int, env, time_limit) -> tuple[list[dict], list[int], str]:
+def rl_report_routes(args: EvalArgs, city, label: str, flights: list[dict]) -> list:
+    """The RL flights as report routes: their route files replayed in an env with the checkpoint's own
+    config (its inspection rule), so the page shows what the policy's env counted."""
+    from taichi_city.env import InspectionEnv
+    from taichi_city.report import ReportRoute
+    from taichi_city.rl.checkpoint import CheckpointError
+    from taichi_city.rl.evaluation import EvaluationError, load_policy
+    from taichi_city.routes import RouteError, read_route_csv, replay_route
+
+    try:
+        _, cfg = load_policy(args.checkpoint, "cpu")
+        env = InspectionEnv(city, 1, cfg, device=args.device)
+        routes = []
+        for f in flights:
+            poses = read_route_csv(f["route_file"], city=city)
+            replay = replay_route(env, poses, source=str(f["route_file"]))
+            routes.append(ReportRoute.from_replay(f"{label} flight {f['episode']}", poses, replay, env,
+                                                  file=str(f["route_file"]), success=f["success"]))
+    except (CheckpointError, EvaluationError, RouteError, ValueError) as e:
+        raise EvalError(f"--report: the RL flights' routes could not be replayed: {e}") from None
+    return routes
+
+
+def classical_flights(city, inp, method: str, flights: int, env, time_limit, label: str = "",
+                      report: bool = False) -> tuple[list[dict], list[int], str]:
+    """Plan and replay one classical column (N SA seeds, else one route); with `report`, each flight also
+    carries its `ReportRoute` (the planned poses and this replay), named `label` (+ the SA seed)."""
+    from taichi_city.report import ReportRoute
     from taichi_city.routes import replay_route
 
     seeds = range(flights) if method == "sa" else range(1)
@@ -110,6 +143,10 @@ def classical_flights(city, inp, method: str, flights: int, env, time_limit) -> 
         replay = replay_route(env, plan.poses)
         out.append({"path_length_m": replay.path_length_m, "coverage": replay.coverage,
                     "success": replay.coverage == 1.0, "plan_s": plan.timings["total_s"]})
+        if report:
+            name = f"{label} seed {seed}" if method == "sa" else label
+            out[-1]["report_route"] = ReportRoute.from_replay(name, plan.poses, replay, env,
+                                                              planner=f"sweep + {method}", seed=seed)
         first_order = first_order or plan.order
     varies = "SA seed" if method == "sa" else "nothing (deterministic, flown once)"
     return out, first_order, varies
@@ -146,6 +183,10 @@ def run(args: EvalArgs) -> int:
     city = load_city(args.city)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.report:
+        from taichi_city.report import check_writable
+
+        check_writable(args.report)  # before any flight: OSError with one line
     init_taichi(args.device)
     inp = PlanInput.build(city)
     bound = lower_bound(inp)
@@ -153,18 +194,34 @@ def run(args: EvalArgs) -> int:
     cols: dict[str, dict] = {}
     varies: dict[str, str] = {}
     sa_order = None
+    report_routes: list = []
     for label, method in CLASSICAL:
-        flights, order, what = classical_flights(city, inp, method, args.flights, env, args.time_limit)
+        flights, order, what = classical_flights(city, inp, method, args.flights, env, args.time_limit, label,
+                                                 report=bool(args.report))
+        report_routes += [f["report_route"] for f in flights if "report_route" in f]
         cols[label], varies[label] = column(flights), what
         if method == "sa":
             sa_order = order
         print(f"{label}: {cols[label]['average']:,.1f} m over {cols[label]['n']} flight(s)", flush=True)
     (out / "sa_order.json").write_text(json.dumps({"order": sa_order}))
     if args.checkpoint:
-        cols = {"RL only (A)": column(rl_flights(args, out, None, "rl_only")),
-                "RL + SA (B)": column(rl_flights(args, out, sa_order, "rl_sa")), **cols}
+        rl = {"RL only (A)": rl_flights(args, out, None, "rl_only"),
+              "RL + SA (B)": rl_flights(args, out, sa_order, "rl_sa")}
+        cols = {**{label: column(flights) for label, flights in rl.items()}, **cols}
         varies["RL only (A)"] = varies["RL + SA (B)"] = "sampled actions (stochastic policy)"
+        if args.report:
+            report_routes = [r for label, flights in rl.items() for r in rl_report_routes(args, city, label, flights)
+                             ] + report_routes
     write_table(out, city.name, cols, varies, bound.total_m, args.flights)
+    if args.report:
+        from taichi_city.report import ReportError, write_report
+
+        try:
+            write_report(args.report, city, report_routes, cells=inp.cells, grid=inp.grid, lower_bound=bound,
+                         title=f"Figure 12 evaluation: {city.name}")
+        except ReportError as e:
+            raise EvalError(f"--report {args.report}: {e}") from None
+        print(f"report: {len(report_routes)} routes -> {args.report}", flush=True)
     return 0
 
 
