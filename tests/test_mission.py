@@ -368,6 +368,9 @@ def test_formats_read_back_and_re_expand_to_the_same_cells(town, tmp_path, fmt):
             assert all(it["type"] == "SimpleItem" for it in raw)
             assert [it["doJumpId"] for it in raw] == list(range(1, len(raw) + 1))
             assert all(it["frame"] == 3 for it in raw if it["command"] in (NAV_WAYPOINT, NAV_TAKEOFF))
+            delays = [it for it in raw if it["command"] == NAV_DELAY]
+            assert all(it["frame"] == 2 and it["params"][1:] == [-1, -1, -1, 0, 0, 0] and it["params"][0] >= 1
+                       for it in delays) and (delays or path != paths[0])
             captures = [it["params"][:4] for it in raw if it["command"] == IMAGE_START_CAPTURE]
             assert captures == [[0, 0, 1, n] for n in range(1, len(captures) + 1)]  # sequence numbers from 1
             assert captures or path != paths[0]
@@ -386,7 +389,7 @@ def test_formats_read_back_and_re_expand_to_the_same_cells(town, tmp_path, fmt):
             coords, photos = read[0], read[1]
             assert len(photos) == len(f.photos)
             nav = [it[1] for it in its if it[0] in (NAV_TAKEOFF, NAV_WAYPOINT)]
-            moves = 1 + sum(not np.allclose(a, b, atol=1e-3) for a, b in zip(nav[:-1], nav[1:]))  # holds: no point
+            moves = 1 + sum(not np.allclose(a, b, atol=1e-3) for a, b in zip(nav[:-1], nav[1:]))  # repeats: no point
             assert len(coords) == moves + 2  # + home, landing
         else:
             rows = read[0]
