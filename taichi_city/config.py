@@ -25,10 +25,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 TARGET_METHODS = ("A", "B", "C")
-OBS_PRESETS = ("paper", "body")
+OBS_PRESETS = ("paper", "body", "nav")
 
 TARGET_DISTANCE_SCALE_M = 10.0
 """`body` preset: a target d metres away reads d / (d + TARGET_DISTANCE_SCALE_M), in [0, 1)."""
+
+PATCH_HALF = (2, 2, 1)
+"""`nav` preset: the occupancy patch reaches this many voxels forward/back, left/right and up/down."""
+MOVE_ACTIONS = 6
+"""The first six actions move (forward, backward, left, right, up, down); the `nav` preset's `free_moves`
+slot has one flag per move, and a policy masks the moves whose flag is 0 (turns are always allowed)."""
 
 
 @dataclass(frozen=True)
@@ -163,6 +169,29 @@ def observation_layout(cfg: EnvConfig) -> list[tuple[str, slice, str]]:
             ("altitude", slice(6, 7), "drone height (m) / field height"),
             ("rays", slice(7, 7 + r), f"distance to the first building along each ray / {cfg.ray_range} m; 1 = none"),
         ]
+    if cfg.obs_preset == "nav":
+        px, py, pz = (2 * h + 1 for h in PATCH_HALF)
+        parts = [
+            ("to_target_dir", 3, "as in body"),
+            ("to_target_distance", 1, "as in body"),
+            ("target_normal", 2, "as in body"),
+            ("altitude", 1, "as in body"),
+            ("rays", cfg.n_rays, f"as in body (/ {cfg.ray_range} m)"),
+            ("free_moves", MOVE_ACTIONS, "per move action: 1 if the voxel it leads to is free and in the field (the "
+             "action mask), else 0"),
+            ("last_action", len(ACTIONS), "one-hot of the last action, zeros at an episode's start"),
+            ("blocked", 1, "1 if the last action was a move into a building, else 0"),
+            ("view_cells", 3 + MOVE_ACTIONS, "1 where the forward ray would inspect a new cell that counts: turned "
+             "left, behind, turned right (from here), then after each move action with the yaw kept (0 for a "
+             "blocked move)"),
+            ("patch", px * py * pz, f"egocentric occupancy, {px} forward x {py} left x {pz} up voxels around the drone "
+             "(forward-major, then left, then up, each from - to +): 1 building or outside the field, 0 free"),
+        ]
+        out, at = [], 0
+        for name, n, what in parts:
+            out.append((name, slice(at, at + n), what))
+            at += n
+        return out
     raise ValueError(cfg.obs_preset)
 
 

@@ -15,6 +15,7 @@ views of a rollout buffer) to write into instead.
 """
 
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,6 +31,8 @@ from .config import (  # the action table lives in config; re-exported here for 
     REWARD_TERMS,
     STAT,
     STAY,
+    MOVE_ACTIONS,
+    PATCH_HALF,
     TARGET_DISTANCE_SCALE_M,
     TERM,
     TURN,
@@ -39,10 +42,13 @@ from .config import (  # the action table lives in config; re-exported here for 
     observation_layout,
     ray_directions,
 )
-from .facades import DIRECTIONS, FacadeCells
+from .facades import DIRECTIONS
+from .pool import CityArrays, CityPool, PoolCapacity, start_choice
 from .rays import MISS, VoxelGrid
 
 __all__ = ["ACTIONS", "MOVE_BODY", "PROFILE_PARTS", "STAY", "TURN", "FacadeIndex", "InspectionEnv", "StepOutputs"]
+
+N_ACTIONS = len(ACTIONS)
 
 PROFILE_PARTS = ("rays", "inspection", "target", "observation", "reset")
 """Parts of the step that `tools/bench_env.py` times by switching each off (`InspectionEnv.profile_off`)."""
@@ -72,34 +78,101 @@ class StepOutputs:
 
 @ti.data_oriented
 class FacadeIndex:
-    """Facade cells in Taichi fields: centres, owners, rows, per-building ranges, face lookup."""
+    """The facade cells of every slot of a city pool in flat Taichi fields (the layout of `pool.CityPool`):
+    centres, owners, rows, normals, per-building ranges, the face lookup, and per slot its offsets, counts
+    and start. Indices stored in them are relative to the slot's city; the fields' shapes depend on the
+    capacity only, so putting another city into a slot compiles nothing."""
 
-    def __init__(self, cells: FacadeCells):
-        self.n = cells.n
-        self.n_buildings = cells.n_buildings
-        self.centre = ti.Vector.field(3, ti.f32, shape=cells.n)  # m
-        self.building = ti.field(ti.i32, shape=cells.n)
-        self.row = ti.field(ti.i32, shape=cells.n)
-        self.direction = ti.field(ti.i32, shape=cells.n)  # outward normal, as a yaw index
-        self.first = ti.field(ti.i32, shape=cells.n_buildings)
-        self.count = ti.field(ti.i32, shape=cells.n_buildings)
-        self.column_base = ti.field(ti.i32, shape=cells.column_base.shape)
-        self.slot_cell = ti.field(ti.i32, shape=len(cells.slot_cell))
-        self.centre.from_numpy(cells.centre)
-        self.building.from_numpy(cells.building)
-        self.row.from_numpy(cells.row)
-        self.direction.from_numpy(cells.direction)
-        self.first.from_numpy(cells.first)
-        self.count.from_numpy(cells.count)
-        self.column_base.from_numpy(cells.column_base)
-        self.slot_cell.from_numpy(cells.slot_cell)
+    def __init__(self, capacity: PoolCapacity):
+        s, cap = capacity.slots, capacity
+        self.capacity = capacity
+        self.centre = ti.Vector.field(3, ti.f32, shape=s * cap.cells)  # m
+        self.building = ti.field(ti.i32, shape=s * cap.cells)
+        self.row = ti.field(ti.i32, shape=s * cap.cells)
+        self.direction = ti.field(ti.i32, shape=s * cap.cells)  # outward normal, as a yaw index
+        self.first = ti.field(ti.i32, shape=s * cap.buildings)
+        self.count = ti.field(ti.i32, shape=s * cap.buildings)
+        self.order = ti.field(ti.i32, shape=s * cap.buildings)  # building order (paper 4.3), when used
+        self.column_base = ti.field(ti.i32, shape=s * 4 * cap.columns)
+        self.slot_cell = ti.field(ti.i32, shape=s * cap.face_slots)
+        # per slot
+        self.size = ti.Vector.field(3, ti.i32, shape=s)  # field voxels per axis
+        self.start = ti.Vector.field(4, ti.i32, shape=s)  # voxel i, j, k, yaw index
+        self.n_cells = ti.field(ti.i32, shape=s)
+        self.n_buildings = ti.field(ti.i32, shape=s)
+        self.max_steps = ti.field(ti.i32, shape=s)
+        self.use_order = ti.field(ti.i32, shape=s)
+        self.start_building = ti.field(ti.i32, shape=s)  # current building at episode start
+        self.start_order_pos = ti.field(ti.i32, shape=s)  # its position in the building order
+        self.start_target = ti.field(ti.i32, shape=s)  # target cell at episode start
+        self.cell_off = ti.field(ti.i32, shape=s)
+        self.building_off = ti.field(ti.i32, shape=s)
+        self.column_off = ti.field(ti.i32, shape=s)
+        self.face_off = ti.field(ti.i32, shape=s)
+
+    def put(self, pool: CityPool, slot: int, max_steps: int) -> None:
+        """Copy `slot` of the host pool into the fields (its whole regions, so what a larger city left is
+        overwritten), with its episode budget; the building order is cleared."""
+        cap = self.capacity
+        parts = (("cells", ("cell_centre", "cell_building", "cell_row", "cell_direction")),
+                 ("buildings", ("building_first", "building_count")), ("columns4", ("column_base",)),
+                 ("face_slots", ("slot_cell",)))
+        per = {"cells": cap.cells, "buildings": cap.buildings, "columns4": 4 * cap.columns, "face_slots": cap.face_slots}
+        off = {"cells": pool.cell_offset, "buildings": pool.building_offset, "columns4": pool.column_offset,
+               "face_slots": pool.face_offset}
+        regions = {}
+        for what, names in parts:
+            lo = int(off[what][slot])
+            for name in names:
+                regions[name] = np.ascontiguousarray(getattr(pool, name)[lo:lo + per[what]])
+        meta = np.array([*pool.size[slot], *pool.start[slot], pool.n_cells[slot], pool.n_buildings[slot], max_steps,
+                         pool.start_building[slot], pool.start_target[slot], pool.cell_offset[slot],
+                         pool.building_offset[slot], pool.column_offset[slot], pool.face_offset[slot]], dtype=np.int32)
+        self._put(slot, meta, regions["cell_centre"], regions["cell_building"], regions["cell_row"],
+                  regions["cell_direction"], regions["building_first"], regions["building_count"],
+                  regions["column_base"], regions["slot_cell"])
+
+    @ti.kernel
+    def _put(self, slot: ti.i32, meta: ti.types.ndarray(), centre: ti.types.ndarray(), building: ti.types.ndarray(),
+             row: ti.types.ndarray(), direction: ti.types.ndarray(), first: ti.types.ndarray(),
+             count: ti.types.ndarray(), column_base: ti.types.ndarray(), slot_cell: ti.types.ndarray()):
+        self.size[slot] = ti.math.ivec3(meta[0], meta[1], meta[2])
+        self.start[slot] = ti.math.ivec4(meta[3], meta[4], meta[5], meta[6])
+        self.n_cells[slot], self.n_buildings[slot], self.max_steps[slot] = meta[7], meta[8], meta[9]
+        self.start_building[slot], self.start_target[slot], self.start_order_pos[slot] = meta[10], meta[11], 0
+        self.use_order[slot] = 0
+        self.cell_off[slot], self.building_off[slot] = meta[12], meta[13]
+        self.column_off[slot], self.face_off[slot] = meta[14], meta[15]
+        c0 = meta[12]
+        for c in range(centre.shape[0]):
+            self.centre[c0 + c] = ti.math.vec3(centre[c, 0], centre[c, 1], centre[c, 2])
+            self.building[c0 + c] = building[c]
+            self.row[c0 + c] = row[c]
+            self.direction[c0 + c] = direction[c]
+        for b in range(first.shape[0]):
+            self.first[meta[13] + b] = first[b]
+            self.count[meta[13] + b] = count[b]
+        for n in range(column_base.shape[0]):
+            self.column_base[meta[14] + n] = column_base[n]
+        for n in range(slot_cell.shape[0]):
+            self.slot_cell[meta[15] + n] = slot_cell[n]
+
+    @ti.kernel
+    def _set_order(self, slot: ti.i32, use: ti.i32, order: ti.types.ndarray(), building: ti.i32, target: ti.i32,
+                   pos: ti.i32):
+        for k in range(order.shape[0]):
+            self.order[self.building_off[slot] + k] = order[k]
+        self.use_order[slot] = use
+        self.start_building[slot], self.start_target[slot], self.start_order_pos[slot] = building, target, pos
 
     @ti.func
-    def cell_of_face(self, v, normal_dir) -> ti.i32:
+    def cell_of_face(self, s, v, normal_dir) -> ti.i32:
+        """The (slot-relative) cell of the face of voxel `v` of slot `s` with normal `normal_dir`, or -1."""
         cell = -1
-        base = self.column_base[v[0], v[1], normal_dir]
+        n = self.size[s]
+        base = self.column_base[self.column_off[s] + (v[0] * n[1] + v[1]) * 4 + normal_dir]
         if base >= 0:
-            cell = self.slot_cell[base + v[2]]
+            cell = self.slot_cell[self.face_off[s] + base + v[2]]
         return cell
 
 
@@ -119,65 +192,83 @@ class InspectionEnv:
 
     def __init__(
         self,
-        city: City,
+        city: City | Sequence[City | CityArrays],
         num_envs: int,
         cfg: EnvConfig | None = None,
         device: str = "cpu",
         building_order: list[int] | None = None,
+        *,
+        capacity: PoolCapacity | None = None,
+        env_slots: Sequence[int] | np.ndarray | None = None,
     ):
-        self.city, self.cfg, self.num_envs = city, cfg or EnvConfig(), num_envs
+        """`city`: one city, or several (a pool: slot `s` holds `city[s]`, and env `e` flies slot
+        `env_slots[e]`, by default the envs split into contiguous equal blocks, as `CityMix` splits them).
+        `capacity`: room per slot for larger cities to be swapped in later (`set_city`); default: just
+        room for the cities given. `building_order` applies to a single city (`set_building_order`)."""
+        cities = [city] if isinstance(city, (City, CityArrays)) else list(city)
+        if not cities:
+            raise ValueError("an env needs at least one city")
+        self.cfg, self.num_envs = cfg or EnvConfig(), num_envs
         cfg = self.cfg
         self.device = torch.device(device)
-        self.cells = city.cells
-        self.voxels = VoxelGrid(city.grid)
-        self.index = FacadeIndex(self.cells)
-        self.n_cells, self.n_buildings = self.cells.n, self.cells.n_buildings
-        self.max_steps = cfg.episode_steps(self.n_cells)
+        arrays = [c if isinstance(c, CityArrays) else CityArrays.from_city(c) for c in cities]
+        capacity = capacity or PoolCapacity.fitting(arrays)
+        if capacity.slots < len(cities):
+            raise ValueError(f"a pool of {capacity.slots} slots cannot hold {len(cities)} cities")
+        self.capacity = capacity
+        self.pool = CityPool(capacity)  # the host copy: what every slot holds, in the fields' layout
+        self.cities: list[City | None] = [None] * capacity.slots
         self.obs_dim = obs_dim(cfg)
         self.slot = {name: slots.start for name, slots, _ in observation_layout(cfg)}  # first index per slot
         self.n_rays = cfg.n_rays
-        self.field_size = tuple(float(s) for s in city.size)
-        self.start_pose = city.start_pose  # voxel i, j, k, yaw index; compile-time constants in reset_env
+        if env_slots is None:
+            bounds = [round(i * num_envs / len(cities)) for i in range(len(cities) + 1)]
+            env_slots = np.repeat(np.arange(len(cities)), np.diff(bounds))
+        env_slots = np.asarray(env_slots, dtype=np.int32)
+        if env_slots.shape != (num_envs,) or env_slots.min(initial=0) < 0 or env_slots.max(initial=0) >= capacity.slots:
+            raise ValueError(f"env_slots must give each of the {num_envs} envs a slot from 0 to {capacity.slots - 1}")
 
+        self.voxels = VoxelGrid(slots=capacity.slots, voxels=capacity.voxels)
+        self.index = FacadeIndex(capacity)
         self.ray_dir = ti.Vector.field(3, ti.f32, shape=(4, cfg.n_rays))
         self.ray_inv = ti.Vector.field(3, ti.f32, shape=(4, cfg.n_rays))
         rays = ray_directions(cfg)
         self.ray_dir.from_numpy(rays)
         self.ray_inv.from_numpy(inverse_directions(rays))
-        self.start_rays = ti.field(ti.f32, shape=(1, cfg.n_rays))  # readings at the start pose, / ray_range
+        self.start_rays = ti.field(ti.f32, shape=(capacity.slots, cfg.n_rays))  # readings at each start, / range
         self.move_body = ti.Vector.field(3, ti.i32, shape=len(MOVE_BODY))
         self.move_body.from_numpy(MOVE_BODY)
         self.turn = ti.field(ti.i32, shape=len(TURN))
         self.turn.from_numpy(TURN)
         self.directions = ti.Vector.field(2, ti.i32, shape=4)
         self.directions.from_numpy(DIRECTIONS.astype(np.int32))
-        self.order = ti.field(ti.i32, shape=self.n_buildings)
-        self.use_order = ti.field(ti.i32, shape=())
-        self.start_building = ti.field(ti.i32, shape=())  # current building at episode start
-        self.start_order_pos = ti.field(ti.i32, shape=())  # its position in the building order
-        self.start_target = ti.field(ti.i32, shape=())  # target cell at episode start
-        self.set_building_order(building_order)
 
         n = num_envs
+        self.env_slot = ti.field(ti.i32, shape=n)  # the slot (city) env e flies
+        self.env_slot.from_numpy(env_slots)
+        self.env_slots = env_slots
         self.pos = ti.Vector.field(3, ti.i32, shape=n)  # voxel index; position in m is pos + 0.5
         self.yaw = ti.field(ti.i32, shape=n)  # 0..3, x 90 degrees, 0 faces +x
         # A cell is inspected in the current episode when its stamp equals the env's epoch (1..255):
         # a reset only bumps the epoch, and clears the stamps once every 255 episodes.
-        self.inspected = ti.field(ti.u8, shape=(n, self.n_cells))
+        self.inspected = ti.field(ti.u8, shape=(n, capacity.cells))
         self.epoch = ti.field(ti.i32, shape=n)
         self.remaining = ti.field(ti.i32, shape=n)  # cells left in the city
-        self.b_remaining = ti.field(ti.i32, shape=(n, self.n_buildings))  # cells left per building
+        self.b_remaining = ti.field(ti.i32, shape=(n, capacity.buildings))  # cells left per building
         self.current = ti.field(ti.i32, shape=n)  # building whose cells count now
         self.order_pos = ti.field(ti.i32, shape=n)  # position of `current` in the building order
         self.target = ti.field(ti.i32, shape=n)  # target cell (observation, toward-target reward)
         self.last_cell = ti.field(ti.i32, shape=n)  # last inspected cell, -1 at episode start
         self.steps = ti.field(ti.i32, shape=n)
+        self.limit = ti.field(ti.i32, shape=n)  # the step at which this episode is truncated
         self.path = ti.field(ti.i32, shape=n)  # metres flown (1 m per successful move)
         self.collisions = ti.field(ti.i32, shape=n)
         self.ep_return = ti.field(ti.f32, shape=n)
         self.term_sum = ti.field(ti.f32, shape=(n, len(REWARD_TERMS)))
         self.rays = ti.field(ti.f32, shape=(n, cfg.n_rays))  # ray readings / ray_range at the current pose
         self.rays_stale = ti.field(ti.u8, shape=n)  # 1: the pose changed since `rays` was written
+        self.last_action = ti.field(ti.i32, shape=n)  # `nav` observation: -1 at an episode's start
+        self.blocked = ti.field(ti.i32, shape=n)  # `nav` observation: 1 if the last move hit a building
 
         kw = dict(device=self.device)
         self.outputs = StepOutputs(
@@ -190,40 +281,115 @@ class InspectionEnv:
             cell=torch.zeros(n, dtype=torch.int32, **kw),
             final_obs=torch.zeros(n, self.obs_dim, dtype=torch.float32, **kw),
         )
-        self._march_start_rays()
+        for s, (c, a) in enumerate(zip(cities, arrays)):
+            self._put_city(s, c, a)
+        for s in range(len(cities), capacity.slots):  # spare slots hold the first city until one is set
+            self._put_city(s, cities[0], arrays[0])
+        if building_order is not None:
+            if len(cities) > 1:
+                raise ValueError("building_order is for a one-city env; use set_building_order(order, slot)")
+            self.set_building_order(building_order)
+        self._reset_slot(0, self.outputs.obs)  # compiled now, so that a later set_city compiles nothing
         self.reset()
 
     # ------------------------------------------------------------------------------------ public API
 
-    def set_building_order(self, order: list[int] | None) -> None:
-        """Take buildings in this order (paper 4.3); None: next is the one nearest to the drone."""
+    @property
+    def single(self) -> bool:
+        return self.capacity.slots == 1
+
+    def _only(self, what: str):
+        if not self.single:
+            raise ValueError(f"env.{what} is one city's; this env holds {self.capacity.slots} (use env.cities[slot])")
+
+    @property
+    def city(self) -> City:
+        """The city of a one-city env."""
+        self._only("city")
+        return self.cities[0]
+
+    @property
+    def cells(self):
+        self._only("cells")
+        return self.cities[0].cells
+
+    @property
+    def n_cells(self) -> int:
+        self._only("n_cells")
+        return int(self.pool.n_cells[0])
+
+    @property
+    def n_buildings(self) -> int:
+        self._only("n_buildings")
+        return int(self.pool.n_buildings[0])
+
+    @property
+    def start_pose(self) -> tuple[int, int, int, int]:
+        self._only("start_pose")
+        return self.cities[0].start_pose
+
+    @property
+    def field_size(self) -> tuple[float, float, float]:
+        self._only("field_size")
+        return tuple(float(v) for v in self.cities[0].size)
+
+    @property
+    def max_steps(self) -> int:
+        """The longest episode budget of any slot (a one-city env's budget)."""
+        return int(max(self.cfg.episode_steps(int(n)) for n in self.pool.n_cells if n > 0))
+
+    def slot_max_steps(self, slot: int) -> int:
+        return self.cfg.episode_steps(int(self.pool.n_cells[slot]))
+
+    def envs_of(self, slot: int) -> np.ndarray:
+        """The envs flying `slot`."""
+        return np.flatnonzero(self.env_slots == slot)
+
+    def _put_city(self, slot: int, city: City | CityArrays | None, arrays: CityArrays) -> None:
+        self.pool.put(slot, arrays)
+        self.voxels.put(slot, arrays.clearance, arrays.size)
+        self.index.put(self.pool, slot, self.cfg.episode_steps(arrays.n_cells))
+        self.cities[slot] = city if isinstance(city, City) else None
+        self._march_start_rays(slot)
+
+    def set_city(self, slot: int, city: City | CityArrays, obs: torch.Tensor | None = None) -> torch.Tensor:
+        """Put `city` into `slot` (no recompilation: the fields keep their shapes) and start a new episode
+        in every env flying that slot, writing their first observations into `obs` (default: the env's
+        own); other envs go on. Raises `PoolError` when the city does not fit the slot's capacity."""
+        arrays = city if isinstance(city, CityArrays) else CityArrays.from_city(city)
+        self.pool.check_fits(arrays)
+        self._put_city(slot, city if isinstance(city, City) else None, arrays)
+        obs = self.outputs.obs if obs is None else obs
+        self._reset_slot(slot, obs)
+        return obs
+
+    def set_building_order(self, order: list[int] | None, slot: int = 0) -> None:
+        """Take the buildings of `slot`'s city in this order (paper 4.3); None: next is the one nearest to
+        the drone. Applies from the next episode on."""
+        a = self.pool.city_arrays(slot)
         if order is not None:
             order = [int(b) for b in order]
-            if sorted(order) != list(range(self.n_buildings)):
-                raise ValueError(
-                    f"building_order must list each of the {self.n_buildings} buildings once, got {order}"
-                )
-            self.order.from_numpy(np.array(order, dtype=np.int32))
-        self.use_order[None] = order is not None
-        # Nothing is inspected at an episode's start, so its building and target are the same every time.
-        start = np.array(self.city.start_voxel, dtype=np.float32) + np.float32(0.5)
-        q = self.cells.centre - start
-        d2 = q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2]
-        first = int(np.argmin(d2))
-        building, target, order_pos = int(self.cells.building[first]), first, 0
-        if self.cfg.one_building and order is not None:
-            # The first building in the order that has facade cells (a fully enclosed one has none).
-            order_pos = next(k for k, b in enumerate(order) if self.cells.count[b] > 0)
-            building = order[order_pos]
-            lo = self.cells.first[building]
-            target = lo + int(np.argmin(d2[lo : lo + self.cells.count[building]]))
-        self.start_building[None], self.start_target[None] = building, target
-        self.start_order_pos[None] = order_pos
+            if sorted(order) != list(range(a.n_buildings)):
+                raise ValueError(f"building_order must list each of the {a.n_buildings} buildings once, got {order}")
+        building, target, pos = start_choice(a.cell_centre, a.cell_building, a.building_first, a.building_count,
+                                             a.start[:3], order, self.cfg.one_building)
+        self.index._set_order(slot, order is not None, np.array(order or [0], dtype=np.int32), building, target, pos)
 
     def reset(self, obs: torch.Tensor | None = None) -> torch.Tensor:
-        """Reset every env to the start pose; write and return the first observations."""
+        """Reset every env to its city's start pose; write and return the first observations."""
         obs = self.outputs.obs if obs is None else obs
         self._reset_all(obs)
+        return obs
+
+    def spread_starts(self, seed: int = 0, obs: torch.Tensor | None = None) -> torch.Tensor:
+        """Reset every env and give each first episode a budget drawn uniformly from 1 to its `max_steps`,
+        so that episodes end, and the next ones start, at different steps instead of all together. Later
+        episodes have the full budget. Returns the first observations."""
+        rng = np.random.default_rng(seed)
+        budget = np.array([self.slot_max_steps(int(s)) for s in self.env_slots], dtype=np.int64)
+        limits = (1 + np.floor(rng.random(self.num_envs) * budget)).astype(np.int32)
+        obs = self.reset(obs)
+        self._set_limits(np.minimum(limits, budget).astype(np.int32))
         return obs
 
     def step(self, actions: torch.Tensor, out: StepOutputs | None = None) -> StepOutputs:
@@ -234,13 +400,13 @@ class InspectionEnv:
         return out
 
     def inspected_flags(self, env: int) -> np.ndarray:
-        """Inspected flags of one env's current episode, bool `(n_cells,)` (a copy, for export)."""
-        flags = torch.zeros(self.n_cells, dtype=torch.bool)
+        """Inspected flags of one env's current episode, bool `(n_cells of its city,)` (a copy, for export)."""
+        flags = torch.zeros(self.capacity.cells, dtype=torch.bool)
         self._flags_of(env, flags)
-        return flags.numpy()
+        return flags.numpy()[: int(self.pool.n_cells[self.env_slots[env]])]
 
     def replay(self, actions: np.ndarray) -> np.ndarray:
-        """Fly env 0 through `actions` (int, may hold STAY) from the city's start pose with the env's own
+        """Fly env 0 through `actions` (int, may hold STAY) from its city's start pose with the env's own
         rules, in one kernel launch, ignoring `max_steps`. Stops early at a terminal step.
         Returns int32 `(T,)`: the cell inspected at each step, -1 for none, -2 after the episode ended."""
         acts = torch.as_tensor(np.asarray(actions, dtype=np.int32), device=self.device)
@@ -251,8 +417,9 @@ class InspectionEnv:
     def episode_stats(self, env: int = 0) -> dict[str, float]:
         """Statistics of env `env`'s current episode so far (named like FINAL_STATS, less success)."""
         remaining = self.remaining.to_numpy()[env]
+        n_cells = int(self.pool.n_cells[self.env_slots[env]])
         return {
-            "coverage": 1.0 - remaining / self.n_cells,
+            "coverage": 1.0 - remaining / n_cells,
             "path_length_m": float(self.path.to_numpy()[env]),
             "steps": int(self.steps.to_numpy()[env]),
             "collisions": int(self.collisions.to_numpy()[env]),
@@ -262,16 +429,33 @@ class InspectionEnv:
     # ------------------------------------------------------------------------------------ kernels
 
     @ti.kernel
-    def _march_start_rays(self):
+    def _march_start_rays(self, slot: ti.i32):
         for _ in range(1):
-            start = ti.math.ivec3(self.start_pose[0], self.start_pose[1], self.start_pose[2])
-            self.march_rays(start, self.start_pose[3], self.start_rays, 0, 0)
+            p = self.index.start[slot]
+            self.march_rays(slot, ti.math.ivec3(p[0], p[1], p[2]), p[3], self.start_rays, slot, 0)
 
     @ti.kernel
     def _reset_all(self, obs: ti.types.ndarray()):
         for e in range(self.num_envs):
             self.reset_env(e)
             self.write_obs(e, obs)
+
+    @ti.kernel
+    def _reset_slot(self, slot: ti.i32, obs: ti.types.ndarray()):
+        """A new city in `slot`: its envs' stamps cleared (the old city's cells are not the new one's)."""
+        for e in range(self.num_envs):
+            if self.env_slot[e] == slot:
+                for c in range(self.inspected.shape[1]):
+                    self.inspected[e, c] = ti.u8(0)
+                self.epoch[e] = 0
+                self.remaining[e] = -1  # the per-building counts are the new city's: restore them
+                self.reset_env(e)
+                self.write_obs(e, obs)
+
+    @ti.kernel
+    def _set_limits(self, limits: ti.types.ndarray()):
+        for e in range(self.num_envs):
+            self.limit[e] = limits[e]
 
     @ti.kernel
     def _step(
@@ -291,16 +475,18 @@ class InspectionEnv:
             # --- dones and rewards
             reward[e] = r
             term = out_of_range or success
-            trunc = (not term) and self.steps[e] >= self.max_steps
+            trunc = (not term) and self.steps[e] >= self.limit[e]
             terminated[e] = ti.cast(term, ti.u1)
             truncated[e] = ti.cast(trunc, ti.u1)
             pose[e, 0], pose[e, 1], pose[e, 2], pose[e, 3] = self.pos[e][0], self.pos[e][1], self.pos[e][2], self.yaw[e]
             cell[e] = inspected
             # --- auto-reset finished envs, recording the final observation and statistics first
             if term or trunc:
+                s = self.env_slot[e]
                 self.write_obs(e, final_obs)
                 final[e, STAT["success"]] = ti.cast(success, ti.f32)
-                final[e, STAT["coverage"]] = ti.cast(self.n_cells - self.remaining[e], ti.f32) / self.n_cells
+                n_cells = self.index.n_cells[s]
+                final[e, STAT["coverage"]] = ti.cast(n_cells - self.remaining[e], ti.f32) / n_cells
                 final[e, STAT["path_length_m"]] = ti.cast(self.path[e], ti.f32)
                 final[e, STAT["steps"]] = ti.cast(self.steps[e], ti.f32)
                 final[e, STAT["collisions"]] = ti.cast(self.collisions[e], ti.f32)
@@ -308,8 +494,9 @@ class InspectionEnv:
                 for t in ti.static(range(len(REWARD_TERMS))):
                     final[e, FIRST_TERM_STAT + t] = self.term_sum[e, t]
                 if ti.static("reset" in self.profile_off):
-                    self.pos[e] = ti.math.ivec3(self.start_pose[0], self.start_pose[1], self.start_pose[2])
-                    self.yaw[e], self.steps[e] = self.start_pose[3], 0
+                    p = self.index.start[s]
+                    self.pos[e] = ti.math.ivec3(p[0], p[1], p[2])
+                    self.yaw[e], self.steps[e] = p[3], 0
                 else:
                     self.reset_env(e)
             # --- observation
@@ -317,7 +504,7 @@ class InspectionEnv:
 
     @ti.kernel
     def _flags_of(self, e: ti.i32, flags: ti.types.ndarray()):
-        for c in range(self.n_cells):
+        for c in range(self.index.n_cells[self.env_slot[e]]):
             flags[c] = ti.cast(self.is_inspected(e, c), ti.u1)
 
     @ti.kernel
@@ -333,27 +520,42 @@ class InspectionEnv:
     # ------------------------------------------------------------------------------------ helpers
 
     @ti.func
+    def centre(self, e, c) -> ti.math.vec3:
+        """Centre (m) of cell `c` of env `e`'s city."""
+        return self.index.centre[self.index.cell_off[self.env_slot[e]] + c]
+
+    @ti.func
+    def cell_building(self, e, c) -> ti.i32:
+        return self.index.building[self.index.cell_off[self.env_slot[e]] + c]
+
+    @ti.func
     def advance(self, e, a):
         """Apply action `a` to env `e`: move or collide, inspect, reward. Returns
         `(reward, out_of_range, success, inspected cell or -1)`; no reset, no outputs."""
+        s = self.env_slot[e]
         # --- move or collide
         p = self.drone_position(e)
-        to_target = self.index.centre[self.target[e]] - p
+        to_target = self.centre(e, self.target[e]) - p
         f = self.directions[self.yaw[e]]
         left = self.directions[(self.yaw[e] + 1) % 4]
         mb = self.move_body[a]
         delta = ti.math.ivec3(mb[0] * f[0] + mb[1] * left[0], mb[0] * f[1] + mb[1] * left[1], mb[2])
         self.yaw[e] = (self.yaw[e] + self.turn[a] + 4) % 4
+        if ti.static(self.cfg.obs_preset == "nav"):
+            self.last_action[e] = a if a < N_ACTIONS else -1  # STAY (route replay) is no action
+            self.blocked[e] = 0
         if self.turn[a] != 0:
             self.rays_stale[e] = 1
         out_of_range = 0
         moved = 0
         if delta.any():
             new = self.pos[e] + delta
-            if not self.voxels.inside(new):
+            if not self.voxels.inside_in(s, new):
                 out_of_range = 1
-            elif self.voxels.occupied(new):
+            elif self.voxels.occupied_in(s, new):
                 self.collisions[e] += 1
+                if ti.static(self.cfg.obs_preset == "nav"):
+                    self.blocked[e] = 1
             else:
                 self.pos[e] = new
                 self.path[e] += 1
@@ -386,7 +588,7 @@ class InspectionEnv:
                     scope = self.current[e] if ti.static(self.cfg.one_building) else -1
                     self.target[e] = self.nearest_cell_of(scope, self.drone_position(e), e)
                     if ti.static(not self.cfg.one_building):
-                        self.current[e] = self.index.building[self.target[e]]
+                        self.current[e] = self.cell_building(e, self.target[e])
         self.ep_return[e] += r
         return r, out_of_range, success, cell
 
@@ -403,35 +605,41 @@ class InspectionEnv:
 
     @ti.func
     def reset_env(self, e):
-        """Back to the city's start pose (compile-time constants) with nothing inspected."""
-        self.pos[e] = ti.math.ivec3(self.start_pose[0], self.start_pose[1], self.start_pose[2])
-        self.yaw[e] = self.start_pose[3]
+        """Back to the start pose of the env's city with nothing inspected."""
+        s = self.env_slot[e]
+        p = self.index.start[s]
+        self.pos[e] = ti.math.ivec3(p[0], p[1], p[2])
+        self.yaw[e] = p[3]
         self.epoch[e] += 1
         if self.epoch[e] > 255:
-            for c in range(self.n_cells):
+            for c in range(self.index.n_cells[s]):
                 self.inspected[e, c] = ti.u8(0)
             self.epoch[e] = 1
-        restore = self.remaining[e] != self.n_cells  # nothing inspected: b_remaining holds the counts still
+        restore = self.remaining[e] != self.index.n_cells[s]  # nothing inspected: b_remaining holds the counts
         if ti.static(self.legacy):
             restore = True
         if restore:
-            for b in range(self.n_buildings):
-                self.b_remaining[e, b] = self.index.count[b]
+            b0 = self.index.building_off[s]
+            for b in range(self.index.n_buildings[s]):
+                self.b_remaining[e, b] = self.index.count[b0 + b]
         for t in ti.static(range(len(REWARD_TERMS))):
             self.term_sum[e, t] = 0.0
         if ti.static(not self.legacy):
             for r in range(self.n_rays):
-                self.rays[e, r] = self.start_rays[0, r]
+                self.rays[e, r] = self.start_rays[s, r]
             self.rays_stale[e] = 0
-        self.remaining[e] = self.n_cells
+        self.remaining[e] = self.index.n_cells[s]
         self.steps[e] = 0
+        self.limit[e] = self.index.max_steps[s]
         self.path[e] = 0
         self.collisions[e] = 0
         self.ep_return[e] = 0.0
         self.last_cell[e] = -1
-        self.order_pos[e] = self.start_order_pos[None]
-        self.current[e] = self.start_building[None]
-        self.target[e] = self.start_target[None]
+        self.last_action[e] = -1
+        self.blocked[e] = 0
+        self.order_pos[e] = self.index.start_order_pos[s]
+        self.current[e] = self.index.start_building[s]
+        self.target[e] = self.index.start_target[s]
 
     @ti.func
     def is_inspected(self, e, c) -> ti.i32:
@@ -441,16 +649,19 @@ class InspectionEnv:
     def nearest_cell_of(self, b, p, e) -> ti.i32:
         """Uninspected cell nearest to `p` (squared metres, ties to the lower index): of building `b`,
         or of the whole city when `b` is -1. Returns -1 when there is none."""
-        lo, hi = 0, self.n_cells
+        s = self.env_slot[e]
+        c0 = self.index.cell_off[s]
+        lo, hi = 0, self.index.n_cells[s]
         if b >= 0:
-            lo = self.index.first[b]
-            hi = lo + self.index.count[b]
+            k = self.index.building_off[s] + b
+            lo = self.index.first[k]
+            hi = lo + self.index.count[k]
         best, best_d2 = -1, ti.f32(MISS)
         if ti.static("target" in self.profile_off):
             lo, hi, best = 0, 0, self.target[e]
         for c in range(lo, hi):
             if not self.is_inspected(e, c):
-                q = self.index.centre[c] - p
+                q = self.index.centre[c0 + c] - p
                 d2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2]
                 if d2 < best_d2:
                     best, best_d2 = c, d2
@@ -459,15 +670,22 @@ class InspectionEnv:
     @ti.func
     def cell_in_view(self, e) -> ti.i32:
         """New cell inspected by the forward ray this step, or -1 (paper 2.3 with the 3.4 restriction)."""
-        f = self.directions[self.yaw[e]]
+        return self.cell_seen(e, self.pos[e], self.yaw[e])
+
+    @ti.func
+    def cell_seen(self, e, at, yaw) -> ti.i32:
+        """The new cell that counts which env `e`'s forward ray would inspect from free voxel `at` facing
+        `yaw`, or -1."""
+        s = self.env_slot[e]
+        f = self.directions[yaw]
         d = ti.math.vec3(ti.cast(f[0], ti.f32), ti.cast(f[1], ti.f32), 0.0)
-        t, v = self.voxels.march(self.pos[e], d, d, ti.f32(self.cfg.inspect_distance))
+        t, v = self.voxels.march_in(s, at, d, d, ti.f32(self.cfg.inspect_distance))
         cell = -1
         if t <= self.cfg.inspect_distance:
-            c = self.index.cell_of_face(v, (self.yaw[e] + 2) % 4)
+            c = self.index.cell_of_face(s, v, (yaw + 2) % 4)
             if c >= 0 and not self.is_inspected(e, c):
                 if ti.static(self.cfg.one_building):
-                    if self.index.building[c] == self.current[e]:
+                    if self.cell_building(e, c) == self.current[e]:
                         cell = c
                 else:
                     cell = c
@@ -476,16 +694,18 @@ class InspectionEnv:
     @ti.func
     def inspect(self, e, cell) -> ti.f32:
         """Mark `cell` inspected and return its reward (Table 1, see `config`)."""
+        c0 = self.index.cell_off[self.env_slot[e]]
         self.inspected[e, cell] = ti.cast(self.epoch[e], ti.u8)
         self.remaining[e] -= 1
-        self.b_remaining[e, self.index.building[cell]] -= 1
+        self.b_remaining[e, self.index.building[c0 + cell]] -= 1
         coef = ti.f32(self.cfg.rewards.other_cell)
         dist = ti.f32(1.0)
         prev = self.last_cell[e]
         if prev >= 0:
-            q = self.index.centre[cell] - self.index.centre[prev]
+            q = self.index.centre[c0 + cell] - self.index.centre[c0 + prev]
             dist = ti.max(ti.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2]), 1.0)
-            if self.index.building[prev] == self.index.building[cell] and self.index.row[prev] == self.index.row[cell]:
+            if self.index.building[c0 + prev] == self.index.building[c0 + cell] and \
+                    self.index.row[c0 + prev] == self.index.row[c0 + cell]:
                 coef = ti.f32(self.cfg.rewards.same_row_cell)
         self.last_cell[e] = cell
         return coef / (dist * dist * dist)
@@ -493,41 +713,45 @@ class InspectionEnv:
     @ti.func
     def after_inspection(self, e, cell):
         """Advance the current building when it is complete, then choose the target (methods B, C)."""
+        s = self.env_slot[e]
         p = self.drone_position(e)
         if ti.static(self.cfg.one_building):
             if self.b_remaining[e, self.current[e]] == 0:
-                if self.use_order[None]:
+                if self.index.use_order[s]:
+                    b0 = self.index.building_off[s]
                     k = self.order_pos[e] + 1
-                    while self.b_remaining[e, self.order[k]] == 0:
+                    while self.b_remaining[e, self.index.order[b0 + k]] == 0:
                         k += 1
                     self.order_pos[e] = k
-                    self.current[e] = self.order[k]
+                    self.current[e] = self.index.order[b0 + k]
                 else:
-                    self.current[e] = self.index.building[self.nearest_cell_of(-1, p, e)]
+                    self.current[e] = self.cell_building(e, self.nearest_cell_of(-1, p, e))
         scope = self.current[e] if ti.static(self.cfg.one_building) else -1
         if ti.static(self.cfg.target_method == "B"):
-            if cell == self.target[e] or self.index.building[self.target[e]] != self.current[e]:
-                self.target[e] = self.nearest_cell_of(scope, self.index.centre[cell], e)
+            if cell == self.target[e] or self.cell_building(e, self.target[e]) != self.current[e]:
+                self.target[e] = self.nearest_cell_of(scope, self.centre(e, cell), e)
         elif ti.static(self.cfg.target_method == "C"):
             self.target[e] = self.nearest_cell_of(scope, p, e)
         if ti.static(not self.cfg.one_building):
-            self.current[e] = self.index.building[self.target[e]]
+            self.current[e] = self.cell_building(e, self.target[e])
 
     @ti.func
     def write_obs(self, e, obs: ti.template()):
         """Write env `e`'s observation; slot layouts in `config.observation_layout`."""
+        s = self.env_slot[e]
         p = self.drone_position(e)
         target = self.target[e]
-        to_target = self.index.centre[target] - p
+        to_target = self.centre(e, target) - p
         yaw = self.yaw[e]
+        size = ti.cast(self.index.size[s], ti.f32)
         if ti.static("observation" in self.profile_off):
             pass
         elif ti.static(self.cfg.obs_preset == "paper"):
             for a in ti.static(range(3)):
-                obs[e, ti.static(self.slot["position"] + a)] = p[a] / self.field_size[a]
-                obs[e, ti.static(self.slot["to_target"] + a)] = to_target[a] / self.field_size[a]
+                obs[e, ti.static(self.slot["position"] + a)] = p[a] / size[a]
+                obs[e, ti.static(self.slot["to_target"] + a)] = to_target[a] / size[a]
             obs[e, ti.static(self.slot["yaw"])] = ti.cast(yaw, ti.f32) * 0.25
-        else:  # "body"
+        else:  # "body" and "nav"
             f = ti.cast(self.directions[yaw], ti.f32)
             left = ti.cast(self.directions[(yaw + 1) % 4], ti.f32)
             body = ti.math.vec3(to_target[0] * f[0] + to_target[1] * f[1],
@@ -536,33 +760,66 @@ class InspectionEnv:
             for a in ti.static(range(3)):
                 obs[e, ti.static(self.slot["to_target_dir"] + a)] = body[a] / d if d > 0 else 0.0
             obs[e, ti.static(self.slot["to_target_distance"])] = d / (d + TARGET_DISTANCE_SCALE_M)
-            rel = ti.cast(self.directions[(self.index.direction[target] - yaw + 4) % 4], ti.f32)
+            normal = self.index.direction[self.index.cell_off[s] + target]
+            rel = ti.cast(self.directions[(normal - yaw + 4) % 4], ti.f32)
             obs[e, ti.static(self.slot["target_normal"])] = rel[0]
             obs[e, ti.static(self.slot["target_normal"] + 1)] = rel[1]
-            obs[e, ti.static(self.slot["altitude"])] = p[2] / self.field_size[2]
+            obs[e, ti.static(self.slot["altitude"])] = p[2] / size[2]
+            if ti.static(self.cfg.obs_preset == "nav"):
+                self.write_nav(e, s, obs)
         rays = ti.static(self.slot["rays"])
         if ti.static(self.legacy):
-            self.march_rays(self.pos[e], yaw, obs, e, rays)
+            self.march_rays(s, self.pos[e], yaw, obs, e, rays)
         else:
             if self.rays_stale[e]:
                 if ti.static("rays" not in self.profile_off):
-                    self.march_rays(self.pos[e], yaw, self.rays, e, 0)
+                    self.march_rays(s, self.pos[e], yaw, self.rays, e, 0)
                 self.rays_stale[e] = 0
             if ti.static("observation" not in self.profile_off):
                 for r in range(self.n_rays):
                     obs[e, rays + r] = self.rays[e, r]
 
     @ti.func
-    def march_rays(self, v, yaw, out: ti.template(), row, first: ti.template()):
-        """Every ray's reading from voxel `v` with yaw index `yaw` (distance / ray_range, 1.0 for none)
-        into `out[row, first + r]`."""
+    def write_nav(self, e, s, obs: ti.template()):
+        """The `nav` preset's slots past the body ones (`config.observation_layout`)."""
+        v, yaw = self.pos[e], self.yaw[e]
+        f = self.directions[yaw]
+        left = self.directions[(yaw + 1) % 4]
+        free0, view0 = ti.static(self.slot["free_moves"], self.slot["view_cells"])
+        for a in range(MOVE_ACTIONS):  # runtime loops: each helper is inlined once, not unrolled
+            mb = self.move_body[a]
+            w = v + ti.math.ivec3(mb[0] * f[0] + mb[1] * left[0], mb[0] * f[1] + mb[1] * left[1], mb[2])
+            free = 1 - self.voxels.solid_in(s, w)
+            obs[e, free0 + a] = ti.cast(free, ti.f32)
+            seen = 0
+            if free:
+                seen = ti.cast(self.cell_seen(e, w, yaw) >= 0, ti.i32)
+            obs[e, view0 + 3 + a] = ti.cast(seen, ti.f32)
+        for r in range(3):  # turned left, behind, turned right
+            obs[e, view0 + r] = ti.cast(self.cell_seen(e, v, (yaw + 1 + r) % 4) >= 0, ti.f32)
+        last0 = ti.static(self.slot["last_action"])
+        for a in range(N_ACTIONS):
+            obs[e, last0 + a] = ti.cast(self.last_action[e] == a, ti.f32)
+        obs[e, ti.static(self.slot["blocked"])] = ti.cast(self.blocked[e], ti.f32)
+        hx, hy, hz = ti.static(PATCH_HALF)
+        ny, nz = ti.static(2 * hy + 1, 2 * hz + 1)
+        patch0 = ti.static(self.slot["patch"])
+        for n in range((2 * hx + 1) * ny * nz):  # forward-major, then left, then up
+            i, j, k = n // (ny * nz) - hx, (n // nz) % ny - hy, n % nz - hz
+            w = v + ti.math.ivec3(i * f[0] + j * left[0], i * f[1] + j * left[1], k)
+            obs[e, patch0 + n] = ti.cast(self.voxels.solid_in(s, w), ti.f32)
+
+    @ti.func
+    def march_rays(self, s, v, yaw, out: ti.template(), row, first: ti.template()):
+        """Every ray's reading from voxel `v` of slot `s` with yaw index `yaw` (distance / ray_range, 1.0
+        for none) into `out[row, first + r]`."""
         rng = ti.f32(self.cfg.ray_range)
         all_miss = False
         if ti.static(not self.legacy):
-            all_miss = self.voxels.all_miss(v, rng)
+            all_miss = self.voxels.all_miss_in(s, v, rng)
         for r in range(self.n_rays):
             reading = ti.f32(1.0)
             if not all_miss:
-                t, _v = self.voxels.march(v, self.ray_dir[yaw, r], self.ray_inv[yaw, r], rng)
+                t, _v = self.voxels.march_in(s, v, self.ray_dir[yaw, r], self.ray_inv[yaw, r], rng)
                 reading = ti.min(t, rng) / rng
             out[row, first + r] = reading

@@ -40,33 +40,95 @@ def clearance_grid(grid: np.ndarray) -> np.ndarray:
 
 @ti.data_oriented
 class VoxelGrid:
-    """Clearance grid of the field and the ray marcher over it."""
+    """Clearance grids of one or more cities in one flat field, and the ray marcher over them.
 
-    def __init__(self, grid: np.ndarray):
-        self.size = tuple(int(s) for s in grid.shape)
-        self.clearance = ti.field(ti.u8, shape=self.size)
-        self.clearance.from_numpy(clearance_grid(grid))
+    Slot `s` holds a field of `size[s]` voxels from `offset[s]` on, voxel `(i, j, k)` at
+    `offset[s] + (i * sy + j) * sz + k` (the layout of `pool.CityArrays.clearance`). `VoxelGrid(grid)` is
+    one slot holding `grid`; `VoxelGrid(slots=n, voxels=m)` has `n` empty slots of `m` voxels to `put`
+    cities into, which changes no field's shape (nothing is compiled again).
+    """
+
+    def __init__(self, grid: np.ndarray | None = None, *, slots: int = 1, voxels: int | None = None):
+        if grid is not None:
+            voxels = int(np.prod(grid.shape))
+        if voxels is None or voxels < 1 or slots < 1:
+            raise ValueError("VoxelGrid needs a grid, or slots >= 1 and voxels >= 1 per slot")
+        self.slots, self.voxels_per_slot = slots, voxels
+        self.clearance = ti.field(ti.u8, shape=slots * voxels)
+        self.size = ti.Vector.field(3, ti.i32, shape=slots)  # voxels per axis of each slot's field
+        self.offset = ti.field(ti.i32, shape=slots)  # first voxel of each slot
+        self.offset.from_numpy((np.arange(slots, dtype=np.int64) * voxels).astype(np.int32))
+        if grid is not None:
+            self.put(0, clearance_grid(grid).ravel(), grid.shape)
+
+    def put(self, slot: int, clearance: np.ndarray, size) -> None:
+        """Write a city's flat clearance (C order, `size` voxels per axis) into `slot`; the rest of the slot
+        reads as building voxels (clearance 0), which no march can reach from inside the field."""
+        n = int(np.prod(size))
+        if n > self.voxels_per_slot or len(clearance) != n:
+            raise ValueError(f"a field of {list(size)} voxels does not fit a slot of {self.voxels_per_slot:,}")
+        region = np.zeros(self.voxels_per_slot, np.uint8)
+        region[:n] = clearance
+        self._put(slot, region, ti.math.ivec3(*(int(c) for c in size)))
+
+    @ti.kernel
+    def _put(self, slot: ti.i32, region: ti.types.ndarray(), size: ti.math.ivec3):
+        base = self.offset[slot]
+        for n in range(region.shape[0]):
+            self.clearance[base + n] = region[n]
+        self.size[slot] = size
 
     @ti.func
-    def inside(self, v):
-        return (
-            0 <= v[0] < self.size[0] and 0 <= v[1] < self.size[1] and 0 <= v[2] < self.size[2]
-        )
+    def inside_in(self, s, v):
+        n = self.size[s]
+        return 0 <= v[0] < n[0] and 0 <= v[1] < n[1] and 0 <= v[2] < n[2]
 
     @ti.func
-    def occupied(self, v):
-        return self.clearance[v] == 0
+    def at(self, s, v):
+        """Clearance of voxel `v` of slot `s` (inside its field)."""
+        n = self.size[s]
+        return self.clearance[self.offset[s] + (v[0] * n[1] + v[1]) * n[2] + v[2]]
 
     @ti.func
-    def all_miss(self, start, max_t) -> ti.i32:
+    def occupied_in(self, s, v):
+        return self.at(s, v) == 0
+
+    @ti.func
+    def solid_in(self, s, v) -> ti.i32:
+        """1 where voxel `v` of slot `s` is a building voxel or outside the field (no move can end there)."""
+        out = 1
+        if self.inside_in(s, v):
+            out = ti.cast(self.at(s, v) == 0, ti.i32)
+        return out
+
+    @ti.func
+    def all_miss_in(self, s, start, max_t) -> ti.i32:
         """Whether every ray from the centre of free voxel `start` meets no building within `max_t`
         metres, read from the clearance alone: `march`'s first box face is at least `D - 0.5` metres away
         on each axis (`|1 / d| >= 1` in float32 too), so `march` stops there when `D - 0.5 > max_t`."""
-        return ti.cast(self.clearance[start], ti.f32) - 0.5 > max_t
+        return ti.cast(self.at(s, start), ti.f32) - 0.5 > max_t
+
+    @ti.func
+    def inside(self, v):
+        return self.inside_in(0, v)
+
+    @ti.func
+    def occupied(self, v):
+        return self.occupied_in(0, v)
+
+    @ti.func
+    def all_miss(self, start, max_t) -> ti.i32:
+        return self.all_miss_in(0, start, max_t)
 
     @ti.func
     def march(self, start, d, inv_d, max_t):
-        """First building voxel along the ray from the centre of voxel `start` in unit direction `d`.
+        """`march_in` slot 0."""
+        return self.march_in(0, start, d, inv_d, max_t)
+
+    @ti.func
+    def march_in(self, s, start, d, inv_d, max_t):
+        """First building voxel along the ray from the centre of voxel `start` of slot `s`'s field in unit
+        direction `d`.
 
         `inv_d` holds `1 / d` per axis (0 where `d` is 0), so the march divides nothing.
         Returns `(t, voxel)`: the distance (m) at which the ray enters that voxel, or `(MISS, start)`
@@ -78,9 +140,9 @@ class VoxelGrid:
         result_t = ti.f32(MISS)
         hit_v = start
         while True:
-            if not self.inside(v):
+            if not self.inside_in(s, v):
                 break
-            c = ti.cast(self.clearance[v], ti.i32)
+            c = ti.cast(self.at(s, v), ti.i32)
             if c == 0:
                 result_t, hit_v = t, v
                 break

@@ -11,8 +11,11 @@ import numpy as np
 
 from .city import EMPTY, City
 from .config import (
+    ACTIONS,
     FINAL_STATS,
+    MOVE_ACTIONS,
     MOVE_BODY,
+    PATCH_HALF,
     REWARD_TERMS,
     TURN,
     TARGET_DISTANCE_SCALE_M,
@@ -81,6 +84,7 @@ class ReferenceEnv:
             "yaw": self.city.start_pose[3],
             "inspected": np.zeros(self.n_cells, dtype=bool),
             "steps": 0, "path": 0, "collisions": 0, "ret": F32(0), "last": -1, "order_pos": 0,
+            "last_action": -1, "blocked": 0,
             "terms": {t: F32(0) for t in REWARD_TERMS},
         }
         p = self._position(s)
@@ -117,13 +121,15 @@ class ReferenceEnv:
         d2 = q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2]
         return int(idx[np.argmin(d2)])
 
-    def _cell_in_view(self, s: dict) -> int | None:
-        fwd = DIRECTIONS[s["yaw"]]
+    def _cell_in_view(self, s: dict, yaw: int | None = None) -> int | None:
+        """The new cell that counts which the forward ray inspects, facing `yaw` (default: the drone's)."""
+        yaw = s["yaw"] if yaw is None else yaw
+        fwd = DIRECTIONS[yaw]
         d = np.array([fwd[0], fwd[1], 0], dtype=F32)
         t, v = march(self.grid, s["pos"], d, self.cfg.inspect_distance)
         if v is None or t > self.cfg.inspect_distance:
             return None
-        normal = (s["yaw"] + 2) % 4
+        normal = (yaw + 2) % 4
         plane, along = (v[0], v[1]) if DIRECTIONS[normal][0] != 0 else (v[1], v[0])
         b = int(self.grid[v[0], v[1], v[2]])
         key = (b, normal, int(plane), int(along) // self.city.cell[0], int(v[2]) // self.city.cell[1])
@@ -178,16 +184,39 @@ class ReferenceEnv:
             rays.append(min(F32(t), rng) / rng)
         if self.cfg.obs_preset == "paper":
             head = [p / self.size, [F32(s["yaw"]) * F32(0.25)], to_target / self.size]
-        else:  # "body": the target in the drone's frame
+        else:  # "body" and "nav": the target in the drone's frame
             fwd, left = DIRECTIONS[s["yaw"]].astype(F32), DIRECTIONS[(s["yaw"] + 1) % 4].astype(F32)
             body = np.array([to_target[:2] @ fwd, to_target[:2] @ left, to_target[2]], dtype=F32)
             d = np.sqrt(to_target @ to_target)
             rel = DIRECTIONS[(self.cells.direction[s["target"]] - s["yaw"]) % 4].astype(F32)
             head = [body / d if d > 0 else np.zeros(3, F32), [d / (d + F32(TARGET_DISTANCE_SCALE_M))], rel,
                     [p[2] / self.size[2]]]
-        out = np.concatenate(head + [np.array(rays, dtype=F32)]).astype(F32)
+        tail = [self._nav(s)] if self.cfg.obs_preset == "nav" else []
+        out = np.concatenate(head + [np.array(rays, dtype=F32)] + tail).astype(F32)
         assert out.shape == (obs_dim(self.cfg),)
         return out
+
+    def _solid(self, v) -> bool:
+        """A building voxel or outside the field."""
+        return not all(0 <= v[a] < self.city.size[a] for a in range(3)) or self.grid[v[0], v[1], v[2]] != EMPTY
+
+    def _nav(self, s: dict) -> np.ndarray:
+        """The `nav` preset's slots after the rays (see `config.observation_layout`)."""
+        fwd, left = DIRECTIONS[s["yaw"]], DIRECTIONS[(s["yaw"] + 1) % 4]
+
+        def world(f: int, l: int, u: int) -> np.ndarray:
+            return s["pos"] + np.array([f * fwd[0] + l * left[0], f * fwd[1] + l * left[1], u])
+
+        free = [0.0 if self._solid(world(*MOVE_BODY[a])) else 1.0 for a in range(MOVE_ACTIONS)]
+        last = [1.0 if s["last_action"] == a else 0.0 for a in range(len(ACTIONS))]
+        view = [0.0 if self._cell_in_view(s, (s["yaw"] + r) % 4) is None else 1.0 for r in (1, 2, 3)]
+        for a in range(MOVE_ACTIONS):
+            w = world(*MOVE_BODY[a])
+            view.append(0.0 if free[a] == 0 or self._cell_in_view(dict(s, pos=w)) is None else 1.0)
+        hx, hy, hz = PATCH_HALF
+        patch = [1.0 if self._solid(world(i, j, k)) else 0.0
+                 for i in range(-hx, hx + 1) for j in range(-hy, hy + 1) for k in range(-hz, hz + 1)]
+        return np.array(free + last + [float(s["blocked"])] + view + patch, dtype=F32)
 
     def step(self, actions: np.ndarray) -> dict[str, np.ndarray]:
         n = self.num_envs
@@ -206,6 +235,7 @@ class ReferenceEnv:
             fb, lb, ub = MOVE_BODY[a]
             delta = np.array([fb * fwd[0] + lb * left[0], fb * fwd[1] + lb * left[1], ub])
             s["yaw"] = (s["yaw"] + TURN[a]) % 4
+            s["last_action"], s["blocked"] = (a if a < len(ACTIONS) else -1), 0
             out_of_range = moved = False
             if delta.any():
                 new = s["pos"] + delta
@@ -213,6 +243,7 @@ class ReferenceEnv:
                     out_of_range = True
                 elif self.grid[new[0], new[1], new[2]] != EMPTY:
                     s["collisions"] += 1
+                    s["blocked"] = 1
                 else:
                     s["pos"], moved = new, True
                     s["path"] += 1

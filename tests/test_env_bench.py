@@ -1,4 +1,5 @@
-"""tools/bench_env.py run as a user would, at a tiny size: the table, the profile and its argument checks."""
+"""tools/bench_env.py run as a user would, at a tiny size: the table, the pooled row, the profile and its
+argument checks."""
 
 import re
 import subprocess
@@ -16,8 +17,11 @@ def bench(*args: str) -> subprocess.CompletedProcess:
 
 def test_bench_env_prints_both_steps_and_the_profile():
     r = bench("--envs", "4", "--seconds", "0.05", "--repeats", "1", "--profile-envs", "4", "--warmup-steps", "5",
-              "--reference-envs", "2", "--workloads", "route")
+              "--reference-envs", "2", "--workloads", "route", "--pool", "2", "--pool-envs", "4")
     assert r.returncode == 0, r.stdout + r.stderr
+    pooled = re.search(r"single city \|\s+([\d,]+) \|.*\n\s+pool of 2 \|\s+([\d,]+) \|", r.stdout)
+    assert pooled and all(int(g.replace(",", "")) > 0 for g in pooled.groups()), r.stdout
+    assert re.search(r"a city swap .*: [\d.]+ ms, no compilation", r.stdout), r.stdout
     row = re.search(r"route \|\s+4 \|\s+([\d,]+) \|\s+([\d,]+) \|\s+([\d.]+)x", r.stdout)
     assert row and all(float(g.replace(",", "")) > 0 for g in row.groups()), r.stdout
     profile = re.search(r"route: step ([\d.]+) ms = (.*)", r.stdout)
@@ -29,6 +33,7 @@ def test_bench_env_prints_both_steps_and_the_profile():
 def test_bench_env_refuses_bad_arguments_in_one_line():
     for args, message in ((["--seconds", "0"], "--seconds must be positive"),
                           (["--envs", "0"], "--envs must list positive counts"),
-                          (["--city", "no/such.json"], "no/such.json")):
+                          (["--city", "no/such.json"], "no/such.json"),
+                          (["--pool", "8", "--pool-envs", "4"], "--pool-envs at least --pool")):
         r = bench(*args)
         assert r.returncode != 0 and message in r.stderr and "Traceback" not in r.stderr, r.stderr

@@ -11,7 +11,9 @@ observation) beside the current one, measured in the same run and interleaved wi
 `--repeats`, every variant over the same steps), because a shared host's speed drifts. The profile times the step with one part at a time
 replaced by a stand-in that does nothing (`InspectionEnv.profile_off`) and reports the time saved, so a
 part's cost includes what it causes (no inspection: no target search either); the rest is what no part
-covers (kernel launch, moves, rewards, dones, outputs).
+covers (kernel launch, moves, rewards, dones, outputs). The pooled row (`--pool`) flies random actions in one
+env holding that many distinct cities drawn from `taichi_city.citydist` (each drone from its city's start,
+anywhere free in the field), interleaved with the single city at the same env count, and times a city swap.
 """
 
 from __future__ import annotations
@@ -51,13 +53,19 @@ class Args:
     """env count of the numpy reference run"""
     device: Literal["cpu", "cuda"] = "cpu"
     """where Taichi runs"""
+    pool: int = 64
+    """distinct cities of the pooled row, drawn from `taichi_city.citydist` (0: no pooled row)"""
+    pool_envs: int = 4096
+    """env count of the pooled row (the drones split evenly over the cities)"""
+    pool_recipes: tuple[str, ...] = ("boxes",)
+    """citydist recipes of the pooled cities (default: paper-like boxes, 21 to 60 of them)"""
 
 
 def memory_per_env_bytes(env) -> int:
     """Bytes of per-env state: Taichi fields with the env axis first, plus the step's torch tensors."""
     fields = [env.pos, env.yaw, env.inspected, env.epoch, env.remaining, env.b_remaining, env.current,
-              env.order_pos, env.target, env.last_cell, env.steps, env.path, env.collisions, env.ep_return,
-              env.term_sum, env.rays, env.rays_stale]
+              env.order_pos, env.target, env.last_cell, env.steps, env.limit, env.path, env.collisions,
+              env.ep_return, env.term_sum, env.rays, env.rays_stale, env.env_slot, env.last_action, env.blocked]
     total = 0
     for f in fields:
         bits = int("".join(c for c in f.dtype.to_string() if c.isdigit()))  # "i32", "u8", "f32"
@@ -117,7 +125,8 @@ def steps_for(step: Callable[[], None], seconds: float, sync: Callable[[], None]
     return max(1, round(n * seconds / (time.perf_counter() - t0))), n + 1
 
 
-def make_env(city: City, num_envs: int, cfg: EnvConfig, device: str, order, legacy=False, off=frozenset()):
+def make_env(city: City | list[City], num_envs: int, cfg: EnvConfig, device: str, order, legacy=False,
+             off=frozenset()):
     from taichi_city.env import InspectionEnv
 
     cls = InspectionEnv
@@ -139,6 +148,10 @@ def main(args: Args) -> int:
             return 1
     if not args.envs or min(args.envs) < 1 or args.profile_envs < 0:
         print("error: --envs must list positive counts and --profile-envs be >= 0", file=sys.stderr)
+        return 1
+    if args.pool < 0 or (args.pool and args.pool_envs < args.pool):
+        print(f"error: --pool must be >= 0 and --pool-envs at least --pool (one drone per city), got {args.pool} and "
+              f"{args.pool_envs}", file=sys.stderr)
         return 1
     if args.device == "cuda" and not torch.cuda.is_available():
         print("error: --device cuda: no CUDA device is visible to torch", file=sys.stderr)
@@ -195,6 +208,9 @@ def main(args: Args) -> int:
             print(f"{kind:>8} | {n:>6} | {best_old:>14,.0f} | {best_new:>15,.0f} | {best_new / best_old:>4.2f}x | "
                   f"{best_new / ref_sps:>10,.0f}x | {memory_per_env_bytes(new) / 1024:>7.1f} KB")
 
+    if args.pool:
+        pooled_rows(args, city, cfg, sync, sps, window)
+
     if args.profile_envs:
         n = args.profile_envs
         print(f"\nprofile at {n} envs (ms per step; a part's cost = the step's time minus the time with that "
@@ -215,6 +231,43 @@ def main(args: Args) -> int:
             rest = full - sum(saved.values())
             print(f"  {kind:>6}: step {full:.3f} ms = " + ", ".join(cells) + f", rest {rest:.3f} ({rest / full:.0%})")
     return 0
+
+
+def pooled_rows(args: Args, city: City, cfg: EnvConfig, sync, sps, window) -> None:
+    """The pooled env (`args.pool` distinct cities in one env) beside the single city, interleaved in the
+    same windows, and the time of a city swap (no compilation)."""
+    from taichi_city.citydist import CityDistribution
+    from taichi_city.pool import CityArrays, PoolCapacity
+
+    n = args.pool_envs
+    dist = CityDistribution(1.0, recipes=args.pool_recipes)
+    t0 = time.perf_counter()
+    arrays = [CityArrays.from_city(dist.draw(s)) for s in range(args.pool + 1)]  # one more, to swap in
+    drawn_s = time.perf_counter() - t0
+    from taichi_city.env import InspectionEnv
+
+    pooled = InspectionEnv(arrays[:-1], n, cfg, device=args.device, capacity=PoolCapacity.fitting(arrays, slots=args.pool))
+    single = make_env(city, n, cfg, args.device, None)
+    w_pool, w_single = Workload("random", pooled, None, 0), Workload("random", single, None, 0)
+    best_pool = best_single = 0.0
+    n_steps = window(single, w_single, [(pooled, w_pool)])
+    for _ in range(args.repeats):
+        best_single = max(best_single, sps(single, w_single, n_steps))
+        best_pool = max(best_pool, sps(pooled, w_pool, n_steps))
+    cells = [a.n_cells for a in arrays[:-1]]
+    buildings = [a.n_buildings for a in arrays[:-1]]
+    print(f"\npooled: {args.pool} distinct cities (citydist {'/'.join(args.pool_recipes)}, difficulty 1: "
+          f"{min(buildings)}-{max(buildings)} buildings, {min(cells):,}-{max(cells):,} cells; drawn and packed in "
+          f"{drawn_s / len(arrays) * 1e3:.0f} ms each), random actions, {n:,} envs, interleaved with the single city "
+          f"(best of {args.repeats}):")
+    print(f"{'env':>14} | {'steps/s':>12} | {'memory/env':>10}")
+    print(f"{'single city':>14} | {best_single:>12,.0f} | {memory_per_env_bytes(single) / 1024:>7.1f} KB")
+    print(f"{'pool of ' + str(args.pool):>14} | {best_pool:>12,.0f} | {memory_per_env_bytes(pooled) / 1024:>7.1f} KB")
+    t0 = time.perf_counter()
+    pooled.set_city(0, arrays[-1])
+    sync()
+    print(f"a city swap (set_city: one slot's arrays copied, its {len(pooled.envs_of(0))} drones restarted): "
+          f"{(time.perf_counter() - t0) * 1e3:.1f} ms, no compilation")
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """Fly a checkpoint over a suite of cities and judge it against the classical sweep on each (issue 10, section 4).
 
-Per city: one greedy flight and `flights` sampled ones, flown together as the envs of one env (one kernel
-launch and one network call per step, `evaluation.fly`); the facade sweep with the 2-opt building order
+Per city: one greedy flight and `flights` sampled ones; every city's flights are envs of one pooled env
+(`InspectionEnv` over several cities: one kernel launch and one network call per step for all of them; a
+suite too large for one pool flies in a few groups, `groups`); the facade sweep with the 2-opt building order
 (`planners.plan_route`) and the lower bound (`planners.lower_bound`) on the same city; and the verdict:
 the greedy flight inspects every cell, at least `PASS_SAMPLED` of the sampled flights do, and their mean
 path is at most `PASS_RATIO` times the sweep's. Writes `suite.md`, `suite.csv`, `suite.json` (every
@@ -34,6 +35,9 @@ PASS_RATIO = 1.10
 """The mean path of the sampled full flights may be at most this many times the sweep's."""
 PASS_SAMPLED = 0.9
 """Share of the sampled flights that must inspect every cell."""
+POOL_BUDGET_BYTES = 1 << 30
+"""Most bytes of voxels and inspected-cell stamps one pooled env of the suite holds; larger suites fly in
+several groups (one compilation each)."""
 DEFAULT_STEPS_PER_CELL = 3
 """Episode budget per facade cell when flying the suite: a sweep needs under 2, and a flight that loops ends
 sooner than with training's 5."""
@@ -64,6 +68,7 @@ class CityResult:
     sampled_over_sweep: float | None
     passed: bool
     fly_s: float
+    """Seconds of flying: this city's share of its group's (cities fly together, see `groups`)."""
     plan_s: float
 
 
@@ -84,16 +89,15 @@ def city_files(paths: Sequence[str | Path]) -> list[Path]:
 
 
 class MixedPolicy:
-    """The agent flying its first `greedy` envs greedily and the others sampled, in one network call."""
+    """The agent flying the envs of `greedy` (bool per env) greedily and the others sampled, in one call."""
 
-    def __init__(self, agent: torch.nn.Module, greedy: int):
+    def __init__(self, agent: torch.nn.Module, greedy: torch.Tensor):
         self.agent, self.greedy = agent, greedy
 
     def policy_action(self, obs: torch.Tensor, stochastic: bool = True) -> torch.Tensor:
         logits = self.agent.actor(obs)
-        action = torch.multinomial(torch.softmax(logits, -1), 1).squeeze(-1)
-        action[: self.greedy] = logits[: self.greedy].argmax(-1)
-        return action
+        sampled = torch.multinomial(torch.softmax(logits, -1), 1).squeeze(-1)
+        return torch.where(self.greedy, logits.argmax(-1), sampled)
 
 
 def judge(greedy_coverage: float, sampled_full: int, flights: int, sampled_path: float | None, sweep: int) -> bool:
@@ -102,39 +106,95 @@ def judge(greedy_coverage: float, sampled_full: int, flights: int, sampled_path:
             and sampled_path is not None and sampled_path <= PASS_RATIO * sweep)
 
 
-def fly_city(agent, cfg, city: City, path: Path, flights: int, device: str, seed: int, progress: bool,
-             routes: Path | None = None) -> tuple[CityResult, dict]:
-    """Greedy + sampled flights and the sweep on one city: its table row and every flight's figures; with
-    `routes`, each flight's route CSV in it (`greedy.csv`, `sampled_00.csv`, ...)."""
+def groups(cities: Sequence[City], envs_per_city: int, steps_per_cell: int,
+           budget_bytes: int = POOL_BUDGET_BYTES) -> list[list[int]]:
+    """Cities in groups flown together in one pooled env, fewest cells first, each group within
+    `budget_bytes`: its pool (every slot as large as its largest field), the drones' stamps (as wide as its
+    most cells) and the recorded poses (its longest episode budget, int16)."""
+    order = sorted(range(len(cities)), key=lambda i: (cities[i].cells.n, i))
+    out: list[list[int]] = []
+    for i in order:
+        trial = (out[-1] if out else []) + [i]
+        voxels = max(math.prod(cities[j].size) for j in trial)
+        cells = max(cities[j].cells.n for j in trial)
+        envs = len(trial) * envs_per_city
+        need = len(trial) * voxels + envs * cells + envs * 8 * steps_per_cell * cells
+        if out and len(trial) > 1 and need > budget_bytes:
+            out.append([i])
+        elif out:
+            out[-1] = trial
+        else:
+            out.append(trial)
+    return out
+
+
+@dataclass
+class PoolFlights:
+    """What `fly_pool` recorded, per env `e` of the pooled env (on the CPU)."""
+
+    poses: np.ndarray
+    """int16 `(T + 1, E, 4)`: each env's start pose, then the pose after each step (rows past an env's first
+    episode belong to its next one: cut with `steps`)."""
+    final: np.ndarray
+    """float32 `(E, len(FINAL_STATS))`: each first episode's final statistics."""
+    steps: np.ndarray
+    """int `(E,)`: the length of each first episode."""
+
+    def route(self, e: int) -> np.ndarray:
+        return self.poses[: self.steps[e] + 1, e]
+
+
+def fly_pool(policy, env, progress: bool = False, desc: str = "flights") -> PoolFlights:
+    """Fly every env of a (pooled) env through its first episode; one network call and one kernel launch per
+    step for all of them, until the last first episode ends."""
+    from tqdm import tqdm
+
+    from ..config import FINAL_STATS
+
+    E, T = env.num_envs, env.max_steps
+    poses = torch.zeros((T + 1, E, 4), dtype=torch.int16)  # every field side is under 32,768 voxels
+    poses[0] = torch.from_numpy(env.pool.start[env.env_slots])
+    final = torch.zeros((E, len(FINAL_STATS)))
+    steps = torch.zeros(E, dtype=torch.long)
+    finished = torch.zeros(E, dtype=torch.bool)
+    obs = env.reset()
+    bar = tqdm(total=E, desc=desc, unit="flight", disable=not progress, dynamic_ncols=True, leave=False)
+    with torch.no_grad():
+        for t in range(T):
+            out = env.step(policy.policy_action(obs).to(torch.int32))
+            poses[t + 1] = out.pose
+            done = (out.terminated | out.truncated) & ~finished
+            if done.any():
+                final[done] = out.final[done]
+                steps[done] = t + 1
+                finished |= done
+                bar.update(int(done.sum()))
+                if finished.all():
+                    break
+            if t % 256 == 0:
+                bar.set_postfix(step=f"{t:,}/{T:,}", refresh=True)
+    bar.close()
+    return PoolFlights(poses.numpy(), final.numpy(), steps.numpy())
+
+
+def city_row(city: City, path: Path, final: np.ndarray, flights: int, cfg, fly_s: float) -> tuple[CityResult, dict]:
+    """One city's table row and details from its envs' final statistics (row 0 greedy), with the sweep and
+    the lower bound planned here."""
     from ..config import STAT
-    from ..env import InspectionEnv
     from ..planners import PlanInput, lower_bound, plan_route
-    from ..routes import write_route_csv
-    from .evaluation import EvaluationError, fly
 
     t0 = time.perf_counter()
-    env = InspectionEnv(city, 1 + flights, cfg=cfg, device=device)
-    if env.obs_dim != agent.obs_dim:
-        raise EvaluationError(f"the checkpoint expects {agent.obs_dim} observation floats, {city.name} gives {env.obs_dim}")
-    torch.manual_seed(seed)
-    got = fly(MixedPolicy(agent, 1), env, stochastic=True, progress=progress)
-    names = ["greedy"] + [f"sampled_{e:02d}" for e in range(flights)]
-    if routes is not None:
-        for e, name in enumerate(names):
-            write_route_csv(routes / f"{name}.csv", got.route(e), city=city)
-    t1 = time.perf_counter()
     inp = PlanInput.build(city, cfg)
     plan = plan_route(city, "2opt", inp=inp)
     bound = lower_bound(inp)
-    t2 = time.perf_counter()
-
-    f = got.final
+    plan_s = time.perf_counter() - t0
+    f = final
     coverage, path_m, success = f[:, STAT["coverage"]], f[:, STAT["path_length_m"]], f[:, STAT["success"]] > 0
     sampled_ok = success[1:]
     full_path = float(path_m[1:][sampled_ok].mean()) if sampled_ok.any() else None
     sweep = plan.path_length_m
     row = CityResult(
-        city=city.name, file=str(path), buildings=len(city.buildings), cells=env.n_cells,
+        city=city.name, file=str(path), buildings=len(city.buildings), cells=city.cells.n,
         greedy_coverage=float(coverage[0]), greedy_path_m=float(path_m[0]),
         sampled_full=int(sampled_ok.sum()), flights=flights, sampled_mean_coverage=float(coverage[1:].mean()),
         sampled_full_mean_path_m=full_path, sweep_path_m=sweep, sweep_coverage=plan.coverage,
@@ -142,12 +202,13 @@ def fly_city(agent, cfg, city: City, path: Path, flights: int, device: str, seed
         greedy_over_sweep=float(path_m[0]) / sweep if success[0] and sweep else None,
         sampled_over_sweep=full_path / sweep if full_path is not None and sweep else None,
         passed=judge(float(coverage[0]), int(sampled_ok.sum()), flights, full_path, sweep),
-        fly_s=t1 - t0, plan_s=t2 - t1)
-    detail = {"city": city.name, "file": str(path), "city_hash": city.content_hash, "max_steps": env.max_steps,
-              "flights": [{"route": f"{name}.csv" if routes is not None else None, "success": bool(success[e]),
-                           "coverage": float(coverage[e]), "path_length_m": float(path_m[e]),
-                           "steps": int(f[e, STAT["steps"]]), "collisions": int(f[e, STAT["collisions"]])}
-                          for e, name in enumerate(names)],
+        fly_s=fly_s, plan_s=plan_s)
+    names = ["greedy"] + [f"sampled_{e:02d}" for e in range(flights)]
+    detail = {"city": city.name, "file": str(path), "city_hash": city.content_hash,
+              "max_steps": cfg.episode_steps(city.cells.n),
+              "flights": [{"route": f"{name}.csv", "success": bool(success[e]), "coverage": float(coverage[e]),
+                           "path_length_m": float(path_m[e]), "steps": int(f[e, STAT["steps"]]),
+                           "collisions": int(f[e, STAT["collisions"]])} for e, name in enumerate(names)],
               "sweep": {"order": "2opt", "path_length_m": sweep, "coverage": plan.coverage, "turns": plan.turns},
               "lower_bound": bound.as_dict()}
     return row, detail
@@ -160,7 +221,7 @@ def run_suite(checkpoint: str | Path, paths: Sequence[str | Path], out: str | Pa
     Taichi must be started. Raises `SuiteError`, `CityError`, `CheckpointError` or `EvaluationError`."""
     from tqdm import tqdm
 
-    from .evaluation import load_policy
+    from .evaluation import EvaluationError, load_policy
 
     if flights < 1:
         raise SuiteError(f"flights must be at least 1, got {flights}")
@@ -169,18 +230,39 @@ def run_suite(checkpoint: str | Path, paths: Sequence[str | Path], out: str | Pa
     agent, cfg = load_policy(checkpoint, device, steps_per_cell)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    rows, details = [], []
-    bar = tqdm(list(zip(files, cities)), desc="suite", unit="city", disable=not progress, dynamic_ncols=True)
-    for path, city in bar:
-        bar.set_postfix(city=city.name, refresh=True)
-        routes = out / "routes" / f"{len(rows):02d}_{city.name}"
-        row, detail = fly_city(agent, cfg, city, path, flights, device, seed, progress, routes)
-        detail["routes"] = str(routes.relative_to(out))
-        rows.append(row)
-        details.append(detail)
-        bar.write(f"{city.name}: greedy {row.greedy_coverage:.1%}, sampled {row.sampled_full}/{flights} full, "
-                  f"sweep {row.sweep_path_m:,} m ({row.fly_s:.0f} s flying, {row.plan_s:.0f} s planning)")
+    from ..env import InspectionEnv
+    from ..routes import write_route_csv
+
+    per = 1 + flights
+    parts = groups(cities, per, cfg.steps_per_cell)
+    results: dict[int, tuple[CityResult, dict]] = {}
+    bar = tqdm(total=len(cities), desc="suite", unit="city", disable=not progress, dynamic_ncols=True)
+    for g, members in enumerate(parts):
+        t0 = time.perf_counter()
+        group = [cities[i] for i in members]
+        env = InspectionEnv(group, per * len(group), cfg=cfg, device=device)
+        if env.obs_dim != agent.obs_dim:
+            raise EvaluationError(f"the checkpoint expects {agent.obs_dim} observation floats, the env gives {env.obs_dim}")
+        greedy = torch.from_numpy(np.arange(env.num_envs) % per == 0)
+        torch.manual_seed(seed)
+        got = fly_pool(MixedPolicy(agent, greedy), env, progress,
+                       desc=f"group {g + 1}/{len(parts)}: {len(group)} cities x {per} flights")
+        fly_s = time.perf_counter() - t0
+        for k, i in enumerate(members):
+            envs = env.envs_of(k)
+            routes = out / "routes" / f"{i:02d}_{cities[i].name}"
+            for n, e in enumerate(envs):
+                write_route_csv(routes / ("greedy.csv" if n == 0 else f"sampled_{n - 1:02d}.csv"), got.route(e),
+                                city=cities[i])
+            row, detail = city_row(cities[i], files[i], got.final[envs], flights, cfg, fly_s / len(members))
+            detail["routes"] = str(routes.relative_to(out))
+            results[i] = row, detail
+            bar.update()
+            bar.write(f"{row.city}: greedy {row.greedy_coverage:.1%}, sampled {row.sampled_full}/{flights} full, "
+                      f"sweep {row.sweep_path_m:,} m ({row.plan_s:.0f} s planning)")
     bar.close()
+    rows = [results[i][0] for i in range(len(cities))]
+    details = [results[i][1] for i in range(len(cities))]
     meta = {"checkpoint": str(checkpoint), "flights": flights, "steps_per_cell": cfg.steps_per_cell,
             "obs_preset": cfg.obs_preset, "seed": seed, "device": device}
     text = write_tables(out, rows, details, meta)
