@@ -1,4 +1,5 @@
-"""The batched inspection environment: N drones in one voxelised city, stepped by one Taichi kernel.
+"""The batched inspection environment: N drones in one voxelised city, or in several cities at once (a
+pool: each drone flies its own slot's city, `taichi_city.pool`'s layout), stepped by one Taichi kernel.
 
 Step order per env (one parallel loop over envs): action -> move or collide -> inspect with the forward
 ray -> rewards -> dones -> on done, record the final statistics and reset (auto-reset) -> observation.
@@ -8,6 +9,9 @@ the finished episode's statistics, `final_obs` the observation of the state the 
 that state's pose (what a route records) and `cell` the facade cell the action inspected (-1 for none).
 `final` and `final_obs` are written only for envs that finished on this step; their other rows keep
 whatever they held (read them through `terminated | truncated`).
+
+Cities live in fixed-capacity slots, every index relative to its city, so `set_city` swaps a city into a
+slot by copying its arrays: no field changes shape and nothing is compiled again.
 
 Zero copy: actions and every `StepOutputs` tensor are allocated once; the kernel takes them as
 `ti.types.ndarray()` and writes in place. `step()` accepts other tensors of the same shape (for example
@@ -178,7 +182,8 @@ class FacadeIndex:
 
 @ti.data_oriented
 class InspectionEnv:
-    """`num_envs` drones inspecting the facades of one city; see the module docstring for the contract."""
+    """`num_envs` drones inspecting the facades of one city or of a pool of cities; see the module
+    docstring for the contract."""
 
     legacy: bool = False
     """True: every ray marched for every observation written, as up to commit 8894f93 (same outputs);
