@@ -185,7 +185,9 @@ def _draw(dist: CityDistribution, recipe: Recipe, recipe_name: str, rng: np.rand
     h_hi = max(h_lo, _toward(BASE_HEIGHT_M, recipe.height[1], d))
     gap = _span(rng, *recipe.gap)
     margin = _span(rng, *MARGIN_M)
-    ceiling = h_hi + _span(rng, *HEADROOM_M)
+    ceiling = min(h_hi + _span(rng, *HEADROOM_M), dist.max_field[2])
+    h_hi = min(h_hi, ceiling - HEADROOM_M[0])  # a low max_field: the tallest buildings lose height
+    h_lo = min(h_lo, h_hi)
     probs = _dressing_probs(recipe, d)
     n_rects = max(1, int(round(n / (1 + probs[DRESSINGS.index("terraced")] * (TERRACE_MEAN_UNITS - 1)))))
 

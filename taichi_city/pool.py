@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 
@@ -146,6 +147,17 @@ class PoolCapacity:
         needs = [c.need() for c in cities]
         return cls(slots=slots or len(cities),
                    **{k: int(math.ceil(max(n[k] for n in needs) * headroom)) for k in needs[0]})
+
+    @classmethod
+    def for_distribution(cls, dist: Any, slots: int, sample: int = 32, headroom: float = 1.25) -> PoolCapacity:
+        """Room in each slot for the cities `dist` (a `citydist.CityDistribution`) draws: its largest field
+        exactly, and `headroom` times the most cells, face slots and buildings of `sample` draws (seeds
+        from 2^40 on, so the sample is not the training stream's start). A rarer larger city is refused by
+        `put` / `InspectionEnv.set_city` with a `PoolError`: draw another."""
+        sx, sy, sz = dist.max_field
+        needs = [CityArrays.from_city(dist.draw(2**40 + s)).need() for s in range(sample)]
+        more = {k: int(math.ceil(max(n[k] for n in needs) * headroom)) for k in ("face_slots", "cells", "buildings")}
+        return cls(slots=slots, voxels=sx * sy * sz, columns=sx * sy, **more)
 
     def bytes_per_slot(self) -> int:
         return self.voxels + 16 * self.columns + 4 * self.face_slots + 24 * self.cells + 8 * self.buildings

@@ -123,3 +123,9 @@ def test_the_bundled_heldout_suite_regenerates(tmp_path):
     for p in bundled:
         assert (tmp_path / p.name).read_bytes() == p.read_bytes(), p.name
         assert split_of(load_city(p)) == "heldout"
+
+
+def test_fields_stay_within_max_field():
+    dist = CityDistribution(1.0, max_buildings=8, max_field=(64, 72, 24))
+    for city in dist.draw_many(range(12)):
+        assert all(c <= m for c, m in zip(city.size, (64, 72, 24))), city.size

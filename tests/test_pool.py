@@ -139,3 +139,18 @@ def test_start_choice_with_an_order():
     d2 = ((cells.centre - p) ** 2).sum(axis=1)
     mine = np.flatnonzero(cells.building == first)
     assert d2[target] == d2[mine].min()
+
+
+def test_capacity_for_a_distribution_holds_its_draws():
+    dist = CityDistribution(difficulty=0.3, max_field=(80, 80, 32))
+    cap = PoolCapacity.for_distribution(dist, slots=2, sample=8)
+    assert (cap.voxels, cap.columns) == (80 * 80 * 32, 80 * 80)
+    pool = CityPool(cap)
+    fitted = 0
+    for s in range(12):  # the training stream's seeds, not the sample's
+        try:
+            pool.put(s % 2, dist.draw(s))
+            fitted += 1
+        except PoolError as e:
+            assert "more than the pool's" in str(e)
+    assert fitted >= 10
