@@ -93,8 +93,9 @@ class Args:
     """ray azimuths of the observation, degrees (changes the observation layout)"""
     ray_elevations_deg: tuple[float, ...] = EnvConfig.ray_elevations_deg
     """ray elevations of the observation, degrees (changes the observation layout)"""
-    obs_preset: Literal["paper", "body"] = "body"
-    """observation layout: drone-frame relative to the target cell (default), or the paper's world-frame one"""
+    obs_preset: Literal["paper", "body", "nav"] = "body"
+    """observation layout: drone-frame relative to the target cell (default), the paper's world-frame one, or
+    body plus an occupancy patch, a move mask, the last action and the cells in view (README: the nav preset)"""
     reward_scale: float = 10.0
     """factor on every reward before learning; the env keeps the paper's rewards, which are logged"""
 
