@@ -38,6 +38,7 @@ import numpy as np
 
 from .city import City
 from .facades import DIRECTIONS, FacadeCells, build_facade_cells, exposed_faces
+from .routes import path_length_m, turn_count
 
 INSPECTED_RGB = np.array([40, 170, 70], dtype=np.uint8)
 """Colour of an inspected cell (green)."""
@@ -350,9 +351,9 @@ def export_coverage(
     summary = CoverageSummary(city.name, cells.n, int(inspected.sum()), per_building(cells, inspected),
                               extra=dict(extra or {}))
     if poses is not None:
-        summary.path_length_m = float(np.abs(np.diff(poses[:, :3], axis=0)).sum())
+        summary.path_length_m = path_length_m(poses)
         summary.steps = len(poses) - 1
-        summary.turns = int((np.diff(poses[:, 3]) % 4 != 0).sum()) if poses.shape[1] > 3 else 0
+        summary.turns = turn_count(poses)
 
     points, point_cell = facade_points(grid, cells, points_per_m)
     write_coverage_ply(out / "coverage.ply", points, point_cell, cells, inspected, inspected_step)

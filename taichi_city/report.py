@@ -52,6 +52,7 @@ from .export import (
     time_colours,
 )
 from .facades import FacadeCells
+from .routes import path_length_m, turn_count
 
 DEFAULT_SPEED_M_S = 3.0
 """Cruise speed for the flight time, m/s: a slow inspection pace (every step of a route is 1 m)."""
@@ -227,8 +228,7 @@ def route_figures(route: ReportRoute, n_cells: int, lower_bound_m: int | None, s
                   turn_s: float) -> dict[str, Any]:
     """The side panel's figures of one route (also what `ReportSummary.routes` lists)."""
     poses = route.poses
-    path = float(np.abs(np.diff(poses[:, :3], axis=0)).sum())
-    turns = int((np.diff(poses[:, 3]) % 4 != 0).sum())
+    path, turns = path_length_m(poses), turn_count(poses)
     step = route.inspected_step
     inspected = int((step >= 0).sum())
     coverage = inspected / n_cells if n_cells else 0.0

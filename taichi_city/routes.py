@@ -32,6 +32,17 @@ MAX_ROUTE_BYTES = 128 * 2**20
 MAX_YAW_DEG = 360
 
 
+def path_length_m(poses: np.ndarray) -> float:
+    """Metres flown along lattice poses `(T, 3+)`: one per 1 m move (the env's path counter)."""
+    return float(np.abs(np.diff(np.asarray(poses)[:, :3], axis=0)).sum())
+
+
+def turn_count(poses: np.ndarray) -> int:
+    """90-degree turns along poses `(T, 4)` (a row whose yaw index differs from the previous one's)."""
+    poses = np.asarray(poses)
+    return int((np.diff(poses[:, 3]) % 4 != 0).sum()) if poses.ndim == 2 and poses.shape[1] > 3 else 0
+
+
 class RouteError(ValueError):
     """A route file that cannot be read or does not fit the city, naming the line at fault."""
 
@@ -251,6 +262,4 @@ def replay_route(env, poses: np.ndarray, source: str = "route") -> Replay:
     inspected_step = np.full(env.n_cells, -1, dtype=np.int64)
     steps = np.flatnonzero(cells >= 0)
     inspected_step[cells[steps]] = steps + 1  # action t leads to route row t + 1
-    moves = np.abs(np.diff(poses[:, :3], axis=0)).sum()
-    turns = int((np.diff(poses[:, 3]) % 4 != 0).sum())
-    return Replay(inspected_step, float(moves), len(poses) - 1, turns)
+    return Replay(inspected_step, path_length_m(poses), len(poses) - 1, turn_count(poses))

@@ -25,6 +25,7 @@ import numpy as np
 from ..city import EMPTY, City
 from ..config import EnvConfig
 from ..facades import FacadeCells, build_facade_cells
+from ..routes import path_length_m, turn_count
 from .lattice import ViewTable, build_view_table, simulate_inspection
 from .order import building_distances, path_cost, solve_order
 from .sweep import BuildingSlots, RouteBuilder, choose_entries, sweep_building
@@ -102,11 +103,11 @@ class Plan:
 
     @property
     def path_length_m(self) -> int:
-        return int(np.abs(np.diff(self.poses[:, :3], axis=0)).sum())
+        return int(path_length_m(self.poses))
 
     @property
     def turns(self) -> int:
-        return int((np.diff(self.poses[:, 3]) % 4 != 0).sum())
+        return turn_count(self.poses)
 
     @property
     def steps(self) -> int:
