@@ -195,6 +195,22 @@ def observation_layout(cfg: EnvConfig) -> list[tuple[str, slice, str]]:
     raise ValueError(cfg.obs_preset)
 
 
+def action_mask(cfg: EnvConfig, obs):
+    """bool `(N, len(ACTIONS))` of the actions allowed in each observation of the `nav` preset: the moves whose
+    `free_moves` flag is 1 and both turns (a torch tensor or numpy array, like `obs`); a policy sets the
+    logits of the others to -inf. Raises `ValueError` for a preset without `free_moves`."""
+    slots = {name: s for name, s, _ in observation_layout(cfg)}
+    if "free_moves" not in slots:
+        raise ValueError(f"the {cfg.obs_preset!r} observation has no free_moves slot; use obs_preset='nav'")
+    free = obs[:, slots["free_moves"]] > 0.5
+    n_turns = len(ACTIONS) - MOVE_ACTIONS
+    if isinstance(obs, np.ndarray):
+        return np.concatenate([free, np.ones((len(obs), n_turns), bool)], axis=1)
+    import torch
+
+    return torch.cat([free, torch.ones(len(obs), n_turns, dtype=torch.bool, device=obs.device)], dim=1)
+
+
 def obs_dim(cfg: EnvConfig) -> int:
     return observation_layout(cfg)[-1][1].stop
 

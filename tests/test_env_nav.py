@@ -8,7 +8,15 @@ from helpers import random_city
 from test_env_parity import assert_step_matches
 
 from taichi_city.city import city_from_dict
-from taichi_city.config import ACTIONS, MOVE_ACTIONS, PATCH_HALF, EnvConfig, obs_dim, observation_layout
+from taichi_city.config import (
+    ACTIONS,
+    MOVE_ACTIONS,
+    PATCH_HALF,
+    EnvConfig,
+    action_mask,
+    obs_dim,
+    observation_layout,
+)
 from taichi_city.env import InspectionEnv
 from taichi_city.pool import CityArrays, PoolCapacity
 from taichi_city.reference import ReferenceEnv
@@ -28,6 +36,11 @@ def fly(env, actions):
     for a in actions:
         out = env.step(torch.tensor([A[a]], dtype=torch.int32))
     return out.obs[0].numpy().copy()
+
+
+def test_action_mask_needs_the_nav_preset():
+    with pytest.raises(ValueError, match="'body' observation has no free_moves slot"):
+        action_mask(EnvConfig(obs_preset="body"), np.zeros((1, 22), np.float32))
 
 
 def test_layout():
@@ -121,6 +134,9 @@ def test_free_moves_is_the_move_rule(random_env):
         keep = ~out.truncated.numpy()  # a truncation resets the counter
         flag = obs[np.arange(n), SLOT["free_moves"].start + actions]
         np.testing.assert_array_equal(hit[keep], flag[keep] == 0)
+        mask = action_mask(NAV, torch.from_numpy(obs))  # the mask a policy applies: the flags, turns allowed
+        np.testing.assert_array_equal(mask.numpy()[np.arange(n), actions], flag == 1)
+        assert mask[:, MOVE_ACTIONS:].all() and (action_mask(NAV, obs) == mask.numpy()).all()
         checked += keep.sum()
     assert checked > 1500
 
