@@ -209,7 +209,9 @@ class InspectionEnv:
         """`city`: one city, or several (a pool: slot `s` holds `city[s]`, and env `e` flies slot
         `env_slots[e]`, by default the envs split into contiguous equal blocks, as `CityMix` splits them).
         `capacity`: room per slot for larger cities to be swapped in later (`set_city`); default: just
-        room for the cities given. `building_order` applies to a single city (`set_building_order`)."""
+        room for the cities given. A pool (several slots, or a capacity given) compiles its swap kernels at
+        construction, so that `set_city` and `set_env_slots` compile nothing; a plain one-city env compiles
+        them at its first swap. `building_order` applies to a single city (`set_building_order`)."""
         cities = [city] if isinstance(city, (City, CityArrays)) else list(city)
         if not cities:
             raise ValueError("an env needs at least one city")
@@ -217,6 +219,7 @@ class InspectionEnv:
         cfg = self.cfg
         self.device = torch.device(device)
         arrays = [c if isinstance(c, CityArrays) else CityArrays.from_city(c) for c in cities]
+        capacity_given = capacity is not None
         capacity = capacity or PoolCapacity.fitting(arrays)
         if capacity.slots < len(cities):
             raise ValueError(f"a pool of {capacity.slots} slots cannot hold {len(cities)} cities")
@@ -294,7 +297,9 @@ class InspectionEnv:
             if len(cities) > 1:
                 raise ValueError("building_order is for a one-city env; use set_building_order(order, slot)")
             self.set_building_order(building_order)
-        self._reset_slot(0, self.outputs.obs)  # compiled now, so that a later set_city compiles nothing
+        if self.capacity.slots > 1 or capacity_given:  # a pool: its swap kernels compiled now, not at a swap
+            self._reset_slot(0, self.outputs.obs)
+            self._move_envs(np.zeros(0, np.int32), np.zeros(0, np.int32), self.outputs.obs)
         self.reset()
 
     # ------------------------------------------------------------------------------------ public API
@@ -366,6 +371,24 @@ class InspectionEnv:
         self._put_city(slot, city if isinstance(city, City) else None, arrays)
         obs = self.outputs.obs if obs is None else obs
         self._reset_slot(slot, obs)
+        return obs
+
+    def set_env_slots(self, envs: Sequence[int] | np.ndarray, slots: Sequence[int] | np.ndarray,
+                      obs: torch.Tensor | None = None) -> torch.Tensor:
+        """Move each of `envs` to fly `slots` (same length; e.g. more drones onto a harder city) and start a
+        new episode there, writing its first observation into `obs` (default: the env's own); the other envs
+        go on. No recompilation."""
+        envs = np.asarray(envs, dtype=np.int32).reshape(-1)
+        slots = np.asarray(slots, dtype=np.int32).reshape(-1)
+        if envs.shape != slots.shape:
+            raise ValueError(f"set_env_slots needs one slot per env, got {len(envs)} envs and {len(slots)} slots")
+        if len(envs) and (envs.min() < 0 or envs.max() >= self.num_envs or slots.min() < 0
+                          or slots.max() >= self.capacity.slots):
+            raise ValueError(f"envs must be in 0..{self.num_envs - 1} and slots in 0..{self.capacity.slots - 1}")
+        obs = self.outputs.obs if obs is None else obs
+        self.env_slots[envs] = slots
+        if len(envs):
+            self._move_envs(envs, slots, obs)
         return obs
 
     def set_building_order(self, order: list[int] | None, slot: int = 0) -> None:
@@ -450,12 +473,16 @@ class InspectionEnv:
         """A new city in `slot`: its envs' stamps cleared (the old city's cells are not the new one's)."""
         for e in range(self.num_envs):
             if self.env_slot[e] == slot:
-                for c in range(self.inspected.shape[1]):
-                    self.inspected[e, c] = ti.u8(0)
-                self.epoch[e] = 0
-                self.remaining[e] = -1  # the per-building counts are the new city's: restore them
-                self.reset_env(e)
+                self.restart_in_new_city(e)
                 self.write_obs(e, obs)
+
+    @ti.kernel
+    def _move_envs(self, envs: ti.types.ndarray(), slots: ti.types.ndarray(), obs: ti.types.ndarray()):
+        for n in range(envs.shape[0]):
+            e = envs[n]
+            self.env_slot[e] = slots[n]
+            self.restart_in_new_city(e)
+            self.write_obs(e, obs)
 
     @ti.kernel
     def _set_limits(self, limits: ti.types.ndarray()):
@@ -645,6 +672,16 @@ class InspectionEnv:
         self.order_pos[e] = self.index.start_order_pos[s]
         self.current[e] = self.index.start_building[s]
         self.target[e] = self.index.start_target[s]
+
+    @ti.func
+    def restart_in_new_city(self, e):
+        """Reset env `e` whose slot's city changed: the old city's stamps and per-building counts do not
+        apply to the new one."""
+        for c in range(self.inspected.shape[1]):
+            self.inspected[e, c] = ti.u8(0)
+        self.epoch[e] = 0
+        self.remaining[e] = -1  # forces reset_env to restore the per-building counts
+        self.reset_env(e)
 
     @ti.func
     def is_inspected(self, e, c) -> ti.i32:

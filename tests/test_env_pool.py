@@ -38,7 +38,7 @@ class PooledReference:
     """One `ReferenceEnv` per slot, stepping the envs of that slot; outputs stitched in env order."""
 
     def __init__(self, cities, env_slots, cfg):
-        self.env_slots = np.asarray(env_slots)
+        self.env_slots = np.array(env_slots)  # a copy: the caller may move envs later
         self.refs = {s: ReferenceEnv(c, int((self.env_slots == s).sum()), cfg) for s, c in enumerate(cities)
                      if (self.env_slots == s).any()}
 
@@ -104,6 +104,19 @@ def test_swap_compiles_nothing_and_matches_the_reference():
         for e in env.envs_of(slot):
             np.testing.assert_allclose(obs[e].numpy(), start, rtol=2e-6, atol=1e-9)
         fly(150)  # the new city's envs from its start, the others going on with their episodes
+    # drones moved between cities (env 0 to slot 2, env 5 to slot 0), the others going on
+    obs = env.set_env_slots([0, 5], [2, 0])
+    env_slots[[0, 5]] = [2, 0]
+    cities_now = [cities[0], spare[0], spare[1]]
+    fresh = PooledReference(cities_now, env_slots, cfg)
+    for s, r in fresh.refs.items():  # the moved envs start over; the others keep their reference state
+        states = dict(zip(np.flatnonzero(ref.env_slots == s).tolist(), ref.refs[s].state))
+        r.state = [states[e] if e in states and e not in (0, 5) else r._fresh_state()
+                   for e in np.flatnonzero(env_slots == s).tolist()]
+    ref = fresh
+    for e, s in ((0, 2), (5, 0)):
+        np.testing.assert_allclose(obs[e].numpy(), ReferenceEnv(cities_now[s], 1, cfg).reset()[0], rtol=2e-6, atol=1e-9)
+    fly(150)
     assert compiled_kernels() == before
     assert env.cities[1] is spare[0] and env.cities[2] is spare[1]
 
