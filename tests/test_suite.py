@@ -16,7 +16,7 @@ from taichi_city.city import load_city
 from taichi_city.config import EnvConfig
 from taichi_city.planners import PlanInput, lower_bound, plan_route
 from taichi_city.reference import ReferenceEnv
-from taichi_city.rl.suite import PASS_RATIO, groups, judge, main
+from taichi_city.rl.suite import GROUP_CELL_RATIO, PASS_RATIO, groups, judge, main
 from taichi_city.routes import poses_to_actions, read_route_csv
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -108,11 +108,15 @@ def test_bad_input_is_one_line(args, message, tmp_path, capsys):
 def test_groups_keep_each_pool_within_the_budget():
     cities = [random_city(s, size=(18 + 4 * s, 16, 8), n_buildings=2) for s in range(5)]
     one = groups(cities, 11, 3, budget_bytes=1 << 40)
-    assert one == [sorted(range(5), key=lambda i: (cities[i].cells.n, i))]
+    cells = sorted(c.cells.n for c in cities)
+    if cells[-1] <= GROUP_CELL_RATIO * cells[0]:
+        assert one == [sorted(range(5), key=lambda i: (cities[i].cells.n, i))]
+    assert [cities[i].cells.n for g in one for i in g] == cells  # fewest cells first
     budget = 60_000
     parts = groups(cities, 11, 3, budget_bytes=budget)
     assert sorted(i for g in parts for i in g) == list(range(5)) and len(parts) > 1
     for g in parts:
+        assert max(cities[i].cells.n for i in g) <= GROUP_CELL_RATIO * min(cities[i].cells.n for i in g)
         voxels = max(np.prod(cities[i].size) for i in g)
         cells = max(cities[i].cells.n for i in g)
         need = len(g) * voxels + len(g) * 11 * cells * (1 + 8 * 3)

@@ -38,6 +38,8 @@ PASS_SAMPLED = 0.9
 POOL_BUDGET_BYTES = 1 << 30
 """Most bytes of voxels and inspected-cell stamps one pooled env of the suite holds; larger suites fly in
 several groups (one compilation each)."""
+GROUP_CELL_RATIO = 4.0
+"""A suite group holds cities of at most this many times the cells of its smallest."""
 DEFAULT_STEPS_PER_CELL = 3
 """Episode budget per facade cell when flying the suite: a sweep needs under 2, and a flight that loops ends
 sooner than with training's 5."""
@@ -109,8 +111,10 @@ def judge(greedy_coverage: float, sampled_full: int, flights: int, sampled_path:
 def groups(cities: Sequence[City], envs_per_city: int, steps_per_cell: int,
            budget_bytes: int = POOL_BUDGET_BYTES) -> list[list[int]]:
     """Cities in groups flown together in one pooled env, fewest cells first, each group within
-    `budget_bytes`: its pool (every slot as large as its largest field), the drones' stamps (as wide as its
-    most cells) and the recorded poses (its longest episode budget, int16)."""
+    `budget_bytes` (its pool, every slot as large as its largest field; the drones' stamps, as wide as its
+    most cells; the recorded poses over its longest episode budget, int16) and of cities with at most
+    `GROUP_CELL_RATIO` times the cells of its smallest, so that short flights do not wait long for the
+    longest (finished drones keep stepping until the group's last flight ends)."""
     order = sorted(range(len(cities)), key=lambda i: (cities[i].cells.n, i))
     out: list[list[int]] = []
     for i in order:
@@ -119,7 +123,8 @@ def groups(cities: Sequence[City], envs_per_city: int, steps_per_cell: int,
         cells = max(cities[j].cells.n for j in trial)
         envs = len(trial) * envs_per_city
         need = len(trial) * voxels + envs * cells + envs * 8 * steps_per_cell * cells
-        if out and len(trial) > 1 and need > budget_bytes:
+        first = cities[trial[0]].cells.n
+        if out and len(trial) > 1 and (need > budget_bytes or cities[i].cells.n > GROUP_CELL_RATIO * first):
             out.append([i])
         elif out:
             out[-1] = trial
