@@ -245,9 +245,11 @@ def test_check_stays_within_the_documented_memory_per_voxel(tmp_path):
     size = (1000, 500, 100)  # 50 M voxels: the grid dominates the interpreter
     path = tmp_path / "wide.json"
     path.write_text(json.dumps(city([{"min": [10, 10, 0], "max": [20, 20, 8]}], size=size)))
-    probe = ("import resource, runpy, sys; sys.argv = ['taichi_city', 'check', sys.argv[1]]\n"
+    # VmHWM is this process's own peak: ru_maxrss would carry the forking pytest process's size over exec
+    probe = ("import runpy, sys; sys.argv = ['taichi_city', 'check', sys.argv[1]]\n"
              "try:\n    runpy.run_module('taichi_city', run_name='__main__')\nexcept SystemExit as e:\n"
-             "    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, e.code)")
+             "    hwm = next(l for l in open('/proc/self/status') if l.startswith('VmHWM'))\n"
+             "    print(int(hwm.split()[1]) * 1024, e.code)")
     res = subprocess.run([sys.executable, "-c", probe, str(path)], capture_output=True, text=True, cwd=ROOT,
                          timeout=TIME_LIMIT_S, preexec_fn=limit_memory)
     peak, code = res.stdout.split()[-2:]
