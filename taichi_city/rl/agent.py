@@ -31,38 +31,63 @@ def mlp(n_in: int, hidden: int, layers: int, n_out: int, out_std: float) -> nn.S
     return nn.Sequential(*mods)
 
 
+def free_moves_slot(cfg) -> slice:
+    """The `free_moves` slot of `cfg`'s observation (for `Agent(mask_moves=...)`); `ValueError` when the
+    preset has none (only `nav` has it)."""
+    from taichi_city.config import observation_layout
+
+    slots = {name: s for name, s, _ in observation_layout(cfg)}
+    if "free_moves" not in slots:
+        raise ValueError(f"action masking needs the nav observation (free_moves); the {cfg.obs_preset!r} preset has none")
+    return slots["free_moves"]
+
+
 class Agent(nn.Module):
     """Actor and critic over the env's flat observation. Both heads start near zero (std 0.01): a
     critic whose first values exceed the paper's tiny rewards would drown the first advantages."""
 
-    def __init__(self, obs_dim: int, n_actions: int, hidden: int = 256, layers: int = 2):
+    def __init__(self, obs_dim: int, n_actions: int, hidden: int = 256, layers: int = 2,
+                 mask_moves: slice | None = None):
+        """`mask_moves`: the observation's `free_moves` slot (`nav` preset); when given, the move actions
+        whose flag is 0 (into a building or out of the field) get probability 0 in every call, so masking
+        is part of the policy and needs no separate input (turns, the actions after the moves, stay)."""
         super().__init__()
         self.critic = mlp(obs_dim, hidden, layers, 1, out_std=0.01)
         self.actor = mlp(obs_dim, hidden, layers, n_actions, out_std=0.01)
+        self.mask_moves = mask_moves
 
     @property
     def obs_dim(self) -> int:
         return self.actor[0].in_features
+
+    def logits(self, obs: torch.Tensor) -> torch.Tensor:
+        """Action logits in float32, masked moves at -1e9 (finite: entropies stay finite)."""
+        logits = self.actor(obs).float()
+        if self.mask_moves is not None:
+            blocked = obs[:, self.mask_moves] < 0.5
+            n = blocked.shape[1]
+            logits = torch.cat([logits[:, :n].masked_fill(blocked, -1e9), logits[:, n:]], dim=1)
+        return logits
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         return self.critic(obs).squeeze(-1).float()
 
     def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Sample actions (Gumbel-max); return them with their log-probabilities and the values."""
-        logp_all = torch.log_softmax(self.actor(obs).float(), dim=-1)
+        logp_all = torch.log_softmax(self.logits(obs), dim=-1)
         gumbel = -torch.log(-torch.log(torch.rand_like(logp_all).clamp_(1e-20, 1.0)))
         action = torch.argmax(logp_all + gumbel, dim=-1)
         return action, logp_all.gather(-1, action[:, None]).squeeze(-1), self.value(obs)
 
     def evaluate(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Log-probabilities of `action` (int64), entropies and values (float32 also under autocast)."""
-        logp_all = torch.log_softmax(self.actor(obs).float(), dim=-1)
+        logp_all = torch.log_softmax(self.logits(obs), dim=-1)
         entropy = -(logp_all.exp() * logp_all).sum(-1)
         return logp_all.gather(-1, action[:, None]).squeeze(-1), entropy, self.value(obs)
 
     def policy_action(self, obs: torch.Tensor, stochastic: bool) -> torch.Tensor:
         """The action evaluation flies: the most likely one, or a sample."""
-        logits = self.actor(obs)
+        logits = self.logits(obs)
         if stochastic:
             return torch.multinomial(torch.softmax(logits, -1), 1).squeeze(-1)
         return logits.argmax(-1)
