@@ -1,7 +1,8 @@
 """PPO for drone facade inspection on the batched Taichi env, in one file (CleanRL style); data parallel
 under torchrun.
 
-    python agents/ppo_taichi.py                                  # the paper's curriculum, stage by stage
+    python agents/ppo_taichi.py                                  # the generalist: cities drawn on the fly
+    python agents/ppo_taichi.py --curriculum cities/curriculum_paper.json   # the paper's curriculum, stage by stage
     python agents/ppo_taichi.py --city cities/curriculum/01_1_building.json --total-timesteps 5000000
     python agents/ppo_taichi.py --resume runs/RUN/checkpoint.pt  # go on where a run stopped
     python agents/ppo_taichi.py --eval --checkpoint PATH --city FILE --episodes 10 --out DIR
@@ -39,13 +40,15 @@ from taichi_city.city import CityError
 from taichi_city.config import FINAL_STATS, REWARD_TERMS, EnvConfig
 from taichi_city.env import ACTIONS, STAT, StepOutputs
 from taichi_city.rl import distributed
-from taichi_city.rl.agent import (Agent, Batch, UpdateConfig, autocast, bf16_is_fast, compute_gae, make_optimizer,
-                                  minibatch_plan, ppo_update)
+from taichi_city.citydist import RECIPES
+from taichi_city.rl.agent import (Agent, Batch, UpdateConfig, autocast, bf16_is_fast, compute_gae, free_moves_slot,
+                                  make_optimizer, minibatch_plan, ppo_update)
 from taichi_city.rl.checkpoint import (CheckpointError, SafeWriter, checkpoint_dict, claim_run_dir, load_checkpoint,
                                        restore_resume_state, resume_run_dir, resume_state, run_name_of, sanitise,
                                        save_checkpoint)
 from taichi_city.rl.checks import ArgsError, check_eval_args, check_train_args
-from taichi_city.rl.curriculum import CityMix, Curriculum, Stage, load_building_order
+from taichi_city.rl.curriculum import DRAWN, CityMix, Curriculum, Stage, load_building_order
+from taichi_city.rl.drawn import DifficultyCurriculum, DrawnCities, DrawSettings
 from taichi_city.rl.evaluation import EvaluationError, evaluate
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -74,12 +77,29 @@ class Args:
     # --- cities and the environment
     city: str | None = None
     """train on this one city file; default: the curriculum"""
-    curriculum: str = "cities/curriculum_paper.json"
-    """curriculum manifest (used when --city is not given); city paths relative to the current folder or
-    the repository root"""
+    curriculum: str = DRAWN
+    """"drawn": cities drawn on the fly from taichi_city.citydist with a curriculum over difficulty (the
+    generalist); or a curriculum manifest such as cities/curriculum_paper.json (the paper's stages), city
+    paths relative to the current folder or the repository root. Used when --city is not given"""
+    pool_slots: int = 128
+    """drawn cities: cities flown at once (the drones are split evenly over them, one pooled env)"""
+    refresh_every: int = 2
+    """drawn cities: look for cities to replace every this many iterations"""
+    replace_per_refresh: int = 16
+    """drawn cities: at most this many cities replaced per refresh (those whose drones all finished an episode
+    there, the longest held first)"""
+    difficulty_step: float = 0.1
+    """drawn cities: the difficulty levels are 0, step, 2 step, ... up to --difficulty-max"""
+    difficulty_max: float = 1.0
+    """drawn cities: the last difficulty level (1: up to 64 buildings, heights 4-40 m, every shape)"""
+    difficulty_review: float = 0.3
+    """drawn cities: share of new cities drawn at an easier level than the current one"""
+    recipes: tuple[str, ...] = RECIPES
+    """drawn cities: the taichi_city.citydist recipes drawn from"""
     curriculum_threshold: float = 0.9
-    """advance to the next stage when the success rate (each env's latest episode; an env with none yet
-    counts as a failure) reaches this"""
+    """advance to the next stage (or difficulty level) when the success rate (each env's latest episode; an env
+    with none yet counts as a failure; drawn cities: the envs whose latest episode was at the current level)
+    reaches this"""
     curriculum_min_episodes: int = 256
     """a stage advances only after at least this many episodes finished in it (binds only with few envs:
     the threshold alone needs most envs to have finished one)"""
@@ -93,9 +113,13 @@ class Args:
     """ray azimuths of the observation, degrees (changes the observation layout)"""
     ray_elevations_deg: tuple[float, ...] = EnvConfig.ray_elevations_deg
     """ray elevations of the observation, degrees (changes the observation layout)"""
-    obs_preset: Literal["paper", "body", "nav"] = "body"
-    """observation layout: drone-frame relative to the target cell (default), the paper's world-frame one, or
-    body plus an occupancy patch, a move mask, the last action and the cells in view (README: the nav preset)"""
+    obs_preset: Literal["paper", "body", "nav"] = "nav"
+    """observation layout: body plus an occupancy patch, the free moves, the last action and the cells in view
+    (default; README: the nav preset), drone-frame relative to the target cell (body), or the paper's world-frame
+    one"""
+    action_mask: bool = True
+    """with the nav observation: moves into a building or out of the field get probability 0 (the policy reads
+    them from the free_moves slot); the other presets have no such slot and are never masked"""
     reward_scale: float = 10.0
     """factor on every reward before learning; the env keeps the paper's rewards, which are logged"""
 
@@ -220,16 +244,24 @@ def env_config(args: Args) -> EnvConfig:
 
 
 def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
-    """Train through `stages` (the checked curriculum); returns the last statistics, the step reached and
-    the timing split."""
+    """Train on cities drawn on the fly (`stages` empty) or through `stages` (the checked curriculum);
+    returns the last statistics, the step reached and the timing split."""
     from tqdm import tqdm
 
     device = torch.device(args.device)
     cfg = env_config(args)
     order = load_building_order(args.building_order)
     resume = load_checkpoint(args.resume, cfg) if args.resume else None
-    curriculum = Curriculum(stages, resume["stage"] if resume else args.start_stage, args.local_num_envs,
-                            args.curriculum_threshold, args.curriculum_min_episodes, device)
+    drawn = not stages
+    first_stage = resume["stage"] if resume else args.start_stage
+    if drawn:
+        settings = DrawSettings.of(args)
+        curriculum = DifficultyCurriculum(settings.levels(), first_stage, args.local_num_envs, args.curriculum_threshold,
+                                          args.curriculum_min_episodes, device)
+    else:
+        curriculum = Curriculum(stages, first_stage, args.local_num_envs, args.curriculum_threshold,
+                                args.curriculum_min_episodes, device)
+    n_stages = len(curriculum.levels) if drawn else len(stages)
     # the run folder: the resumed run's, or a new one claimed by rank 0 (unique even for runs started together)
     if resume:
         args.run_name = run_name_of(resume, args.resume)
@@ -240,9 +272,14 @@ def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
         run_dir = Path(args.runs_dir) / args.run_name
     ckpt_path = run_dir / "checkpoint.pt"
 
-    env = CityMix(curriculum.current.cities, args.local_num_envs, cfg, args.device, order)
+    if drawn:  # city k of rank r: citydist draw seed_base + k (reproducible, disjoint between ranks and seeds)
+        env = DrawnCities(args.local_num_envs, cfg, args.device, settings, seed_base=(args.seed * 64 + world.rank) << 32,
+                          curriculum=curriculum, rng=np.random.default_rng([args.seed, world.rank]))
+    else:
+        env = CityMix(curriculum.current.cities, args.local_num_envs, cfg, args.device, order)
     N, T, D = args.local_num_envs, args.num_steps, env.obs_dim
-    agent = Agent(D, len(ACTIONS), args.hidden, args.layers).to(device)
+    agent = Agent(D, len(ACTIONS), args.hidden, args.layers,
+                  mask_moves=free_moves_slot(cfg) if args.action_mask else None).to(device)
     optimizer = make_optimizer(agent, args.learning_rate, args.adam)
     global_step, iteration = 0, 0
     if resume:
@@ -279,17 +316,21 @@ def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
     outs = [StepOutputs(obs=obs_buf[t + 1], reward=rew_buf[t], terminated=term_buf[t], truncated=trunc_buf[t],
                         final=final_buf[t], pose=pose_scratch, cell=cell_scratch, final_obs=final_obs_buf[t])
             for t in range(T)]
-    env.reset(obs_buf[0])
-    if resume and world.size == 1:  # the drones, generators and success record as they were (one process only)
+    env.reset(obs_buf[0], seed=args.seed + world.rank)  # drawn cities: first episodes of spread lengths
+    if resume and drawn and isinstance(resume.get("drawn"), dict):  # the same cities again; new episodes
+        env.restore(resume["drawn"], obs_buf[0])
+    elif resume and world.size == 1 and not drawn:  # the drones, generators and success record as they were (one process only)
         restore_resume_state(resume, env, obs_buf[0], curriculum.success)
 
     def save(path: Path) -> bool:
         """Rank 0 writes (atomically; a failed write is reported, returns False and training goes on)."""
         if not world.main:
             return True
-        exact = resume_state(env, obs_buf[0], curriculum.success) if world.size == 1 else None
-        return save_checkpoint(path, checkpoint_dict(agent, optimizer, args, cfg, global_step, iteration,
-                                                     curriculum.stage, exact))
+        exact = resume_state(env, obs_buf[0], curriculum.success) if world.size == 1 and not drawn else None
+        state = checkpoint_dict(agent, optimizer, args, cfg, global_step, iteration, curriculum.stage, exact)
+        if drawn:
+            state["drawn"] = env.state()
+        return save_checkpoint(path, state)
 
     # Ctrl-C, `kill -INT` (also for a background run, which starts with SIGINT ignored) and `kill -TERM`
     # ask every rank to stop after the current iteration (agreed on by an all-reduce) and save; a second
@@ -355,7 +396,8 @@ def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
         episode_sums = torch.cat([(final_buf * dones[..., None]).sum((0, 1)), dones.sum().reshape(1),
                                   stop_asked.reshape(1)])
         *sums, n_done, n_stop = distributed.all_sum(episode_sums).tolist()
-        rate, advance = curriculum.update(dones, final_buf[..., STAT["success"]] * dones)
+        rate, advance = curriculum.update(dones, final_buf[..., STAT["success"]] * dones, env.counted())
+        env.record(dones)
         sps = int((global_step - start_step) / (time.time() - start_time))
         if n_done:
             stats = {name: s / n_done for name, s in zip(FINAL_STATS, sums)} | {"episodes": int(n_done)}
@@ -375,12 +417,15 @@ def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
             writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
             writer.add_scalar("charts/curriculum_stage", curriculum.stage, global_step)
+            if drawn:
+                writer.add_scalar("charts/difficulty", curriculum.difficulty, global_step)
+                writer.add_scalar("charts/cities_drawn", env.next_seed, global_step)
             writer.add_scalar("charts/success_rate_stage", rate, global_step)
             for part, secs in timer.total.items():
                 writer.add_scalar(f"perf/{part}_s", secs, global_step)
             writer.add_scalar("perf/torch_threads", torch.get_num_threads(), global_step)
         bar.update(args.batch_size)
-        bar.set_postfix(SPS=sps, stage=f"{curriculum.stage}/{len(stages) - 1}", success=f"{rate:.2f}",
+        bar.set_postfix(SPS=sps, stage=f"{curriculum.stage}/{n_stages - 1}", success=f"{rate:.2f}",
                         cov=f"{stats.get('coverage', 0):.2f}", refresh=False)
         history.append((global_step, time.time(), dict(timer.total)))
         if tuner:
@@ -388,13 +433,19 @@ def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
 
         # curriculum and checkpoints
         obs_buf[0].copy_(obs_buf[T])
+        env.refresh(iteration, obs_buf[0])  # drawn cities: new ones in place of those every drone finished
         if advance:
             save(run_dir / f"stage{curriculum.stage}.pt")
-            stage = curriculum.next_stage()
-            if world.main:
-                tqdm.write(f"step {global_step:,}: success {rate:.2f} -> stage {curriculum.stage} {stage.name}")
-            env = CityMix(stage.cities, N, cfg, args.device, order)
-            env.reset(obs_buf[0])
+            if drawn:
+                curriculum.next_level()
+                if world.main:
+                    tqdm.write(f"step {global_step:,}: success {rate:.2f} -> difficulty {curriculum.difficulty:g}")
+            else:
+                stage = curriculum.next_stage()
+                if world.main:
+                    tqdm.write(f"step {global_step:,}: success {rate:.2f} -> stage {curriculum.stage} {stage.name}")
+                env = CityMix(stage.cities, N, cfg, args.device, order)
+                env.reset(obs_buf[0])
         if advance or iteration % args.checkpoint_every == 0:
             save(ckpt_path)
         if n_stop:
@@ -429,6 +480,7 @@ def main() -> None:
     args.minibatch_size = args.batch_size // max(args.num_minibatches, 1)
     args.num_iterations = math.ceil(args.total_timesteps / max(args.batch_size, 1))
     args.bf16 = args.precision == "bf16" or (args.precision == "auto" and bf16_is_fast(args.device))
+    args.action_mask = args.action_mask and args.obs_preset == "nav"  # only nav has the free_moves flags
     try:  # every argument, folder, input file and the memory needed, before any work (one line each)
         stages = [] if args.eval else check_train_args(args, ROOT, world.size)
         if args.eval:

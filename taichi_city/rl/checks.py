@@ -281,11 +281,14 @@ def _gb(n: float) -> str:
 
 
 def _stages(args: Any, root: Path) -> list[Any]:
-    from .curriculum import load_manifest, one_city
+    """The curriculum's stages; none for cities drawn on the fly (`--curriculum drawn`)."""
+    from .curriculum import DRAWN, load_manifest, one_city
 
     try:
         if args.city:
             return one_city(args.city)
+        if args.curriculum == DRAWN:
+            return []
         manifest = Path(args.curriculum)
         manifest = manifest if manifest.is_absolute() or manifest.exists() else root / manifest
         return load_manifest(manifest, (".", root))
@@ -321,18 +324,19 @@ def check_train_args(args: Any, root: str | Path = ".", world_size: int = 1) -> 
     check_writable_dir("--runs-dir", args.runs_dir)
     stages = _stages(args, Path(root))
     cfg = _env_config(args)
+    n_stages = check_drawn_args(args, world_size) if not stages else len(stages)
     if args.resume:
         ckpt = load_checkpoint(args.resume, cfg)
         run_name_of(ckpt, args.resume)
         if ckpt["global_step"] >= args.total_timesteps:
             raise ArgsError(f"--total-timesteps {args.total_timesteps}: nothing to train, the checkpoint {args.resume} "
                             f"is at step {ckpt['global_step']:,} already; give a larger --total-timesteps to go on")
-        if ckpt["stage"] >= len(stages):
+        if ckpt["stage"] >= n_stages:
             raise ArgsError(f"--resume {args.resume}: its stage {ckpt['stage']} is outside the curriculum's "
-                            f"{len(stages)} stages; resume with the curriculum it was trained on")
+                            f"{n_stages} stages; resume with the curriculum it was trained on")
     else:
-        if args.start_stage >= len(stages):
-            raise ArgsError(f"--start-stage {args.start_stage}: must be a stage of the curriculum, 0 to {len(stages) - 1}")
+        if args.start_stage >= n_stages:
+            raise ArgsError(f"--start-stage {args.start_stage}: must be a stage of the curriculum, 0 to {n_stages - 1}")
         if args.init_from:
             load_checkpoint(args.init_from, cfg)
     cities = [c for s in stages for c in s.cities]
@@ -341,8 +345,35 @@ def check_train_args(args: Any, root: str | Path = ".", world_size: int = 1) -> 
             raise ArgsError(f"--num-envs {args.num_envs}: stage {s.name!r} splits the drones over {len(s.cities)} "
                             "cities, so it needs at least one drone per city")
     check_building_order("--building-order", args.building_order, cities)
-    check_memory("--num-envs", args.num_envs, estimate_train_bytes(args, stages, cfg), args.device)
+    if stages:
+        check_memory("--num-envs", args.num_envs, estimate_train_bytes(args, stages, cfg), args.device)
     return stages
+
+
+def check_drawn_args(args: Any, world_size: int = 1) -> int:
+    """The options of training on drawn cities (`--curriculum drawn`); returns the number of difficulty
+    levels (the curriculum's stages)."""
+    from ..citydist import RECIPES
+    from .drawn import DrawSettings
+
+    local = args.num_envs // max(1, world_size)
+    if not (_int(args.pool_slots) and 1 <= args.pool_slots <= local):
+        raise ArgsError(f"--pool-slots {args.pool_slots}: must be from 1 to the drones of a process ({local})")
+    for name in ("refresh_every", "replace_per_refresh"):
+        if not (_int(getattr(args, name)) and getattr(args, name) >= 0):
+            raise ArgsError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be 0 or more")
+    if not (_finite(args.difficulty_max) and 0 <= args.difficulty_max <= 1):
+        raise ArgsError(f"--difficulty-max {args.difficulty_max}: must be from 0 to 1")
+    if not (_finite(args.difficulty_step) and 0 < args.difficulty_step <= 1):
+        raise ArgsError(f"--difficulty-step {args.difficulty_step}: must be more than 0 and at most 1")
+    if not (_finite(args.difficulty_review) and 0 <= args.difficulty_review <= 1):
+        raise ArgsError(f"--difficulty-review {args.difficulty_review}: must be a share from 0 to 1")
+    bad = sorted(set(args.recipes) - set(RECIPES))
+    if bad or not args.recipes:
+        raise ArgsError(f"--recipes: unknown {', '.join(bad) or '(none given)'}; choose from {', '.join(RECIPES)}")
+    if args.building_order:
+        raise ArgsError("--building-order: is for one city (--city); drawn cities take the nearest building next")
+    return len(DrawSettings.of(args).levels())
 
 
 def check_eval_args(args: Any, ckpt: dict | None = None, argv: Sequence[str] | None = None) -> dict:

@@ -21,6 +21,10 @@ from ..config import EnvConfig
 from . import distributed
 
 
+DRAWN = "drawn"
+"""The `--curriculum` value that trains on cities drawn on the fly (`taichi_city.rl.drawn`)."""
+
+
 class ManifestError(CityError):
     """A curriculum manifest or building order that cannot be used, naming the file and the field."""
 
@@ -185,9 +189,10 @@ class Curriculum:
     def current(self) -> Stage:
         return self.stages[self.stage]
 
-    def update(self, dones: torch.Tensor, success: torch.Tensor) -> tuple[float, bool]:
+    def update(self, dones: torch.Tensor, success: torch.Tensor, counted: torch.Tensor | None = None) -> tuple[float, bool]:
         """Record one rollout's `(T, N)` episode ends and successes; return the (global) success rate
-        and whether to move to the next stage now."""
+        and whether to move to the next stage now. (`counted` is for `DifficultyCurriculum`'s signature:
+        every env counts here.)"""
         self.success.update(dones, success)
         rate, enough = self.success.rate()
         return rate, enough and rate >= self.threshold and self.stage + 1 < len(self.stages)
@@ -216,9 +221,20 @@ class CityMix:
                       for c, lo, hi in zip(cities, bounds[:-1], bounds[1:])]
         self.obs_dim = self.parts[0][0].obs_dim
 
-    def reset(self, obs: torch.Tensor) -> None:
+    def reset(self, obs: torch.Tensor, seed: int = 0) -> None:
         for env, lo, hi in self.parts:
             env.reset(obs[lo:hi])
+
+    def counted(self) -> None:
+        """Every env's episodes count for the stage (see `DrawnCities.counted`)."""
+        return None
+
+    def record(self, dones: torch.Tensor) -> None:
+        """Nothing to track (`DrawnCities` tracks which cities may be replaced)."""
+
+    def refresh(self, iteration: int, obs: torch.Tensor) -> int:
+        """A stage's cities stay (`DrawnCities` replaces its own)."""
+        return 0
 
     def step(self, actions: torch.Tensor, out) -> None:
         """Step every city's env into its slice of `out` (a `StepOutputs` over all `num_envs`)."""
