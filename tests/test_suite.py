@@ -16,7 +16,7 @@ from taichi_city.city import load_city
 from taichi_city.config import EnvConfig
 from taichi_city.planners import PlanInput, lower_bound, plan_route
 from taichi_city.reference import ReferenceEnv
-from taichi_city.rl.suite import GROUP_CELL_RATIO, PASS_RATIO, groups, judge, main
+from taichi_city.rl.suite import FLIGHT_BYTES_PER_STEP, GROUP_CELL_RATIO, PASS_RATIO, groups, judge, main
 from taichi_city.routes import poses_to_actions, read_route_csv
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -119,5 +119,5 @@ def test_groups_keep_each_pool_within_the_budget():
         assert max(cities[i].cells.n for i in g) <= GROUP_CELL_RATIO * min(cities[i].cells.n for i in g)
         voxels = max(np.prod(cities[i].size) for i in g)
         cells = max(cities[i].cells.n for i in g)
-        need = len(g) * voxels + len(g) * 11 * cells * (1 + 8 * 3)
+        need = len(g) * voxels + len(g) * 11 * cells * (1 + FLIGHT_BYTES_PER_STEP * 3)
         assert len(g) == 1 or need <= budget

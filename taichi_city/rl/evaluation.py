@@ -19,7 +19,8 @@ import torch
 from ..city import City, load_city
 from ..config import FINAL_STATS, EnvConfig
 from ..env import ACTIONS, STAT, InspectionEnv
-from .agent import Agent
+from ..threads import ThreadTuner
+from .agent import Agent, autocast, bf16_is_fast, free_moves_slot
 from .checkpoint import env_config_from_dict, layout_of, load_checkpoint
 from .curriculum import load_building_order
 
@@ -33,15 +34,24 @@ class EvaluationError(Exception):
 
 def load_policy(path: str | Path, device: str = "cpu", steps_per_cell: int | None = None) -> tuple[Agent, EnvConfig]:
     """The checkpoint's policy (in eval mode on `device`) and the env config to fly it with: the
-    checkpoint's own (its observation layout), with `steps_per_cell` replaced when given. Raises
-    `CheckpointError` for a file that is not a usable checkpoint."""
+    checkpoint's own (its observation layout), with `steps_per_cell` replaced when given. A checkpoint
+    trained with action masking (`args["action_mask"]`, the `nav` preset) flies masked, as it trained;
+    older checkpoints have no such entry and fly unmasked. Raises `CheckpointError` for a file that is not
+    a usable checkpoint."""
     ckpt = load_checkpoint(path)  # checks the structure and the networks' shapes
     cfg = env_config_from_dict(ckpt["env_config"], path)
     if steps_per_cell is not None:
         cfg = dataclasses.replace(cfg, steps_per_cell=steps_per_cell)
     if ckpt["obs_layout"] != layout_of(cfg):
         raise EvaluationError(f"refusing checkpoint {path}: its stored observation layout does not match its own env config")
-    agent = Agent(ckpt["agent"]["actor.0.weight"].shape[1], len(ACTIONS), ckpt["args"]["hidden"], ckpt["args"]["layers"])
+    mask = None
+    if ckpt["args"].get("action_mask", False):
+        try:
+            mask = free_moves_slot(cfg)
+        except ValueError as e:
+            raise EvaluationError(f"refusing checkpoint {path}: args.action_mask is set, but {e}") from None
+    agent = Agent(ckpt["agent"]["actor.0.weight"].shape[1], len(ACTIONS), ckpt["args"]["hidden"], ckpt["args"]["layers"],
+                  mask_moves=mask)
     agent.load_state_dict(ckpt["agent"])
     return agent.to(device).eval(), cfg
 
@@ -51,13 +61,13 @@ def load_policy(path: str | Path, device: str = "cpu", steps_per_cell: int | Non
 
 @dataclass
 class Flights:
-    """What `fly` recorded, per episode `e` (on the CPU)."""
+    """What `fly` recorded, per env `e` (on the CPU)."""
 
     poses: np.ndarray
-    """int `(max_steps + 1, E, 4)`: the start pose, then the pose after each step; rows past an episode's
-    end belong to the next episode (cut with `steps`)."""
+    """int32 `(T + 1, E, 4)`: each env's start pose, then the pose after each step; rows past an env's first
+    episode belong to its next one (cut with `steps`)."""
     cells: np.ndarray
-    """int32 `(max_steps, E)`: the cell each step inspected, -1 for none."""
+    """int32 `(T, E)`: the cell each step inspected, -1 for none (indices into the env's own city)."""
     final: np.ndarray
     """float `(E, len(FINAL_STATS))`: each first episode's final statistics."""
     steps: np.ndarray
@@ -76,34 +86,74 @@ class Flights:
         return out
 
 
-def fly(agent: Agent, env: InspectionEnv, stochastic: bool = False, progress: bool = False) -> Flights:
-    """Fly every env of `env` through its first episode with `agent` (greedy or sampled actions)."""
+NOISE_CHUNK = 256
+"""Steps of Gumbel noise `fly` draws at once (one random call per chunk instead of one per step)."""
+BAR_EVERY = 64
+"""`fly` moves its progress bar every this many steps (a tqdm call per step would cost more than a step)."""
+
+
+def fly(agent: Agent, env: InspectionEnv, stochastic: bool | torch.Tensor = False, progress: bool = False,
+        desc: str = "flight steps", bf16: bool | None = None) -> Flights:
+    """Fly every env of `env` (one city or a pool) through its first episode with `agent`: one network call
+    and one kernel launch per step for all envs, until the last first episode ends.
+
+    `stochastic`: sample the actions of every env (True), of none (False: the most likely action), or of
+    the envs where a bool `(E,)` tensor is True. Actions come from `agent.logits` (the checkpoint's action
+    mask applies) and are sampled by Gumbel-max with noise drawn `NOISE_CHUNK` steps at a time from torch's
+    generator. `bf16`: the network in bfloat16 autocast, as training's rollout runs it (None: where
+    `bf16_is_fast`). The kernel writes poses and inspected cells straight into the recording; the
+    progress bar counts steps against the step budget (its ETA is the worst case: every flight to its
+    budget) and shows the flights done."""
     from tqdm import tqdm
 
     E, T, device = env.num_envs, env.max_steps, env.device
+    n_actions = len(ACTIONS)
+    bf16 = bf16_is_fast(device) if bf16 is None else bf16
     poses = torch.zeros((T + 1, E, 4), dtype=torch.int32, device=device)
-    poses[0] = torch.tensor(env.city.start_pose, dtype=torch.int32)
+    poses[0] = torch.from_numpy(env.pool.start[env.env_slots])
     cells = torch.full((T, E), -1, dtype=torch.int32, device=device)
     final = torch.zeros((E, len(FINAL_STATS)), device=device)
     steps = torch.zeros(E, dtype=torch.long, device=device)
     finished = torch.zeros(E, dtype=torch.bool, device=device)
+    if isinstance(stochastic, torch.Tensor):
+        sample = stochastic.to(device=device, dtype=torch.float32)[None, :, None]  # 0: greedy env, 1: sampled
+        sampling = bool(sample.any())
+    else:
+        sample, sampling = None, bool(stochastic)
+    noise = torch.empty((NOISE_CHUNK, E, n_actions), device=device)
     own = env.outputs
-    obs = env.reset()
-    bar = tqdm(total=E, desc="episodes done", unit="ep", disable=not progress, dynamic_ncols=True, leave=False)
-    with torch.no_grad():
+    bar = tqdm(total=T, desc=desc, unit="step", disable=not progress, dynamic_ncols=True, leave=False)
+    bar.set_postfix_str(f"0/{E} flights done", refresh=False)
+    # torch threads as training chooses them: the cores other processes leave free, or --threads
+    tuner = ThreadTuner(probe_s=0) if torch.device(device).type == "cpu" else None
+    with torch.inference_mode(), autocast(device, bf16):
+        obs = env.reset()
         for t in range(T):
-            actions = agent.policy_action(obs, stochastic).to(torch.int32)
+            if tuner:
+                tuner.update()
+            logits = agent.logits(obs)
+            if sampling:
+                k = t % NOISE_CHUNK
+                if k == 0:  # Gumbel(0, 1) noise for the next chunk of steps
+                    noise.uniform_().clamp_(min=1e-20).log_().neg_().log_().neg_()
+                    if sample is not None:
+                        noise.mul_(sample)
+                logits = logits + noise[k]
+            actions = logits.argmax(-1).to(torch.int32)
             out = env.step(actions, dataclasses.replace(own, pose=poses[t + 1], cell=cells[t]))
-            done = (out.terminated | out.truncated) & ~finished
-            if done.any():
+            ended = out.terminated | out.truncated
+            if ended.any():
+                done = ended & ~finished
                 final[done] = out.final[done]
                 steps[done] = t + 1
                 finished |= done
-                bar.update(int(done.sum()))
-                if finished.all():
+                n_done = int(finished.sum())
+                bar.set_postfix_str(f"{n_done}/{E} flights done", refresh=False)
+                if n_done == E:
+                    bar.update(t + 1 - bar.n)
                     break
-            if t % 256 == 0:
-                bar.set_postfix(step=f"{t:,}/{T:,}", refresh=True)
+            if (t + 1) % BAR_EVERY == 0:
+                bar.update(BAR_EVERY)
     bar.close()
     return Flights(poses.cpu().numpy(), cells.cpu().numpy(), final.cpu().numpy(), steps.cpu().numpy())
 

@@ -40,6 +40,8 @@ POOL_BUDGET_BYTES = 1 << 30
 several groups (one compilation each)."""
 GROUP_CELL_RATIO = 4.0
 """A suite group holds cities of at most this many times the cells of its smallest."""
+FLIGHT_BYTES_PER_STEP = 20
+"""Bytes `evaluation.fly` records per env and step: the pose (4 x int32) and the inspected cell (int32)."""
 DEFAULT_STEPS_PER_CELL = 3
 """Episode budget per facade cell when flying the suite: a sweep needs under 2, and a flight that loops ends
 sooner than with training's 5."""
@@ -90,18 +92,6 @@ def city_files(paths: Sequence[str | Path]) -> list[Path]:
     return list(dict.fromkeys(out))
 
 
-class MixedPolicy:
-    """The agent flying the envs of `greedy` (bool per env) greedily and the others sampled, in one call."""
-
-    def __init__(self, agent: torch.nn.Module, greedy: torch.Tensor):
-        self.agent, self.greedy = agent, greedy
-
-    def policy_action(self, obs: torch.Tensor, stochastic: bool = True) -> torch.Tensor:
-        logits = self.agent.actor(obs)
-        sampled = torch.multinomial(torch.softmax(logits, -1), 1).squeeze(-1)
-        return torch.where(self.greedy, logits.argmax(-1), sampled)
-
-
 def judge(greedy_coverage: float, sampled_full: int, flights: int, sampled_path: float | None, sweep: int) -> bool:
     """The issue's bar on one city (see the module docstring)."""
     return (greedy_coverage >= 1.0 and sampled_full >= math.ceil(PASS_SAMPLED * flights - 1e-9)
@@ -112,7 +102,7 @@ def groups(cities: Sequence[City], envs_per_city: int, steps_per_cell: int,
            budget_bytes: int = POOL_BUDGET_BYTES) -> list[list[int]]:
     """Cities in groups flown together in one pooled env, fewest cells first, each group within
     `budget_bytes` (its pool, every slot as large as its largest field; the drones' stamps, as wide as its
-    most cells; the recorded poses over its longest episode budget, int16) and of cities with at most
+    most cells; the recorded poses and cells over its longest episode budget, `FLIGHT_BYTES_PER_STEP`) and of cities with at most
     `GROUP_CELL_RATIO` times the cells of its smallest, so that short flights do not wait long for the
     longest (finished drones keep stepping until the group's last flight ends)."""
     order = sorted(range(len(cities)), key=lambda i: (cities[i].cells.n, i))
@@ -122,7 +112,7 @@ def groups(cities: Sequence[City], envs_per_city: int, steps_per_cell: int,
         voxels = max(math.prod(cities[j].size) for j in trial)
         cells = max(cities[j].cells.n for j in trial)
         envs = len(trial) * envs_per_city
-        need = len(trial) * voxels + envs * cells + envs * 8 * steps_per_cell * cells
+        need = len(trial) * voxels + envs * cells + envs * FLIGHT_BYTES_PER_STEP * steps_per_cell * cells
         first = cities[trial[0]].cells.n
         if out and len(trial) > 1 and (need > budget_bytes or cities[i].cells.n > GROUP_CELL_RATIO * first):
             out.append([i])
@@ -131,55 +121,6 @@ def groups(cities: Sequence[City], envs_per_city: int, steps_per_cell: int,
         else:
             out.append(trial)
     return out
-
-
-@dataclass
-class PoolFlights:
-    """What `fly_pool` recorded, per env `e` of the pooled env (on the CPU)."""
-
-    poses: np.ndarray
-    """int16 `(T + 1, E, 4)`: each env's start pose, then the pose after each step (rows past an env's first
-    episode belong to its next one: cut with `steps`)."""
-    final: np.ndarray
-    """float32 `(E, len(FINAL_STATS))`: each first episode's final statistics."""
-    steps: np.ndarray
-    """int `(E,)`: the length of each first episode."""
-
-    def route(self, e: int) -> np.ndarray:
-        return self.poses[: self.steps[e] + 1, e]
-
-
-def fly_pool(policy, env, progress: bool = False, desc: str = "flights") -> PoolFlights:
-    """Fly every env of a (pooled) env through its first episode; one network call and one kernel launch per
-    step for all of them, until the last first episode ends."""
-    from tqdm import tqdm
-
-    from ..config import FINAL_STATS
-
-    E, T = env.num_envs, env.max_steps
-    poses = torch.zeros((T + 1, E, 4), dtype=torch.int16)  # every field side is under 32,768 voxels
-    poses[0] = torch.from_numpy(env.pool.start[env.env_slots])
-    final = torch.zeros((E, len(FINAL_STATS)))
-    steps = torch.zeros(E, dtype=torch.long)
-    finished = torch.zeros(E, dtype=torch.bool)
-    obs = env.reset()
-    bar = tqdm(total=E, desc=desc, unit="flight", disable=not progress, dynamic_ncols=True, leave=False)
-    with torch.no_grad():
-        for t in range(T):
-            out = env.step(policy.policy_action(obs).to(torch.int32))
-            poses[t + 1] = out.pose
-            done = (out.terminated | out.truncated) & ~finished
-            if done.any():
-                final[done] = out.final[done]
-                steps[done] = t + 1
-                finished |= done
-                bar.update(int(done.sum()))
-                if finished.all():
-                    break
-            if t % 256 == 0:
-                bar.set_postfix(step=f"{t:,}/{T:,}", refresh=True)
-    bar.close()
-    return PoolFlights(poses.numpy(), final.numpy(), steps.numpy())
 
 
 def city_row(city: City, path: Path, final: np.ndarray, flights: int, cfg, fly_s: float) -> tuple[CityResult, dict]:
@@ -226,7 +167,7 @@ def run_suite(checkpoint: str | Path, paths: Sequence[str | Path], out: str | Pa
     Taichi must be started. Raises `SuiteError`, `CityError`, `CheckpointError` or `EvaluationError`."""
     from tqdm import tqdm
 
-    from .evaluation import EvaluationError, load_policy
+    from .evaluation import EvaluationError, fly, load_policy
 
     if flights < 1:
         raise SuiteError(f"flights must be at least 1, got {flights}")
@@ -248,10 +189,9 @@ def run_suite(checkpoint: str | Path, paths: Sequence[str | Path], out: str | Pa
         env = InspectionEnv(group, per * len(group), cfg=cfg, device=device)
         if env.obs_dim != agent.obs_dim:
             raise EvaluationError(f"the checkpoint expects {agent.obs_dim} observation floats, the env gives {env.obs_dim}")
-        greedy = torch.from_numpy(np.arange(env.num_envs) % per == 0)
+        sampled = torch.from_numpy(np.arange(env.num_envs) % per != 0)  # each city's first env flies greedy
         torch.manual_seed(seed)
-        got = fly_pool(MixedPolicy(agent, greedy), env, progress,
-                       desc=f"group {g + 1}/{len(parts)}: {len(group)} cities x {per} flights")
+        got = fly(agent, env, sampled, progress, desc=f"group {g + 1}/{len(parts)}: {len(group)} cities x {per} flights")
         fly_s = time.perf_counter() - t0
         for k, i in enumerate(members):
             envs = env.envs_of(k)
