@@ -30,7 +30,7 @@ from typing import Literal
 
 import numpy as np
 
-from taichi_city.threads import ThreadTuner, configure_openmp
+from taichi_city.threads import ThreadTuner, configure_openmp, pin_threads
 
 configure_openmp()  # before torch loads libgomp: waiting threads yield instead of spinning (see threads.py)
 import torch  # noqa: E402
@@ -63,8 +63,8 @@ class Args:
     device: Literal["cpu", "cuda"] = "cpu"
     """where the env and the networks run (under torchrun with cuda: each rank its own GPU)"""
     threads: int = 0
-    """torch CPU threads per process (0: chosen while training from measured iteration times, one or every
-    core, measured again as other processes come and go; see taichi_city/threads.py). Float sums can round
+    """torch CPU threads per process (0: one per core that other processes leave free, read from the
+    kernel's CPU counters every second; see taichi_city/threads.py). Float sums can round
     differently with another count, so give a fixed count to reproduce a run bit for bit"""
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     """matrix products of the networks: bf16 autocast (float32 weights and Adam state) or float32; auto:
@@ -94,6 +94,9 @@ class Args:
     """drawn cities: the last difficulty level (1: up to 64 buildings, heights 4-40 m, every shape)"""
     difficulty_review: float = 0.3
     """drawn cities: share of new cities drawn at an easier level than the current one"""
+    max_buildings: int = 24
+    """drawn cities: buildings of a city at the last level are drawn from a third of this up to this (a skill
+    learnt on 24 buildings is the skill for 60: more buildings only make episodes longer)"""
     recipes: tuple[str, ...] = RECIPES
     """drawn cities: the taichi_city.citydist recipes drawn from"""
     curriculum_threshold: float = 0.9
@@ -345,7 +348,7 @@ def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, ask_stop)
     timer = Timer(args.device)
-    # torch threads: --threads, or the count with the shortest measured iterations (CPU; taichi_city/threads.py)
+    # torch threads: --threads, or one per core other processes leave free (CPU; taichi_city/threads.py)
     tuner = ThreadTuner(args.threads, cores=distributed.cores_per_process()) if device.type == "cpu" else None
     stats: dict = {}
     history: list[tuple[int, float, dict]] = []  # (global step, wall time, timer totals) per iteration
@@ -355,7 +358,6 @@ def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
     stop_reason = "done"
     while global_step < args.total_timesteps:
         iteration += 1
-        iteration_start = time.perf_counter()
         if args.anneal_lr:
             optimizer.param_groups[0]["lr"] = args.learning_rate * max(0.0, 1.0 - global_step / args.total_timesteps)
 
@@ -429,7 +431,7 @@ def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
                         cov=f"{stats.get('coverage', 0):.2f}", refresh=False)
         history.append((global_step, time.time(), dict(timer.total)))
         if tuner:
-            tuner.record(time.perf_counter() - iteration_start, args.batch_size)
+            tuner.update()
 
         # curriculum and checkpoints
         obs_buf[0].copy_(obs_buf[T])
@@ -491,7 +493,7 @@ def main() -> None:
     np.random.seed(args.seed + world.rank)
     torch.manual_seed(args.seed + world.rank)
     if args.threads:
-        torch.set_num_threads(args.threads)
+        pin_threads(args.threads)  # evaluation's flights keep it too
     init_taichi(args.device, seed=args.seed + world.rank)
     try:
         if args.eval:

@@ -1,38 +1,116 @@
-"""The thread tuner: it keeps the count with the shortest measured time and measures the others again."""
+"""The thread choice: the cores other processes leave free, from /proc/stat-like counters (no timing)."""
 
+import pytest
 import torch
 
-from taichi_city.threads import ThreadTuner
+from taichi_city import threads
+from taichi_city.threads import CpuReading, ThreadTuner, next_count, other_load, read_cpu
+
+STAT = """cpu  300 0 100 500 10 0 0 0 0 0
+cpu0 100 0 50 300 5 0 0 0 0 0
+cpu1 200 0 50 200 5 0 0 0 0 0
+intr 12345
+"""
 
 
-def fly(tuner: ThreadTuner, cost: dict[int, float], iterations: int) -> list[int]:
-    used = []
-    for _ in range(iterations):
-        used.append(tuner.current)
-        tuner.record(cost[tuner.current] * 1000, 1000)
-    return used
-
-
-def test_tuner_keeps_the_faster_count_and_rechecks(monkeypatch):
-    monkeypatch.setattr("taichi_city.threads.usable_cores", lambda: 4)
+@pytest.fixture(autouse=True)
+def keep_torch_threads():
     before = torch.get_num_threads()
-    try:
-        tuner = ThreadTuner(recheck=10, warmup=1)
-        assert tuner.candidates == [1, 4]
-        used = fly(tuner, {1: 1.0, 4: 3.0}, 40)  # a busy machine: one thread is faster
-        assert used[:3] == [1, 1, 4]  # warm-up, then one trial of each
-        assert tuner.best == 1 and torch.get_num_threads() == 1
-        assert used[3:].count(4) <= 40 // 10  # at most one re-check iteration per `recheck`
-        used = fly(tuner, {1: 1.0, 4: 0.4}, 30)  # the machine went quiet: all cores win once re-checked
-        assert tuner.best == 4 and used[-5:] == [4] * 5
-    finally:
-        torch.set_num_threads(before)
+    yield
+    torch.set_num_threads(before)
+    threads._pinned = 0
 
 
-def test_fixed_count_is_pinned():
-    before = torch.get_num_threads()
-    try:
-        tuner = ThreadTuner(fixed=1)
-        assert fly(tuner, {1: 1.0}, 5) == [1] * 5 and torch.get_num_threads() == 1
-    finally:
-        torch.set_num_threads(before)
+def test_read_cpu_sums_the_cores_we_may_use():
+    r = read_cpu([1], STAT, own_s=2.0)
+    assert (r.busy, r.total, r.own_s) == (250, 455, 2.0)
+    both = read_cpu([0, 1], STAT, own_s=0.0)
+    assert (both.busy, both.total) == (400, 910)
+    assert read_cpu([7], STAT, own_s=0.0) is None  # a core the file does not list
+
+
+def test_other_load_subtracts_our_own_time():
+    hz = 100.0
+    a = CpuReading(busy=0, total=0, own_s=0.0)
+    # one second on 2 cores: 150 busy jiffies, 0.5 s of them ours -> others held one core
+    assert other_load(a, CpuReading(150, 200, 0.5), 2, hz) == pytest.approx(1.0)
+    assert other_load(a, CpuReading(100, 200, 1.0), 2, hz) == 0.0  # all the work was ours
+    assert other_load(a, CpuReading(0, 0, 0.0), 2, hz) == 0.0  # no time passed
+
+
+@pytest.mark.parametrize("current, free, limit, expected", [
+    (2, 2.0, 2, 2), (2, 1.0, 2, 1), (2, 1.55, 2, 2), (2, 1.45, 2, 1),  # drop below threads - 0.5 free
+    (1, 1.6, 2, 1), (1, 1.7, 2, 2), (1, 2.0, 2, 2),  # rise above threads + 0.65 free: no flipping in between
+    (2, 0.1, 2, 1), (8, 3.2, 8, 3), (3, 7.9, 8, 8), (3, 7.9, 4, 4),  # never below 1, never above the share
+])
+def test_next_count_margins(current, free, limit, expected):
+    assert next_count(current, free, limit) == expected
+
+
+class FakeMachine:
+    """Counters of a 2-core machine where others hold `other` cores and we use `ours` (a clock in s)."""
+
+    def __init__(self):
+        self.t, self.busy, self.total, self.own = 0.0, 0.0, 0.0, 0.0
+        self.other, self.ours = 0.0, 2.0
+
+    def advance(self, seconds: float) -> None:
+        self.t += seconds
+        self.busy += 100 * seconds * min(2.0, self.other + self.ours)
+        self.total += 100 * seconds * 2
+        self.own += seconds * min(self.ours, 2.0 - self.other)
+
+    def read(self) -> CpuReading:
+        return CpuReading(int(self.busy), int(self.total), self.own)
+
+
+def tuner_on(m: FakeMachine, **kw) -> ThreadTuner:
+    return ThreadTuner(cores=2, read=m.read, clock=lambda: m.t, sleep=m.advance, **kw)
+
+
+def test_tuner_follows_the_free_cores(monkeypatch):
+    monkeypatch.setattr(threads, "_core_ids", lambda: [0, 1])
+    m = FakeMachine()
+    m.other, m.ours = 1.0, 0.0  # busy from the start; the probe runs while we idle
+    tuner = tuner_on(m)
+    assert tuner.current == 1 and torch.get_num_threads() == 1
+    m.ours = 1.0
+    for _ in range(5):  # still busy: one thread, however often asked
+        m.advance(0.3)
+        assert tuner.update() == 1
+    m.other = 0.0  # the other process ended
+    m.advance(1.0)
+    assert tuner.update() == 2 and torch.get_num_threads() == 2
+    m.advance(0.5)  # not a full interval: no new reading
+    m.other = 1.0
+    assert tuner.update() == 2
+    m.ours = 2.0  # it came back while we run two threads: it gets only part of a core, still enough to drop
+    m.advance(1.0)
+    m.other = 0.7
+    assert tuner.update() == 1
+
+
+def test_quiet_machine_uses_every_core(monkeypatch):
+    monkeypatch.setattr(threads, "_core_ids", lambda: [0, 1])
+    m = FakeMachine()
+    m.ours = 0.0
+    tuner = tuner_on(m)
+    assert tuner.current == 2 and tuner.other == 0.0
+
+
+def test_fixed_and_pinned_counts_are_kept(monkeypatch):
+    monkeypatch.setattr(threads, "_core_ids", lambda: [0, 1])
+    m = FakeMachine()
+    m.other = 2.0
+    read = []
+    tuner = ThreadTuner(fixed=2, cores=2, read=lambda: read.append(1) or m.read(), clock=lambda: m.t)
+    m.advance(5.0)
+    assert tuner.update() == 2 and torch.get_num_threads() == 2 and not read  # never reads the machine
+    threads.pin_threads(1)
+    m.advance(5.0)
+    assert ThreadTuner(read=m.read, clock=lambda: m.t).update() == 1 and not read
+
+
+def test_no_proc_stat_keeps_every_core(monkeypatch):
+    monkeypatch.setattr(threads, "_core_ids", lambda: [0, 1])
+    assert ThreadTuner(read=lambda: None).update() == 2
