@@ -11,9 +11,11 @@ update's network work alone (forward, backward and Adam on one fixed minibatch, 
 end-to-end PPO), then full PPO runs of `agents/ppo_taichi.py` as a user starts it (a subprocess, or
 torchrun for several processes), timed from its TensorBoard log with the first iteration dropped as
 warm-up: before (float32, for-loop Adam, every core), with today's defaults (bf16 autocast where the
-hardware has it, fused Adam, threads tuned while training), with one thread, and at each `--processes`
-count (same global batch). With `--background-load K` the PPO rows are measured again while K busy
-processes of the bench's own hold cores. The update's variants are rows of their own (network work alone).
+hardware has it, fused Adam, one torch thread per core other processes leave free), with the defaults'
+thread count pinned at one and at every core, and at each `--processes` count (same global batch). With
+`--background-load K` the PPO rows are measured again while K busy processes of the bench's own hold
+cores. The update's variants are rows of their own (network work alone). Last, the issue's two thread
+checks: the defaults against the best pinned count of the same load.
 """
 
 from __future__ import annotations
@@ -139,21 +141,29 @@ def main() -> None:
             except Exception as e:  # noqa: BLE001 - a variant this torch or CPU cannot run is a row, not a crash
                 rows.append((label, float("nan"), f"not run: {type(e).__name__}: {str(e).splitlines()[0][:80]}"))
 
-    # full PPO, as a user runs it: before (float32, for-loop Adam, every core), today's defaults, one thread
+    # full PPO, as a user runs it: before (float32, for-loop Adam, every core), today's defaults, pinned counts
     before = ["--precision", "fp32", "--adam", "for-loop", "--threads", str(threads)]
     runs = [(1, before, f"PPO before ({threads} thr, fp32)"), (1, [], "PPO defaults")]
-    if b.compare_one_thread and b.device == "cpu":
-        runs.append((1, ["--threads", "1"], "PPO defaults, 1 thr"))
+    pinned = ([1] if b.compare_one_thread else []) + ([threads] if threads > 1 else []) if b.device == "cpu" else []
+    runs += [(1, ["--threads", str(n)], f"PPO defaults, {n} thr") for n in pinned]
     runs += [(p, [], f"PPO defaults, {p} processes") for p in b.processes if p > 1]
     loads = [0] + ([b.background_load] if b.background_load > 0 else [])
+    checks = []
     for load in loads:
         with busy_processes(load):
+            by_threads = {}
             for procs, flags, label in runs:
                 sps, split = ppo_sps(b, procs, flags)
                 shares = ", ".join(f"{k} {v:.0%}" for k, v in split.items() if k != "threads")
-                label = label + (f", load {load}" if load else "")
-                rows.append((label, sps, f"{sps / ceiling:.2f} x the fp32 ceiling; threads {split['threads']:.1f}; "
-                                         f"rank 0: {shares}"))
+                rows.append((label + (f", load {load}" if load else ""), sps,
+                             f"{sps / ceiling:.2f} x the fp32 ceiling; threads {split['threads']:.1f}; rank 0: {shares}"))
+                if procs == 1 and (not flags or flags[0] == "--threads"):
+                    by_threads[int(flags[1]) if flags else 0] = sps
+        if len(by_threads) > 1:  # the defaults (0) against the pinned counts under the same load
+            best = max((n for n in by_threads if n), key=by_threads.get)
+            one = f"{by_threads[0] / by_threads[1]:.2f} x one thread, " if 1 in by_threads else ""
+            checks.append(f"load {load}: the defaults give {one}{by_threads[0] / by_threads[best]:.2f} x the best "
+                          f"pinned count ({best} thr)")
 
     cfg = UpdateConfig()
     print(f"\n{b.num_envs} envs x {b.num_steps} steps on {b.device}, network {b.layers}x{b.hidden}, "
@@ -161,6 +171,8 @@ def main() -> None:
     print(f"{'what':<32}{'SPS':>12}  notes")
     for name, sps, note in rows:
         print(f"{name:<32}{sps:>12,.0f}  {note}")
+    for line in checks:
+        print(line)
 
 
 VARIANTS = (
