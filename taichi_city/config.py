@@ -26,6 +26,7 @@ import numpy as np
 
 TARGET_METHODS = ("A", "B", "C")
 OBS_PRESETS = ("paper", "body", "nav")
+INSPECTIONS = ("paper", "camera")
 
 TARGET_DISTANCE_SCALE_M = 10.0
 """`body` preset: a target d metres away reads d / (d + TARGET_DISTANCE_SCALE_M), in [0, 1)."""
@@ -78,6 +79,95 @@ TURN = np.array([0, 0, 0, 0, 0, 0, 1, -1, 0], dtype=np.int32)
 
 
 @dataclass(frozen=True)
+class CameraConfig:
+    """The drone's forward camera for `EnvConfig(inspection="camera")` (defaults: the camera of issue 11).
+
+    A cell is inspected when its centre is inside the frustum (the drone's yaw, pitched by `pitch_deg`),
+    between `min_range_m` and the camera's reach (`reach_m`: `max_range_m`, or nearer where the required
+    GSD binds), seen at most `max_incidence_deg` off the wall's normal, and not occluded. GSD (mm per pixel)
+    at distance d metres: `1000 * 2 d tan(hfov / 2) / width_px`, d the distance to the cell centre."""
+
+    hfov_deg: float = 84.0
+    """Horizontal field of view, degrees, in (0, 180)."""
+    width_px: int = 4000
+    height_px: int = 3000
+    vfov_deg: float | None = None
+    """Vertical field of view, degrees; None: from the aspect, `2 atan(tan(hfov / 2) height / width)`."""
+    min_range_m: float = 2.0
+    """Nearest distance in focus (and kept from the wall), metres."""
+    max_range_m: float = 20.0
+    max_incidence_deg: float = 30.0
+    """Largest angle between the view ray (cell to camera) and the wall's outward normal, degrees."""
+    required_gsd_mm: float | None = 2.0
+    """A view counts only at or under this GSD (mm/px), i.e. from at most `gsd_distance_m`; None: any."""
+    pitch_deg: float = 0.0
+    """Gimbal pitch, degrees, positive up, in (-90, 90)."""
+
+    def __post_init__(self) -> None:
+        bad = self.problem()
+        if bad:
+            raise ValueError(bad)
+
+    def problem(self) -> str | None:
+        """The first thing wrong with this camera as one line naming the field, or None."""
+        for name in ("hfov_deg", "vfov_deg"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and 0 < v < 180):
+                return f"camera {name} {v!r}: the field of view must be between 0 and 180 degrees (exclusive)"
+        for name in ("width_px", "height_px"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                return f"camera {name} {v!r}: must be a whole number of pixels >= 1"
+        if not (0 <= self.min_range_m < self.max_range_m and math.isfinite(self.max_range_m)):
+            return (f"camera range {self.min_range_m!r} to {self.max_range_m!r} m: needs 0 <= min_range_m < "
+                    "max_range_m (finite)")
+        if not 0 < self.max_incidence_deg <= 90:
+            return f"camera max_incidence_deg {self.max_incidence_deg!r}: must be in (0, 90] degrees"
+        if not -90 < self.pitch_deg < 90:
+            return f"camera pitch_deg {self.pitch_deg!r}: must be in (-90, 90) degrees"
+        g = self.required_gsd_mm
+        if g is not None:
+            if not (isinstance(g, (int, float)) and g > 0 and math.isfinite(g)):
+                return f"camera required_gsd_mm {g!r}: must be a positive number of mm per pixel (or None)"
+            if self.gsd_distance_m <= self.min_range_m:
+                return (f"camera required_gsd_mm {g:g}: this camera ({self.hfov_deg:g} deg, {self.width_px} px wide) "
+                        f"gives {self.gsd_mm(self.min_range_m):.3g} mm/px at its min range {self.min_range_m:g} m and "
+                        f"{g:g} only nearer than {self.gsd_distance_m:.3g} m; raise the GSD, narrow the field of view, "
+                        "use more pixels or lower min_range_m")
+        return None
+
+    @property
+    def vfov(self) -> float:
+        """Vertical field of view, degrees (given, or from the aspect)."""
+        if self.vfov_deg is not None:
+            return float(self.vfov_deg)
+        return math.degrees(2 * math.atan(math.tan(math.radians(self.hfov_deg) / 2) * self.height_px / self.width_px))
+
+    @property
+    def gsd_mm_per_m(self) -> float:
+        """GSD (mm/px) per metre of distance."""
+        return 1000.0 * 2.0 * math.tan(math.radians(self.hfov_deg) / 2) / self.width_px
+
+    def gsd_mm(self, distance_m: float) -> float:
+        return self.gsd_mm_per_m * distance_m
+
+    @property
+    def gsd_distance_m(self) -> float:
+        """Farthest distance at which the required GSD is met (inf without one)."""
+        return math.inf if self.required_gsd_mm is None else self.required_gsd_mm / self.gsd_mm_per_m
+
+    @property
+    def reach_m(self) -> float:
+        """Farthest distance a view counts from: the max range, or nearer where the required GSD binds."""
+        return min(self.max_range_m, self.gsd_distance_m)
+
+    def footprint_m(self, distance_m: float) -> tuple[float, float]:
+        """Width and height (m) of the image on a wall `distance_m` away, facing it."""
+        return (2 * distance_m * math.tan(math.radians(self.hfov_deg) / 2),
+                2 * distance_m * math.tan(math.radians(self.vfov) / 2))
+
+
+@dataclass(frozen=True)
 class EnvConfig:
     """Rules, observation and reward settings of the inspection environment (paper defaults)."""
 
@@ -104,8 +194,17 @@ class EnvConfig:
     sweep needs under 2 steps per cell with its travel (paper60: 12,886 m for 9,600 cells), so 5 leaves room
     and still ends a stuck flight soon enough to learn from."""
     rewards: RewardScales = field(default_factory=RewardScales)
+    inspection: str = "paper"
+    """"paper": the forward ray within `inspect_distance` inspects one cell (paper 2.3); "camera": every new
+    cell in `camera`'s view counts (see `CameraConfig`), each with the paper's per-cell reward term."""
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    """The camera of the "camera" inspection (ignored by "paper"); a dict is read as its fields."""
 
     def __post_init__(self) -> None:
+        if isinstance(self.camera, dict):  # as `dataclasses.asdict` stores it (checkpoints)
+            object.__setattr__(self, "camera", CameraConfig(**self.camera))
+        if self.inspection not in INSPECTIONS:
+            raise ValueError(f"inspection must be one of {INSPECTIONS}, got {self.inspection!r}")
         if self.target_method not in TARGET_METHODS:
             raise ValueError(f"target_method must be one of {TARGET_METHODS}, got {self.target_method!r}")
         if self.obs_preset not in OBS_PRESETS:

@@ -21,6 +21,7 @@ views of a rollout buffer) to write into instead.
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 import taichi as ti
@@ -48,11 +49,19 @@ from .config import (  # the action table lives in config; re-exported here for 
 )
 from .facades import DIRECTIONS
 from .pool import CityArrays, CityPool, PoolCapacity, start_choice
+from .camera import OCCLUSION_TOL_M, camera_basis, camera_constants
 from .rays import MISS, VoxelGrid
 
 __all__ = ["ACTIONS", "MOVE_BODY", "PROFILE_PARTS", "STAY", "TURN", "FacadeIndex", "InspectionEnv", "StepOutputs"]
 
 N_ACTIONS = len(ACTIONS)
+
+QUALITY_MAX_ENVS = 64
+"""Camera inspection: envs up to this many keep each cell's best GSD, its incidence and the step it was
+inspected at (12 bytes per env and cell: evaluation sizes, not 4,096 training envs); see `InspectionEnv`."""
+
+BIG = 1e30
+"""Best GSD of a cell no counted view has seen."""
 
 PROFILE_PARTS = ("rays", "inspection", "target", "observation", "reset")
 """Parts of the step that `tools/bench_env.py` times by switching each off (`InspectionEnv.profile_off`)."""
@@ -80,6 +89,16 @@ class StepOutputs:
     """float32 `(N, obs_dim)`: the observation of the state the action reached; rows of finished envs only."""
 
 
+def cell_bounds(centre: np.ndarray, first: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per building, float32 `(B, 3)` lowest and highest corner of its cells' centres (0 for none): the box
+    the camera's reach is tested against before any of its cells (`inspection="camera"`, any building)."""
+    lo, hi = np.zeros((len(first), 3), np.float32), np.zeros((len(first), 3), np.float32)
+    for b, (f, n) in enumerate(zip(first.tolist(), count.tolist())):
+        if n > 0:
+            lo[b], hi[b] = centre[f:f + n].min(axis=0), centre[f:f + n].max(axis=0)
+    return lo, hi
+
+
 @ti.data_oriented
 class FacadeIndex:
     """The facade cells of every slot of a city pool in flat Taichi fields (the layout of `pool.CityPool`):
@@ -94,9 +113,12 @@ class FacadeIndex:
         self.building = ti.field(ti.i32, shape=s * cap.cells)
         self.row = ti.field(ti.i32, shape=s * cap.cells)
         self.direction = ti.field(ti.i32, shape=s * cap.cells)  # outward normal, as a yaw index
+        self.normal = ti.Vector.field(3, ti.f32, shape=s * cap.cells)  # outward unit normal (camera incidence)
         self.first = ti.field(ti.i32, shape=s * cap.buildings)
         self.count = ti.field(ti.i32, shape=s * cap.buildings)
         self.order = ti.field(ti.i32, shape=s * cap.buildings)  # building order (paper 4.3), when used
+        self.box_lo = ti.Vector.field(3, ti.f32, shape=s * cap.buildings)  # bounds of its cell centres, m
+        self.box_hi = ti.Vector.field(3, ti.f32, shape=s * cap.buildings)
         self.column_base = ti.field(ti.i32, shape=s * 4 * cap.columns)
         self.slot_cell = ti.field(ti.i32, shape=s * cap.face_slots)
         # per slot
@@ -129,17 +151,21 @@ class FacadeIndex:
             lo = int(off[what][slot])
             for name in names:
                 regions[name] = np.ascontiguousarray(getattr(pool, name)[lo:lo + per[what]])
+        normal = np.zeros((cap.cells, 3), np.float32)  # from the yaw index: the cells' walls are axis-aligned
+        normal[:, :2] = DIRECTIONS[np.clip(regions["cell_direction"], 0, 3)]
+        lo, hi = cell_bounds(regions["cell_centre"], regions["building_first"], regions["building_count"])
         meta = np.array([*pool.size[slot], *pool.start[slot], pool.n_cells[slot], pool.n_buildings[slot], max_steps,
                          pool.start_building[slot], pool.start_target[slot], pool.cell_offset[slot],
                          pool.building_offset[slot], pool.column_offset[slot], pool.face_offset[slot]], dtype=np.int32)
         self._put(slot, meta, regions["cell_centre"], regions["cell_building"], regions["cell_row"],
                   regions["cell_direction"], regions["building_first"], regions["building_count"],
-                  regions["column_base"], regions["slot_cell"])
+                  regions["column_base"], regions["slot_cell"], normal, lo, hi)
 
     @ti.kernel
     def _put(self, slot: ti.i32, meta: ti.types.ndarray(), centre: ti.types.ndarray(), building: ti.types.ndarray(),
              row: ti.types.ndarray(), direction: ti.types.ndarray(), first: ti.types.ndarray(),
-             count: ti.types.ndarray(), column_base: ti.types.ndarray(), slot_cell: ti.types.ndarray()):
+             count: ti.types.ndarray(), column_base: ti.types.ndarray(), slot_cell: ti.types.ndarray(),
+             normal: ti.types.ndarray(), box_lo: ti.types.ndarray(), box_hi: ti.types.ndarray()):
         self.size[slot] = ti.math.ivec3(meta[0], meta[1], meta[2])
         self.start[slot] = ti.math.ivec4(meta[3], meta[4], meta[5], meta[6])
         self.n_cells[slot], self.n_buildings[slot], self.max_steps[slot] = meta[7], meta[8], meta[9]
@@ -153,9 +179,12 @@ class FacadeIndex:
             self.building[c0 + c] = building[c]
             self.row[c0 + c] = row[c]
             self.direction[c0 + c] = direction[c]
+            self.normal[c0 + c] = ti.math.vec3(normal[c, 0], normal[c, 1], normal[c, 2])
         for b in range(first.shape[0]):
             self.first[meta[13] + b] = first[b]
             self.count[meta[13] + b] = count[b]
+            self.box_lo[meta[13] + b] = ti.math.vec3(box_lo[b, 0], box_lo[b, 1], box_lo[b, 2])
+            self.box_hi[meta[13] + b] = ti.math.vec3(box_hi[b, 0], box_hi[b, 1], box_hi[b, 2])
         for n in range(column_base.shape[0]):
             self.column_base[meta[14] + n] = column_base[n]
         for n in range(slot_cell.shape[0]):
@@ -205,13 +234,16 @@ class InspectionEnv:
         *,
         capacity: PoolCapacity | None = None,
         env_slots: Sequence[int] | np.ndarray | None = None,
+        quality: bool | None = None,
     ):
         """`city`: one city, or several (a pool: slot `s` holds `city[s]`, and env `e` flies slot
         `env_slots[e]`, by default the envs split into contiguous equal blocks, as `CityMix` splits them).
         `capacity`: room per slot for larger cities to be swapped in later (`set_city`); default: just
         room for the cities given. A pool (several slots, or a capacity given) compiles its swap kernels at
         construction, so that `set_city` and `set_env_slots` compile nothing; a plain one-city env compiles
-        them at its first swap. `building_order` applies to a single city (`set_building_order`)."""
+        them at its first swap. `building_order` applies to a single city (`set_building_order`).
+        `quality` (camera inspection only): keep per env and cell the best GSD, its incidence and the step
+        of inspection (`cell_quality`, `replay_steps`); default: with at most `QUALITY_MAX_ENVS` envs."""
         cities = [city] if isinstance(city, (City, CityArrays)) else list(city)
         if not cities:
             raise ValueError("an env needs at least one city")
@@ -277,6 +309,16 @@ class InspectionEnv:
         self.rays_stale = ti.field(ti.u8, shape=n)  # 1: the pose changed since `rays` was written
         self.last_action = ti.field(ti.i32, shape=n)  # `nav` observation: -1 at an episode's start
         self.blocked = ti.field(ti.i32, shape=n)  # `nav` observation: 1 if the last move hit a building
+        self.camera = cfg.inspection == "camera"
+        if quality and not self.camera:
+            raise ValueError("quality=True needs inspection='camera' (the paper's rule has no GSD)")
+        self.quality = bool(self.camera and (num_envs <= QUALITY_MAX_ENVS if quality is None else quality))
+        if self.camera:
+            self._camera_fields(cfg)
+        nq = n if self.quality else 1  # a placeholder without quality: no kernel reads it
+        self.best_gsd = ti.field(ti.f32, shape=(nq, capacity.cells if self.quality else 1))  # mm/px, BIG: none
+        self.best_incidence = ti.field(ti.f32, shape=self.best_gsd.shape)  # degrees, at the best GSD
+        self.seen_step = ti.field(ti.i32, shape=self.best_gsd.shape)  # step it was inspected at, -1 never
 
         kw = dict(device=self.device)
         self.outputs = StepOutputs(
@@ -301,6 +343,13 @@ class InspectionEnv:
             self._reset_slot(0, self.outputs.obs)
             self._move_envs(np.zeros(0, np.int32), np.zeros(0, np.int32), self.outputs.obs)
         self.reset()
+
+    def _camera_fields(self, cfg: EnvConfig) -> None:
+        """The camera's basis per yaw (forward, left, up) and its constants (`camera.camera_constants`)."""
+        self.cam = SimpleNamespace(**camera_constants(cfg.camera))
+        basis = camera_basis(cfg.camera)
+        self.cam_basis = ti.Vector.field(3, ti.f32, shape=(4, 3))
+        self.cam_basis.from_numpy(basis)
 
     # ------------------------------------------------------------------------------------ public API
 
@@ -441,6 +490,34 @@ class InspectionEnv:
         cells = torch.full((len(acts),), -2, dtype=torch.int32, device=self.device)
         self._replay(acts, cells)
         return cells.cpu().numpy()
+
+    def replay_steps(self, actions: np.ndarray) -> np.ndarray:
+        """`replay` env 0 and return, per cell of its city, the route row at which it was inspected (-1
+        never); with the camera several cells can share a row (needs `quality`)."""
+        if self.camera and not self.quality:
+            raise ValueError("replay_steps with the camera needs the per-cell record: build the env with quality=True")
+        cells = self.replay(actions)
+        n = int(self.pool.n_cells[self.env_slots[0]])
+        if self.camera:
+            return self.cell_quality(0)["step"].astype(np.int64)
+        out = np.full(n, -1, dtype=np.int64)
+        steps = np.flatnonzero(cells >= 0)
+        out[cells[steps]] = steps + 1  # action t leads to route row t + 1
+        return out
+
+    def cell_quality(self, env: int) -> dict[str, np.ndarray]:
+        """Camera inspection with `quality`: per cell of env `env`'s city in its current episode, `gsd_mm`
+        (best GSD of the views that counted, mm/px, NaN never seen), `incidence_deg` (at that view) and
+        `step` (the step it was inspected at, -1 never)."""
+        if not self.quality:
+            raise ValueError("cell_quality needs inspection='camera' and an env built with quality (at most "
+                             f"{QUALITY_MAX_ENVS} envs by default)")
+        n = int(self.pool.n_cells[self.env_slots[env]])
+        gsd = self.best_gsd.to_numpy()[env, :n].astype(np.float64)
+        seen = gsd < BIG / 2
+        return {"gsd_mm": np.where(seen, gsd, np.nan),
+                "incidence_deg": np.where(seen, self.best_incidence.to_numpy()[env, :n], np.nan),
+                "step": self.seen_step.to_numpy()[env, :n].astype(np.int64)}
 
     def episode_stats(self, env: int = 0) -> dict[str, float]:
         """Statistics of env `env`'s current episode so far (named like FINAL_STATS, less success)."""
@@ -605,16 +682,29 @@ class InspectionEnv:
         if out_of_range:
             r += self.add_reward(e, TERM["out_of_range"], ti.f32(self.cfg.rewards.out_of_range))
         else:
-            # --- inspect with the forward ray
-            if ti.static("inspection" not in self.profile_off):
-                cell = self.cell_in_view(e)
-            if cell >= 0:
-                r += self.add_reward(e, TERM["cells"], self.inspect(e, cell))
-                if self.remaining[e] == 0:
-                    r += self.add_reward(e, TERM["all_done"], ti.f32(self.cfg.rewards.all_done))
-                    success = 1
-                else:
-                    self.after_inspection(e, cell)
+            if ti.static(self.camera):
+                # --- inspect with the camera: every new cell in view, each with its reward term
+                r_cells = ti.f32(0.0)
+                if ti.static("inspection" not in self.profile_off):
+                    r_cells, cell = self.camera_scan(e, self.pos[e], self.yaw[e], True)
+                if cell >= 0:
+                    r += self.add_reward(e, TERM["cells"], r_cells)
+                    if self.remaining[e] == 0:
+                        r += self.add_reward(e, TERM["all_done"], ti.f32(self.cfg.rewards.all_done))
+                        success = 1
+                    else:
+                        self.after_inspection(e, self.last_cell[e])
+            else:
+                # --- inspect with the forward ray
+                if ti.static("inspection" not in self.profile_off):
+                    cell = self.cell_in_view(e)
+                if cell >= 0:
+                    r += self.add_reward(e, TERM["cells"], self.inspect(e, cell))
+                    if self.remaining[e] == 0:
+                        r += self.add_reward(e, TERM["all_done"], ti.f32(self.cfg.rewards.all_done))
+                        success = 1
+                    else:
+                        self.after_inspection(e, cell)
             if ti.static(self.cfg.target_method == "A"):
                 if not success:
                     scope = self.current[e] if ti.static(self.cfg.one_building) else -1
@@ -656,6 +746,11 @@ class InspectionEnv:
                 self.b_remaining[e, b] = self.index.count[b0 + b]
         for t in ti.static(range(len(REWARD_TERMS))):
             self.term_sum[e, t] = 0.0
+        if ti.static(self.quality):
+            for c in range(self.index.n_cells[s]):
+                self.best_gsd[e, c] = ti.f32(BIG)
+                self.best_incidence[e, c] = 0.0
+                self.seen_step[e, c] = -1
         if ti.static(not self.legacy):
             for r in range(self.n_rays):
                 self.rays[e, r] = self.start_rays[s, r]
@@ -717,7 +812,10 @@ class InspectionEnv:
     @ti.func
     def cell_seen(self, e, at, yaw) -> ti.i32:
         """The new cell that counts which env `e`'s forward ray would inspect from free voxel `at` facing
-        `yaw`, or -1."""
+        `yaw`, or -1 (with the camera: the first such cell in view)."""
+        if ti.static(self.camera):
+            _r, first = self.camera_scan(e, at, yaw, False)
+            return first
         s = self.env_slot[e]
         f = self.directions[yaw]
         d = ti.math.vec3(ti.cast(f[0], ti.f32), ti.cast(f[1], ti.f32), 0.0)
@@ -732,6 +830,77 @@ class InspectionEnv:
                 else:
                     cell = c
         return cell
+
+    @ti.func
+    def camera_scan(self, e, at, yaw, inspect: ti.template()):
+        """The camera at free voxel `at` facing `yaw`: with `inspect`, inspect every new cell that counts
+        in view (in cell order, each with its reward term, `inspect`) and return `(reward sum, first new
+        cell or -1)`; without, only find the first such cell (`(0, cell)`), inspecting nothing.
+
+        Work bound: with `one_building` only the current building's cells (contiguous) are looked at;
+        otherwise only buildings whose box of cell centres is within the camera's reach. Per cell the
+        cheapest test first: already inspected, distance, frustum, incidence, then the occlusion march."""
+        s = self.env_slot[e]
+        p = ti.cast(at, ti.f32) + 0.5
+        fwd, left, up = self.cam_basis[yaw, 0], self.cam_basis[yaw, 1], self.cam_basis[yaw, 2]
+        bo, c0 = self.index.building_off[s], self.index.cell_off[s]
+        b_lo, b_hi = 0, self.index.n_buildings[s]
+        if ti.static(self.cfg.one_building):
+            b_lo, b_hi = self.current[e], self.current[e] + 1
+        reward, first = ti.f32(0.0), -1
+        for b in range(b_lo, b_hi):
+            if ti.static(not inspect):
+                if first >= 0:
+                    break
+            near = True
+            if ti.static(not self.cfg.one_building):
+                gap = ti.max(self.index.box_lo[bo + b] - p, 0.0) + ti.max(p - self.index.box_hi[bo + b], 0.0)
+                near = gap[0] * gap[0] + gap[1] * gap[1] + gap[2] * gap[2] <= ti.f32(self.cam.reach2)
+            if near:
+                lo = self.index.first[bo + b]
+                for c in range(lo, lo + self.index.count[bo + b]):
+                    new = not self.is_inspected(e, c)
+                    if new or ti.static(self.quality and inspect):
+                        q = self.index.centre[c0 + c] - p
+                        d2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2]
+                        if ti.f32(self.cam.min2) <= d2 <= ti.f32(self.cam.reach2):
+                            x = q[0] * fwd[0] + q[1] * fwd[1] + q[2] * fwd[2]
+                            y = q[0] * left[0] + q[1] * left[1] + q[2] * left[2]
+                            z = q[0] * up[0] + q[1] * up[1] + q[2] * up[2]
+                            if x > 0 and ti.abs(y) <= x * ti.f32(self.cam.tan_h) and ti.abs(z) <= x * ti.f32(self.cam.tan_v):
+                                n = self.index.normal[c0 + c]
+                                d = ti.sqrt(d2)
+                                facing = -(q[0] * n[0] + q[1] * n[1] + q[2] * n[2])
+                                if facing >= ti.f32(self.cam.cos_incidence) * d and self.unoccluded(s, at, q, d):
+                                    if ti.static(inspect):
+                                        if new:
+                                            reward += self.inspect(e, c)
+                                            if first < 0:
+                                                first = c
+                                        if ti.static(self.quality):
+                                            gsd = d * ti.f32(self.cam.gsd_per_m)
+                                            if gsd < self.best_gsd[e, c]:
+                                                self.best_gsd[e, c] = gsd
+                                                cos = ti.min(facing / d, 1.0)
+                                                self.best_incidence[e, c] = ti.acos(cos) * ti.f32(180.0 / np.pi)
+                                            if new:
+                                                self.seen_step[e, c] = self.steps[e]
+                                    else:
+                                        first = c
+                                        break
+        return reward, first
+
+    @ti.func
+    def unoccluded(self, s, at, q, d) -> ti.i32:
+        """Whether the march from the centre of voxel `at` along `q` (length `d` m) enters no building voxel
+        before `d` (the `rays` DDA; `camera.OCCLUSION_TOL_M`)."""
+        u = q / d
+        inv = ti.math.vec3(0.0)
+        for a in ti.static(range(3)):
+            if u[a] != 0:
+                inv[a] = 1.0 / u[a]
+        t, _v = self.voxels.march_in(s, at, u, inv, d + ti.f32(0.5))
+        return t >= d - ti.f32(OCCLUSION_TOL_M)
 
     @ti.func
     def inspect(self, e, cell) -> ti.f32:
@@ -770,7 +939,10 @@ class InspectionEnv:
                     self.current[e] = self.cell_building(e, self.nearest_cell_of(-1, p, e))
         scope = self.current[e] if ti.static(self.cfg.one_building) else -1
         if ti.static(self.cfg.target_method == "B"):
-            if cell == self.target[e] or self.cell_building(e, self.target[e]) != self.current[e]:
+            reached = cell == self.target[e]
+            if ti.static(self.camera):  # several cells a step: the target may be one of the others
+                reached = self.is_inspected(e, self.target[e])
+            if reached or self.cell_building(e, self.target[e]) != self.current[e]:
                 self.target[e] = self.nearest_cell_of(scope, self.centre(e, cell), e)
         elif ti.static(self.cfg.target_method == "C"):
             self.target[e] = self.nearest_cell_of(scope, p, e)

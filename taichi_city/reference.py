@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .camera import OCCLUSION_TOL_M, camera_basis, camera_constants
 from .city import EMPTY, City
 from .config import (
     ACTIONS,
@@ -72,6 +73,13 @@ class ReferenceEnv:
         self.rays = ray_directions(self.cfg)
         self.size = np.array(city.size, dtype=F32)
         self.order = building_order
+        self.camera = self.cfg.inspection == "camera"
+        if self.camera:
+            self.cam = {k: F32(v) for k, v in camera_constants(self.cfg.camera).items()}
+            self.cam_basis = camera_basis(self.cfg.camera)
+            normal = np.zeros((c.n, 3), F32)
+            normal[:, :2] = DIRECTIONS[c.direction]
+            self.normal = normal
         self.reset()
 
     def reset(self) -> np.ndarray:
@@ -87,6 +95,9 @@ class ReferenceEnv:
             "last_action": -1, "blocked": 0,
             "terms": {t: F32(0) for t in REWARD_TERMS},
         }
+        if self.camera:  # per cell: best GSD (inf: never), its incidence, the step it was inspected at
+            s.update(gsd=np.full(self.n_cells, np.inf, F32), incidence=np.zeros(self.n_cells, F32),
+                     step=np.full(self.n_cells, -1, np.int64))
         p = self._position(s)
         first = self._nearest(s, None, p)
         if self.cfg.one_building and self.order is not None:
@@ -121,8 +132,64 @@ class ReferenceEnv:
         d2 = q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2]
         return int(idx[np.argmin(d2)])
 
+    def _camera_cells(self, s: dict, yaw: int | None = None, first_only: bool = False) -> list[int]:
+        """The camera's view (`taichi_city.camera`): the new cells that count, in cell order, and with
+        `first_only` just the first; records each seen cell's best GSD and incidence unless `first_only`."""
+        yaw = s["yaw"] if yaw is None else yaw
+        k, (fwd, left, up) = self.cam, self.cam_basis[yaw]
+        p = self._position(s)
+        c = self.cells
+        if self.cfg.one_building:
+            buildings = [s["current"]]
+        else:
+            buildings = []
+            for b in range(c.n_buildings):
+                if c.count[b] == 0:
+                    continue
+                cs = c.centre[c.first[b]:c.first[b] + c.count[b]]
+                gap = np.maximum(cs.min(axis=0) - p, F32(0)) + np.maximum(p - cs.max(axis=0), F32(0))
+                if gap[0] * gap[0] + gap[1] * gap[1] + gap[2] * gap[2] <= k["reach2"]:
+                    buildings.append(b)
+        out = []
+        for b in buildings:
+            for cell in range(c.first[b], c.first[b] + c.count[b]):
+                new = not s["inspected"][cell]
+                if not new and first_only:
+                    continue
+                q = (c.centre[cell] - p).astype(F32)
+                d2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2]
+                if not k["min2"] <= d2 <= k["reach2"]:
+                    continue
+                x = q[0] * fwd[0] + q[1] * fwd[1] + q[2] * fwd[2]
+                y = q[0] * left[0] + q[1] * left[1] + q[2] * left[2]
+                z = q[0] * up[0] + q[1] * up[1] + q[2] * up[2]
+                if not (x > 0 and abs(y) <= x * k["tan_h"] and abs(z) <= x * k["tan_v"]):
+                    continue
+                n = self.normal[cell]
+                d = np.sqrt(d2)
+                facing = -(q[0] * n[0] + q[1] * n[1] + q[2] * n[2])
+                if not facing >= k["cos_incidence"] * d:
+                    continue
+                t, _ = march(self.grid, s["pos"], (q / d).astype(F32), F32(d) + F32(0.5))
+                if not t >= d - F32(OCCLUSION_TOL_M):
+                    continue
+                if first_only:
+                    return [cell]
+                gsd = d * k["gsd_per_m"]
+                if gsd < s["gsd"][cell]:
+                    s["gsd"][cell] = gsd
+                    s["incidence"][cell] = np.degrees(np.arccos(min(facing / d, F32(1.0))))
+                if new:
+                    out.append(cell)
+                    s["step"][cell] = s["steps"]
+        return out
+
     def _cell_in_view(self, s: dict, yaw: int | None = None) -> int | None:
-        """The new cell that counts which the forward ray inspects, facing `yaw` (default: the drone's)."""
+        """The new cell that counts which the forward ray inspects, facing `yaw` (default: the drone's);
+        with the camera, the first new cell that counts in its view."""
+        if self.camera:
+            first = self._camera_cells(s, yaw, first_only=True)
+            return first[0] if first else None
         yaw = s["yaw"] if yaw is None else yaw
         fwd = DIRECTIONS[yaw]
         d = np.array([fwd[0], fwd[1], 0], dtype=F32)
@@ -156,6 +223,7 @@ class ReferenceEnv:
         return coef / (dist * dist * dist)
 
     def _after_inspection(self, s: dict, cell: int) -> None:
+        """Next building when the current one is complete, then the target; `cell` the last inspected."""
         p = self._position(s)
         if self.cfg.one_building and (s["inspected"][self.cells.building == s["current"]]).all():
             if self.order is not None:
@@ -167,7 +235,8 @@ class ReferenceEnv:
                 s["current"] = int(self.cells.building[self._nearest(s, None, p)])
         scope = s["current"] if self.cfg.one_building else None
         if self.cfg.target_method == "B":
-            if cell == s["target"] or self.cells.building[s["target"]] != s["current"]:
+            reached = s["inspected"][s["target"]] if self.camera else cell == s["target"]
+            if reached or self.cells.building[s["target"]] != s["current"]:
                 s["target"] = self._nearest(s, scope, self.cells.centre[cell])
         elif self.cfg.target_method == "C":
             s["target"] = self._nearest(s, scope, p)
@@ -258,15 +327,26 @@ class ReferenceEnv:
             if out_of_range:
                 r += self._add_reward(s, "out_of_range", F32(rw.out_of_range))
             else:
-                cell = self._cell_in_view(s)
-                if cell is not None:
-                    out["cell"][e] = cell
-                    r += self._add_reward(s, "cells", self._inspect(s, cell))
-                    if s["inspected"].all():
-                        r += self._add_reward(s, "all_done", F32(rw.all_done))
-                        success = True
-                    else:
-                        self._after_inspection(s, cell)
+                if self.camera:
+                    new = self._camera_cells(s)
+                    if new:
+                        out["cell"][e] = new[0]
+                        r += self._add_reward(s, "cells", sum((self._inspect(s, c) for c in new), F32(0)))
+                        if s["inspected"].all():
+                            r += self._add_reward(s, "all_done", F32(rw.all_done))
+                            success = True
+                        else:
+                            self._after_inspection(s, new[-1])
+                else:
+                    cell = self._cell_in_view(s)
+                    if cell is not None:
+                        out["cell"][e] = cell
+                        r += self._add_reward(s, "cells", self._inspect(s, cell))
+                        if s["inspected"].all():
+                            r += self._add_reward(s, "all_done", F32(rw.all_done))
+                            success = True
+                        else:
+                            self._after_inspection(s, cell)
                 if self.cfg.target_method == "A" and not success:
                     scope = s["current"] if self.cfg.one_building else None
                     s["target"] = self._nearest(s, scope, self._position(s))
