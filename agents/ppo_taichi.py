@@ -127,7 +127,7 @@ class Args:
     """factor on every reward before learning; the env keeps the paper's rewards, which are logged"""
 
     # --- the algorithm (paper Table 2 where it says)
-    total_timesteps: int = 20_000_000
+    total_timesteps: int = 100_000_000
     """env steps of the whole run (all stages, all processes)"""
     num_envs: int = 4096
     """parallel drones in all (split evenly over the processes of a torchrun)"""
@@ -141,8 +141,10 @@ class Args:
     """discount"""
     gae_lambda: float = 0.95
     """GAE lambda"""
-    num_minibatches: int = 16
-    """minibatches per rollout (ML-Agents' buffer 2048 / batch 128)"""
+    num_minibatches: int = 64
+    """minibatches per rollout: 64 cuts 4,096 x 32 steps into minibatches of 2,048, the size at which 256
+    drones learned fast (16, ML-Agents' buffer 2048 / batch 128, gave 4 times fewer gradient steps per
+    sample at 4,096 drones and learned more slowly per step: README, PPO defaults at 4,096 drones)"""
     update_epochs: int = 3
     """epochs over each rollout (ML-Agents' default num_epoch)"""
     norm_adv: bool = True

@@ -368,6 +368,8 @@ def check_drawn_args(args: Any, world_size: int = 1) -> int:
         raise ArgsError(f"--difficulty-step {args.difficulty_step}: must be more than 0 and at most 1")
     if not (_finite(args.difficulty_review) and 0 <= args.difficulty_review <= 1):
         raise ArgsError(f"--difficulty-review {args.difficulty_review}: must be a share from 0 to 1")
+    if not (_int(args.max_buildings) and 1 <= args.max_buildings <= 1000):
+        raise ArgsError(f"--max-buildings {args.max_buildings}: must be from 1 to 1000")
     bad = sorted(set(args.recipes) - set(RECIPES))
     if bad or not args.recipes:
         raise ArgsError(f"--recipes: unknown {', '.join(bad) or '(none given)'}; choose from {', '.join(RECIPES)}")

@@ -15,7 +15,7 @@ cities keep being seen). The level goes up when the success rate of the drones' 
 episodes *in cities of the current level* reaches `threshold`, counted over at least `min_episodes`
 such episodes.
 
-Draws are reproducible: city k of a run is `CityDistribution(difficulty).draw(seed_base + k)`, with the
+Draws are reproducible: city k of a run is `settings.distribution(difficulty).draw(seed_base + k)`, with the
 training split (`citydist` keeps it disjoint from the held-out suite).
 """
 
@@ -44,6 +44,7 @@ class DrawSettings:
     difficulty_step: float = 0.1
     difficulty_max: float = 1.0
     difficulty_review: float = 0.3
+    max_buildings: int = 24
     recipes: tuple[str, ...] = RECIPES
 
     @classmethod
@@ -51,6 +52,10 @@ class DrawSettings:
         from dataclasses import fields
 
         return cls(**{f.name: getattr(args, f.name) for f in fields(cls)})
+
+    def distribution(self, difficulty: float) -> CityDistribution:
+        return CityDistribution(difficulty=float(difficulty), recipes=tuple(self.recipes),
+                                max_buildings=self.max_buildings)
 
     def levels(self) -> np.ndarray:
         n = int(math.floor(self.difficulty_max / self.difficulty_step + 1e-9)) + 1
@@ -112,7 +117,7 @@ class DrawnCities:
         self.settings, self.curriculum, self.rng = s, curriculum, rng
         self.seed_base, self.next_seed = seed_base, next_seed
         self.num_envs = num_envs
-        hardest = CityDistribution(difficulty=float(settings.levels()[-1]), recipes=tuple(s.recipes))
+        hardest = s.distribution(settings.levels()[-1])
         capacity = PoolCapacity.for_distribution(hardest, s.pool_slots)
         self.slot_level = np.zeros(s.pool_slots, np.int64)  # difficulty level each slot's city was drawn at
         self.slot_seed = np.zeros(s.pool_slots, np.int64)
@@ -135,7 +140,7 @@ class DrawnCities:
                 level = int(self.rng.integers(cur.level))
             seed = self.seed_base + self.next_seed
             self.next_seed += 1
-            city = CityDistribution(difficulty=float(cur.levels[level]), recipes=tuple(self.settings.recipes)).draw(seed)
+            city = self.settings.distribution(cur.levels[level]).draw(seed)
             try:
                 from ..pool import CityArrays
 
@@ -196,8 +201,7 @@ class DrawnCities:
         if len(seeds) != self.settings.pool_slots:
             return
         for slot, (seed, level) in enumerate(zip(seeds, levels)):
-            city = CityDistribution(difficulty=float(self.curriculum.levels[min(level, len(self.curriculum.levels) - 1)]),
-                                    recipes=tuple(self.settings.recipes)).draw(int(seed))
+            city = self.settings.distribution(self.curriculum.levels[min(level, len(self.curriculum.levels) - 1)]).draw(int(seed))
             self.env.set_city(slot, CityArrays.from_city(city), obs)
             self.slot_seed[slot], self.slot_level[slot] = seed, level
         self.next_seed, self.replaced = int(state["next_seed"]), int(state.get("replaced", 0))
