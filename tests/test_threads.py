@@ -1,5 +1,7 @@
 """The thread choice: the cores other processes leave free, from /proc/stat-like counters (no timing)."""
 
+import os
+
 import pytest
 import torch
 
@@ -114,3 +116,12 @@ def test_fixed_and_pinned_counts_are_kept(monkeypatch):
 def test_no_proc_stat_keeps_every_core(monkeypatch):
     monkeypatch.setattr(threads, "_core_ids", lambda: [0, 1])
     assert ThreadTuner(read=lambda: None).update() == 2
+
+
+def test_real_counters_read_on_linux():
+    if not os.path.exists("/proc/stat"):
+        pytest.skip("no /proc/stat here")
+    a = read_cpu(range(os.cpu_count() or 1))
+    assert a is not None and 0 < a.busy <= a.total and a.own_s > 0
+    tuner = ThreadTuner(probe_s=0.05)  # the real machine: some count between 1 and every core
+    assert 1 <= tuner.update() <= threads.usable_cores() and 0.0 <= tuner.other <= threads.usable_cores()
