@@ -7,7 +7,8 @@ the PLY files):
   darkened by `CHECKER_SHADE` on every other cell (by `u + row`) so the cell grid reads on a wall.
   Per-point int attributes: `cell` (index into `FacadeCells`), `building`, `inspected_step` (route row at
   which the cell was inspected; -1 never; 0 inspected at an unknown step, e.g. flags of a live env).
-  Points are sorted by cell.
+  Points are sorted by cell. With a camera replay's per-cell record (`quality`), also float `gsd_mm`
+  (the best GSD the cell was seen at, mm/px) and `incidence_deg` (at that view), NaN where never seen.
 - `coverage_cells.csv`: the same per cell (index, building, direction, u, row, centre, inspected_step).
 - `route.ply` (with poses): an Open3D LineSet, one vertex per pose (voxel centres, metres), one line per
   step, coloured by time (viridis: dark at the start, yellow at the end).
@@ -15,7 +16,9 @@ the PLY files):
   a child process (a renderer that cannot start must not take the caller down); when that fails, drawn
   with matplotlib instead, and one line says so. The pictures draw each exposed voxel face as one flat
   quad in its cell's colour (two triangles), not the dense points of coverage.ply.
-- `coverage.json`: the summary (cells, inspected, coverage, per building, path length, files).
+- `coverage.json`: the summary (cells, inspected, coverage, per building, path length, files; with
+  `quality`, a `camera` entry: the required GSD, the share of all cells seen at or under it, the median and
+  worst best-GSD and the median incidence of the cells seen).
 
 `export_coverage(out_dir, city, inspected, poses=None, ...)` is the API for live runs (PPO evaluation,
 planners); `export_env(env, i, out_dir, poses)` takes env `i`'s flags straight from an `InspectionEnv`.
@@ -241,10 +244,12 @@ def _write_binary_ply(path: Path, elements: list[tuple[str, np.ndarray]]) -> Non
 
 
 def write_coverage_ply(path: Path, points: np.ndarray, point_cell: np.ndarray, cells: FacadeCells,
-                       inspected: np.ndarray, inspected_step: np.ndarray) -> None:
-    """Binary PLY: float x y z, uchar red green blue, int cell, building, inspected_step."""
+                       inspected: np.ndarray, inspected_step: np.ndarray, quality: dict | None = None) -> None:
+    """Binary PLY: float x y z, uchar red green blue, int cell, building, inspected_step (and with `quality`
+    float gsd_mm, incidence_deg)."""
+    extra = [("gsd_mm", "<f4"), ("incidence_deg", "<f4")] if quality is not None else []
     dtype = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
-                      ("cell", "<i4"), ("building", "<i4"), ("inspected_step", "<i4")])
+                      ("cell", "<i4"), ("building", "<i4"), ("inspected_step", "<i4")] + extra)
     v = np.empty(len(points), dtype)
     for a, name in enumerate("xyz"):
         v[name] = points[:, a]
@@ -254,7 +259,23 @@ def write_coverage_ply(path: Path, points: np.ndarray, point_cell: np.ndarray, c
     v["cell"] = point_cell
     v["building"] = cells.building[point_cell]
     v["inspected_step"] = inspected_step[point_cell]
+    for name, _ in extra:
+        v[name] = np.asarray(quality[name], np.float32)[point_cell]
     _write_binary_ply(path, [("vertex", v)])
+
+
+def camera_summary(quality: dict, required_gsd_mm: float | None) -> dict[str, Any]:
+    """coverage.json's `camera` entry from a replay's per-cell record (`InspectionEnv.cell_quality`)."""
+    gsd, inc = np.asarray(quality["gsd_mm"], np.float64), np.asarray(quality["incidence_deg"], np.float64)
+    seen = np.isfinite(gsd)
+    out: dict[str, Any] = {"required_gsd_mm": required_gsd_mm, "cells_seen": int(seen.sum())}
+    if required_gsd_mm is not None:
+        out["share_at_required_gsd"] = round(float((seen & (gsd <= required_gsd_mm + 1e-6)).mean()), 6)
+    if seen.any():
+        out.update(median_gsd_mm=round(float(np.median(gsd[seen])), 4), worst_gsd_mm=round(float(gsd[seen].max()), 4),
+                   median_incidence_deg=round(float(np.median(inc[seen])), 3),
+                   worst_incidence_deg=round(float(inc[seen].max()), 3))
+    return out
 
 
 def write_route_ply(path: Path, poses: np.ndarray) -> None:
@@ -308,6 +329,8 @@ def export_coverage(
     renderer: str = "auto",
     extra: dict[str, Any] | None = None,
     log=print,
+    quality: dict | None = None,
+    required_gsd_mm: float | None = None,
 ) -> CoverageSummary:
     """Write coverage.ply, coverage_cells.csv, route.ply (with poses), coverage.png, coverage_top.png
     and coverage.json into `out_dir`; return the summary.
@@ -317,6 +340,8 @@ def export_coverage(
     grid to skip recomputing them; `inspected_step`: int per cell (-1 never), default 0 where inspected.
     `renderer`: "auto" (Open3D, matplotlib if it cannot start), "open3d", "matplotlib" or "none".
     `extra`: more fields for coverage.json. `log`: where the one-line renderer fallback notice goes.
+    `quality`: a camera replay's per-cell record (`InspectionEnv.cell_quality`: `gsd_mm`, `incidence_deg`),
+    written per point and summarised against `required_gsd_mm` (module docstring).
     Raises `ExportError` when the flags or poses do not fit the city, or when `renderer="open3d"`
     cannot render.
     """
@@ -346,17 +371,21 @@ def export_coverage(
             t = int(np.argmax(outside))
             raise ExportError(f"pose {t} {tuple(poses[t])} is outside the field {city.size} of {city.name!r}")
 
+    if quality is not None and any(np.shape(quality.get(k)) != (cells.n,) for k in ("gsd_mm", "incidence_deg")):
+        raise ExportError("quality must hold gsd_mm and incidence_deg, one entry per cell")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summary = CoverageSummary(city.name, cells.n, int(inspected.sum()), per_building(cells, inspected),
                               extra=dict(extra or {}))
+    if quality is not None:
+        summary.extra["camera"] = camera_summary(quality, required_gsd_mm)
     if poses is not None:
         summary.path_length_m = path_length_m(poses)
         summary.steps = len(poses) - 1
         summary.turns = turn_count(poses)
 
     points, point_cell = facade_points(grid, cells, points_per_m)
-    write_coverage_ply(out / "coverage.ply", points, point_cell, cells, inspected, inspected_step)
+    write_coverage_ply(out / "coverage.ply", points, point_cell, cells, inspected, inspected_step, quality)
     summary.files["coverage_ply"] = str(out / "coverage.ply")
     write_cells_csv(out / "coverage_cells.csv", cells, inspected_step)
     summary.files["cells_csv"] = str(out / "coverage_cells.csv")

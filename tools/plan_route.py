@@ -10,6 +10,13 @@ Taichi env's own replay of the route), and unless `--no-export`, the coverage ex
 export, so a failed export leaves the plan's files in place; the one-line message says so.
 Errors (bad city, unwritable folder, failed replay or export) print one line and exit 2.
 
+Camera: `--inspection camera` plans the camera sweep (`taichi_city.planners.camera_sweep`: standoff from
+the GSD target, loops spaced by the camera's vertical footprint less `--overlap`) for the camera given by
+`--camera.*` (default: 84 deg, 4000 x 3000 px, 2-20 m, incidence <= 30 deg, 2 mm/px) and replays it in the
+env under the camera rule, every cell in view counting; summary.json adds photos, loops, the standoff, the
+flight time at `--speed` and the share of cells at the required GSD. A camera that cannot work (zero field
+of view, a GSD it cannot reach within its range) is refused in one line.
+
 Pilot options: `--standoff`, `--safety-radius` and `--min-altitude` plan a route that keeps its distance
 from the real footprints (`taichi_city.planners.plan`); `--mission FORMAT` then writes it as a mission
 file (`tools/export_mission.py`), refused with exit status 1 when it fails the safety check.
@@ -17,6 +24,7 @@ file (`tools/export_mission.py`), refused with exit status 1 when it fails the s
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -24,10 +32,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 import tyro
 
 from taichi_city.city import CityError, load_city
-from taichi_city.config import EnvConfig
+from taichi_city.config import INSPECTIONS, CameraConfig, EnvConfig
 from taichi_city.export import RENDERERS, ExportError
 from taichi_city.geo import GeoError
 from taichi_city.mission import FORMATS, MissionError
@@ -41,6 +50,7 @@ Order = Literal[ORDERS]  # type: ignore[valid-type]  # the choices come from the
 Renderer = Literal[RENDERERS]  # type: ignore[valid-type]
 MissionFormat = Literal[FORMATS]  # type: ignore[valid-type]
 Device = Literal[DEVICES]  # type: ignore[valid-type]
+Inspection = Literal[INSPECTIONS]  # type: ignore[valid-type]
 
 
 @dataclass
@@ -79,10 +89,24 @@ class PlanArgs:
     """LON LAT: WGS84 origin of the field corner for --mission (default: the city's origin_lonlat)"""
     rotation: float = 0.0
     """degrees the field's x axis is turned counter-clockwise from east, for --mission"""
+    inspection: Inspection = "paper"
+    """inspection rule: the paper's (forward ray within 3 m) or the camera's (--camera.*: the camera sweep)"""
+    camera: CameraConfig = CameraConfig()
+    """the camera of --inspection camera"""
+    overlap: float = 0.2
+    """--inspection camera: share of the vertical footprint consecutive loops share, in [0, 1)"""
+    speed: float = 5.0
+    """m/s, for the flight time in summary.json (moves only)"""
 
 
 def check_args(args: PlanArgs) -> str | None:
     """The refusal of the values tyro cannot check, one line naming the argument; None when all are valid."""
+    if not 0 <= args.overlap < 1:
+        return f"--overlap {args.overlap}: must be in [0, 1)"
+    if not args.speed > 0:
+        return f"--speed {args.speed}: must be > 0"
+    if args.inspection == "camera" and args.standoff is not None:
+        return "--standoff: not with --inspection camera (the camera sweep's standoff comes from the GSD target)"
     for flag, value in (("--time-limit", args.time_limit), ("--standoff", args.standoff)):
         if value is not None and not value > 0:
             return f"{flag} {value}: must be > 0"
@@ -94,7 +118,11 @@ def check_args(args: PlanArgs) -> str | None:
 
 def parse_args(argv: list[str] | None = None) -> PlanArgs:
     """The command line as PlanArgs (tyro); a value out of range exits 2 with one line naming the argument."""
-    args = tyro.cli(PlanArgs, args=argv, description=__doc__.split("\n\n")[0])
+    try:
+        args = tyro.cli(PlanArgs, args=argv, description=__doc__.split("\n\n")[0])
+    except ValueError as e:  # a camera that cannot work (CameraConfig names the field)
+        print(f"plan_route: error: --{e}", file=sys.stderr)
+        sys.exit(2)
     problem = check_args(args)
     if problem:
         print(f"plan_route: error: {problem}", file=sys.stderr)
@@ -106,6 +134,8 @@ def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str]):
     """Plan, write route.csv, order.json and summary.json (with the env replay unless switched off);
     `written` collects the names of the files written so far."""
     out.mkdir(parents=True, exist_ok=True)
+    if args.inspection == "camera":
+        return plan_camera_and_replay(args, city, out, written)
 
     cfg = EnvConfig()
     if args.standoff is not None:
@@ -163,6 +193,56 @@ def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str]):
     return summary, plan, bound, inp, inspected_step
 
 
+def plan_camera_and_replay(args: PlanArgs, city, out: Path, written: list[str]):
+    """`--inspection camera`: the camera sweep, its files and its replay in the env under the camera rule
+    (every cell in view counts, as in the coverage export); same returns as `plan_and_replay`, the bound
+    None (the lower bound is the paper rule's)."""
+    from taichi_city.planners.camera_sweep import plan_camera_sweep
+
+    cfg = EnvConfig(inspection="camera", camera=args.camera)
+    inp = PlanInput.build(city, safety_radius_m=args.safety_radius, min_altitude_m=args.min_altitude)
+    plan = plan_camera_sweep(city, cfg, args.order, args.overlap, seed=args.seed, time_limit_s=args.time_limit,
+                             inp=inp)
+    write_route_csv(out / "route.csv", plan.poses, city=city)
+    (out / "order.json").write_text(json.dumps({"order": plan.order}))
+    written += ["route.csv", "order.json"]
+    geo = plan.geometry
+    summary = {
+        "city": str(args.city), "inspection": "camera", "camera": dataclasses.asdict(args.camera),
+        "order_method": args.order, "seed": args.seed, "buildings": inp.cells.n_buildings, "cells": inp.cells.n,
+        "coverage": plan.coverage, "path_length_m": plan.path_length_m, "turns": plan.turns, "steps": plan.steps,
+        "photos": plan.photos, "loops": plan.loops, "standoff_m": geo.distance_m, "loop_spacing_m": geo.spacing_m,
+        "overlap": args.overlap, "speed_m_s": args.speed, "flight_time_s": round(plan.path_length_m / args.speed, 1),
+        "unreachable_cells": len(plan.unreachable), "order_cost_m": plan.order_cost,
+        "planning_time_s": round(plan.timings["total_s"], 3),
+        "timings_s": {k: round(v, 3) for k, v in plan.timings.items()},
+        "safety_radius_m": args.safety_radius, "min_altitude_m": args.min_altitude,
+    }
+    quality = None
+    if args.env_replay:
+        from taichi_city.env import InspectionEnv
+        from taichi_city.routes import poses_to_actions
+        from taichi_city.runtime import init_taichi
+
+        t0 = time.perf_counter()
+        init_taichi(args.device)
+        replay_cfg = dataclasses.replace(cfg, one_building=False)
+        env = InspectionEnv(city, 1, replay_cfg, device=args.device, quality=True)
+        inspected_step = env.replay_steps(poses_to_actions(city, plan.poses))
+        quality = env.cell_quality(0)
+        stats = env.episode_stats(0)
+        seen = inspected_step >= 0
+        summary["env_replay"] = {"coverage": float(seen.mean()), "photos": int(len(np.unique(inspected_step[seen]))),
+                                 "path_length_m": plan.path_length_m, "collisions": stats["collisions"],
+                                 "seconds": round(time.perf_counter() - t0, 2)}
+    else:
+        inspected_step = np.full(inp.cells.n, -1, np.int64)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    written.append("summary.json")
+    plan.quality = quality
+    return summary, plan, None, inp, inspected_step
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
@@ -182,9 +262,12 @@ def main(argv: list[str] | None = None) -> int:
         from taichi_city.export import export_coverage
 
         try:
+            camera = {}
+            if getattr(plan, "quality", None) is not None:
+                camera = dict(quality=plan.quality, required_gsd_mm=args.camera.required_gsd_mm)
             export_coverage(out, city, inspected_step >= 0, plan.poses, cells=inp.cells, grid=inp.grid,
                             inspected_step=inspected_step, renderer=args.renderer,
-                            extra={"planner": f"sweep + {args.order}"})
+                            extra={"planner": f"{planner_name(args)} + {args.order}"}, **camera)
         except (ExportError, OSError) as e:
             print(f"plan_route: error: the export failed ({e}); wrote only {', '.join(written)} in {out}",
                   file=sys.stderr)
@@ -192,14 +275,27 @@ def main(argv: list[str] | None = None) -> int:
     if args.report:
         from taichi_city.report import ReportError, ReportRoute, write_report
 
-        route = ReportRoute(f"sweep + {args.order}", plan.poses, inspected_step,
-                            summary.get("env_replay", {}).get("collisions", 0), {"planner": f"sweep + {args.order}"})
+        name = f"{planner_name(args)} + {args.order}"
+        route = ReportRoute(name, plan.poses, inspected_step, summary.get("env_replay", {}).get("collisions", 0),
+                            {"planner": name})
         try:
             write_report(args.report, city, [route], cells=inp.cells, grid=inp.grid, lower_bound=bound)
         except (ReportError, OSError) as e:
             print(f"plan_route: error: the report failed ({e}); the plan's files are in {out}", file=sys.stderr)
             return 2
     env_cov = summary.get("env_replay", {}).get("coverage", plan.coverage)
+    if args.inspection == "camera":
+        geo = plan.geometry
+        print(f"{city.name}: camera sweep + {args.order}: {plan.path_length_m:,} m ({summary['flight_time_s']:,.0f} s at "
+              f"{args.speed:g} m/s), {plan.turns:,} turns, {plan.photos:,} photos, {plan.loops:,} loops "
+              f"{geo.spacing_m} m apart at {geo.distance_m:g} m from the walls, coverage {env_cov:.4f} (env replay, "
+              f"camera rule; {len(plan.unreachable)} cells no pose sees), planned in {plan.timings['total_s']:.2f} s "
+              f"-> {out}")
+        if args.mission:
+            status = write_mission_files(args, city, plan, EnvConfig(), out)
+            if status:
+                return status
+        return 0 if env_cov == 1.0 else 1
     seen = summary["cells_seen"] / max(inp.cells.n, 1)
     print(f"{city.name}: sweep + {args.order}: {plan.path_length_m:,} m, {plan.turns:,} turns, {plan.steps:,} steps, "
           f"coverage {env_cov:.4f} (env replay; {seen:.4f} of the cells in view), lower bound {bound.total_m:,} m "
@@ -210,6 +306,10 @@ def main(argv: list[str] | None = None) -> int:
             return status
     pilot = args.safety_radius > 0 or args.min_altitude > 0  # some cells may have no safe view: see cells_seen
     return 0 if env_cov == 1.0 or (pilot and summary["cells_seen"] > 0) else 1
+
+
+def planner_name(args: PlanArgs) -> str:
+    return "camera sweep" if args.inspection == "camera" else "sweep"
 
 
 def write_mission_files(args: PlanArgs, city, plan, cfg: EnvConfig, out: Path) -> int:

@@ -1,0 +1,274 @@
+"""Facade sweep for the camera model (`EnvConfig(inspection="camera")`): standoff from the GSD target,
+loops spaced by the camera's vertical footprint and an overlap, like QGroundControl's Structure Scan.
+
+Standoff: the lattice distance from the wall (`s - 0.5` m for `s` voxels, within `min_range_m` and the
+camera's reach) whose view covers the tallest patch of the wall, seen from in front of it. From `d` metres
+the camera counts a cell `a` m along and `b` m up from the point in front of it when
+`a^2 + b^2 <= min(d^2 tan^2(max_incidence), reach^2 - d^2)`, `|a| <= d tan(hfov/2)`, `|b| <= d tan(vfov/2)`;
+the drone passes every cell within `a <= 0.5` m, so the patch's half height is `b_max(d)` at `a = 0.5`.
+Loops: `spacing = max(1, floor(2 b_max (1 - overlap)))` metres apart, the lowest one just high enough to see
+the lowest cells, until the highest is seen. Each loop flies the ring of slots at the standoff facing the
+walls (`sweep._walk_plane`: along the walls, around corners), skipping slots whose cells the camera has
+already seen; a cell whose slot cannot be flown (a neighbour within the standoff) or that no loop saw is
+then visited directly from the nearest free pose that sees it. Seeing follows the env's rule exactly
+(`taichi_city.camera.in_view` and the reference's march for occlusion), one building at a time in the
+planned order, as the env replays it with the building order.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..camera import OCCLUSION_TOL_M, in_view
+from ..city import EMPTY, City
+from ..config import CameraConfig, EnvConfig
+from ..facades import DIRECTIONS
+from ..reference import march
+from ..routes import path_length_m, turn_count
+from .order import path_cost, solve_order
+from .plan import PlanInput
+from .sweep import RouteBuilder, _walk_plane
+
+F32 = np.float32
+FIX_STANDOFFS = 6
+"""Standoffs (voxels) tried around a missed cell when visiting it directly."""
+
+
+@dataclass(frozen=True)
+class SweepGeometry:
+    """What the camera sweep derives from the camera and the overlap (module docstring)."""
+
+    standoff: int
+    """Voxels from the wall to the loop's slots (the drone is `standoff - 0.5` m from the face)."""
+    distance_m: float
+    half_height_m: float
+    """`b_max`: the patch's half height from the standoff."""
+    spacing_m: int
+    """Metres between consecutive loops."""
+
+    @classmethod
+    def of(cls, cam: CameraConfig, overlap: float = 0.2) -> SweepGeometry:
+        """The standoff with the tallest patch and its loop spacing; ValueError when no lattice standoff
+        (0.5, 1.5, ... m) lies within the camera's range and sees a cell in front of it."""
+        if not 0 <= overlap < 1:
+            raise ValueError(f"overlap {overlap!r}: must be in [0, 1)")
+        reach, best = cam.reach_m, None
+        tan_inc = math.tan(math.radians(cam.max_incidence_deg)) if cam.max_incidence_deg < 90 else math.inf
+        for s in range(1, int(reach + 0.5) + 1):
+            d = s - 0.5
+            if d < cam.min_range_m or d > reach:
+                continue
+            radius2 = min((d * tan_inc) ** 2, reach ** 2 - d ** 2)
+            if radius2 < 0.25 or d * math.tan(math.radians(cam.hfov_deg) / 2) < 0.5:
+                continue
+            b = min(math.sqrt(radius2 - 0.25), d * math.tan(math.radians(cam.vfov) / 2))
+            if best is None or b > best[2] + 1e-9:
+                best = (s, d, b)
+        if best is None:
+            raise ValueError(f"the camera's range {cam.min_range_m:g} to {reach:.3g} m (reach with the GSD target) "
+                             "holds no lattice standoff (0.5, 1.5, ... m) that sees the wall in front of it")
+        s, d, b = best
+        return cls(s, d, b, max(1, int(math.floor(2 * b * (1 - overlap) + 1e-9))))
+
+
+class CameraRouteBuilder(RouteBuilder):
+    """A `RouteBuilder` that marks every cell of the watched building the camera sees at each pose."""
+
+    def __init__(self, free: np.ndarray, grid: np.ndarray, start_pose, cam: CameraConfig, centre: np.ndarray,
+                 normal: np.ndarray):
+        self.grid, self.cam, self.centre_all, self.normal_all = grid, cam, centre, normal
+        self.lo = 0
+        self.b_centre = self.b_normal = np.zeros((0, 3), F32)
+        self.photos = 0
+        super().__init__(free, start_pose)
+
+    def watch_cells(self, lo: int, n: int) -> None:
+        """From now on, mark the cells `lo .. lo + n` (one building) seen by the camera along the route."""
+        self.lo = lo
+        self.b_centre, self.b_normal = self.centre_all[lo:lo + n], self.normal_all[lo:lo + n]
+        self.watch_building({}, n)
+
+    def sees(self, pose) -> np.ndarray:
+        """Local indices of the watched, unseen cells the camera sees from `pose` (x, y, z, yaw)."""
+        x, y, z, yaw = pose
+        todo = np.flatnonzero(~self.seen)
+        if len(todo) == 0:
+            return todo
+        p = np.array([x, y, z], F32) + F32(0.5)
+        ok = todo[in_view(self.cam, self.b_centre[todo], self.b_normal[todo], p, yaw)]
+        out = []
+        for c in ok.tolist():
+            q = (self.b_centre[c] - p).astype(F32)
+            d = np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
+            t, _ = march(self.grid, np.array([x, y, z]), (q / d).astype(F32), F32(d) + F32(0.5))
+            if t >= d - F32(OCCLUSION_TOL_M):
+                out.append(c)
+        return np.array(out, dtype=np.int64)
+
+    def _record(self) -> None:
+        self.poses.append((self.x, self.y, self.z, self.yaw))
+        if len(self.seen):
+            new = self.sees((self.x, self.y, self.z, self.yaw))
+            if len(new):
+                self.seen[new] = True
+                self.unseen -= len(new)
+                self.photos += 1
+
+
+@dataclass
+class CameraPlan:
+    """A camera sweep and what its own (numpy) tracking of the camera rule says about it."""
+
+    poses: np.ndarray
+    order: list[int]
+    geometry: SweepGeometry
+    loops: int
+    """Loops flown (summed over buildings)."""
+    photos: int
+    """Poses at which the camera saw at least one new cell of the current building."""
+    unreachable: list[int]
+    order_cost: int
+    timings: dict
+
+    n_cells: int = 0
+    quality: dict | None = None
+    """Per-cell GSD record of an env replay (`InspectionEnv.cell_quality`), where the caller keeps one."""
+
+    @property
+    def coverage(self) -> float:
+        """Share of the cells the planner's own tracking saw (every cell but the unreachable ones)."""
+        return 1.0 - len(self.unreachable) / self.n_cells if self.n_cells else 1.0
+
+    @property
+    def path_length_m(self) -> int:
+        return int(path_length_m(self.poses))
+
+    @property
+    def turns(self) -> int:
+        return turn_count(self.poses)
+
+    @property
+    def steps(self) -> int:
+        return len(self.poses) - 1
+
+
+def loop_altitudes(z_lo: float, z_hi: float, geo: SweepGeometry, top: int) -> list[int]:
+    """Voxel layers of the loops that see cell centres from `z_lo` to `z_hi` m (module docstring), within
+    layers 0 .. top."""
+    b = geo.half_height_m
+    k = int(math.floor(z_lo + b - 0.5))  # highest layer whose centre still sees the lowest cells
+    k = min(max(k, 0), top)
+    out = [k]
+    while out[-1] + 0.5 + b < z_hi - 1e-9 and out[-1] + geo.spacing_m <= top:
+        out.append(out[-1] + geo.spacing_m)
+    if out[-1] + 0.5 + b < z_hi - 1e-9 and out[-1] < top:
+        out.append(top)
+    return out
+
+
+def sweep_building_camera(rb: CameraRouteBuilder, inp: PlanInput, free: np.ndarray, b: int, geo: SweepGeometry) -> int:
+    """Fly the camera loops of building `b` (module docstring); returns the loops flown."""
+    cells = inp.cells
+    lo, n = int(cells.first[b]), int(cells.count[b])
+    rb.watch_cells(lo, n)
+    centre, direction = cells.centre[lo:lo + n], cells.direction[lo:lo + n]
+    top = free.shape[2] - 1
+    layers = loop_altitudes(float(centre[:, 2].min()), float(centre[:, 2].max()), geo, top)
+    if abs(rb.z - layers[0]) > abs(rb.z - layers[-1]):
+        layers = layers[::-1]
+    loops, before = 0, len(rb.unreachable)
+    for k in layers:
+        if rb.unseen == 0:
+            break
+        near = np.abs(centre[:, 2] - (k + 0.5)) <= geo.half_height_m + 1e-6
+        pos, yaw, local = [], [], []
+        for c in np.flatnonzero(near & ~rb.seen).tolist():
+            slot = _slot(centre[c], int(direction[c]), geo.standoff, k, free)
+            if slot is not None:
+                pos.append(slot)
+                yaw.append((int(direction[c]) + 2) % 4)
+                local.append(c)
+        if not pos:
+            continue
+        loops += 1
+        _walk_plane(rb, np.array(pos, np.int64), np.array(yaw, np.int64), np.array(local, np.int64), lo)
+    # `_walk_plane` gives up (marks seen) the slots it cannot reach: those and whatever is unseen now are
+    # visited directly
+    given_up = [g - lo for g in rb.unreachable[before:]]
+    del rb.unreachable[before:]
+    rb.seen[given_up] = False
+    rb.unseen += len(given_up)
+    for c in np.flatnonzero(~rb.seen).tolist():
+        if rb.seen[c]:
+            continue
+        if not _visit(rb, free, centre[c], int(direction[c]), c, geo.standoff):
+            rb.seen[c] = True
+            rb.unseen -= 1
+            rb.unreachable.append(lo + c)
+    return loops
+
+
+def _slot(centre: np.ndarray, direction: int, standoff: int, k: int, free: np.ndarray):
+    """The voxel `standoff` voxels in front of the cell at layer `k`, or None when it cannot be flown."""
+    n = DIRECTIONS[direction]
+    x = int(math.floor(centre[0] + n[0] * (standoff - 0.5)))
+    y = int(math.floor(centre[1] + n[1] * (standoff - 0.5)))
+    if 0 <= x < free.shape[0] and 0 <= y < free.shape[1] and free[x, y, k]:
+        return (x, y, k)
+    return None
+
+
+def _visit(rb: CameraRouteBuilder, free: np.ndarray, centre: np.ndarray, direction: int, c: int, standoff: int) -> bool:
+    """Fly to the pose nearest to the drone (lattice steps) that sees cell `c`, face the wall there; False
+    when no free pose within `FIX_STANDOFFS` voxels of the wall sees it or none is reachable."""
+    yaw = (direction + 2) % 4
+    cands = []
+    for s in [standoff] + [t for t in range(1, FIX_STANDOFFS + 1) if t != standoff]:
+        for dz in (0, -1, 1, -2, 2):
+            for da in (0, -1, 1):
+                n = DIRECTIONS[direction]
+                x = int(math.floor(centre[0] + n[0] * (s - 0.5) - n[1] * da))
+                y = int(math.floor(centre[1] + n[1] * (s - 0.5) + n[0] * da))
+                z = int(math.floor(centre[2])) + dz
+                if 0 <= x < free.shape[0] and 0 <= y < free.shape[1] and 0 <= z < free.shape[2] and free[x, y, z]:
+                    cands.append((x, y, z))
+    cands = sorted(set(cands), key=lambda v: abs(v[0] - rb.x) + abs(v[1] - rb.y) + abs(v[2] - rb.z))
+    for v in cands:
+        if c in rb.sees((*v, yaw)).tolist():
+            if (rb.x, rb.y, rb.z) != v and not rb.travel(v):
+                continue
+            rb.face(yaw)
+            if not rb.seen[c]:  # already facing: take the photo by recording the pose once more
+                rb._record()
+            return bool(rb.seen[c])
+    return False
+
+
+def plan_camera_sweep(city: City, cfg: EnvConfig, order: str = "2opt", overlap: float = 0.2, seed: int = 0,
+                      time_limit_s: float | None = None, inp: PlanInput | None = None) -> CameraPlan:
+    """Plan a camera sweep of `city` for `cfg.camera` with building order `order` (`order.ORDERS`)."""
+    t0 = time.perf_counter()
+    geo = SweepGeometry.of(cfg.camera, overlap)
+    inp = inp or PlanInput.build(city)
+    cells = inp.cells
+    ids = solve_order(inp.distances, order, seed=seed, time_limit_s=time_limit_s)
+    ids = [b for b in ids if cells.count[b] > 0] + [b for b in ids if cells.count[b] == 0]
+    t1 = time.perf_counter()
+    free = inp.grid == EMPTY if inp.allowed is None else inp.allowed
+    normal = np.zeros((cells.n, 3), F32)
+    normal[:, :2] = DIRECTIONS[cells.direction]
+    rb = CameraRouteBuilder(free, inp.grid, inp.start_pose, cfg.camera, cells.centre.astype(F32), normal)
+    loops = 0
+    for b in ids:
+        if cells.count[b]:
+            loops += sweep_building_camera(rb, inp, free, b, geo)
+    t2 = time.perf_counter()
+    return CameraPlan(poses=rb.array(), order=ids, geometry=geo, loops=loops, photos=rb.photos,
+                      unreachable=rb.unreachable, order_cost=path_cost(inp.distances, [0] + [b + 1 for b in ids]),
+                      n_cells=cells.n,
+                      timings={"input_s": inp.seconds, "order_s": t1 - t0, "route_s": t2 - t1,
+                               "total_s": inp.seconds + t2 - t0})
