@@ -23,7 +23,7 @@ PANELS = (  # (tags, the first one a run has is plotted; title)
     (("charts/success_rate_stage", "charts/success_rate_window"), "success rate (100% coverage), curriculum's estimate"),
     (("charts/path_length_m",), "path length (m)"),
     (("charts/episodic_return",), "return (paper reward units)"),
-    (("charts/curriculum_stage",), "curriculum stage"),
+    (("charts/difficulty", "charts/curriculum_stage"), "curriculum: difficulty (drawn cities) or stage"),
     (("losses/entropy",), "policy entropy"),
 )
 
