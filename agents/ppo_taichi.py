@@ -37,7 +37,7 @@ import torch  # noqa: E402
 import tyro  # noqa: E402
 
 from taichi_city.city import CityError
-from taichi_city.config import FINAL_STATS, REWARD_TERMS, EnvConfig
+from taichi_city.config import FINAL_STATS, INSPECTIONS, REWARD_TERMS, CameraConfig, EnvConfig
 from taichi_city.env import ACTIONS, STAT, StepOutputs
 from taichi_city.rl import distributed
 from taichi_city.citydist import RECIPES
@@ -125,6 +125,11 @@ class Args:
     them from the free_moves slot); the other presets have no such slot and are never masked"""
     reward_scale: float = 10.0
     """factor on every reward before learning; the env keeps the paper's rewards, which are logged"""
+    inspection: Literal[INSPECTIONS] = "paper"  # type: ignore[valid-type]
+    """inspection rule: the paper's forward ray within 3 m, or the camera of --camera.* (README: Inspection by
+    camera)"""
+    camera: CameraConfig = CameraConfig()
+    """the camera of --inspection camera"""
 
     # --- the algorithm (paper Table 2 where it says)
     total_timesteps: int = 100_000_000
@@ -245,7 +250,8 @@ class Timer:
 
 def env_config(args: Args) -> EnvConfig:
     return EnvConfig(steps_per_cell=args.steps_per_cell, ray_azimuths_deg=tuple(args.ray_azimuths_deg),
-                     ray_elevations_deg=tuple(args.ray_elevations_deg), obs_preset=args.obs_preset)
+                     ray_elevations_deg=tuple(args.ray_elevations_deg), obs_preset=args.obs_preset,
+                     inspection=args.inspection, camera=args.camera)
 
 
 def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:

@@ -53,6 +53,13 @@ Device = Literal[DEVICES]  # type: ignore[valid-type]
 Inspection = Literal[INSPECTIONS]  # type: ignore[valid-type]
 
 
+class CameraArgs(CameraConfig):
+    """`CameraConfig` as parsed, checked afterwards by `check_args` (one line naming the field)."""
+
+    def __post_init__(self) -> None:
+        pass
+
+
 @dataclass
 class PlanArgs:
     city: str
@@ -91,7 +98,7 @@ class PlanArgs:
     """degrees the field's x axis is turned counter-clockwise from east, for --mission"""
     inspection: Inspection = "paper"
     """inspection rule: the paper's (forward ray within 3 m) or the camera's (--camera.*: the camera sweep)"""
-    camera: CameraConfig = CameraConfig()
+    camera: CameraArgs = CameraArgs()
     """the camera of --inspection camera"""
     overlap: float = 0.2
     """--inspection camera: share of the vertical footprint consecutive loops share, in [0, 1)"""
@@ -101,6 +108,9 @@ class PlanArgs:
 
 def check_args(args: PlanArgs) -> str | None:
     """The refusal of the values tyro cannot check, one line naming the argument; None when all are valid."""
+    bad_camera = args.camera.problem()  # names the field: --camera.<field> on the command line
+    if bad_camera:
+        return bad_camera
     if not 0 <= args.overlap < 1:
         return f"--overlap {args.overlap}: must be in [0, 1)"
     if not args.speed > 0:
@@ -118,11 +128,7 @@ def check_args(args: PlanArgs) -> str | None:
 
 def parse_args(argv: list[str] | None = None) -> PlanArgs:
     """The command line as PlanArgs (tyro); a value out of range exits 2 with one line naming the argument."""
-    try:
-        args = tyro.cli(PlanArgs, args=argv, description=__doc__.split("\n\n")[0])
-    except ValueError as e:  # a camera that cannot work (CameraConfig names the field)
-        print(f"plan_route: error: --{e}", file=sys.stderr)
-        sys.exit(2)
+    args = tyro.cli(PlanArgs, args=argv, description=__doc__.split("\n\n")[0])
     problem = check_args(args)
     if problem:
         print(f"plan_route: error: {problem}", file=sys.stderr)
@@ -199,7 +205,7 @@ def plan_camera_and_replay(args: PlanArgs, city, out: Path, written: list[str]):
     None (the lower bound is the paper rule's)."""
     from taichi_city.planners.camera_sweep import plan_camera_sweep
 
-    cfg = EnvConfig(inspection="camera", camera=args.camera)
+    cfg = EnvConfig(inspection="camera", camera=CameraConfig(**dataclasses.asdict(args.camera)))
     inp = PlanInput.build(city, safety_radius_m=args.safety_radius, min_altitude_m=args.min_altitude)
     plan = plan_camera_sweep(city, cfg, args.order, args.overlap, seed=args.seed, time_limit_s=args.time_limit,
                              inp=inp)
