@@ -14,6 +14,9 @@ part's cost includes what it causes (no inspection: no target search either); th
 covers (kernel launch, moves, rewards, dones, outputs). The pooled row (`--pool`) flies random actions in one
 env holding that many distinct cities drawn from `taichi_city.citydist` (each drone from its city's start,
 anywhere free in the field), interleaved with the single city at the same env count, and times a city swap.
+The camera rows (`--no-camera` skips them) time the camera model of inspection (`EnvConfig(inspection="camera")`, the
+default camera) beside the paper's rule, both the current step, interleaved window by window: `random` as
+above, `route` flying each rule's own classical route (the paper sweep, the camera sweep) with its order.
 """
 
 from __future__ import annotations
@@ -59,6 +62,10 @@ class Args:
     """env count of the pooled row (the drones split evenly over the cities)"""
     pool_recipes: tuple[str, ...] = ("boxes",)
     """citydist recipes of the pooled cities (default: paper-like boxes, 21 to 60 of them)"""
+    camera: bool = True
+    """time the camera model beside the paper rule (--no-camera: no camera rows)"""
+    camera_envs: tuple[int, ...] | None = None
+    """env counts of the camera rows (default: --envs)"""
 
 
 def memory_per_env_bytes(env) -> int:
@@ -66,6 +73,8 @@ def memory_per_env_bytes(env) -> int:
     fields = [env.pos, env.yaw, env.inspected, env.epoch, env.remaining, env.b_remaining, env.current,
               env.order_pos, env.target, env.last_cell, env.steps, env.limit, env.path, env.collisions,
               env.ep_return, env.term_sum, env.rays, env.rays_stale, env.env_slot, env.last_action, env.blocked]
+    if env.quality:  # the camera's per-cell record (evaluation-sized envs only)
+        fields += [env.best_gsd, env.best_incidence, env.seen_step]
     total = 0
     for f in fields:
         bits = int("".join(c for c in f.dtype.to_string() if c.isdigit()))  # "i32", "u8", "f32"
@@ -211,6 +220,9 @@ def main(args: Args) -> int:
     if args.pool:
         pooled_rows(args, city, cfg, sync, sps, window)
 
+    if args.camera:
+        camera_rows(args, city, cfg, route, order, sync, sps, window)
+
     if args.profile_envs:
         n = args.profile_envs
         print(f"\nprofile at {n} envs (ms per step; a part's cost = the step's time minus the time with that "
@@ -231,6 +243,41 @@ def main(args: Args) -> int:
             rest = full - sum(saved.values())
             print(f"  {kind:>6}: step {full:.3f} ms = " + ", ".join(cells) + f", rest {rest:.3f} ({rest / full:.0%})")
     return 0
+
+
+def camera_rows(args: Args, city: City, cfg: EnvConfig, route, order, sync, sps, window) -> None:
+    """The camera model beside the paper rule at each of `args.camera_envs`, interleaved in the same windows;
+    the `route` workload flies each rule's own classical route."""
+    from dataclasses import replace
+
+    from taichi_city.planners.camera_sweep import plan_camera_sweep
+    from taichi_city.routes import poses_to_actions
+
+    cam_cfg = replace(cfg, inspection="camera")
+    cam_route = cam_order = None
+    if "route" in args.workloads:
+        plan = plan_camera_sweep(city, cam_cfg)
+        cam_route, cam_order = poses_to_actions(city, plan.poses), plan.order
+        print(f"\ncamera route: the camera sweep's {plan.steps:,} steps ({plan.photos:,} photos), with its order")
+    c = cam_cfg.camera
+    print(f"camera: {c.hfov_deg:g} x {c.vfov:.1f} deg, {c.width_px} x {c.height_px} px, {c.min_range_m:g}-"
+          f"{c.max_range_m:g} m (reach {c.reach_m:.2f} m at {c.required_gsd_mm} mm/px), incidence <= "
+          f"{c.max_incidence_deg:g} deg; the paper rule and the camera interleaved, best of {args.repeats}:")
+    print(f"{'workload':>8} | {'envs':>6} | {'paper steps/s':>13} | {'camera steps/s':>14} | {'ratio':>5} | "
+          f"{'camera memory/env':>17}")
+    for kind in args.workloads:
+        for n in args.camera_envs or args.envs:
+            paper = make_env(city, n, cfg, args.device, order if kind == "route" else None)
+            cam = make_env(city, n, cam_cfg, args.device, cam_order if kind == "route" else None)
+            w_paper = Workload(kind, paper, route, args.warmup_steps)
+            w_cam = Workload(kind, cam, cam_route, args.warmup_steps)
+            n_steps = window(paper, w_paper, [(cam, w_cam)])
+            best_paper = best_cam = 0.0
+            for _ in range(args.repeats):
+                best_paper = max(best_paper, sps(paper, w_paper, n_steps))
+                best_cam = max(best_cam, sps(cam, w_cam, n_steps))
+            print(f"{kind:>8} | {n:>6} | {best_paper:>13,.0f} | {best_cam:>14,.0f} | {best_cam / best_paper:>4.2f}x | "
+                  f"{memory_per_env_bytes(cam) / 1024:>14.1f} KB")
 
 
 def pooled_rows(args: Args, city: City, cfg: EnvConfig, sync, sps, window) -> None:
