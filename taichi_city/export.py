@@ -423,20 +423,25 @@ def export_env(env, i: int, out_dir: str | Path, poses: np.ndarray | None = None
     return export_coverage(out_dir, env.city, env.inspected_flags(i), poses, cells=env.cells, **kw)
 
 
-def replay_route_file(city: City, route_path: str | Path, one_building: bool = False):
-    """Read a route CSV and replay it in a fresh one-env `InspectionEnv` with the env's own rule.
+def replay_route_file(city: City, route_path: str | Path, one_building: bool = False, camera=None):
+    """Read a route CSV and replay it in a fresh one-env `InspectionEnv` with the env's own rule, or with
+    the camera model when `camera` (a `CameraConfig`) is given.
 
     Returns `(poses, replay, env)`; raises `RouteError` naming the line for a bad file or a route that
-    does not fit the city. Needs Taichi initialised (`taichi_city.runtime.init_taichi`).
+    does not fit the city. Needs Taichi initialised (`taichi_city.runtime.init_taichi`). With the camera,
+    `env.cell_quality(0)` holds the per-cell GSD record of the replay.
     """
     from .config import EnvConfig
     from .env import InspectionEnv
-    from .routes import poses_to_actions, read_route_csv, replay_route
+    from .routes import Replay, poses_to_actions, read_route_csv, replay_route
 
     poses = read_route_csv(route_path, city=city)  # a route that names another city is refused
-    poses_to_actions(city, poses, source=str(route_path))  # validate before building the env
-    env = InspectionEnv(city, 1, EnvConfig(one_building=one_building))
-    replay = replay_route(env, poses, source=str(route_path))
+    actions = poses_to_actions(city, poses, source=str(route_path))  # validate before building the env
+    if camera is None:
+        env = InspectionEnv(city, 1, EnvConfig(one_building=one_building))
+        return poses, replay_route(env, poses, source=str(route_path)), env
+    env = InspectionEnv(city, 1, EnvConfig(one_building=one_building, inspection="camera", camera=camera), quality=True)
+    replay = Replay(env.replay_steps(actions), path_length_m(poses), len(poses) - 1, turn_count(poses))
     return poses, replay, env
 
 

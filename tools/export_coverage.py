@@ -9,6 +9,10 @@ and exit status 2.
 `--demo-route N` flies a hand-made demo instead of a route file (it is written to DIR/route.csv): climb
 above the roofs, fly to each of the N buildings nearest the start, and circle each one at 2.5 m from its
 walls, facing them, once per cell row. It is a picture, not a planner.
+
+`--inspection camera` replays under the camera model (`--camera.*`, default: the camera of issue 11):
+coverage.ply gains per-point `gsd_mm` and `incidence_deg`, coverage.json the share of cells at the
+required GSD. A camera that cannot work is refused in one line.
 """
 
 from __future__ import annotations
@@ -22,11 +26,19 @@ import numpy as np
 import tyro
 
 from taichi_city.city import EMPTY, City, CityError, load_city
+from taichi_city.config import INSPECTIONS, CameraConfig
 from taichi_city.export import DEFAULT_IMAGE_SIZE, DEFAULT_POINTS_PER_M, ExportError, export_coverage
 from taichi_city.routes import RouteError, write_route_csv
 
 RING_GAP_VOXELS = 2
 """Free voxels between a wall and the demo loop: the drone's centre is 2.5 m from the wall."""
+
+
+class CameraArgs(CameraConfig):
+    """`CameraConfig` as parsed, checked in `run` (one line naming the field)."""
+
+    def __post_init__(self) -> None:
+        pass
 
 
 @dataclass
@@ -50,6 +62,10 @@ class Args:
     """Pictures: Open3D offscreen (matplotlib if it cannot start), only one of them, or none."""
     device: Literal["cpu", "cuda"] = "cpu"
     """Taichi backend for the replay."""
+    inspection: Literal[INSPECTIONS] = "paper"  # type: ignore[valid-type]
+    """Inspection rule of the replay: the paper's forward ray, or the camera of --camera.*."""
+    camera: CameraArgs = CameraArgs()
+    """The camera of --inspection camera."""
 
 
 def demo_route(city: City, grid: np.ndarray, n_buildings: int) -> np.ndarray:
@@ -105,6 +121,12 @@ def demo_route(city: City, grid: np.ndarray, n_buildings: int) -> np.ndarray:
 def run(args: Args) -> int:
     if (args.route is None) == (args.demo_route <= 0):
         raise ExportError("give either --route ROUTE.csv or --demo-route N")
+    camera = None
+    if args.inspection == "camera":
+        problem = args.camera.problem()
+        if problem:
+            raise ExportError(problem)
+        camera = CameraConfig(**{f: getattr(args.camera, f) for f in CameraConfig.__dataclass_fields__})
     city = load_city(args.city)
     from taichi_city.export import replay_route_file
     from taichi_city.runtime import init_taichi
@@ -114,11 +136,12 @@ def run(args: Args) -> int:
     if route is None:
         route = args.out / "route.csv"
         write_route_csv(route, demo_route(city, city.voxelize(), args.demo_route))
-    poses, replay, env = replay_route_file(city, route, one_building=args.one_building)
+    poses, replay, env = replay_route_file(city, route, one_building=args.one_building, camera=camera)
+    quality = dict(quality=env.cell_quality(0), required_gsd_mm=camera.required_gsd_mm) if camera else {}
     summary = export_coverage(
         args.out, city, replay.inspected, poses, cells=env.cells, inspected_step=replay.inspected_step,
         image_size=args.size, points_per_m=args.points_per_m, renderer=args.renderer,
-        extra={"route": str(route), "one_building": args.one_building},
+        extra={"route": str(route), "one_building": args.one_building, "inspection": args.inspection}, **quality,
     )
     print(summary.text())
     return 0

@@ -14,8 +14,10 @@ Camera: `--inspection camera` plans the camera sweep (`taichi_city.planners.came
 the GSD target, loops spaced by the camera's vertical footprint less `--overlap`) for the camera given by
 `--camera.*` (default: 84 deg, 4000 x 3000 px, 2-20 m, incidence <= 30 deg, 2 mm/px) and replays it in the
 env under the camera rule, every cell in view counting; summary.json adds photos, loops, the standoff, the
-flight time at `--speed` and the share of cells at the required GSD. A camera that cannot work (zero field
-of view, a GSD it cannot reach within its range) is refused in one line.
+flight time at `--speed`, the cells no free pose sees under the camera rule (in gaps narrower than the min
+range) and the share of cells at the required GSD; the exit status is 0 when every cell some pose sees was
+inspected. A camera that cannot work (zero field of view, a GSD it cannot reach within its range) is refused
+in one line.
 
 Pilot options: `--standoff`, `--safety-radius` and `--min-altitude` plan a route that keeps its distance
 from the real footprints (`taichi_city.planners.plan`); `--mission FORMAT` then writes it as a mission
@@ -219,7 +221,8 @@ def plan_camera_and_replay(args: PlanArgs, city, out: Path, written: list[str]):
         "coverage": plan.coverage, "path_length_m": plan.path_length_m, "turns": plan.turns, "steps": plan.steps,
         "photos": plan.photos, "loops": plan.loops, "standoff_m": geo.distance_m, "loop_spacing_m": geo.spacing_m,
         "overlap": args.overlap, "speed_m_s": args.speed, "flight_time_s": round(plan.path_length_m / args.speed, 1),
-        "unreachable_cells": len(plan.unreachable), "order_cost_m": plan.order_cost,
+        "unreachable_cells": len(plan.unreachable), "unseeable_cells": len(plan.unseeable),
+        "order_cost_m": plan.order_cost,
         "planning_time_s": round(plan.timings["total_s"], 3),
         "timings_s": {k: round(v, 3) for k, v in plan.timings.items()},
         "safety_radius_m": args.safety_radius, "min_altitude_m": args.min_altitude,
@@ -237,8 +240,15 @@ def plan_camera_and_replay(args: PlanArgs, city, out: Path, written: list[str]):
         inspected_step = env.replay_steps(poses_to_actions(city, plan.poses))
         quality = env.cell_quality(0)
         stats = env.episode_stats(0)
+        gsd = quality["gsd_mm"]
+        if args.camera.required_gsd_mm is not None:
+            at_gsd = np.isfinite(gsd) & (gsd <= args.camera.required_gsd_mm + 1e-6)
+            summary["share_at_required_gsd"] = float(at_gsd.mean())
         seen = inspected_step >= 0
-        summary["env_replay"] = {"coverage": float(seen.mean()), "photos": int(len(np.unique(inspected_step[seen]))),
+        seeable = np.ones(len(seen), bool)
+        seeable[plan.unseeable] = False
+        summary["env_replay"] = {"coverage": float(seen.mean()), "coverage_of_seeable": float(seen[seeable].mean()),
+                                 "photos": int(len(np.unique(inspected_step[seen]))),
                                  "path_length_m": plan.path_length_m, "collisions": stats["collisions"],
                                  "seconds": round(time.perf_counter() - t0, 2)}
     else:
@@ -295,13 +305,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{city.name}: camera sweep + {args.order}: {plan.path_length_m:,} m ({summary['flight_time_s']:,.0f} s at "
               f"{args.speed:g} m/s), {plan.turns:,} turns, {plan.photos:,} photos, {plan.loops:,} loops "
               f"{geo.spacing_m} m apart at {geo.distance_m:g} m from the walls, coverage {env_cov:.4f} (env replay, "
-              f"camera rule; {len(plan.unreachable)} cells no pose sees), planned in {plan.timings['total_s']:.2f} s "
+              f"camera rule; {len(plan.unseeable)} cells no free pose sees), planned in {plan.timings['total_s']:.2f} s "
               f"-> {out}")
         if args.mission:
             status = write_mission_files(args, city, plan, EnvConfig(), out)
             if status:
                 return status
-        return 0 if env_cov == 1.0 else 1
+        return 0 if summary.get("env_replay", {}).get("coverage_of_seeable", plan.coverage) == 1.0 else 1
     seen = summary["cells_seen"] / max(inp.cells.n, 1)
     print(f"{city.name}: sweep + {args.order}: {plan.path_length_m:,} m, {plan.turns:,} turns, {plan.steps:,} steps, "
           f"coverage {env_cov:.4f} (env replay; {seen:.4f} of the cells in view), lower bound {bound.total_m:,} m "

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..camera import OCCLUSION_TOL_M, in_view
+from ..camera import OCCLUSION_TOL_M, camera_basis, camera_constants, in_view
 from ..city import EMPTY, City
 from ..config import CameraConfig, EnvConfig
 from ..facades import DIRECTIONS
@@ -34,8 +34,6 @@ from .plan import PlanInput
 from .sweep import RouteBuilder, _walk_plane
 
 F32 = np.float32
-FIX_STANDOFFS = 6
-"""Standoffs (voxels) tried around a missed cell when visiting it directly."""
 
 
 @dataclass(frozen=True)
@@ -84,6 +82,8 @@ class CameraRouteBuilder(RouteBuilder):
         self.lo = 0
         self.b_centre = self.b_normal = np.zeros((0, 3), F32)
         self.photos = 0
+        self.unseeable: list[int] = []
+        """Cells no free pose sees under the camera rule (e.g. in a gap narrower than the min range)."""
         super().__init__(free, start_pose)
 
     def watch_cells(self, lo: int, n: int) -> None:
@@ -131,6 +131,9 @@ class CameraPlan:
     photos: int
     """Poses at which the camera saw at least one new cell of the current building."""
     unreachable: list[int]
+    """Cells the route does not see (the env's rule, one building at a time)."""
+    unseeable: list[int]
+    """Those of `unreachable` that no free pose sees at all (the rest: no path reaches a pose that does)."""
     order_cost: int
     timings: dict
 
@@ -205,10 +208,13 @@ def sweep_building_camera(rb: CameraRouteBuilder, inp: PlanInput, free: np.ndarr
     for c in np.flatnonzero(~rb.seen).tolist():
         if rb.seen[c]:
             continue
-        if not _visit(rb, free, centre[c], int(direction[c]), c, geo.standoff):
+        why = _visit(rb, free, c)
+        if why is not None:
             rb.seen[c] = True
             rb.unseen -= 1
             rb.unreachable.append(lo + c)
+            if why == "no pose sees it":
+                rb.unseeable.append(lo + c)
     return loops
 
 
@@ -222,30 +228,54 @@ def _slot(centre: np.ndarray, direction: int, standoff: int, k: int, free: np.nd
     return None
 
 
-def _visit(rb: CameraRouteBuilder, free: np.ndarray, centre: np.ndarray, direction: int, c: int, standoff: int) -> bool:
-    """Fly to the pose nearest to the drone (lattice steps) that sees cell `c`, face the wall there; False
-    when no free pose within `FIX_STANDOFFS` voxels of the wall sees it or none is reachable."""
-    yaw = (direction + 2) % 4
-    cands = []
-    for s in [standoff] + [t for t in range(1, FIX_STANDOFFS + 1) if t != standoff]:
-        for dz in (0, -1, 1, -2, 2):
-            for da in (0, -1, 1):
-                n = DIRECTIONS[direction]
-                x = int(math.floor(centre[0] + n[0] * (s - 0.5) - n[1] * da))
-                y = int(math.floor(centre[1] + n[1] * (s - 0.5) + n[0] * da))
-                z = int(math.floor(centre[2])) + dz
-                if 0 <= x < free.shape[0] and 0 <= y < free.shape[1] and 0 <= z < free.shape[2] and free[x, y, z]:
-                    cands.append((x, y, z))
-    cands = sorted(set(cands), key=lambda v: abs(v[0] - rb.x) + abs(v[1] - rb.y) + abs(v[2] - rb.z))
-    for v in cands:
-        if c in rb.sees((*v, yaw)).tolist():
-            if (rb.x, rb.y, rb.z) != v and not rb.travel(v):
-                continue
-            rb.face(yaw)
-            if not rb.seen[c]:  # already facing: take the photo by recording the pose once more
-                rb._record()
-            return bool(rb.seen[c])
-    return False
+def poses_seeing(rb: CameraRouteBuilder, free: np.ndarray, c: int) -> np.ndarray:
+    """`(m, 4)` every free pose (voxel, yaw) from which the camera sees watched cell `c` (the env's rule,
+    occlusion included), nearest to the drone first: all voxels within the camera's reach, tested at once."""
+    cam, centre, normal = rb.cam, rb.b_centre[c], rb.b_normal[c]
+    r = int(math.ceil(cam.reach_m)) + 1
+    lo = np.maximum(np.floor(centre).astype(int) - r, 0)
+    hi = np.minimum(np.floor(centre).astype(int) + r + 1, free.shape)
+    box = np.argwhere(free[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]) + lo
+    if len(box) == 0:
+        return np.zeros((0, 4), np.int64)
+    k = camera_constants(cam)
+    basis = camera_basis(cam)
+    q = (centre[None, :] - (box.astype(F32) + F32(0.5))).astype(F32)
+    d2 = q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2]
+    d = np.sqrt(d2)
+    facing = -(q[:, 0] * normal[0] + q[:, 1] * normal[1] + q[:, 2] * normal[2])
+    base = (F32(k["min2"]) <= d2) & (d2 <= F32(k["reach2"])) & (facing >= F32(k["cos_incidence"]) * d)
+    out = []
+    for yaw in range(4):
+        fwd, left, up = basis[yaw]
+        x = q[:, 0] * fwd[0] + q[:, 1] * fwd[1] + q[:, 2] * fwd[2]
+        y = q[:, 0] * left[0] + q[:, 1] * left[1] + q[:, 2] * left[2]
+        z = q[:, 0] * up[0] + q[:, 1] * up[1] + q[:, 2] * up[2]
+        ok = base & (x > 0) & (np.abs(y) <= x * F32(k["tan_h"])) & (np.abs(z) <= x * F32(k["tan_v"]))
+        for n in np.flatnonzero(ok).tolist():
+            t, _ = march(rb.grid, box[n], (q[n] / d[n]).astype(F32), F32(d[n]) + F32(0.5))
+            if t >= d[n] - F32(OCCLUSION_TOL_M):
+                out.append((*box[n].tolist(), yaw))
+    poses = np.array(out, dtype=np.int64).reshape(-1, 4)
+    far = np.abs(poses[:, :3] - np.array([rb.x, rb.y, rb.z])).sum(axis=1)
+    return poses[np.argsort(far, kind="stable")]
+
+
+def _visit(rb: CameraRouteBuilder, free: np.ndarray, c: int) -> str | None:
+    """Fly to the pose nearest to the drone (lattice steps, the first reachable one) that sees watched cell
+    `c` and face the wall there; None when done, else why not: "no pose sees it" or "no path reaches it"."""
+    poses = poses_seeing(rb, free, c)
+    if len(poses) == 0:
+        return "no pose sees it"
+    for x, y, z, yaw in poses[:64].tolist():
+        if (rb.x, rb.y, rb.z) != (x, y, z) and not rb.travel((x, y, z)):
+            continue
+        rb.face(yaw)
+        if not rb.seen[c]:  # already facing that way: record the pose once more to take the photo
+            rb._record()
+        if rb.seen[c]:
+            return None
+    return "no path reaches it"
 
 
 def plan_camera_sweep(city: City, cfg: EnvConfig, order: str = "2opt", overlap: float = 0.2, seed: int = 0,
@@ -268,7 +298,7 @@ def plan_camera_sweep(city: City, cfg: EnvConfig, order: str = "2opt", overlap: 
             loops += sweep_building_camera(rb, inp, free, b, geo)
     t2 = time.perf_counter()
     return CameraPlan(poses=rb.array(), order=ids, geometry=geo, loops=loops, photos=rb.photos,
-                      unreachable=rb.unreachable, order_cost=path_cost(inp.distances, [0] + [b + 1 for b in ids]),
+                      unreachable=rb.unreachable, unseeable=rb.unseeable, order_cost=path_cost(inp.distances, [0] + [b + 1 for b in ids]),
                       n_cells=cells.n,
                       timings={"input_s": inp.seconds, "order_s": t1 - t0, "route_s": t2 - t1,
                                "total_s": inp.seconds + t2 - t0})
