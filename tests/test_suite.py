@@ -2,6 +2,7 @@
 independent numpy replay of the written routes and the planners run here, and one-line refusals."""
 
 import csv
+import dataclasses
 import json
 import subprocess
 import sys
@@ -12,11 +13,13 @@ import pytest
 from helpers import random_city
 
 from taichi_city.citygen import dumps_rows
-from taichi_city.city import load_city
+from taichi_city.city import city_from_dict, load_city
 from taichi_city.config import EnvConfig
 from taichi_city.planners import PlanInput, lower_bound, plan_route
 from taichi_city.reference import ReferenceEnv
-from taichi_city.rl.suite import FLIGHT_BYTES_PER_STEP, GROUP_CELL_RATIO, PASS_RATIO, groups, judge, main
+from taichi_city.citydist import split_of
+from taichi_city.rl.suite import (FLIGHT_BYTES_PER_STEP, GROUP_CELL_RATIO, JUDGED, PASS_RATIO, city_files, groups, judge,
+                                  main, plan_city)
 from taichi_city.routes import poses_to_actions, read_route_csv
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,7 +50,8 @@ def suite(tmp_path_factory):
     (folder / "one.json").write_text((ROOT / "cities/curriculum/01_1_building.json").read_text())
     (folder / "tiny.json").write_text(dumps_rows(random_city(3, n_buildings=2).to_json()))
     out = tmp_path_factory.mktemp("suite")
-    r = run_tool("--checkpoint", CHECKPOINT, "--cities", folder, "--out", out, "--flights", 2, "--no-progress")
+    r = run_tool("--checkpoint", CHECKPOINT, "--cities", folder, "--out", out, "--flights", 2, "--no-progress",
+                 "--plan-cache", out / "plans")
     assert r.returncode == 0, r.stderr
     return folder, out, r.stdout
 
@@ -82,6 +86,7 @@ def test_table_matches_an_independent_replay_and_the_planners(suite):
             assert float(row["sampled_over_sweep"]) == pytest.approx(mean / int(row["sweep_path_m"]))
         assert (row["passed"] == "True") == judge(float(row["greedy_coverage"]), len(full), 2,
                                                   np.mean(full) if full else None, int(row["sweep_path_m"]))
+    assert not any(d["plan_cached"] for d in detail["cities"]) and len(list((out / "plans").glob("*.json"))) == 2
     # the one-building checkpoint flies its own city greedy to 100% (tests/test_ppo.py pins it too)
     assert float(rows[0]["greedy_coverage"]) == 1.0
 
@@ -121,3 +126,32 @@ def test_groups_keep_each_pool_within_the_budget():
         cells = max(cities[i].cells.n for i in g)
         need = len(g) * voxels + len(g) * 11 * cells * (1 + FLIGHT_BYTES_PER_STEP * 3)
         assert len(g) == 1 or need <= budget
+
+
+def test_plans_are_cached_by_geometry_rule_and_code(tmp_path):
+    city = random_city(4, n_buildings=2)
+    cfg = EnvConfig(obs_preset="body")
+    first = plan_city(city, cfg, tmp_path)
+    again = plan_city(city, dataclasses.replace(cfg, steps_per_cell=7), tmp_path)  # the budget is not the rule
+    assert not first["cached"] and again["cached"]
+    assert {k: again[k] for k in ("sweep", "lower_bound")} == {k: first[k] for k in ("sweep", "lower_bound")}
+    inp = PlanInput.build(city, cfg)
+    assert first["sweep"]["path_length_m"] == plan_route(city, "2opt", inp=inp).path_length_m
+    assert first["lower_bound"]["total_m"] == lower_bound(inp).total_m
+    assert not plan_city(city, dataclasses.replace(cfg, inspect_distance=2.0), tmp_path)["cached"]  # another rule
+    data = city.to_json()
+    moved = city_from_dict({**data, "start_yaw_deg": (data["start_yaw_deg"] + 90) % 360})
+    assert not plan_city(moved, cfg, tmp_path)["cached"]  # other geometry, same name
+    for f in tmp_path.glob("*.json"):
+        f.write_text("{not json")
+    assert not plan_city(city, cfg, tmp_path)["cached"]  # a broken file is planned again
+    assert plan_city(city, cfg, tmp_path)["cached"]
+
+
+def test_the_default_suite_is_the_judged_set():
+    files = city_files([ROOT / p for p in JUDGED])
+    names = {f.relative_to(ROOT).as_posix() for f in files}
+    held = sorted((ROOT / "cities/heldout").glob("*.json"))
+    assert len(held) >= 9 and all(split_of(load_city(f)) == "heldout" for f in held)
+    expected = {f.relative_to(ROOT).as_posix() for f in [*held, *(ROOT / "cities/eval").glob("*.json")]}
+    assert names == expected | {"cities/paper60.json", "cities/geojson/sample_district.json"}

@@ -8,6 +8,7 @@ the coverage exports need no second env and no replay. Called by `agents/ppo_tai
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 from dataclasses import dataclass
@@ -20,7 +21,7 @@ from ..city import City, load_city
 from ..config import FINAL_STATS, EnvConfig
 from ..env import ACTIONS, STAT, InspectionEnv
 from ..threads import ThreadTuner
-from .agent import Agent, autocast, bf16_is_fast, free_moves_slot
+from .agent import Agent, autocast, free_moves_slot
 from .checkpoint import env_config_from_dict, layout_of, load_checkpoint
 from .curriculum import load_building_order
 
@@ -93,22 +94,21 @@ BAR_EVERY = 64
 
 
 def fly(agent: Agent, env: InspectionEnv, stochastic: bool | torch.Tensor = False, progress: bool = False,
-        desc: str = "flight steps", bf16: bool | None = None) -> Flights:
+        desc: str = "flight steps", bf16: bool = False) -> Flights:
     """Fly every env of `env` (one city or a pool) through its first episode with `agent`: one network call
     and one kernel launch per step for all envs, until the last first episode ends.
 
     `stochastic`: sample the actions of every env (True), of none (False: the most likely action), or of
     the envs where a bool `(E,)` tensor is True. Actions come from `agent.logits` (the checkpoint's action
     mask applies) and are sampled by Gumbel-max with noise drawn `NOISE_CHUNK` steps at a time from torch's
-    generator. `bf16`: the network in bfloat16 autocast, as training's rollout runs it (None: where
-    `bf16_is_fast`). The kernel writes poses and inspected cells straight into the recording; the
+    generator. `bf16`: the network in bfloat16 autocast, as training's rollout may run it; off by default,
+    since a flight's batch (a few envs to a few hundred) is too small for it to pay (README, Speed). The kernel writes poses and inspected cells straight into the recording; the
     progress bar counts steps against the step budget (its ETA is the worst case: every flight to its
     budget) and shows the flights done."""
     from tqdm import tqdm
 
     E, T, device = env.num_envs, env.max_steps, env.device
     n_actions = len(ACTIONS)
-    bf16 = bf16_is_fast(device) if bf16 is None else bf16
     poses = torch.zeros((T + 1, E, 4), dtype=torch.int32, device=device)
     poses[0] = torch.from_numpy(env.pool.start[env.env_slots])
     cells = torch.full((T, E), -1, dtype=torch.int32, device=device)
@@ -126,7 +126,7 @@ def fly(agent: Agent, env: InspectionEnv, stochastic: bool | torch.Tensor = Fals
     bar.set_postfix_str(f"0/{E} flights done", refresh=False)
     # torch threads as training chooses them: the cores other processes leave free, or --threads
     tuner = ThreadTuner(probe_s=0) if torch.device(device).type == "cpu" else None
-    with torch.inference_mode(), autocast(device, bf16):
+    with torch.inference_mode(), autocast(device, True) if bf16 else contextlib.nullcontext():
         obs = env.reset()
         for t in range(T):
             if tuner:

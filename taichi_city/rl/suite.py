@@ -7,10 +7,11 @@ suite too large for one pool flies in a few groups, `groups`); the facade sweep 
 the greedy flight inspects every cell, at least `PASS_SAMPLED` of the sampled flights do, and their mean
 path is at most `PASS_RATIO` times the sweep's. Writes `suite.md`, `suite.csv`, `suite.json` (every
 flight) and `routes/NN_CITY/*.csv` (every flight's route, for `tools/report.py`) into the output folder and
-prints the table.
+prints the table. The sweep and the bound of a city are planned once and cached (`plan_city`, under
+`out/cache/suite_plans/`), so a rerun only flies.
 
-    python tools/evaluate.py suite --checkpoint checkpoints/generalist.pt --cities cities/heldout cities/eval \
-        cities/paper60.json cities/geojson/sample_district.json --out runs/suite
+    python tools/evaluate.py suite --checkpoint checkpoints/generalist.pt                 # the judged suite (JUDGED)
+    python tools/evaluate.py suite --checkpoint CKPT --cities cities/heldout --out runs/suite_heldout
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -42,6 +44,10 @@ GROUP_CELL_RATIO = 4.0
 """A suite group holds cities of at most this many times the cells of its smallest."""
 FLIGHT_BYTES_PER_STEP = 20
 """Bytes `evaluation.fly` records per env and step: the pose (4 x int32) and the inspected cell (int32)."""
+ROOT = Path(__file__).resolve().parents[2]
+"""The repository (the package is installed editable)."""
+JUDGED = ("cities/heldout", "cities/eval", "cities/paper60.json", "cities/geojson/sample_district.json")
+"""The judged suite of issue 10: the held-out draws, the bundled evaluation cities, paper60 and the GeoJSON sample."""
 DEFAULT_STEPS_PER_CELL = 3
 """Episode budget per facade cell when flying the suite: a sweep needs under 2, and a flight that loops ends
 sooner than with training's 5."""
@@ -123,49 +129,97 @@ def groups(cities: Sequence[City], envs_per_city: int, steps_per_cell: int,
     return out
 
 
-def city_row(city: City, path: Path, final: np.ndarray, flights: int, cfg, fly_s: float) -> tuple[CityResult, dict]:
-    """One city's table row and details from its envs' final statistics (row 0 greedy), with the sweep and
-    the lower bound planned here."""
-    from ..config import STAT
+PLAN_CACHE = Path("out/cache/suite_plans")
+"""Default folder of the sweep / lower-bound cache (see `plan_city`)."""
+
+
+def plan_key(city: City, cfg) -> str:
+    """What a city's sweep and bound depend on: its geometry (`City.content_hash`), the env config's
+    inspection rule (every field but the step budget) and the planners' source code, hashed."""
+    import hashlib
+
+    from .. import planners
+
+    rule = {k: v for k, v in asdict(cfg).items() if k not in ("steps_per_cell", "max_steps")}
+    h = hashlib.sha256(json.dumps([city.content_hash, rule], sort_keys=True, default=str).encode())
+    for f in sorted(Path(planners.__file__).parent.glob("*.py")):
+        h.update(f.read_bytes())
+    return h.hexdigest()[:20]
+
+
+def plan_city(city: City, cfg, cache_dir: str | Path | None = PLAN_CACHE) -> dict:
+    """The facade sweep with the 2-opt order and the lower bound on `city` (the numbers the table shows),
+    read from `cache_dir` when planned before with the same `plan_key`, else planned and stored there
+    (None: no cache). A cache file that cannot be read or written is ignored (planned again)."""
     from ..planners import PlanInput, lower_bound, plan_route
 
+    path = Path(cache_dir) / f"{city.name}-{plan_key(city, cfg)}.json" if cache_dir is not None else None
+    if path is not None and path.is_file():
+        try:
+            got = json.loads(path.read_text())
+            if set(got) == {"sweep", "lower_bound", "plan_s"}:
+                return {**got, "cached": True}
+        except (OSError, ValueError):
+            pass
     t0 = time.perf_counter()
     inp = PlanInput.build(city, cfg)
     plan = plan_route(city, "2opt", inp=inp)
     bound = lower_bound(inp)
-    plan_s = time.perf_counter() - t0
+    got = {"sweep": {"order": "2opt", "path_length_m": plan.path_length_m, "coverage": plan.coverage,
+                     "turns": plan.turns},
+           "lower_bound": bound.as_dict(), "plan_s": time.perf_counter() - t0}
+    if path is not None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(f".{os.getpid()}.tmp")
+            tmp.write_text(json.dumps(got))
+            tmp.replace(path)  # whole or not at all, also with two suites at once
+        except OSError:
+            pass
+    return {**got, "cached": False}
+
+
+def city_row(city: City, path: Path, final: np.ndarray, flights: int, cfg, fly_s: float,
+             plans: dict) -> tuple[CityResult, dict]:
+    """One city's table row and details from its envs' final statistics (row 0 greedy) and its
+    `plan_city` result."""
+    from ..config import STAT
+
     f = final
     coverage, path_m, success = f[:, STAT["coverage"]], f[:, STAT["path_length_m"]], f[:, STAT["success"]] > 0
     sampled_ok = success[1:]
     full_path = float(path_m[1:][sampled_ok].mean()) if sampled_ok.any() else None
-    sweep = plan.path_length_m
+    sweep = plans["sweep"]["path_length_m"]
     row = CityResult(
         city=city.name, file=str(path), buildings=len(city.buildings), cells=city.cells.n,
         greedy_coverage=float(coverage[0]), greedy_path_m=float(path_m[0]),
         sampled_full=int(sampled_ok.sum()), flights=flights, sampled_mean_coverage=float(coverage[1:].mean()),
-        sampled_full_mean_path_m=full_path, sweep_path_m=sweep, sweep_coverage=plan.coverage,
-        lower_bound_m=bound.total_m,
+        sampled_full_mean_path_m=full_path, sweep_path_m=sweep, sweep_coverage=plans["sweep"]["coverage"],
+        lower_bound_m=plans["lower_bound"]["total_m"],
         greedy_over_sweep=float(path_m[0]) / sweep if success[0] and sweep else None,
         sampled_over_sweep=full_path / sweep if full_path is not None and sweep else None,
         passed=judge(float(coverage[0]), int(sampled_ok.sum()), flights, full_path, sweep),
-        fly_s=fly_s, plan_s=plan_s)
+        fly_s=fly_s, plan_s=plans["plan_s"] if not plans["cached"] else 0.0)
     names = ["greedy"] + [f"sampled_{e:02d}" for e in range(flights)]
     detail = {"city": city.name, "file": str(path), "city_hash": city.content_hash,
               "max_steps": cfg.episode_steps(city.cells.n),
               "flights": [{"route": f"{name}.csv", "success": bool(success[e]), "coverage": float(coverage[e]),
                            "path_length_m": float(path_m[e]), "steps": int(f[e, STAT["steps"]]),
                            "collisions": int(f[e, STAT["collisions"]])} for e, name in enumerate(names)],
-              "sweep": {"order": "2opt", "path_length_m": sweep, "coverage": plan.coverage, "turns": plan.turns},
-              "lower_bound": bound.as_dict()}
+              "sweep": plans["sweep"], "lower_bound": plans["lower_bound"], "plan_cached": plans["cached"]}
     return row, detail
 
 
 def run_suite(checkpoint: str | Path, paths: Sequence[str | Path], out: str | Path, flights: int = 10,
               steps_per_cell: int | None = DEFAULT_STEPS_PER_CELL, device: str = "cpu", seed: int = 0,
-              progress: bool = True, log: Callable[[str], None] = print) -> list[CityResult]:
+              progress: bool = True, log: Callable[[str], None] = print,
+              plan_cache: str | Path | None = PLAN_CACHE) -> list[CityResult]:
     """Fly `checkpoint` over every city of `paths` (files or folders); write and print the table.
-    Taichi must be started. Raises `SuiteError`, `CityError`, `CheckpointError` or `EvaluationError`."""
+    `plan_cache`: the folder of `plan_city`'s cache (None: plan every city). Taichi must be started.
+    Raises `SuiteError`, `CityError`, `CheckpointError` or `EvaluationError`."""
     from tqdm import tqdm
+
+    start = time.perf_counter()
 
     from .evaluation import EvaluationError, fly, load_policy
 
@@ -199,17 +253,19 @@ def run_suite(checkpoint: str | Path, paths: Sequence[str | Path], out: str | Pa
             for n, e in enumerate(envs):
                 write_route_csv(routes / ("greedy.csv" if n == 0 else f"sampled_{n - 1:02d}.csv"), got.route(e),
                                 city=cities[i])
-            row, detail = city_row(cities[i], files[i], got.final[envs], flights, cfg, fly_s / len(members))
+            plans = plan_city(cities[i], cfg, plan_cache)
+            row, detail = city_row(cities[i], files[i], got.final[envs], flights, cfg, fly_s / len(members), plans)
             detail["routes"] = str(routes.relative_to(out))
             results[i] = row, detail
             bar.update()
             bar.write(f"{row.city}: greedy {row.greedy_coverage:.1%}, sampled {row.sampled_full}/{flights} full, "
-                      f"sweep {row.sweep_path_m:,} m ({row.plan_s:.0f} s planning)")
+                      f"sweep {row.sweep_path_m:,} m ({'cached' if plans['cached'] else f'{row.plan_s:.0f} s planning'})")
     bar.close()
     rows = [results[i][0] for i in range(len(cities))]
     details = [results[i][1] for i in range(len(cities))]
     meta = {"checkpoint": str(checkpoint), "flights": flights, "steps_per_cell": cfg.steps_per_cell,
-            "obs_preset": cfg.obs_preset, "seed": seed, "device": device}
+            "obs_preset": cfg.obs_preset, "seed": seed, "device": device,
+            "wall_s": round(time.perf_counter() - start, 1)}
     text = write_tables(out, rows, details, meta)
     log(text)
     return rows
@@ -247,7 +303,8 @@ def write_tables(out: Path, rows: list[CityResult], details: list[dict], meta: d
         lines.append("| " + " | ".join(cells) + " |")
     passed = sum(r.passed for r in rows)
     lines += ["", f"**{passed} of {len(rows)} cities pass.** Flying took {sum(r.fly_s for r in rows):,.0f} s, planning "
-              f"{sum(r.plan_s for r in rows):,.0f} s."]
+              f"{sum(r.plan_s for r in rows):,.0f} s (0 for a city whose sweep and bound came from the cache), "
+              f"{meta['wall_s']:,.0f} s in all."]
     text = "\n".join(lines) + "\n"
     (out / "suite.md").write_text(text)
     with (out / "suite.csv").open("w", newline="") as f:
@@ -269,8 +326,9 @@ class SuiteArgs:
 
     checkpoint: str
     """PPO checkpoint to fly"""
-    cities: tuple[str, ...]
-    """city files and folders of city files (*.json)"""
+    cities: tuple[str, ...] = JUDGED
+    """city files and folders of city files (*.json); default: the judged suite (issue 10), paths from the
+    repository root"""
     out: str = "runs/suite"
     """folder for suite.md, suite.csv and suite.json"""
     flights: int = 10
@@ -283,6 +341,9 @@ class SuiteArgs:
     """seed of the sampled flights (the same for every city)"""
     progress: bool = True
     """progress bars"""
+    plan_cache: str | None = str(PLAN_CACHE)
+    """folder caching each city's sweep and lower bound (keyed by its geometry, the inspection rule and the
+    planners' code); None: plan every city again"""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -301,15 +362,18 @@ def main(argv: list[str] | None = None) -> int:
             raise SuiteError(f"--steps-per-cell {args.steps_per_cell}: must be at least 1")
         if not Path(args.checkpoint).is_file():
             raise SuiteError(f"--checkpoint {args.checkpoint}: no such file")
-        city_files(args.cities)  # before Taichi starts
+        cities = args.cities
+        if cities == JUDGED and not Path(JUDGED[0]).exists():  # started elsewhere: the repository's own files
+            cities = tuple(str(ROOT / p) for p in JUDGED)
+        city_files(cities)  # before Taichi starts
         from ..runtime import init_taichi
 
         try:
             init_taichi(args.device)
         except RuntimeError as e:  # CUDA asked for but missing
             raise SuiteError(f"--device {args.device}: {e}") from None
-        run_suite(args.checkpoint, args.cities, args.out, args.flights, args.steps_per_cell, args.device, args.seed,
-                  args.progress)
+        run_suite(args.checkpoint, cities, args.out, args.flights, args.steps_per_cell, args.device, args.seed,
+                  args.progress, plan_cache=args.plan_cache)
         return 0
     except (CityError, SuiteError, CheckpointError, EvaluationError, RouteError, OSError) as e:
         print(f"evaluate suite: error: {e}", file=sys.stderr)
