@@ -90,7 +90,7 @@ def read_cpu(cores: Iterable[int], stat_text: str | None = None, own_s: float | 
     wanted = {f"cpu{c}" for c in cores}
     busy = total = 0
     for line in stat_text.splitlines():
-        name, *values = line.split()
+        name, *values = line.split() or [""]
         if name in wanted:
             # user nice system idle iowait irq softirq steal (guest time is already inside user)
             user, nice, system, idle, iowait, irq, softirq, steal = (int(v) for v in (values + ["0"] * 8)[:8])
