@@ -126,3 +126,29 @@ def test_real_counters_read_on_linux():
     assert a is not None and 0 < a.busy <= a.total and a.own_s > 0
     tuner = ThreadTuner(probe_s=0.05)  # the real machine: some count between 1 and every core
     assert 1 <= tuner.update() <= threads.usable_cores() and 0.0 <= tuner.other <= threads.usable_cores()
+
+
+def test_evaluation_flights_choose_threads_the_same_way(monkeypatch):
+    """`evaluation.fly` asks a `ThreadTuner` during the flight: on a machine others fill, one thread."""
+    from helpers import random_city
+
+    from taichi_city.config import ACTIONS, EnvConfig, obs_dim
+    from taichi_city.env import InspectionEnv
+    from taichi_city.rl import evaluation
+    from taichi_city.rl.agent import Agent
+
+    monkeypatch.setattr(threads, "_core_ids", lambda: [0, 1])
+    m = FakeMachine()
+    m.other, m.ours = 2.0, 0.0
+    made = []
+
+    def fake_tuner(**kw):
+        made.append(ThreadTuner(read=m.read, clock=lambda: m.advance(0.5) or m.t, sleep=m.advance, **kw))
+        return made[-1]
+
+    monkeypatch.setattr(evaluation, "ThreadTuner", fake_tuner)
+    torch.set_num_threads(2)
+    cfg = EnvConfig(max_steps=12)
+    env = InspectionEnv(random_city(3, n_buildings=2), 2, cfg=cfg)
+    evaluation.fly(Agent(obs_dim(cfg), len(ACTIONS), 8, 1).eval(), env)
+    assert len(made) == 1 and made[0].current == 1 and torch.get_num_threads() == 1
