@@ -12,15 +12,17 @@ end-to-end PPO), then full PPO runs of `agents/ppo_taichi.py` as a user starts i
 torchrun for several processes), timed from its TensorBoard log with the first iteration dropped as
 warm-up: before (float32, for-loop Adam, every core), with today's defaults (bf16 autocast where the
 hardware has it, fused Adam, one torch thread per core other processes leave free), with the defaults'
-thread count pinned at one and at every core, and at each `--processes` count (same global batch). With
-`--background-load K` the PPO rows are measured again while K busy processes of the bench's own hold
-cores. The update's variants are rows of their own (network work alone). Last, the issue's two thread
-checks: the defaults against the best pinned count of the same load.
+thread count pinned at one and at every core, with OpenMP threads that spin longer before they sleep, and
+at each `--processes` count (same global batch). With `--background-load K` the PPO rows are measured
+again while K busy processes of the bench's own hold cores. The update's variants are rows of their own
+(network work alone). Last, the issue's two thread checks: the defaults against the pinned counts of the
+same load.
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
 import subprocess
 import sys
 import tempfile
@@ -38,6 +40,9 @@ from taichi_city.env import InspectionEnv
 from taichi_city.rl.agent import Agent, UpdateConfig, autocast, make_optimizer
 
 SCRIPT = Path(__file__).resolve().parents[1] / "agents" / "ppo_taichi.py"
+LONG_SPIN = "200000"
+"""GOMP_SPINCOUNT of the spin row (the defaults' is `taichi_city.threads.SPINCOUNT`): waking a sleeping
+thread costs microseconds at every parallel op, which spinning saves where no other process needs the core."""
 
 
 @dataclass
@@ -60,6 +65,8 @@ class BenchArgs:
     """rows for the update's variants: Adam kernels, bf16 autocast, larger minibatches, torch.compile"""
     compare_one_thread: bool = True
     """also run PPO end to end with one torch thread (CPU only)"""
+    spin_row: bool = True
+    """also run the defaults with OpenMP threads that spin longer before they sleep (GOMP_SPINCOUNT; CPU only)"""
     processes: tuple[int, ...] = ()
     """also run PPO end to end over each of these process counts with torchrun (same global batch)"""
     hidden: int = 256
@@ -143,21 +150,23 @@ def main() -> None:
 
     # full PPO, as a user runs it: before (float32, for-loop Adam, every core), today's defaults, pinned counts
     before = ["--precision", "fp32", "--adam", "for-loop", "--threads", str(threads)]
-    runs = [(1, before, f"PPO before ({threads} thr, fp32)"), (1, [], "PPO defaults")]
+    runs = [(1, before, f"PPO before ({threads} thr, fp32)", {}), (1, [], "PPO defaults", {})]
     pinned = ([1] if b.compare_one_thread else []) + ([threads] if threads > 1 else []) if b.device == "cpu" else []
-    runs += [(1, ["--threads", str(n)], f"PPO defaults, {n} thr") for n in pinned]
-    runs += [(p, [], f"PPO defaults, {p} processes") for p in b.processes if p > 1]
+    runs += [(1, ["--threads", str(n)], f"PPO defaults, {n} thr", {}) for n in pinned]
+    if b.spin_row and b.device == "cpu":
+        runs.append((1, [], f"PPO defaults, spin {LONG_SPIN}", {"GOMP_SPINCOUNT": LONG_SPIN}))
+    runs += [(p, [], f"PPO defaults, {p} processes", {}) for p in b.processes if p > 1]
     loads = [0] + ([b.background_load] if b.background_load > 0 else [])
     checks = []
     for load in loads:
         with busy_processes(load):
             by_threads = {}
-            for procs, flags, label in runs:
-                sps, split = ppo_sps(b, procs, flags)
+            for procs, flags, label, env_vars in runs:
+                sps, split = ppo_sps(b, procs, flags, env_vars)
                 shares = ", ".join(f"{k} {v:.0%}" for k, v in split.items() if k != "threads")
                 rows.append((label + (f", load {load}" if load else ""), sps,
                              f"{sps / ceiling:.2f} x the fp32 ceiling; threads {split['threads']:.1f}; rank 0: {shares}"))
-                if procs == 1 and (not flags or flags[0] == "--threads"):
+                if procs == 1 and not env_vars and (not flags or flags[0] == "--threads"):
                     by_threads[int(flags[1]) if flags else 0] = sps
         if len(by_threads) > 1:  # the defaults (0) against the pinned counts under the same load
             best = max((n for n in by_threads if n), key=by_threads.get)
@@ -199,9 +208,10 @@ def busy_processes(k: int):
             p.wait()
 
 
-def ppo_sps(b: BenchArgs, processes: int, flags: list[str]) -> tuple[float, dict[str, float]]:
+def ppo_sps(b: BenchArgs, processes: int, flags: list[str], env_vars: dict[str, str] | None = None
+            ) -> tuple[float, dict[str, float]]:
     """Env steps per second of `agents/ppo_taichi.py` between its first and last iteration (from the
-    wall times of its TensorBoard scalars), and rank 0's split of that time."""
+    wall times of its TensorBoard scalars), and rank 0's split of that time; `env_vars` are set for it."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     launcher = [sys.executable] if processes == 1 else [
@@ -211,7 +221,7 @@ def ppo_sps(b: BenchArgs, processes: int, flags: list[str]) -> tuple[float, dict
                "--num-steps", str(b.num_steps), "--total-timesteps", str((b.iterations + 1) * b.num_envs * b.num_steps),
                "--hidden", str(b.hidden), "--layers", str(b.layers), "--runs-dir", runs,
                "--checkpoint-every", str(10**6), "--no-progress", *flags]
-        res = subprocess.run(cmd, capture_output=True, text=True)
+        res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, **(env_vars or {})})
         if res.returncode != 0:  # the trainer's own one-line message, not torchrun's summary around it
             lines = [ln for ln in res.stderr.splitlines() if ln.strip() and not ln.startswith(("[Taichi]", "W", "="))]
             sys.exit(f"bench_ppo: the PPO run ({processes} processes) failed: {(lines or ['no message'])[-1]}\n"
