@@ -102,9 +102,9 @@ def fly(agent: Agent, env: InspectionEnv, stochastic: bool | torch.Tensor = Fals
     the envs where a bool `(E,)` tensor is True. Actions come from `agent.logits` (the checkpoint's action
     mask applies) and are sampled by Gumbel-max with noise drawn `NOISE_CHUNK` steps at a time from torch's
     generator. `bf16`: the network in bfloat16 autocast, as training's rollout may run it; off by default,
-    since a flight's batch (a few envs to a few hundred) is too small for it to pay (README, Speed). The kernel writes poses and inspected cells straight into the recording; the
-    progress bar counts steps against the step budget (its ETA is the worst case: every flight to its
-    budget) and shows the flights done."""
+    since a flight's batch (a few envs to a few hundred) is too small for it to pay (README). The kernel
+    writes poses and inspected cells straight into the recording; the progress bar counts steps against
+    the step budget (its ETA is the worst case: every flight to its budget) and shows the flights done."""
     from tqdm import tqdm
 
     E, T, device = env.num_envs, env.max_steps, env.device
