@@ -2,7 +2,7 @@
 
     python tools/evaluate.py --city cities/paper60.json --flights 10 --out runs/eval_paper60
     python tools/evaluate.py --city cities/paper60.json --checkpoint runs/.../agent.pt --flights 10 --out DIR
-    python tools/evaluate.py suite --checkpoint CKPT --cities cities/heldout cities/eval --out DIR   # see rl/suite.py
+    python tools/evaluate.py suite --checkpoint CKPT       # the judged suite (issue 10); see taichi_city/rl/suite.py
 
 Flights per column:
 - RL only / RL + SA (with `--checkpoint`): N sampled flights of the policy (`taichi_city.rl.evaluation`,
