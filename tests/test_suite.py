@@ -18,8 +18,8 @@ from taichi_city.config import EnvConfig
 from taichi_city.planners import PlanInput, lower_bound, plan_route
 from taichi_city.reference import ReferenceEnv
 from taichi_city.citydist import split_of
-from taichi_city.rl.suite import (FLIGHT_BYTES_PER_STEP, GROUP_CELL_RATIO, JUDGED, PASS_RATIO, city_files, groups, judge,
-                                  main, plan_city)
+from taichi_city.rl.suite import (FLIGHT_BYTES_PER_STEP, GROUP_CELL_RATIO, JUDGED, PASS_RATIO, city_files, groups,
+                                  judge, main, plan_city)
 from taichi_city.routes import poses_to_actions, read_route_csv
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -51,8 +51,8 @@ def load_policy(path: str | Path, device: str = "cpu", steps_per_cell: int | Non
             mask = free_moves_slot(cfg)
         except ValueError as e:
             raise EvaluationError(f"refusing checkpoint {path}: args.action_mask is set, but {e}") from None
-    agent = Agent(ckpt["agent"]["actor.0.weight"].shape[1], len(ACTIONS), ckpt["args"]["hidden"], ckpt["args"]["layers"],
-                  mask_moves=mask)
+    args = ckpt["args"]
+    agent = Agent(ckpt["agent"]["actor.0.weight"].shape[1], len(ACTIONS), args["hidden"], args["layers"], mask_moves=mask)
     agent.load_state_dict(ckpt["agent"])
     return agent.to(device).eval(), cfg
 

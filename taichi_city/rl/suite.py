@@ -108,9 +108,9 @@ def groups(cities: Sequence[City], envs_per_city: int, steps_per_cell: int,
            budget_bytes: int = POOL_BUDGET_BYTES) -> list[list[int]]:
     """Cities in groups flown together in one pooled env, fewest cells first, each group within
     `budget_bytes` (its pool, every slot as large as its largest field; the drones' stamps, as wide as its
-    most cells; the recorded poses and cells over its longest episode budget, `FLIGHT_BYTES_PER_STEP`) and of cities with at most
-    `GROUP_CELL_RATIO` times the cells of its smallest, so that short flights do not wait long for the
-    longest (finished drones keep stepping until the group's last flight ends)."""
+    most cells; the recorded poses and cells over its longest episode budget, `FLIGHT_BYTES_PER_STEP`) and
+    of cities with at most `GROUP_CELL_RATIO` times the cells of its smallest, so that short flights do not
+    wait long for the longest (finished drones keep stepping until the group's last flight ends)."""
     order = sorted(range(len(cities)), key=lambda i: (cities[i].cells.n, i))
     out: list[list[int]] = []
     for i in order:
@@ -245,7 +245,8 @@ def run_suite(checkpoint: str | Path, paths: Sequence[str | Path], out: str | Pa
             raise EvaluationError(f"the checkpoint expects {agent.obs_dim} observation floats, the env gives {env.obs_dim}")
         sampled = torch.from_numpy(np.arange(env.num_envs) % per != 0)  # each city's first env flies greedy
         torch.manual_seed(seed)
-        got = fly(agent, env, sampled, progress, desc=f"group {g + 1}/{len(parts)}: {len(group)} cities x {per} flights")
+        desc = f"group {g + 1}/{len(parts)}: {len(group)} cities x {per} flights"
+        got = fly(agent, env, sampled, progress, desc=desc)
         fly_s = time.perf_counter() - t0
         for k, i in enumerate(members):
             envs = env.envs_of(k)
@@ -258,8 +259,9 @@ def run_suite(checkpoint: str | Path, paths: Sequence[str | Path], out: str | Pa
             detail["routes"] = str(routes.relative_to(out))
             results[i] = row, detail
             bar.update()
+            planned = "cached" if plans["cached"] else f"{row.plan_s:.0f} s planning"
             bar.write(f"{row.city}: greedy {row.greedy_coverage:.1%}, sampled {row.sampled_full}/{flights} full, "
-                      f"sweep {row.sweep_path_m:,} m ({'cached' if plans['cached'] else f'{row.plan_s:.0f} s planning'})")
+                      f"sweep {row.sweep_path_m:,} m ({planned})")
     bar.close()
     rows = [results[i][0] for i in range(len(cities))]
     details = [results[i][1] for i in range(len(cities))]
