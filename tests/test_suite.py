@@ -4,6 +4,7 @@ independent numpy replay of the written routes and the planners run here, and on
 import csv
 import dataclasses
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -50,14 +51,24 @@ def suite(tmp_path_factory):
     (folder / "one.json").write_text((ROOT / "cities/curriculum/01_1_building.json").read_text())
     (folder / "tiny.json").write_text(dumps_rows(random_city(3, n_buildings=2).to_json()))
     out = tmp_path_factory.mktemp("suite")
-    r = run_tool("--checkpoint", CHECKPOINT, "--cities", folder, "--out", out, "--flights", 2, "--no-progress",
+    r = run_tool("--checkpoint", CHECKPOINT, "--cities", folder, "--out", out, "--flights", 2,
                  "--plan-cache", out / "plans")
     assert r.returncode == 0, r.stderr
-    return folder, out, r.stdout
+    return folder, out, r.stdout, r.stderr
+
+
+def test_progress_is_one_bar_over_the_suite_s_step_budget(suite):
+    *_, stderr = suite
+    lines = stderr.replace("\r", "\n").splitlines()
+    bars = [line for line in lines if line.startswith("suite, group ")]
+    assert bars and "100%" in bars[-1] and re.search(r" (\d+)/\1 flights done", bars[-1])  # the last group's
+    total = bars[-1].split("| ")[1].split(" ")[0]
+    assert total.split("/")[0] == total.split("/")[1]  # every step of the suite's budget, groups together
+    assert "Traceback" not in stderr
 
 
 def test_table_matches_an_independent_replay_and_the_planners(suite):
-    folder, out, stdout = suite
+    folder, out, stdout, _ = suite
     rows = list(csv.DictReader((out / "suite.csv").open()))
     detail = json.loads((out / "suite.json").read_text())
     assert [r["file"] for r in rows] == [str(folder / "one.json"), str(folder / "tiny.json")]

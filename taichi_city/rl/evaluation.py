@@ -94,7 +94,7 @@ BAR_EVERY = 64
 
 
 def fly(agent: Agent, env: InspectionEnv, stochastic: bool | torch.Tensor = False, progress: bool = False,
-        desc: str = "flight steps", bf16: bool = False) -> Flights:
+        desc: str = "flight steps", bf16: bool = False, bar=None) -> Flights:
     """Fly every env of `env` (one city or a pool) through its first episode with `agent`: one network call
     and one kernel launch per step for all envs, until the last first episode ends.
 
@@ -104,7 +104,8 @@ def fly(agent: Agent, env: InspectionEnv, stochastic: bool | torch.Tensor = Fals
     generator. `bf16`: the network in bfloat16 autocast, as training's rollout may run it; off by default,
     since a flight's batch (a few envs to a few hundred) is too small for it to pay (README). The kernel
     writes poses and inspected cells straight into the recording; the progress bar counts steps against
-    the step budget (its ETA is the worst case: every flight to its budget) and shows the flights done."""
+    the step budget (its ETA is the worst case: every flight to its budget) and shows the flights done.
+    `bar`: a tqdm bar of the caller's to advance instead (left open; the suite's spans all its groups)."""
     from tqdm import tqdm
 
     E, T, device = env.num_envs, env.max_steps, env.device
@@ -122,8 +123,11 @@ def fly(agent: Agent, env: InspectionEnv, stochastic: bool | torch.Tensor = Fals
         sample, sampling = None, bool(stochastic)
     noise = torch.empty((NOISE_CHUNK, E, n_actions), device=device)
     own = env.outputs
-    bar = tqdm(total=T, desc=desc, unit="step", disable=not progress, dynamic_ncols=True, leave=False)
+    own_bar = bar is None
+    if own_bar:
+        bar = tqdm(total=T, desc=desc, unit="step", disable=not progress, dynamic_ncols=True, leave=False)
     bar.set_postfix_str(f"0/{E} flights done", refresh=False)
+    shown = 0  # steps passed to the bar
     # torch threads as training chooses them: the cores other processes leave free, or --threads
     tuner = ThreadTuner(probe_s=0) if torch.device(device).type == "cpu" else None
     with torch.inference_mode(), autocast(device, True) if bf16 else contextlib.nullcontext():
@@ -150,11 +154,13 @@ def fly(agent: Agent, env: InspectionEnv, stochastic: bool | torch.Tensor = Fals
                 n_done = int(finished.sum())
                 bar.set_postfix_str(f"{n_done}/{E} flights done", refresh=False)
                 if n_done == E:
-                    bar.update(t + 1 - bar.n)
+                    bar.update(t + 1 - shown)
                     break
             if (t + 1) % BAR_EVERY == 0:
                 bar.update(BAR_EVERY)
-    bar.close()
+                shown += BAR_EVERY
+    if own_bar:
+        bar.close()
     return Flights(poses.cpu().numpy(), cells.cpu().numpy(), final.cpu().numpy(), steps.cpu().numpy())
 
 

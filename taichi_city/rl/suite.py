@@ -236,7 +236,9 @@ def run_suite(checkpoint: str | Path, paths: Sequence[str | Path], out: str | Pa
     per = 1 + flights
     parts = groups(cities, per, cfg.steps_per_cell)
     results: dict[int, tuple[CityResult, dict]] = {}
-    bar = tqdm(total=len(cities), desc="suite", unit="city", disable=not progress, dynamic_ncols=True)
+    budgets = [cfg.episode_steps(max(cities[i].cells.n for i in m)) for m in parts]  # each group's steps at most
+    # one bar over every group's step budget: its ETA is the worst case (every flight to its budget)
+    bar = tqdm(total=sum(budgets), desc="suite", unit="step", disable=not progress, dynamic_ncols=True)
     for g, members in enumerate(parts):
         t0 = time.perf_counter()
         group = [cities[i] for i in members]
@@ -245,8 +247,9 @@ def run_suite(checkpoint: str | Path, paths: Sequence[str | Path], out: str | Pa
             raise EvaluationError(f"the checkpoint expects {agent.obs_dim} observation floats, the env gives {env.obs_dim}")
         sampled = torch.from_numpy(np.arange(env.num_envs) % per != 0)  # each city's first env flies greedy
         torch.manual_seed(seed)
-        desc = f"group {g + 1}/{len(parts)}: {len(group)} cities x {per} flights"
-        got = fly(agent, env, sampled, progress, desc=desc)
+        bar.set_description(f"suite, group {g + 1}/{len(parts)} ({len(group)} cities x {per} flights)")
+        got = fly(agent, env, sampled, progress, bar=bar)
+        bar.update(env.max_steps - int(got.steps.max()))  # the steps its flights did not need
         fly_s = time.perf_counter() - t0
         for k, i in enumerate(members):
             envs = env.envs_of(k)
@@ -258,7 +261,6 @@ def run_suite(checkpoint: str | Path, paths: Sequence[str | Path], out: str | Pa
             row, detail = city_row(cities[i], files[i], got.final[envs], flights, cfg, fly_s / len(members), plans)
             detail["routes"] = str(routes.relative_to(out))
             results[i] = row, detail
-            bar.update()
             planned = "cached" if plans["cached"] else f"{row.plan_s:.0f} s planning"
             bar.write(f"{row.city}: greedy {row.greedy_coverage:.1%}, sampled {row.sampled_full}/{flights} full, "
                       f"sweep {row.sweep_path_m:,} m ({planned})")
