@@ -13,6 +13,7 @@ import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -24,6 +25,9 @@ from ..threads import ThreadTuner
 from .agent import Agent, autocast, free_moves_slot
 from .checkpoint import env_config_from_dict, layout_of, load_checkpoint
 from .curriculum import load_building_order
+
+if TYPE_CHECKING:
+    from tqdm import tqdm
 
 
 class EvaluationError(Exception):
@@ -94,7 +98,7 @@ BAR_EVERY = 64
 
 
 def fly(agent: Agent, env: InspectionEnv, stochastic: bool | torch.Tensor = False, progress: bool = False,
-        desc: str = "flight steps", bf16: bool = False, bar=None) -> Flights:
+        desc: str = "flight steps", bf16: bool = False, bar: tqdm | None = None) -> Flights:
     """Fly every env of `env` (one city or a pool) through its first episode with `agent`: one network call
     and one kernel launch per step for all envs, until the last first episode ends.
 
