@@ -837,8 +837,8 @@ class InspectionEnv:
         in view (in cell order, each with its reward term, `inspect`) and return `(reward sum, first new
         cell or -1)`; without, only find the first such cell (`(0, cell)`), inspecting nothing.
 
-        Work bound: with `one_building` only the current building's cells (contiguous) are looked at;
-        otherwise only buildings whose box of cell centres is within the camera's reach. Per cell the
+        Work bound: with `one_building` only the current building's cells (contiguous) are looked at, and
+        only buildings whose box of cell centres is within the camera's reach. Per cell the
         cheapest test first: already inspected, distance, frustum, incidence, then the occlusion march."""
         s = self.env_slot[e]
         p = ti.cast(at, ti.f32) + 0.5
@@ -852,11 +852,9 @@ class InspectionEnv:
             if ti.static(not inspect):
                 if first >= 0:
                     break
-            near = True
-            if ti.static(not self.cfg.one_building):
-                gap = ti.max(self.index.box_lo[bo + b] - p, 0.0) + ti.max(p - self.index.box_hi[bo + b], 0.0)
-                near = gap[0] * gap[0] + gap[1] * gap[1] + gap[2] * gap[2] <= ti.f32(self.cam.reach2)
-            if near:
+            # the building's box of cell centres within reach (exact: a farther cell fails the range test)
+            gap = ti.max(self.index.box_lo[bo + b] - p, 0.0) + ti.max(p - self.index.box_hi[bo + b], 0.0)
+            if gap[0] * gap[0] + gap[1] * gap[1] + gap[2] * gap[2] <= ti.f32(self.cam.reach2):
                 lo = self.index.first[bo + b]
                 for c in range(lo, lo + self.index.count[bo + b]):
                     new = not self.is_inspected(e, c)
