@@ -164,8 +164,8 @@ def main() -> None:
             for procs, flags, label, env_vars in runs:
                 sps, split = ppo_sps(b, procs, flags, env_vars)
                 shares = ", ".join(f"{k} {v:.0%}" for k, v in split.items() if k != "threads")
-                rows.append((label + (f", load {load}" if load else ""), sps,
-                             f"{sps / ceiling:.2f} x the fp32 ceiling; threads {split['threads']:.1f}; rank 0: {shares}"))
+                note = f"{sps / ceiling:.2f} x the fp32 ceiling; threads {split['threads']:.1f}; rank 0: {shares}"
+                rows.append((label + (f", load {load}" if load else ""), sps, note))
                 if procs == 1 and not env_vars and (not flags or flags[0] == "--threads"):
                     by_threads[int(flags[1]) if flags else 0] = sps
         if len(by_threads) > 1:  # the defaults (0) against the pinned counts under the same load
