@@ -2,11 +2,12 @@
 pool: each drone flies its own slot's city, `taichi_city.pool`'s layout), stepped by one Taichi kernel.
 
 Step order per env (one parallel loop over envs): action -> move or collide -> inspect with the forward
-ray -> rewards -> dones -> on done, record the final statistics and reset (auto-reset) -> observation.
+ray (or the camera: `EnvConfig.inspection`, `camera_scan`) -> rewards -> dones -> on done, record the final statistics and reset (auto-reset) -> observation.
 The observation returned for a finished env is the first one of its next episode (Gymnasium's
 same-step auto-reset). What the reset would erase is handed out beside it, as gymnax does: `final` holds
 the finished episode's statistics, `final_obs` the observation of the state the action reached, `pose`
-that state's pose (what a route records) and `cell` the facade cell the action inspected (-1 for none).
+that state's pose (what a route records) and `cell` the facade cell the action inspected (-1 for none;
+with the camera model, which inspects every new cell in view, the first of them).
 `final` and `final_obs` are written only for envs that finished on this step; their other rows keep
 whatever they held (read them through `terminated | truncated`).
 
@@ -84,7 +85,7 @@ class StepOutputs:
     pose: torch.Tensor
     """int32 `(N, 4)`: voxel i, j, k and yaw index the action reached, before any reset."""
     cell: torch.Tensor
-    """int32 `(N,)`: the facade cell the action inspected, -1 for none."""
+    """int32 `(N,)`: the facade cell the action inspected, -1 for none (camera: the first of the step's)."""
     final_obs: torch.Tensor
     """float32 `(N, obs_dim)`: the observation of the state the action reached; rows of finished envs only."""
 
