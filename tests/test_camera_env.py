@@ -159,3 +159,38 @@ def test_camera_config_round_trips_through_a_checkpoint_dict():
     assert env_config_from_dict(dataclasses.asdict(cfg)) == cfg
     with pytest.raises(ValueError, match="inspection must be one of"):
         EnvConfig(inspection="lidar")
+
+
+def test_camera_pool_swap_compiles_nothing_and_matches_per_city_references():
+    """Three cities in one camera env (any building: the building boxes are per-slot fields), a city
+    swapped into a slot: the reference per city agrees step by step and nothing is compiled again."""
+    from test_env_pool import PooledReference, compiled_kernels, pool_cities
+
+    from taichi_city.pool import CityArrays, PoolCapacity
+
+    cfg = EnvConfig(inspection="camera", one_building=False, max_steps=120,
+                    camera=CameraConfig(min_range_m=1.0, max_range_m=7.0, max_incidence_deg=60.0, required_gsd_mm=None))
+    cities = pool_cities(4)
+    spare = random_city(41, size=(20, 22, 9), n_buildings=3)
+    capacity = PoolCapacity.fitting([CityArrays.from_city(c) for c in cities + [spare]], slots=3)
+    env_slots = np.array([0, 1, 2, 2, 1, 0])
+    env = InspectionEnv(cities, 6, cfg, capacity=capacity, env_slots=env_slots)
+    ref = PooledReference(cities, env_slots, cfg)
+    rng = np.random.default_rng(1)
+    p = np.array([0.25, 0.1, 0.1, 0.1, 0.08, 0.07, 0.15, 0.15])
+    inspected = 0
+
+    def fly(steps):
+        nonlocal inspected
+        for t in range(steps):
+            actions = rng.choice(8, size=6, p=p).astype(np.int32)
+            want = ref.step(actions)
+            assert_step_matches(t, env.step(torch.from_numpy(actions)), want)
+            inspected += int((want["cell"] >= 0).sum())
+
+    fly(80)
+    before = compiled_kernels()
+    env.set_city(1, spare)
+    ref.replace(1, spare, cfg)
+    fly(120)
+    assert compiled_kernels() == before and inspected > 20
