@@ -100,3 +100,18 @@ def test_ppo_trains_a_few_iterations_under_the_camera(tmp_path):
     (ckpt,) = (tmp_path / "runs").glob("*/checkpoint.pt")
     stored = torch.load(ckpt, weights_only=False)["env_config"]
     assert stored["inspection"] == "camera" and stored["camera"]["min_range_m"] == 1.0
+
+
+@pytest.mark.slow
+def test_bench_env_prints_the_camera_rows():
+    import re
+
+    r = subprocess.run([sys.executable, "tools/bench_env.py", "--city", "cities/curriculum/01_1_building.json",
+                        "--envs", "4", "--seconds", "0.05", "--repeats", "1", "--profile-envs", "0", "--pool", "0",
+                        "--warmup-steps", "5", "--reference-envs", "2"], capture_output=True, text=True, cwd=ROOT,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    for kind in ("random", "route"):
+        row = re.search(rf"{kind} \|\s+4 \|\s+([\d,]+) \|\s+([\d,]+) \|\s+([\d.]+)x \|\s+[\d.]+ KB\s*$", r.stdout, re.M)
+        assert row and all(float(g.replace(",", "")) > 0 for g in row.groups()), r.stdout
+    assert "camera route: the camera sweep's" in r.stdout
