@@ -100,9 +100,10 @@ class Args:
     recipes: tuple[str, ...] = RECIPES
     """drawn cities: the taichi_city.citydist recipes drawn from"""
     curriculum_threshold: float = 0.9
-    """advance to the next stage (or difficulty level) when the success rate (each env's latest episode; an env
-    with none yet counts as a failure; drawn cities: the envs whose latest episode was at the current level)
-    reaches this"""
+    """advance to the next stage when the success rate (each env's latest episode; an env with none yet counts
+    as a failure) reaches this; drawn cities: the next difficulty level, the rate being the share of successes
+    among the drones whose latest episode was in a city of the current level (drones still flying their first
+    one there are not counted: the rate errs high, and levels move on early; README)"""
     curriculum_min_episodes: int = 256
     """a stage advances only after at least this many episodes finished in it (binds only with few envs:
     the threshold alone needs most envs to have finished one)"""

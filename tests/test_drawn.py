@@ -139,3 +139,17 @@ def test_drawn_options_are_checked_in_one_line(tmp_path):
     assert bad.returncode != 0 and "--pool-slots 99" in bad.stderr and "Traceback" not in bad.stderr
     bad = run(*TINY, "--recipes", "boxes", "castles", "--total-timesteps", "640", "--runs-dir", str(tmp_path))
     assert bad.returncode != 0 and "castles" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_a_resume_keeps_its_curriculum_kind_and_pool(tmp_path):
+    first = run(*TINY, "--total-timesteps", "128", "--runs-dir", str(tmp_path))
+    assert first.returncode == 0, first.stderr[-2000:]
+    (run_dir,) = tmp_path.iterdir()
+    ckpt = str(run_dir / "checkpoint.pt")
+    other = run(*TINY, "--total-timesteps", "640", "--runs-dir", str(tmp_path), "--resume", ckpt,
+                "--curriculum", "cities/curriculum_paper.json")
+    assert other.returncode != 0 and "drawn" in other.stderr and "Traceback" not in other.stderr
+    slots = run(*TINY, "--total-timesteps", "640", "--runs-dir", str(tmp_path), "--resume", ckpt, "--pool-slots", "8")
+    assert slots.returncode != 0 and "--pool-slots 4" in slots.stderr and "Traceback" not in slots.stderr
+    review = run(*TINY, "--difficulty-review", "1", "--total-timesteps", "640", "--runs-dir", str(tmp_path))
+    assert review.returncode != 0 and "--difficulty-review" in review.stderr

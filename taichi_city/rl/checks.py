@@ -331,6 +331,7 @@ def check_train_args(args: Any, root: str | Path = ".", world_size: int = 1) -> 
         if ckpt["global_step"] >= args.total_timesteps:
             raise ArgsError(f"--total-timesteps {args.total_timesteps}: nothing to train, the checkpoint {args.resume} "
                             f"is at step {ckpt['global_step']:,} already; give a larger --total-timesteps to go on")
+        check_same_mode(args, ckpt, drawn=not stages)
         if ckpt["stage"] >= n_stages:
             raise ArgsError(f"--resume {args.resume}: its stage {ckpt['stage']} is outside the curriculum's "
                             f"{n_stages} stages; resume with the curriculum it was trained on")
@@ -350,6 +351,25 @@ def check_train_args(args: Any, root: str | Path = ".", world_size: int = 1) -> 
     return stages
 
 
+def check_same_mode(args: Any, ckpt: dict, drawn: bool) -> None:
+    """A resumed run goes on with the kind of curriculum (drawn cities or a manifest) and, for drawn cities, the
+    pool it was saved with: otherwise its stage number would mean something else, or its pool be lost."""
+    from .curriculum import DRAWN
+
+    saved_args = ckpt.get("args") if isinstance(ckpt.get("args"), dict) else {}
+    saved_drawn = isinstance(ckpt.get("drawn"), dict) or (not saved_args.get("city") and saved_args.get("curriculum") == DRAWN)
+    if saved_drawn != drawn:
+        was = "cities drawn on the fly (--curriculum drawn)" if saved_drawn else (
+            f"--city {saved_args.get('city')}" if saved_args.get("city") else f"--curriculum {saved_args.get('curriculum')}")
+        raise ArgsError(f"--resume {args.resume}: it was trained on {was}; resume it the same way (its stage number "
+                        "means a stage of that curriculum)")
+    if drawn and isinstance(ckpt.get("drawn"), dict):
+        slots = len(ckpt["drawn"].get("slot_seed", []))
+        if slots != args.pool_slots:
+            raise ArgsError(f"--pool-slots {args.pool_slots}: the checkpoint {args.resume} flew a pool of {slots} cities; "
+                            f"resume with --pool-slots {slots}")
+
+
 def check_drawn_args(args: Any, world_size: int = 1) -> int:
     """The options of training on drawn cities (`--curriculum drawn`); returns the number of difficulty
     levels (the curriculum's stages)."""
@@ -366,8 +386,9 @@ def check_drawn_args(args: Any, world_size: int = 1) -> int:
         raise ArgsError(f"--difficulty-max {args.difficulty_max}: must be from 0 to 1")
     if not (_finite(args.difficulty_step) and 0 < args.difficulty_step <= 1):
         raise ArgsError(f"--difficulty-step {args.difficulty_step}: must be more than 0 and at most 1")
-    if not (_finite(args.difficulty_review) and 0 <= args.difficulty_review <= 1):
-        raise ArgsError(f"--difficulty-review {args.difficulty_review}: must be a share from 0 to 1")
+    if not (_finite(args.difficulty_review) and 0 <= args.difficulty_review < 1):
+        raise ArgsError(f"--difficulty-review {args.difficulty_review}: must be a share from 0 to below 1 (at 1 no city "
+                        "of the current level is ever drawn, so the level could never go up)")
     if not (_int(args.max_buildings) and 1 <= args.max_buildings <= 1000):
         raise ArgsError(f"--max-buildings {args.max_buildings}: must be from 1 to 1000")
     bad = sorted(set(args.recipes) - set(RECIPES))

@@ -13,7 +13,10 @@ Difficulty: `DifficultyCurriculum` walks levels `0, step, 2 step, ..., max`. A c
 current level with probability `1 - review` and at a level drawn uniformly below it otherwise (so easy
 cities keep being seen). The level goes up when the success rate of the drones' latest finished
 episodes *in cities of the current level* reaches `threshold`, counted over at least `min_episodes`
-such episodes.
+such episodes. Drones still flying their first episode at the level are not counted (unlike
+`curriculum.StageSuccess`, which counts them as failures): the quick successes finish first, so the
+rate errs high and a level moves on early. This is the rule the shipped generalist was trained with; the
+review share keeps the easier levels in the pool.
 
 Draws are reproducible: city k of a run is `settings.distribution(difficulty).draw(seed_base + k)`, with the
 training split (`citydist` keeps it disjoint from the held-out suite).
