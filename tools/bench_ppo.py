@@ -40,6 +40,12 @@ from taichi_city.env import InspectionEnv
 from taichi_city.rl.agent import Agent, UpdateConfig, autocast, make_optimizer
 
 SCRIPT = Path(__file__).resolve().parents[1] / "agents" / "ppo_taichi.py"
+ISSUE_SETTINGS = ["--obs-preset", "body", "--num-minibatches", "16"]
+"""The training settings when issue 15 set its targets (the body observation, 16 minibatches of 8,192 at 4,096
+x 32): the update ceiling rows use them, and so do the "before" row and the row the 1.3 x target is read from.
+Today's defaults (the nav observation with masking, 64 minibatches of 2,048) are the other PPO rows."""
+TRAIN_MINIBATCHES = 64
+"""`agents/ppo_taichi.py`'s default --num-minibatches (the batch of every process count must divide into it)."""
 LONG_SPIN = "200000"
 """GOMP_SPINCOUNT of the spin row (the defaults' is `taichi_city.threads.SPINCOUNT`): waking a sleeping
 thread costs microseconds at every parallel op, which spinning saves where no other process needs the core."""
@@ -90,9 +96,9 @@ def check(b: BenchArgs) -> None:
     if b.threads < 0:
         sys.exit(f"--threads {b.threads}: must be 0 (torch's default) or more")
     for p in b.processes:
-        if p < 1 or b.num_envs % p or (b.num_envs * b.num_steps) % (UpdateConfig.num_minibatches * p):
+        if p < 1 or b.num_envs % p or (b.num_envs * b.num_steps) % (TRAIN_MINIBATCHES * p):
             sys.exit(f"--processes {p}: must divide --num-envs {b.num_envs} and the batch's "
-                     f"{UpdateConfig.num_minibatches} minibatches")
+                     f"{TRAIN_MINIBATCHES} minibatches")
 
 
 def main() -> None:
@@ -107,7 +113,7 @@ def main() -> None:
     if b.threads:
         torch.set_num_threads(b.threads)
     init_taichi(b.device)
-    env = InspectionEnv(city, b.num_envs, cfg=EnvConfig(obs_preset="body"), device=b.device)
+    env = InspectionEnv(city, b.num_envs, cfg=EnvConfig(obs_preset="body"), device=b.device)  # ISSUE_SETTINGS' obs
     agent = Agent(env.obs_dim, len(ACTIONS), b.hidden, b.layers).to(b.device)
     n_steps = b.num_envs * b.num_steps
     rows = []
@@ -149,8 +155,9 @@ def main() -> None:
                 rows.append((label, float("nan"), f"not run: {type(e).__name__}: {str(e).splitlines()[0][:80]}"))
 
     # full PPO, as a user runs it: before (float32, for-loop Adam, every core), today's defaults, pinned counts
-    before = ["--precision", "fp32", "--adam", "for-loop", "--threads", str(threads)]
-    runs = [(1, before, f"PPO before ({threads} thr, fp32)", {}), (1, [], "PPO defaults", {})]
+    before = [*ISSUE_SETTINGS, "--precision", "fp32", "--adam", "for-loop", "--threads", str(threads)]
+    runs = [(1, before, f"PPO before ({threads} thr, fp32)", {}),
+            (1, ISSUE_SETTINGS, "PPO defaults, issue's settings", {}), (1, [], "PPO defaults", {})]
     pinned = ([1] if b.compare_one_thread else []) + ([threads] if threads > 1 else []) if b.device == "cpu" else []
     runs += [(1, ["--threads", str(n)], f"PPO defaults, {n} thr", {}) for n in pinned]
     if b.spin_row and b.device == "cpu":
@@ -166,6 +173,10 @@ def main() -> None:
                 shares = ", ".join(f"{k} {v:.0%}" for k, v in split.items() if k != "threads")
                 note = f"{sps / ceiling:.2f} x the fp32 ceiling; threads {split['threads']:.1f}; rank 0: {shares}"
                 rows.append((label + (f", load {load}" if load else ""), sps, note))
+                if flags is ISSUE_SETTINGS and load == 0:
+                    checks.append(f"quiet, end to end at the issue's settings: {sps:,.0f} SPS = {sps / ceiling:.2f} x this "
+                                  f"run's float32 update ceiling ({ceiling:,.0f}); the target is 1.3 x the ceiling when "
+                                  f"the issue was filed (1.3 x 48,693 = 63,300)")
                 if procs == 1 and not env_vars and (not flags or flags[0] == "--threads"):
                     by_threads[int(flags[1]) if flags else 0] = sps
         if len(by_threads) > 1:  # the defaults (0) against the pinned counts under the same load
@@ -176,7 +187,9 @@ def main() -> None:
 
     cfg = UpdateConfig()
     print(f"\n{b.num_envs} envs x {b.num_steps} steps on {b.device}, network {b.layers}x{b.hidden}, "
-          f"{cfg.update_epochs} epochs x {cfg.num_minibatches} minibatches, torch threads {threads}")
+          f"{cfg.update_epochs} epochs, torch threads {threads}; the update rows, 'PPO before' and 'issue's settings': "
+          f"body observation, {cfg.num_minibatches} minibatches; the other PPO rows: the defaults (nav + mask, "
+          f"{TRAIN_MINIBATCHES} minibatches)")
     print(f"{'what':<32}{'SPS':>12}  notes")
     for name, sps, note in rows:
         print(f"{name:<32}{sps:>12,.0f}  {note}")
