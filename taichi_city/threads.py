@@ -64,6 +64,16 @@ def pin_threads(n: int) -> None:
     torch.set_num_threads(n)
 
 
+def env_threads() -> int:
+    """The thread count `OMP_NUM_THREADS` asks for (0 when unset or not a positive whole number). Set by the
+    user, or by torchrun (1 per process unless the user set it), it pins the count like `--threads`."""
+    try:
+        n = int(os.environ.get("OMP_NUM_THREADS", "0"))
+    except ValueError:
+        return 0
+    return max(n, 0)
+
+
 @dataclass(frozen=True)
 class CpuReading:
     """The kernel's CPU counters at one moment."""
@@ -134,7 +144,7 @@ class ThreadTuner:
         ids = _core_ids()
         self.machine = len(ids)
         self.limit = max(1, min(cores or self.machine, self.machine))
-        self.fixed = fixed if fixed > 0 else _pinned
+        self.fixed = fixed if fixed > 0 else (_pinned or env_threads())
         self.interval_s, self._clock = interval_s, clock
         self._read = read or (lambda: read_cpu(ids))
         self._hz = float(os.sysconf("SC_CLK_TCK")) if hasattr(os, "sysconf") else 100.0

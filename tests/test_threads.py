@@ -152,3 +152,22 @@ def test_evaluation_flights_choose_threads_the_same_way(monkeypatch):
     env = InspectionEnv(random_city(3, n_buildings=2), 2, cfg=cfg)
     evaluation.fly(Agent(obs_dim(cfg), len(ACTIONS), 8, 1).eval(), env)
     assert len(made) == 1 and made[0].current == 1 and torch.get_num_threads() == 1
+
+
+def test_omp_num_threads_pins_the_count(monkeypatch):
+    import torch
+
+    from taichi_city.threads import ThreadTuner, env_threads
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert env_threads() == 1
+    before = torch.get_num_threads()
+    try:
+        tuner = ThreadTuner(0, cores=2, read=lambda: None, sleep=lambda s: None)
+        assert tuner.fixed == 1 and tuner.update() == 1 and torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    monkeypatch.setenv("OMP_NUM_THREADS", "many")
+    assert env_threads() == 0
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    assert env_threads() == 0
