@@ -330,7 +330,7 @@ def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
             for t in range(T)]
     env.reset(obs_buf[0], seed=args.seed + world.rank)  # drawn cities: first episodes of spread lengths
     if resume and drawn and isinstance(resume.get("drawn"), dict):  # the same cities again; new episodes
-        env.restore(resume["drawn"], obs_buf[0])
+        env.restore(resume["drawn"], obs_buf[0], seed=args.seed + world.rank + iteration)
     elif resume and world.size == 1 and not drawn:  # the drones, generators and success record as they were (one process only)
         restore_resume_state(resume, env, obs_buf[0], curriculum.success)
 

@@ -153,3 +153,21 @@ def test_a_resume_keeps_its_curriculum_kind_and_pool(tmp_path):
     assert slots.returncode != 0 and "--pool-slots 4" in slots.stderr and "Traceback" not in slots.stderr
     review = run(*TINY, "--difficulty-review", "1", "--total-timesteps", "640", "--runs-dir", str(tmp_path))
     assert review.returncode != 0 and "--difficulty-review" in review.stderr
+
+
+def test_restore_puts_back_the_pool_and_the_draws_to_come():
+    a = make(level=1)
+    obs = torch.zeros(8, a.obs_dim)
+    a.reset(obs)
+    a.finished[:] = True
+    a.refresh(1, obs)
+    saved = a.state()
+    b = make(level=1, seed_base=1000)
+    b.restore(saved, obs)
+    assert b.slot_seed.tolist() == a.slot_seed.tolist() and b.next_seed == a.next_seed
+    assert np.array_equal(b.env.pool.clearance, a.env.pool.clearance)
+    a.finished[:] = True
+    b.finished[:] = True
+    a.refresh(2, obs)
+    b.refresh(2, obs)
+    assert b.slot_seed.tolist() == a.slot_seed.tolist() and b.slot_level.tolist() == a.slot_level.tolist()

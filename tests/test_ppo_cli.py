@@ -141,7 +141,7 @@ def test_init_from_at_a_later_stage_then_advance_at_a_threshold(tmp_path):
     steps = 64
     r = run(str(SCRIPT), "--curriculum", str(manifest), "--start-stage", "1", "--init-from", str(TRAINED),
             "--num-envs", str(N), "--num-steps", str(steps), "--num-minibatches", "2", "--no-progress", "--seed", "0",
-            "--threads", "1",
+            "--threads", "1", "--obs-preset", "body",
             "--curriculum-threshold", "0.5", "--curriculum-min-episodes", "4", "--learning-rate", "1e-9",
             "--total-timesteps", str(5 * N * steps), "--checkpoint-every", "100", "--runs-dir", str(runs))
     assert r.returncode == 0, r.stdout + r.stderr

@@ -194,10 +194,13 @@ class DrawnCities:
     def state(self) -> dict:
         """What a resume needs to draw the same pool again."""
         return {"slot_seed": self.slot_seed.tolist(), "slot_level": self.slot_level.tolist(),
-                "next_seed": int(self.next_seed), "level": int(self.curriculum.level), "replaced": int(self.replaced)}
+                "slot_age": self.slot_age.tolist(), "next_seed": int(self.next_seed),
+                "level": int(self.curriculum.level), "replaced": int(self.replaced),
+                "rng": self.rng.bit_generator.state}
 
-    def restore(self, state: dict, obs: torch.Tensor) -> None:
-        """Put back the pool of `state()` (same cities in the same slots); drones start new episodes."""
+    def restore(self, state: dict, obs: torch.Tensor, seed: int = 0) -> None:
+        """Put back the pool of `state()` (same cities in the same slots, the same draws to come); drones start
+        new episodes, with spread first budgets drawn from `seed`."""
         from ..pool import CityArrays
 
         seeds, levels = state["slot_seed"], state["slot_level"]
@@ -208,7 +211,11 @@ class DrawnCities:
             self.env.set_city(slot, CityArrays.from_city(city), obs)
             self.slot_seed[slot], self.slot_level[slot] = seed, level
         self.next_seed, self.replaced = int(state["next_seed"]), int(state.get("replaced", 0))
-        self.reset(obs)
+        if "slot_age" in state:
+            self.slot_age[:] = state["slot_age"]
+        if isinstance(state.get("rng"), dict):
+            self.rng.bit_generator.state = state["rng"]
+        self.reset(obs, seed)
 
 
 def describe(levels: Sequence[float]) -> str:
