@@ -30,7 +30,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "agents" / "ppo_taichi.py"
 CITY = "cities/curriculum/01_1_building.json"
-BODY_CKPT = ROOT / "checkpoints" / "ppo_body_one_building.pt"  # body preset, the training default
+BODY_CKPT = ROOT / "checkpoints" / "ppo_body_one_building.pt"  # body preset (the training runs below name it)
 PAPER_CKPT = ROOT / "checkpoints" / "ppo_one_building.pt"  # paper preset
 EXTRA_AS = 3 * 2**30  # address space a case may add to what the imports took (bytes)
 CASE_TIMEOUT_S = 60.0
@@ -188,7 +188,7 @@ def files(tmp_path_factory) -> dict[str, Path]:
 
 def base(tmp: Path) -> list[str]:
     return ["--city", CITY, "--num-envs", "8", "--num-steps", "4", "--num-minibatches", "2", "--hidden", "32",
-            "--no-progress", "--runs-dir", str(tmp / "runs"), "--seed", "0"]
+            "--no-progress", "--runs-dir", str(tmp / "runs"), "--seed", "0", "--obs-preset", "body"]
 
 
 def assert_refused(r: dict, *names: str) -> str:
@@ -342,12 +342,12 @@ def test_bad_eval_argument(zygote, tmp_path, extra, names):
 
 
 def test_eval_refuses_the_default_preset_against_a_paper_checkpoint(zygote, tmp_path):
-    """`--obs-preset body` is the default: given explicitly, it still conflicts with a paper checkpoint."""
+    """`--obs-preset body` given explicitly conflicts with a paper checkpoint."""
     assert_refused(zygote.run(*eval_args(tmp_path, PAPER_CKPT), "--obs-preset", "body"), "--obs-preset body")
 
 
 def test_eval_flies_the_checkpoints_preset_when_none_is_given(zygote, tmp_path):
-    """A paper-preset checkpoint flies with no --obs-preset although the training default is body."""
+    """A paper-preset checkpoint flies with no --obs-preset although the training default is nav."""
     r = zygote.run(*eval_args(tmp_path, PAPER_CKPT))
     assert r["rc"] == 0, r["stderr"][-2000:]
     summary = json.loads((tmp_path / "eval" / "summary.json").read_text())

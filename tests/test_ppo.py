@@ -35,7 +35,8 @@ TINY_CITY = {
 }
 N = 4
 SMALL = ["--num-envs", str(N), "--num-steps", "16", "--num-minibatches", "2", "--hidden", "32",
-         "--no-progress", "--checkpoint-every", "1", "--seed", "0"]  # seed 0 like conftest: one Taichi cache entry
+         "--no-progress", "--checkpoint-every", "1", "--seed", "0",  # seed 0 like conftest: one Taichi cache entry
+         "--obs-preset", "body"]  # unmasked: a fresh policy flies out of the field, so episodes end within 3 iterations
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
