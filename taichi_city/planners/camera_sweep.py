@@ -28,9 +28,8 @@ from ..city import EMPTY, City
 from ..config import CameraConfig, EnvConfig
 from ..facades import DIRECTIONS
 from ..reference import march
-from ..routes import path_length_m, turn_count
 from .order import path_cost, solve_order
-from .plan import PlanInput
+from .plan import PlanInput, RouteFigures
 from .sweep import RouteBuilder, _walk_plane
 
 F32 = np.float32
@@ -120,7 +119,7 @@ class CameraRouteBuilder(RouteBuilder):
 
 
 @dataclass
-class CameraPlan:
+class CameraPlan(RouteFigures):
     """A camera sweep and what its own (numpy) tracking of the camera rule says about it."""
 
     poses: np.ndarray
@@ -146,17 +145,6 @@ class CameraPlan:
         """Share of the cells the planner's own tracking saw (every cell but the unreachable ones)."""
         return 1.0 - len(self.unreachable) / self.n_cells if self.n_cells else 1.0
 
-    @property
-    def path_length_m(self) -> int:
-        return int(path_length_m(self.poses))
-
-    @property
-    def turns(self) -> int:
-        return turn_count(self.poses)
-
-    @property
-    def steps(self) -> int:
-        return len(self.poses) - 1
 
 
 def loop_altitudes(z_lo: float, z_hi: float, geo: SweepGeometry, top: int) -> list[int]:

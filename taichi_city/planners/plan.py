@@ -83,8 +83,26 @@ class PlanInput:
         return self.city.start_pose
 
 
+class RouteFigures:
+    """Path, turns and steps of a plan's `poses` (one computation for every planner's result)."""
+
+    poses: np.ndarray
+
+    @property
+    def path_length_m(self) -> int:
+        return int(path_length_m(self.poses))
+
+    @property
+    def turns(self) -> int:
+        return turn_count(self.poses)
+
+    @property
+    def steps(self) -> int:
+        return len(self.poses) - 1
+
+
 @dataclass
-class Plan:
+class Plan(RouteFigures):
     """A planned route and what the numpy replay of the env's rule says about it."""
 
     poses: np.ndarray
@@ -101,17 +119,6 @@ class Plan:
     def coverage(self) -> float:
         return float((self.inspected_step >= 0).mean()) if len(self.inspected_step) else 1.0
 
-    @property
-    def path_length_m(self) -> int:
-        return int(path_length_m(self.poses))
-
-    @property
-    def turns(self) -> int:
-        return turn_count(self.poses)
-
-    @property
-    def steps(self) -> int:
-        return len(self.poses) - 1
 
 
 def plan_route(city: City, order: str = "2opt", seed: int = 0, time_limit_s: float | None = None,
