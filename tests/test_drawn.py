@@ -132,6 +132,13 @@ def test_main_job_trains_on_drawn_cities_and_resumes(tmp_path):
     assert again.returncode == 0, again.stderr[-2000:]
     after = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     assert after["global_step"] == 1280 and after["drawn"]["next_seed"] >= drawn["next_seed"]
+    # a resume keeps its kind of curriculum and its pool (refused in one line before any work)
+    ckpt_path = str(run_dir / "checkpoint.pt")
+    other = run(*TINY, "--total-timesteps", "2560", "--runs-dir", str(tmp_path), "--resume", ckpt_path,
+                "--curriculum", "cities/curriculum_paper.json")
+    assert other.returncode != 0 and "drawn" in other.stderr and "Traceback" not in other.stderr
+    slots = run(*TINY, "--total-timesteps", "2560", "--runs-dir", str(tmp_path), "--resume", ckpt_path, "--pool-slots", "8")
+    assert slots.returncode != 0 and "--pool-slots 4" in slots.stderr and "Traceback" not in slots.stderr
 
 
 def test_drawn_options_are_checked_in_one_line(tmp_path):
@@ -139,20 +146,8 @@ def test_drawn_options_are_checked_in_one_line(tmp_path):
     assert bad.returncode != 0 and "--pool-slots 99" in bad.stderr and "Traceback" not in bad.stderr
     bad = run(*TINY, "--recipes", "boxes", "castles", "--total-timesteps", "640", "--runs-dir", str(tmp_path))
     assert bad.returncode != 0 and "castles" in bad.stderr and "Traceback" not in bad.stderr
-
-
-def test_a_resume_keeps_its_curriculum_kind_and_pool(tmp_path):
-    first = run(*TINY, "--total-timesteps", "128", "--runs-dir", str(tmp_path))
-    assert first.returncode == 0, first.stderr[-2000:]
-    (run_dir,) = tmp_path.iterdir()
-    ckpt = str(run_dir / "checkpoint.pt")
-    other = run(*TINY, "--total-timesteps", "640", "--runs-dir", str(tmp_path), "--resume", ckpt,
-                "--curriculum", "cities/curriculum_paper.json")
-    assert other.returncode != 0 and "drawn" in other.stderr and "Traceback" not in other.stderr
-    slots = run(*TINY, "--total-timesteps", "640", "--runs-dir", str(tmp_path), "--resume", ckpt, "--pool-slots", "8")
-    assert slots.returncode != 0 and "--pool-slots 4" in slots.stderr and "Traceback" not in slots.stderr
-    review = run(*TINY, "--difficulty-review", "1", "--total-timesteps", "640", "--runs-dir", str(tmp_path))
-    assert review.returncode != 0 and "--difficulty-review" in review.stderr
+    bad = run(*TINY, "--difficulty-review", "1", "--total-timesteps", "640", "--runs-dir", str(tmp_path))
+    assert bad.returncode != 0 and "--difficulty-review" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_restore_puts_back_the_pool_and_the_draws_to_come():
