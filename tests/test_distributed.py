@@ -128,6 +128,7 @@ def torchrun(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
 
 
+@pytest.mark.slow  # tens of seconds on 2 cores: left out of the default run
 def test_torchrun_trains_and_resumes(tmp_path):
     city = tmp_path / "tiny.json"
     city.write_text(json.dumps(TINY_CITY))

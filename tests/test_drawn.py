@@ -89,6 +89,7 @@ def test_difficulty_curriculum_counts_only_the_current_level():
     assert rate == 0.0 and not go
 
 
+@pytest.mark.slow  # tens of seconds on 2 cores: left out of the default run
 def test_masked_policy_never_moves_into_a_building():
     d = make(num_envs=16, level=2)
     agent = Agent(obs_dim(CFG), len(ACTIONS), 16, 1, mask_moves=free_moves_slot(CFG))

@@ -70,6 +70,7 @@ def check_resumes(ckpt: Path, tmp_path: Path) -> None:
 
 
 @pytest.mark.skipif(not tmpfs_possible(), reason="cannot mount a tmpfs in a user namespace here")
+@pytest.mark.slow  # tens of seconds on 2 cores: left out of the default run
 def test_full_disk_training_goes_on_and_the_last_good_checkpoint_resumes(tmp_path):
     out, runs = tmp_path / "out", tmp_path / "mnt"
     (out / "runs").mkdir(parents=True)

@@ -336,6 +336,7 @@ def test_evaluate_cli_classical_rows(tmp_path):
     assert (out / "figure12.png").stat().st_size > 0
 
 
+@pytest.mark.slow  # tens of seconds on 2 cores: left out of the default run
 def test_evaluate_cli_rl_rows(tmp_path, tiny_city_file):
     """The RL columns with the bundled one-building checkpoint on a one-building city (about 30 s), and the
     `--report` page of every route flown."""

@@ -331,6 +331,7 @@ def test_manifest_of_bad_bytes_is_one_line(tmp_path):
         load_manifest(manifest)
 
 
+@pytest.mark.slow  # tens of seconds on 2 cores: left out of the default run
 def test_city_mix_steps_each_city_in_its_slice(city_file, tmp_path):
     """Two cities in one rollout: each slice of the env axis sees exactly what its own env would."""
     other = tmp_path / "other.json"
