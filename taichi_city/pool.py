@@ -159,6 +159,13 @@ class PoolCapacity:
         more = {k: int(math.ceil(max(n[k] for n in needs) * headroom)) for k in ("face_slots", "cells", "buildings")}
         return cls(slots=slots, voxels=sx * sy * sz, columns=sx * sy, **more)
 
+    def check_fits(self, arrays: CityArrays) -> None:
+        """`PoolError` naming the first capacity `arrays` exceeds."""
+        for k, v in arrays.need().items():
+            if v > getattr(self, k):
+                raise PoolError(f"city {arrays.name or '?'} needs {v:,} {k.replace('_', ' ')}, more than the pool's "
+                                f"{getattr(self, k):,} per slot")
+
     def bytes_per_slot(self) -> int:
         return self.voxels + 16 * self.columns + 4 * self.face_slots + 24 * self.cells + 8 * self.buildings
 
@@ -226,11 +233,7 @@ class CityPool:
 
     def check_fits(self, arrays: CityArrays) -> None:
         """`PoolError` naming the first capacity `arrays` exceeds."""
-        cap = self.capacity
-        for k, v in arrays.need().items():
-            if v > getattr(cap, k):
-                raise PoolError(f"city {arrays.name or '?'} needs {v:,} {k.replace('_', ' ')}, more than the pool's "
-                                f"{getattr(cap, k):,} per slot")
+        self.capacity.check_fits(arrays)
 
     def put(self, slot: int, city: City | CityArrays) -> CityArrays:
         """Copy a city into `slot` (replacing what it held) and return its arrays."""

@@ -144,13 +144,11 @@ class DrawnCities:
             seed = self.seed_base + self.next_seed
             self.next_seed += 1
             city = self.settings.distribution(cur.levels[level]).draw(seed)
-            try:
-                from ..pool import CityArrays
+            from ..pool import CityArrays
 
-                arrays = CityArrays.from_city(city)
-                for k, v in arrays.need().items():
-                    if v > getattr(capacity, k):
-                        raise PoolError(k)
+            arrays = CityArrays.from_city(city)
+            try:
+                capacity.check_fits(arrays)
             except PoolError:
                 continue
             self.slot_level[slot], self.slot_seed[slot], self.slot_age[slot] = level, seed, 0
