@@ -231,7 +231,8 @@ def test_bench_env_tiny():
 @pytest.mark.slow  # about 35 s even at this size: it starts PPO in a subprocess twice and times the update alone
 def test_bench_ppo_tiny():
     r = run(str(ROOT / "tools" / "bench_ppo.py"), "--city", CITY, "--num-envs", str(N), "--num-steps", str(T),
-            "--iterations", "1", "--hidden", "32", "--threads", "1", "--no-compare-one-thread", "--no-variants")
+            "--iterations", "1", "--repeats", "2", "--hidden", "32", "--threads", "1", "--no-compare-one-thread",
+            "--no-variants")
     assert r.returncode == 0, r.stdout + r.stderr
     rows = [re.split(r"\s{2,}", line.strip()) for line in r.stdout.splitlines()]  # what, SPS, notes
     sps = {cols[0]: float(cols[1].replace(",", "")) for cols in rows

@@ -63,6 +63,9 @@ class BenchArgs:
     """rollout length"""
     iterations: int = 8
     """timed PPO iterations (after one warm-up)"""
+    repeats: int = 1
+    """runs of each PPO row per load, interleaved (row 1, row 2, ..., row 1 again): the table gives the median,
+    so a burst of another process's work or a slow start weighs on one run, not on one row"""
     threads: int = 0
     """torch CPU threads of the in-process rows (0: torch's default, one per core)"""
     background_load: int = 0
@@ -90,7 +93,7 @@ def sync(device: str) -> None:
 
 
 def check(b: BenchArgs) -> None:
-    for name in ("num_envs", "num_steps", "iterations", "hidden"):
+    for name in ("num_envs", "num_steps", "iterations", "repeats", "hidden"):
         if getattr(b, name) < 1:
             sys.exit(f"--{name.replace('_', '-')} {getattr(b, name)}: must be at least 1")
     if b.threads < 0:
@@ -168,10 +171,14 @@ def main() -> None:
     for load in loads:
         with busy_processes(load):
             by_threads = {}
-            for procs, flags, label, env_vars in runs:
-                sps, split = ppo_sps(b, procs, flags, env_vars)
+            measured = [[ppo_sps(b, procs, flags, env_vars) for procs, flags, _, env_vars in runs]
+                        for _ in range(b.repeats)]  # interleaved: every row once, then again
+            for r, (procs, flags, label, env_vars) in enumerate(runs):
+                sps, split = median_run([rep[r] for rep in measured])
                 shares = ", ".join(f"{k} {v:.0%}" for k, v in split.items() if k != "threads")
-                note = f"{sps / ceiling:.2f} x the fp32 ceiling; threads {split['threads']:.1f}; rank 0: {shares}"
+                spread = (f"; {b.repeats} runs {min(m[r][0] for m in measured):,.0f}-{max(m[r][0] for m in measured):,.0f}"
+                          if b.repeats > 1 else "")
+                note = f"{sps / ceiling:.2f} x the fp32 ceiling; threads {split['threads']:.1f}; rank 0: {shares}{spread}"
                 rows.append((label + (f", load {load}" if load else ""), sps, note))
                 if flags is ISSUE_SETTINGS and load == 0:
                     checks.append(f"quiet, end to end at the issue's settings: {sps:,.0f} SPS = {sps / ceiling:.2f} x this "
@@ -207,6 +214,11 @@ VARIANTS = (
     ("update: torch.compile bf16 fused", dict(compiled=True, bf16=True, adam="fused")),
 )
 """Rows of the update's network work: (label, keyword arguments of `network_ceiling`)."""
+
+
+def median_run(runs: list[tuple[float, dict[str, float]]]) -> tuple[float, dict[str, float]]:
+    """The run with the median SPS of one row's repeats (the lower middle one for an even count)."""
+    return sorted(runs, key=lambda r: r[0])[(len(runs) - 1) // 2]
 
 
 @contextlib.contextmanager
