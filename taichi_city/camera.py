@@ -23,6 +23,19 @@ F32 = np.float32
 OCCLUSION_TOL_M = 1e-3
 """A cell is occluded when the march to its centre enters a building voxel more than this much before the
 centre's distance (its own wall is entered at that distance, up to rounding)."""
+WALL_OCCLUSION_TOL_M = 1.0
+"""The same for a cell whose centre is not on a voxel face plane (a wall cell of `facades`, on a turned or
+off-grid footprint edge): the voxels standing for that wall reach up to sqrt(2)/2 m in front of it (a
+voxel is the building's when its centre is inside), which a march within 45 degrees of the normal
+crosses in at most 1 m."""
+
+
+def occlusion_tol_m(centre: np.ndarray, normal: np.ndarray) -> float:
+    """`OCCLUSION_TOL_M` for a cell (float32 centre and normal) on a voxel face plane (axis-aligned normal,
+    whole coordinate across it), else `WALL_OCCLUSION_TOL_M`; the env's kernel tests the same."""
+    c, n = np.asarray(centre, F32), np.asarray(normal, F32)
+    on_plane = (n[1] == 0 and np.floor(c[0]) == c[0]) or (n[0] == 0 and np.floor(c[1]) == c[1])
+    return OCCLUSION_TOL_M if on_plane else WALL_OCCLUSION_TOL_M
 
 
 def camera_constants(cam: CameraConfig) -> dict[str, float]:

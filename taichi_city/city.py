@@ -260,10 +260,11 @@ class City:
 
     @cached_property
     def cells(self) -> FacadeCells:
-        """The facade cells of `grid`, built on first use and shared (read-only arrays)."""
+        """The facade cells of `grid` (wall cells along the footprints' turned edges), built on first use and
+        shared (read-only arrays)."""
         from .facades import build_facade_cells  # facades imports this module: import on use
 
-        cells = build_facade_cells(self.grid, self.cell)
+        cells = build_facade_cells(self.grid, self.cell, self.buildings)
         for f in fields(cells):
             getattr(cells, f.name).flags.writeable = False
         return cells

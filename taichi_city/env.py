@@ -50,7 +50,7 @@ from .config import (  # the action table lives in config; re-exported here for 
 )
 from .facades import DIRECTIONS
 from .pool import CityArrays, CityPool, PoolCapacity, start_choice
-from .camera import OCCLUSION_TOL_M, camera_basis, camera_constants
+from .camera import OCCLUSION_TOL_M, WALL_OCCLUSION_TOL_M, camera_basis, camera_constants
 from .rays import MISS, VoxelGrid
 
 __all__ = ["ACTIONS", "MOVE_BODY", "PROFILE_PARTS", "STAY", "TURN", "FacadeIndex", "InspectionEnv", "StepOutputs"]
@@ -141,7 +141,7 @@ class FacadeIndex:
         """Copy `slot` of the host pool into the fields (its whole regions, so what a larger city left is
         overwritten), with its episode budget; the building order is cleared."""
         cap = self.capacity
-        parts = (("cells", ("cell_centre", "cell_building", "cell_row", "cell_direction")),
+        parts = (("cells", ("cell_centre", "cell_building", "cell_row", "cell_direction", "cell_normal")),
                  ("buildings", ("building_first", "building_count")), ("columns4", ("column_base",)),
                  ("face_slots", ("slot_cell",)))
         per = {"cells": cap.cells, "buildings": cap.buildings, "columns4": 4 * cap.columns, "face_slots": cap.face_slots}
@@ -152,8 +152,7 @@ class FacadeIndex:
             lo = int(off[what][slot])
             for name in names:
                 regions[name] = np.ascontiguousarray(getattr(pool, name)[lo:lo + per[what]])
-        normal = np.zeros((cap.cells, 3), np.float32)  # from the yaw index: the cells' walls are axis-aligned
-        normal[:, :2] = DIRECTIONS[np.clip(regions["cell_direction"], 0, 3)]
+        normal = regions["cell_normal"]  # a wall cell's true normal (camera incidence)
         lo, hi = cell_bounds(regions["cell_centre"], regions["building_first"], regions["building_count"])
         meta = np.array([*pool.size[slot], *pool.start[slot], pool.n_cells[slot], pool.n_buildings[slot], max_steps,
                          pool.start_building[slot], pool.start_target[slot], pool.cell_offset[slot],
@@ -870,7 +869,7 @@ class InspectionEnv:
                                 n = self.index.normal[c0 + c]
                                 d = ti.sqrt(d2)
                                 facing = -(q[0] * n[0] + q[1] * n[1] + q[2] * n[2])
-                                if facing >= ti.f32(self.cam.cos_incidence) * d and self.unoccluded(s, at, q, d):
+                                if facing >= ti.f32(self.cam.cos_incidence) * d and self.unoccluded(s, at, q, d, self.index.centre[c0 + c], n):
                                     if ti.static(inspect):
                                         if new:
                                             reward += self.inspect(e, c)
@@ -890,16 +889,19 @@ class InspectionEnv:
         return reward, first
 
     @ti.func
-    def unoccluded(self, s, at, q, d) -> ti.i32:
+    def unoccluded(self, s, at, q, d, centre, n) -> ti.i32:
         """Whether the march from the centre of voxel `at` along `q` (length `d` m) enters no building voxel
-        before `d` (the `rays` DDA; `camera.OCCLUSION_TOL_M`)."""
+        before `d` (the `rays` DDA; the tolerance of `camera.occlusion_tol_m` for the cell's centre and normal)."""
         u = q / d
         inv = ti.math.vec3(0.0)
         for a in ti.static(range(3)):
             if u[a] != 0:
                 inv[a] = 1.0 / u[a]
         t, _v = self.voxels.march_in(s, at, u, inv, d + ti.f32(0.5))
-        return t >= d - ti.f32(OCCLUSION_TOL_M)
+        tol = ti.f32(WALL_OCCLUSION_TOL_M)
+        if (n[1] == 0 and ti.floor(centre[0]) == centre[0]) or (n[0] == 0 and ti.floor(centre[1]) == centre[1]):
+            tol = ti.f32(OCCLUSION_TOL_M)
+        return t >= d - tol
 
     @ti.func
     def inspect(self, e, cell) -> ti.f32:

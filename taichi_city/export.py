@@ -351,7 +351,7 @@ def export_coverage(
     if width < 16 or height < 16:
         raise ExportError(f"image size must be at least 16 x 16 pixels, got {width} x {height}")
     grid = city.voxelize() if grid is None else grid
-    cells = build_facade_cells(grid, city.cell) if cells is None else cells
+    cells = build_facade_cells(grid, city.cell, city.buildings) if cells is None else cells
     inspected = np.asarray(inspected)
     if inspected.shape != (cells.n,):
         raise ExportError(f"{inspected.shape[0] if inspected.ndim else 0} inspected flags given, but city "

@@ -13,7 +13,7 @@ Per slot, what the env reads (flat, C order):
   `column_offset + (i * sy + j) * 4 + d`, an index into the slot's part of `slot_cell` or -1.
 - `slot_cell` (i32): the cell of each face slot (`face_offset + base + k`), a city cell index or -1.
 - per cell (`cell_offset + c`): `cell_centre` (f32 x 3, metres), `cell_building`, `cell_row`,
-  `cell_direction` (the outward normal as a yaw index).
+  `cell_direction` (the outward normal as a yaw index), `cell_normal` (f32 x 3, the outward unit normal).
 - per building (`building_offset + b`): `building_first`, `building_count` (its cells, city indices).
 - per slot: `size` (sx, sy, sz), `start` (i, j, k, yaw index), `n_cells`, `n_buildings`, and the start's
   building and target cell when no building order is given (`start_choice`).
@@ -52,6 +52,7 @@ class CityArrays:
     cell_building: np.ndarray
     cell_row: np.ndarray
     cell_direction: np.ndarray
+    cell_normal: np.ndarray
     building_first: np.ndarray
     building_count: np.ndarray
     start_building: int
@@ -83,6 +84,7 @@ class CityArrays:
             cell_building=np.asarray(cells.building, dtype=np.int32),
             cell_row=np.asarray(cells.row, dtype=np.int32),
             cell_direction=np.asarray(cells.direction, dtype=np.int32),
+            cell_normal=np.asarray(cells.normal, dtype=np.float32),
             building_first=np.asarray(cells.first, dtype=np.int32),
             building_count=np.asarray(cells.count, dtype=np.int32),
             start_building=building,
@@ -121,7 +123,7 @@ def start_choice(centre: np.ndarray, building: np.ndarray, first: np.ndarray, co
 @dataclass(frozen=True)
 class PoolCapacity:
     """How much of each array one slot owns, and how many slots. Memory: about `voxels + 4 * columns * 4
-    + 4 * face_slots + 24 * cells + 8 * buildings` bytes per slot."""
+    + 4 * face_slots + 36 * cells + 8 * buildings` bytes per slot."""
 
     slots: int
     voxels: int
@@ -167,7 +169,7 @@ class PoolCapacity:
                                 f"{getattr(self, k):,} per slot")
 
     def bytes_per_slot(self) -> int:
-        return self.voxels + 16 * self.columns + 4 * self.face_slots + 24 * self.cells + 8 * self.buildings
+        return self.voxels + 16 * self.columns + 4 * self.face_slots + 36 * self.cells + 8 * self.buildings
 
 
 # The pool's flat arrays: (name, per-slot capacity field, dtype, trailing shape).
@@ -179,6 +181,7 @@ ARRAYS = (
     ("cell_building", "cells", np.int32, ()),
     ("cell_row", "cells", np.int32, ()),
     ("cell_direction", "cells", np.int32, ()),
+    ("cell_normal", "cells", np.float32, (3,)),
     ("building_first", "buildings", np.int32, ()),
     ("building_count", "buildings", np.int32, ()),
 )

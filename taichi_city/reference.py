@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .camera import OCCLUSION_TOL_M, camera_basis, camera_constants
+from .camera import camera_basis, camera_constants, occlusion_tol_m
 from .city import EMPTY, City
 from .config import (
     ACTIONS,
@@ -64,10 +64,6 @@ class ReferenceEnv:
         self.grid = city.grid
         self.cells = city.cells
         c = self.cells
-        self.key_to_cell = {
-            (int(c.building[n]), int(c.direction[n]), int(c.plane[n]), int(c.u[n]), int(c.row[n])): n
-            for n in range(c.n)
-        }
         self.n_cells = c.n
         self.max_steps = self.cfg.episode_steps(c.n)
         self.rays = ray_directions(self.cfg)
@@ -77,9 +73,7 @@ class ReferenceEnv:
         if self.camera:
             self.cam = {k: F32(v) for k, v in camera_constants(self.cfg.camera).items()}
             self.cam_basis = camera_basis(self.cfg.camera)
-            normal = np.zeros((c.n, 3), F32)
-            normal[:, :2] = DIRECTIONS[c.direction]
-            self.normal = normal
+            self.normal = c.normal.astype(F32)
         self.reset()
 
     def reset(self) -> np.ndarray:
@@ -171,7 +165,7 @@ class ReferenceEnv:
                 if not facing >= k["cos_incidence"] * d:
                     continue
                 t, _ = march(self.grid, s["pos"], (q / d).astype(F32), F32(d) + F32(0.5))
-                if not t >= d - F32(OCCLUSION_TOL_M):
+                if not t >= d - F32(occlusion_tol_m(c.centre[cell], n)):
                     continue
                 if first_only:
                     return [cell]
@@ -196,12 +190,9 @@ class ReferenceEnv:
         t, v = march(self.grid, s["pos"], d, self.cfg.inspect_distance)
         if v is None or t > self.cfg.inspect_distance:
             return None
-        normal = (yaw + 2) % 4
-        plane, along = (v[0], v[1]) if DIRECTIONS[normal][0] != 0 else (v[1], v[0])
-        b = int(self.grid[v[0], v[1], v[2]])
-        key = (b, normal, int(plane), int(along) // self.city.cell[0], int(v[2]) // self.city.cell[1])
-        cell = self.key_to_cell.get(key)
-        if cell is None or s["inspected"][cell]:
+        base = int(self.cells.column_base[v[0], v[1], (yaw + 2) % 4])  # the face lookup: the face's cell
+        cell = int(self.cells.slot_cell[base + v[2]]) if base >= 0 else -1
+        if cell < 0 or s["inspected"][cell]:
             return None
         if self.cfg.one_building and self.cells.building[cell] != s["current"]:
             return None

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..camera import OCCLUSION_TOL_M, camera_basis, camera_constants, in_view
+from ..camera import camera_basis, camera_constants, in_view, occlusion_tol_m
 from ..city import EMPTY, City
 from ..config import CameraConfig, EnvConfig
 from ..facades import DIRECTIONS
@@ -104,7 +104,7 @@ class CameraRouteBuilder(RouteBuilder):
             q = (self.b_centre[c] - p).astype(F32)
             d = np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
             t, _ = march(self.grid, np.array([x, y, z]), (q / d).astype(F32), F32(d) + F32(0.5))
-            if t >= d - F32(OCCLUSION_TOL_M):
+            if t >= d - F32(occlusion_tol_m(self.b_centre[c], self.b_normal[c])):
                 out.append(c)
         return np.array(out, dtype=np.int64)
 
@@ -242,7 +242,7 @@ def poses_seeing(rb: CameraRouteBuilder, free: np.ndarray, c: int) -> np.ndarray
         ok = base & (x > 0) & (np.abs(y) <= x * F32(k["tan_h"])) & (np.abs(z) <= x * F32(k["tan_v"]))
         for n in np.flatnonzero(ok).tolist():
             t, _ = march(rb.grid, box[n], (q[n] / d[n]).astype(F32), F32(d[n]) + F32(0.5))
-            if t >= d[n] - F32(OCCLUSION_TOL_M):
+            if t >= d[n] - F32(occlusion_tol_m(centre, normal)):
                 out.append((*box[n].tolist(), yaw))
     poses = np.array(out, dtype=np.int64).reshape(-1, 4)
     far = np.abs(poses[:, :3] - np.array([rb.x, rb.y, rb.z])).sum(axis=1)
@@ -277,8 +277,7 @@ def plan_camera_sweep(city: City, cfg: EnvConfig, order: str = "2opt", overlap: 
     ids = [b for b in ids if cells.count[b] > 0] + [b for b in ids if cells.count[b] == 0]
     t1 = time.perf_counter()
     free = inp.grid == EMPTY if inp.allowed is None else inp.allowed
-    normal = np.zeros((cells.n, 3), F32)
-    normal[:, :2] = DIRECTIONS[cells.direction]
+    normal = cells.normal.astype(F32)
     rb = CameraRouteBuilder(free, inp.grid, inp.start_pose, cfg.camera, cells.centre.astype(F32), normal)
     loops = 0
     for b in ids:

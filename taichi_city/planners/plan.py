@@ -55,7 +55,7 @@ class PlanInput:
         t0 = time.perf_counter()
         cfg = cfg or EnvConfig()
         grid = city.voxelize() if grid is None else grid
-        cells = build_facade_cells(grid, city.cell)
+        cells = build_facade_cells(grid, city.cell, city.buildings)
         table = build_view_table(grid, cells, cfg.inspect_distance)
         distances = building_distances(grid, city.start_voxel)
         standoff = 1 if standoff_m is None else standoff_voxels(standoff_m)
