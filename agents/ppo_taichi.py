@@ -197,6 +197,9 @@ class Args:
     """render coverage.png in the exports (off: only the PLY files and coverage.json)"""
     stochastic: bool = False
     """sample actions in evaluation instead of taking the most likely one"""
+    break_loops: bool = True
+    """greedy evaluation: at a pose met again since the last inspected cell, rule out the actions already taken
+    there (the plain most likely action can cycle forever; README, the no-repeat rule)"""
     mission: Literal["plan", "wpl", "kml", "litchi"] | None = None
     """also write each complete flight as a safety-checked mission file of this format (taichi_city.mission)"""
     origin: tuple[float, float] | None = None
@@ -512,7 +515,8 @@ def main() -> None:
                      steps_per_cell=args.steps_per_cell, building_order=args.building_order, export=args.export,
                      export_pictures=args.export_pictures, progress=args.progress, mission=args.mission,
                      origin_lonlat=args.origin, force_mission=args.force,
-                     mission_safety_radius_m=args.safety_radius, mission_min_altitude_m=args.min_altitude)
+                     mission_safety_radius_m=args.safety_radius, mission_min_altitude_m=args.min_altitude,
+                     break_loops=args.break_loops)
         elif train(args, world, stages)["stop"] == "nan":
             sys.exit(1)
     except (CityError, CheckpointError, EvaluationError) as e:

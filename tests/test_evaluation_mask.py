@@ -15,7 +15,7 @@ from taichi_city.config import ACTIONS, MOVE_ACTIONS, EnvConfig, obs_dim
 from taichi_city.env import InspectionEnv
 from taichi_city.rl.agent import Agent, free_moves_slot
 from taichi_city.rl.checkpoint import checkpoint_dict, save_checkpoint
-from taichi_city.rl.evaluation import EvaluationError, fly, load_policy
+from taichi_city.rl.evaluation import EvaluationError, LoopBreaker, fly, load_policy
 
 ROOT = Path(__file__).resolve().parents[1]
 NAV = EnvConfig(obs_preset="nav", max_steps=150)
@@ -120,3 +120,49 @@ def test_a_mask_without_the_nav_observation_is_refused_in_one_line(tmp_path):
     body = dataclasses.replace(NAV, obs_preset="body")
     with pytest.raises(EvaluationError, match=r"args.action_mask is set, but action masking needs the nav observation"):
         load_policy(save(tmp_path / "odd.pt", body, FakeArgs()))
+
+
+TURN_LEFT = ACTIONS.index("turn_left")
+
+
+def test_loop_breaker_rules_out_the_actions_tried_at_a_pose_until_a_cell_is_inspected():
+    breaker = LoopBreaker(torch.tensor([1]), len(ACTIONS))
+    pose = torch.tensor([[0, 0, 0, 0], [3, 4, 2, 1]], dtype=torch.int32)
+    logits = torch.zeros(2, len(ACTIONS))
+    logits[1, TURN_LEFT], logits[1, FORWARD] = 2.0, 1.0
+    none = torch.tensor([-1, -1])
+    breaker.rule_out(logits, pose)  # first visit: nothing ruled out
+    assert logits.argmax(-1)[1] == TURN_LEFT
+    breaker.record(torch.tensor([0, TURN_LEFT]), none)
+    again = logits.clone()
+    breaker.rule_out(again, pose)  # back at the pose, no cell inspected since: turn_left is ruled out
+    assert again[1, TURN_LEFT] == float("-inf") and again.argmax(-1)[1] == FORWARD and breaker.overrides[0] == 1
+    assert torch.equal(again[0], logits[0])  # env 0 is not a greedy env of the breaker
+    breaker.record(torch.tensor([0, FORWARD]), torch.tensor([-1, 17]))  # it inspected cell 17: forget
+    fresh = logits.clone()
+    breaker.rule_out(fresh, pose)
+    assert torch.equal(fresh, logits)
+    # every allowed action tried from a pose: its record starts again instead of ruling out all of them
+    masked = logits.clone()
+    masked[1, 1:6] = -1e9  # the action mask's blocked moves
+    for a in (TURN_LEFT, FORWARD, ACTIONS.index("turn_right")):
+        breaker.rule_out(masked.clone(), pose)
+        breaker.record(torch.tensor([0, a]), none)
+    last = masked.clone()
+    breaker.rule_out(last, pose)
+    assert torch.equal(last, masked)
+
+
+def test_greedy_flight_breaks_a_cycle_that_the_plain_argmax_repeats_to_the_budget(env):
+    """A policy that always turns left spins in place forever; with the no-repeat rule the greedy flight
+    leaves the spot once its four yaws repeat, deterministically, and says how often the rule stepped in."""
+    agent = biased_agent(NAV, True, {TURN_LEFT: 3.0, FORWARD: 2.0})
+    plain = fly(agent, env, False, break_loops=False)
+    start = plain.route(0)[0, :3]
+    assert (plain.route(0)[:, :3] == start).all() and plain.steps[0] == NAV.max_steps and plain.loop_breaks is None
+    ruled = fly(agent, env, False)
+    assert (ruled.route(0)[:, :3] != start).any(axis=1).any() and (ruled.loop_breaks[: env.num_envs] >= 1).all()
+    np.testing.assert_array_equal(ruled.poses, fly(agent, env, False).poses)  # deterministic
+    mixed = fly(agent, env, False, break_loops=torch.arange(env.num_envs) % 2 == 0)  # per env
+    np.testing.assert_array_equal(mixed.route(0), ruled.route(0))
+    np.testing.assert_array_equal(mixed.route(1), plain.route(1))

@@ -81,11 +81,14 @@ def test_table_matches_an_independent_replay_and_the_planners(suite):
         assert int(row["sweep_path_m"]) == plan_route(city, "2opt", inp=inp).path_length_m
         assert int(row["lower_bound_m"]) == lower_bound(inp).total_m
         routes = out / d["routes"]
-        assert sorted(p.name for p in routes.iterdir()) == ["greedy.csv", "sampled_00.csv", "sampled_01.csv"]
+        assert sorted(p.name for p in routes.iterdir()) == ["argmax.csv", "greedy.csv", "sampled_00.csv", "sampled_01.csv"]
         cov, path = replay(city, routes / "greedy.csv")
         assert float(row["greedy_coverage"]) == pytest.approx(cov) and float(row["greedy_path_m"]) == path
+        cov, path = replay(city, routes / "argmax.csv")
+        assert float(row["argmax_coverage"]) == pytest.approx(cov) and float(row["argmax_path_m"]) == path
+        assert int(row["loop_breaks"]) >= 0 and d["flights"][1]["route"] == "argmax.csv"
         full = []
-        for name, flight in zip(["sampled_00.csv", "sampled_01.csv"], d["flights"][1:]):
+        for name, flight in zip(["sampled_00.csv", "sampled_01.csv"], d["flights"][2:]):
             cov, path = replay(city, routes / name)
             assert (flight["coverage"], flight["path_length_m"]) == (pytest.approx(cov), path)
             if cov == 1.0:

@@ -64,6 +64,48 @@ def load_policy(path: str | Path, device: str = "cpu", steps_per_cell: int | Non
 # ------------------------------------------------------------------------------------------ flights
 
 
+class LoopBreaker:
+    """Greedy flights that cannot cycle forever: the most likely action, except at a pose met again since the
+    drone last inspected a cell, where the actions already taken from that pose are ruled out (once every
+    allowed action was tried there, that pose's record starts again). A deterministic policy in a
+    deterministic env otherwise repeats one cycle of poses to the step budget; the rule is a no-repeat
+    constraint on greedy decoding (as a language model's `no_repeat_ngram_size`), and `overrides` counts the
+    steps where it changed the policy's choice."""
+
+    def __init__(self, envs: torch.Tensor, n_actions: int):
+        self.envs = envs.long()
+        self.tried: list[dict[tuple[int, ...], int]] = [{} for _ in range(len(envs))]
+        self.overrides = np.zeros(len(envs), np.int64)
+        self._all = (1 << n_actions) - 1
+        self._bits = 1 << torch.arange(n_actions)
+
+    def rule_out(self, logits: torch.Tensor, pose: torch.Tensor) -> None:
+        """Set the logits of the actions already tried from each greedy env's current pose to -inf."""
+        self._keys = [tuple(p) for p in pose[self.envs].tolist()]
+        for n, key in enumerate(self._keys):
+            tried = self.tried[n].get(key, 0)
+            if not tried:
+                continue
+            row = logits[self.envs[n]]
+            ruled = (tried & self._bits) != 0
+            allowed = row > -1e8  # the action mask's -1e9: moves into buildings or out of the field
+            if bool((allowed & ~ruled).any()):
+                if bool(ruled[row.argmax()]):
+                    self.overrides[n] += 1
+                row.masked_fill_(ruled, float("-inf"))
+            else:  # every allowed action tried from here: start this pose's record again
+                self.tried[n][key] = 0
+
+    def record(self, actions: torch.Tensor, inspected: torch.Tensor) -> None:
+        """Note each greedy env's action at its pose; forget the record of an env that inspected a cell."""
+        acts, progress = actions[self.envs].tolist(), (inspected[self.envs] >= 0).tolist()
+        for n, (key, a, new_cell) in enumerate(zip(self._keys, acts, progress)):
+            if new_cell:
+                self.tried[n].clear()
+            else:
+                self.tried[n][key] = self.tried[n].get(key, 0) | (1 << a)
+
+
 @dataclass
 class Flights:
     """What `fly` recorded, per env `e` (on the CPU)."""
@@ -77,6 +119,9 @@ class Flights:
     """float `(E, len(FINAL_STATS))`: each first episode's final statistics."""
     steps: np.ndarray
     """int `(E,)`: the length of each first episode."""
+    loop_breaks: np.ndarray | None = None
+    """int `(E,)`: steps where `LoopBreaker` changed a greedy env's action in its first episode (0 for sampled
+    envs; None when the rule was off)."""
 
     def route(self, e: int) -> np.ndarray:
         """Voxel poses `(steps + 1, 4)` of episode `e`."""
@@ -98,7 +143,7 @@ BAR_EVERY = 64
 
 
 def fly(agent: Agent, env: InspectionEnv, stochastic: bool | torch.Tensor = False, progress: bool = False,
-        desc: str = "flight steps", bf16: bool = False, bar: tqdm | None = None) -> Flights:
+        desc: str = "flight steps", bf16: bool = False, bar: tqdm | None = None, break_loops: bool | torch.Tensor = True) -> Flights:
     """Fly every env of `env` (one city or a pool) through its first episode with `agent`: one network call
     and one kernel launch per step for all envs, until the last first episode ends.
 
@@ -109,7 +154,9 @@ def fly(agent: Agent, env: InspectionEnv, stochastic: bool | torch.Tensor = Fals
     since a flight's batch (a few envs to a few hundred) is too small for it to pay (README). The kernel
     writes poses and inspected cells straight into the recording; the progress bar counts steps against
     the step budget (its ETA is the worst case: every flight to its budget) and shows the flights done.
-    `bar`: a tqdm bar of the caller's to advance instead (left open; the suite's spans all its groups)."""
+    `bar`: a tqdm bar of the caller's to advance instead (left open; the suite's spans all its groups).
+    `break_loops`: the greedy envs fly with `LoopBreaker`'s no-repeat rule (True), none does (False: the plain
+    most likely action), or those where a bool `(E,)` tensor is True."""
     from tqdm import tqdm
 
     E, T, device = env.num_envs, env.max_steps, env.device
@@ -126,6 +173,14 @@ def fly(agent: Agent, env: InspectionEnv, stochastic: bool | torch.Tensor = Fals
     else:
         sample, sampling = None, bool(stochastic)
     noise = torch.empty((NOISE_CHUNK, E, n_actions), device=device)
+    greedy = (torch.ones(E, dtype=torch.bool) if sample is None and not sampling else
+              torch.zeros(E, dtype=torch.bool) if sample is None else sample[0, :, 0].cpu() == 0)
+    if isinstance(break_loops, torch.Tensor):
+        greedy &= break_loops.cpu().bool()
+    elif not break_loops:
+        greedy[:] = False
+    breaker = LoopBreaker(torch.nonzero(greedy).flatten(), n_actions) if bool(greedy.any()) else None
+    breaks = np.zeros(E, np.int64)
     own = env.outputs
     own_bar = bar is None
     if own_bar:
@@ -147,13 +202,20 @@ def fly(agent: Agent, env: InspectionEnv, stochastic: bool | torch.Tensor = Fals
                     if sample is not None:
                         noise.mul_(sample)
                 logits = logits + noise[k]
+            if breaker:
+                breaker.rule_out(logits, poses[t])
             actions = logits.argmax(-1).to(torch.int32)
             out = env.step(actions, dataclasses.replace(own, pose=poses[t + 1], cell=cells[t]))
+            if breaker:
+                breaker.record(actions, cells[t])
             ended = out.terminated | out.truncated
             if ended.any():
                 done = ended & ~finished
                 final[done] = out.final[done]
                 steps[done] = t + 1
+                if breaker:
+                    breaks[breaker.envs.numpy()] = np.where(done[breaker.envs].cpu().numpy(), breaker.overrides,
+                                                             breaks[breaker.envs.numpy()])
                 finished |= done
                 n_done = int(finished.sum())
                 bar.set_postfix_str(f"{n_done}/{E} flights done", refresh=False)
@@ -165,7 +227,11 @@ def fly(agent: Agent, env: InspectionEnv, stochastic: bool | torch.Tensor = Fals
                 shown += BAR_EVERY
     if own_bar:
         bar.close()
-    return Flights(poses.cpu().numpy(), cells.cpu().numpy(), final.cpu().numpy(), steps.cpu().numpy())
+    if breaker:  # envs still flying at the budget's end
+        open_ = ~finished[breaker.envs].cpu().numpy()
+        breaks[breaker.envs.numpy()[open_]] = breaker.overrides[open_]
+    return Flights(poses.cpu().numpy(), cells.cpu().numpy(), final.cpu().numpy(), steps.cpu().numpy(),
+                   breaks if breaker else None)
 
 
 def _path_summary(eps: list[dict]) -> dict | None:
@@ -179,7 +245,7 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
              export_pictures: bool = True, progress: bool = True, seed: int | None = None,
              mission: str | None = None, origin_lonlat: tuple[float, float] | None = None,
              force_mission: bool = False, mission_safety_radius_m: float | None = None,
-             mission_min_altitude_m: float | None = None, log=print) -> dict:
+             mission_min_altitude_m: float | None = None, break_loops: bool = True, log=print) -> dict:
     """Fly `episodes` drones with the checkpoint's policy over `city`; write route_XX.csv, summary.json
     and (with `export`) coverage_XX/ into `out`; return the summary. Taichi must be started.
 
@@ -189,6 +255,7 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
     through `taichi_city.mission` with its safety check; a flight that fails the check is noted in the
     summary instead (the policy flies the paper's 0.5-2.5 m standoff, closer than the check allows);
     `mission_safety_radius_m` / `mission_min_altitude_m`: the check's limits (`SafetyLimits.planned`).
+    `break_loops`: greedy flights take `LoopBreaker`'s no-repeat rule (off: the plain most likely action).
     Raises `CheckpointError` (checkpoint), `CityError` (city), `ManifestError` (order file) or
     `EvaluationError` (a checkpoint that does not fit the city).
     """
@@ -206,7 +273,8 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
         raise EvaluationError(f"cannot fly {city_obj.name!r}: {e}") from None
     if env.obs_dim != agent.obs_dim:
         raise EvaluationError(f"checkpoint {checkpoint} expects {agent.obs_dim} observation floats, the env gives {env.obs_dim}")
-    flights = fly(agent, env, stochastic, progress)
+    flights = fly(agent, env, stochastic, progress, break_loops=break_loops)
+    policy = "stochastic" if stochastic else "greedy" if break_loops else "argmax"
 
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -219,6 +287,8 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
                     "path_length_m": float(f[STAT["path_length_m"]]), "steps": int(f[STAT["steps"]]),
                     "collisions": int(f[STAT["collisions"]]), "return": float(f[STAT["return"]]),
                     "inspected_cells": int((flights.cells[: flights.steps[e], e] >= 0).sum()), "route": route.name})
+        if flights.loop_breaks is not None:
+            eps[-1]["loop_breaks"] = int(flights.loop_breaks[e])
     if export:
         from ..export import export_coverage
 
@@ -232,7 +302,7 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
 
         write_report(out_dir / "report.html", city_obj, [
             ReportRoute(f"episode {e}", flights.route(e), flights.inspected_step(e, env.n_cells), eps[e]["collisions"],
-                        {"policy": "stochastic" if stochastic else "greedy", "success": eps[e]["success"]})
+                        {"policy": policy, "success": eps[e]["success"]})
             for e in range(episodes)], title=f"PPO evaluation: {city_obj.name}")
 
     if mission:
@@ -242,15 +312,17 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
     summary = {
         "checkpoint": str(checkpoint), "city": str(city) if not isinstance(city, City) else city.name,
         "city_name": city_obj.name, "city_hash": city_obj.content_hash,
-        "policy": "stochastic" if stochastic else "greedy", "building_order": order, "max_steps": env.max_steps,
+        "policy": policy, "building_order": order, "max_steps": env.max_steps,
         "n_cells": env.n_cells, "episodes": eps, "successes": len(ok),
         "mean_coverage": float(np.mean([ep["coverage"] for ep in eps])),
         "path_length_m": _path_summary(eps), "successful_path_length_m": _path_summary(ok),
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
     p = summary["path_length_m"]
+    breaks = sum(ep.get("loop_breaks", 0) for ep in eps)
     log(f"{len(ok)}/{episodes} episodes at 100% coverage; mean coverage {summary['mean_coverage']:.4f}; path "
-        f"mean {p['mean']:.0f} m, shortest {p['shortest']:.0f} m, longest {p['longest']:.0f} m -> {out_dir}")
+        f"mean {p['mean']:.0f} m, shortest {p['shortest']:.0f} m, longest {p['longest']:.0f} m"
+        + (f"; the no-repeat rule changed {breaks} of the policy's choices" if breaks else "") + f" -> {out_dir}")
     return summary
 
 

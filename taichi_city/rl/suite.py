@@ -1,6 +1,8 @@
 """Fly a checkpoint over a suite of cities and judge it against the classical sweep on each (issue 10, section 4).
 
-Per city: one greedy flight and `flights` sampled ones; every city's flights are envs of one pooled env
+Per city: one greedy flight (the most likely action with `evaluation.LoopBreaker`'s no-repeat rule, as
+`ppo_taichi.py --eval` flies by default), one with the plain most likely action (the `argmax` columns: the
+policy alone, shown beside it) and `flights` sampled ones; every city's flights are envs of one pooled env
 (`InspectionEnv` over several cities: one kernel launch and one network call per step for all of them; a
 suite too large for one pool flies in a few groups, `groups`); the facade sweep with the 2-opt building order
 (`planners.plan_route`) and the lower bound (`planners.lower_bound`) on the same city; and the verdict:
@@ -67,6 +69,10 @@ class CityResult:
     cells: int
     greedy_coverage: float
     greedy_path_m: float
+    loop_breaks: int
+    """Steps where the no-repeat rule changed the greedy flight's action."""
+    argmax_coverage: float
+    argmax_path_m: float
     sampled_full: int
     flights: int
     sampled_mean_coverage: float
@@ -180,27 +186,29 @@ def plan_city(city: City, cfg, cache_dir: str | Path | None = PLAN_CACHE) -> dic
 
 
 def city_row(city: City, path: Path, final: np.ndarray, flights: int, cfg, fly_s: float,
-             plans: dict) -> tuple[CityResult, dict]:
-    """One city's table row and details from its envs' final statistics (row 0 greedy) and its
+             plans: dict, loop_breaks: int = 0) -> tuple[CityResult, dict]:
+    """One city's table row and details from its envs' final statistics (row 0 greedy with the no-repeat
+    rule, row 1 the plain argmax, then the sampled flights), the greedy flight's `loop_breaks` and its
     `plan_city` result."""
     from ..config import STAT
 
     f = final
     coverage, path_m, success = f[:, STAT["coverage"]], f[:, STAT["path_length_m"]], f[:, STAT["success"]] > 0
-    sampled_ok = success[1:]
-    full_path = float(path_m[1:][sampled_ok].mean()) if sampled_ok.any() else None
+    sampled_ok = success[2:]
+    full_path = float(path_m[2:][sampled_ok].mean()) if sampled_ok.any() else None
     sweep = plans["sweep"]["path_length_m"]
     row = CityResult(
         city=city.name, file=str(path), buildings=len(city.buildings), cells=city.cells.n,
-        greedy_coverage=float(coverage[0]), greedy_path_m=float(path_m[0]),
-        sampled_full=int(sampled_ok.sum()), flights=flights, sampled_mean_coverage=float(coverage[1:].mean()),
+        greedy_coverage=float(coverage[0]), greedy_path_m=float(path_m[0]), loop_breaks=loop_breaks,
+        argmax_coverage=float(coverage[1]), argmax_path_m=float(path_m[1]),
+        sampled_full=int(sampled_ok.sum()), flights=flights, sampled_mean_coverage=float(coverage[2:].mean()),
         sampled_full_mean_path_m=full_path, sweep_path_m=sweep, sweep_coverage=plans["sweep"]["coverage"],
         lower_bound_m=plans["lower_bound"]["total_m"],
         greedy_over_sweep=float(path_m[0]) / sweep if success[0] and sweep else None,
         sampled_over_sweep=full_path / sweep if full_path is not None and sweep else None,
         passed=judge(float(coverage[0]), int(sampled_ok.sum()), flights, full_path, sweep),
         fly_s=fly_s, plan_s=plans["plan_s"] if not plans["cached"] else 0.0)
-    names = ["greedy"] + [f"sampled_{e:02d}" for e in range(flights)]
+    names = ["greedy", "argmax"] + [f"sampled_{e:02d}" for e in range(flights)]
     detail = {"city": city.name, "file": str(path), "city_hash": city.content_hash,
               "max_steps": cfg.episode_steps(city.cells.n),
               "flights": [{"route": f"{name}.csv", "success": bool(success[e]), "coverage": float(coverage[e]),
@@ -233,7 +241,7 @@ def run_suite(checkpoint: str | Path, paths: Sequence[str | Path], out: str | Pa
     from ..env import InspectionEnv
     from ..routes import write_route_csv
 
-    per = 1 + flights
+    per = 2 + flights  # greedy (no-repeat rule), argmax, sampled
     parts = groups(cities, per, cfg.steps_per_cell)
     results: dict[int, tuple[CityResult, dict]] = {}
     budgets = [cfg.episode_steps(max(cities[i].cells.n for i in m)) for m in parts]  # each group's steps at most
@@ -245,24 +253,27 @@ def run_suite(checkpoint: str | Path, paths: Sequence[str | Path], out: str | Pa
         env = InspectionEnv(group, per * len(group), cfg=cfg, device=device)
         if env.obs_dim != agent.obs_dim:
             raise EvaluationError(f"the checkpoint expects {agent.obs_dim} observation floats, the env gives {env.obs_dim}")
-        sampled = torch.from_numpy(np.arange(env.num_envs) % per != 0)  # each city's first env flies greedy
+        role = np.arange(env.num_envs) % per  # each city's env 0 flies greedy, 1 argmax, the others sample
         torch.manual_seed(seed)
         bar.set_description(f"suite, group {g + 1}/{len(parts)} ({len(group)} cities x {per} flights)")
-        got = fly(agent, env, sampled, progress, bar=bar)
+        got = fly(agent, env, torch.from_numpy(role >= 2), progress, bar=bar, break_loops=torch.from_numpy(role == 0))
         bar.update(env.max_steps - int(got.steps.max()))  # the steps its flights did not need
         fly_s = time.perf_counter() - t0
         for k, i in enumerate(members):
             envs = env.envs_of(k)
             routes = out / "routes" / f"{i:02d}_{cities[i].name}"
             for n, e in enumerate(envs):
-                write_route_csv(routes / ("greedy.csv" if n == 0 else f"sampled_{n - 1:02d}.csv"), got.route(e),
-                                city=cities[i])
+                name = "greedy.csv" if n == 0 else "argmax.csv" if n == 1 else f"sampled_{n - 2:02d}.csv"
+                write_route_csv(routes / name, got.route(e), city=cities[i])
             plans = plan_city(cities[i], cfg, plan_cache)
-            row, detail = city_row(cities[i], files[i], got.final[envs], flights, cfg, fly_s / len(members), plans)
+            breaks = int(got.loop_breaks[envs[0]]) if got.loop_breaks is not None else 0
+            row, detail = city_row(cities[i], files[i], got.final[envs], flights, cfg, fly_s / len(members), plans,
+                                   breaks)
             detail["routes"] = str(routes.relative_to(out))
             results[i] = row, detail
             planned = "cached" if plans["cached"] else f"{row.plan_s:.0f} s planning"
-            bar.write(f"{row.city}: greedy {row.greedy_coverage:.1%}, sampled {row.sampled_full}/{flights} full, "
+            bar.write(f"{row.city}: greedy {row.greedy_coverage:.1%} ({breaks} loop breaks), argmax "
+                      f"{row.argmax_coverage:.1%}, sampled {row.sampled_full}/{flights} full, "
                       f"sweep {row.sweep_path_m:,} m ({planned})")
     bar.close()
     rows = [results[i][0] for i in range(len(cities))]
@@ -290,23 +301,27 @@ def _fmt(v, kind: str) -> str:
 def write_tables(out: Path, rows: list[CityResult], details: list[dict], meta: dict) -> str:
     """suite.md, suite.csv and suite.json in `out`; returns the markdown."""
     n = meta["flights"]
-    header = ["city", "buildings", "cells", "greedy coverage", "greedy path (m)", f"sampled at 100% (of {n})",
+    header = ["city", "buildings", "cells", "greedy coverage", "greedy path (m)", "loop breaks", "argmax coverage",
+              f"sampled at 100% (of {n})",
               "sampled mean coverage", "sampled full mean path (m)", "sweep 2-opt (m)", "lower bound (m)",
               "greedy / sweep", "sampled / sweep", "pass"]
     lines = [f"# Suite: `{meta['checkpoint']}`", "",
-             f"{len(rows)} cities; per city 1 greedy and {n} sampled flights ({meta['steps_per_cell']} steps per cell, "
+             f"{len(rows)} cities; per city 1 greedy flight (the most likely action with the no-repeat rule; loop breaks: "
+             f"the steps where the rule changed it), 1 with the plain most likely action (argmax) and {n} sampled "
+             f"flights ({meta['steps_per_cell']} steps per cell, "
              f"seed {meta['seed']}); the sweep with the 2-opt order and the lower bound on the same city. Pass: greedy "
              f"100%, at least {math.ceil(PASS_SAMPLED * n - 1e-9)}/{n} sampled at 100%, their mean path at most "
              f"{PASS_RATIO:.2f} x the sweep.", "",
              "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in rows:
         cells = [f"`{r.city}`", str(r.buildings), f"{r.cells:,}", _fmt(r.greedy_coverage, "pct"), _fmt(r.greedy_path_m, "m"),
-                 f"{r.sampled_full}/{r.flights}", _fmt(r.sampled_mean_coverage, "pct"), _fmt(r.sampled_full_mean_path_m, "m"),
+                 str(r.loop_breaks), _fmt(r.argmax_coverage, "pct"), f"{r.sampled_full}/{r.flights}", _fmt(r.sampled_mean_coverage, "pct"), _fmt(r.sampled_full_mean_path_m, "m"),
                  _fmt(r.sweep_path_m, "m"), _fmt(r.lower_bound_m, "m"), _fmt(r.greedy_over_sweep, "x"),
                  _fmt(r.sampled_over_sweep, "x"), "yes" if r.passed else "no"]
         lines.append("| " + " | ".join(cells) + " |")
     passed = sum(r.passed for r in rows)
-    lines += ["", f"**{passed} of {len(rows)} cities pass.** Flying took {sum(r.fly_s for r in rows):,.0f} s, planning "
+    plain = sum(judge(r.argmax_coverage, r.sampled_full, r.flights, r.sampled_full_mean_path_m, r.sweep_path_m) for r in rows)
+    lines += ["", f"**{passed} of {len(rows)} cities pass** ({plain} with the plain argmax as the greedy flight). Flying took {sum(r.fly_s for r in rows):,.0f} s, planning "
               f"{sum(r.plan_s for r in rows):,.0f} s (0 for a city whose sweep and bound came from the cache), "
               f"{meta['wall_s']:,.0f} s in all."]
     text = "\n".join(lines) + "\n"
