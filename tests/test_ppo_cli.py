@@ -215,7 +215,8 @@ def test_plot_curves_on_a_tiny_run(uninterrupted, tmp_path):
 
 def test_bench_env_tiny():
     r = run(str(ROOT / "tools" / "bench_env.py"), "--city", CITY, "--envs", "1", str(N), "--seconds", "0.1",
-            "--repeats", "1", "--workloads", "random", "--profile-envs", "0", "--reference-envs", "2")
+            "--repeats", "1", "--workloads", "random", "--profile-envs", "0", "--reference-envs", "2",
+            "--pool", "0", "--camera-envs", "1")  # the pooled row: tests/test_env_bench.py (its default is 64 x 4,096)
     assert r.returncode == 0, r.stdout + r.stderr
     rows = {}
     for line in r.stdout.splitlines():
