@@ -185,9 +185,11 @@ def _nearest_agreeing_edge(centre: np.ndarray, normal: np.ndarray, edges: Footpr
         t = np.clip((rel * along[None]).sum(axis=2), 0.0, edges.length[None])
         off = rel - t[..., None] * along[None]
         dist = np.hypot(off[..., 0], off[..., 1])
-        agree = n @ edges.normal.T > GEOMETRY_TOL_M
+        dot = n @ edges.normal.T
+        agree = dot > GEOMETRY_TOL_M
         on_grid[s:s + chunk] = (agree & edges.on_grid[None] & (dist < GEOMETRY_TOL_M)).any(axis=1)
-        dist = np.where(agree & ~edges.on_grid[None], dist, np.inf)
+        # the distance along the face's normal: a face nearly across a wall does not show it
+        dist = np.where(agree & ~edges.on_grid[None], dist / np.where(agree, dot, 1.0), np.inf)
         best = np.argmin(dist, axis=1)
         nearest[s:s + chunk] = np.where(np.isfinite(dist[np.arange(len(c)), best]), best, -1)
     return on_grid, nearest
@@ -205,6 +207,8 @@ class _WallFaces:
     row: np.ndarray
     edges: dict[int, FootprintEdges]
     """Per building with wall faces."""
+    segments: dict[int, np.ndarray]
+    """Per building with wall faces, the segments of each edge."""
 
 
 def _wall_faces(i: np.ndarray, j: np.ndarray, k: np.ndarray, d: np.ndarray, b: np.ndarray,
@@ -216,6 +220,7 @@ def _wall_faces(i: np.ndarray, j: np.ndarray, k: np.ndarray, d: np.ndarray, b: n
     bounds = np.searchsorted(b[order], np.arange(len(buildings) + 1))
     parts: list[tuple[np.ndarray, ...]] = []
     edges_of: dict[int, FootprintEdges] = {}
+    segments: dict[int, np.ndarray] = {}
     for bi, building in enumerate(buildings):
         fp = building.footprint
         lo, hi = int(bounds[bi]), int(bounds[bi + 1])
@@ -237,7 +242,9 @@ def _wall_faces(i: np.ndarray, j: np.ndarray, k: np.ndarray, d: np.ndarray, b: n
         along = (edges.p1[e] - edges.p0[e]) / length[:, None]
         t = np.clip(((centre - edges.p0[e]) * along).sum(axis=1), 0.0, length)
         half = 0.5 * np.abs((dvec * edges.normal[e]).sum(axis=1))  # the face's half width along the edge
-        n_seg = segments_of(length, cell_w)
+        col = (i[f].astype(np.int64) * (int(j.max()) + 1) + j[f]) * 4 + d[f]
+        segments[bi] = _edge_segments(edges.length, cell_w, e, col, t, half)
+        n_seg = segments[bi][e]
         width = length / n_seg
         seg = np.clip(np.floor(t / width), 0, n_seg - 1).astype(np.int64)
         first = np.clip(np.floor((t - half + GEOMETRY_TOL_M) / width), 0, n_seg - 1).astype(np.int64)
@@ -258,8 +265,38 @@ def _wall_faces(i: np.ndarray, j: np.ndarray, k: np.ndarray, d: np.ndarray, b: n
     np.add.at(cover, g_off[group] + first, 1)
     np.add.at(cover, g_off[group] + last + 1, -1)
     touched = np.cumsum(cover)[:n_slots] > 0
-    seg = _fill_segments(group, g_off, g_seg, t, k[f], seg, touched)
-    return _WallFaces(face=f, edge=e, segment=seg, row=row, edges=edges_of)
+    column = (i[f].astype(np.int64) * (int(j.max()) + 1) + j[f]) * 4 + d[f]
+    seg = _fill_segments(group, g_off, g_seg, t, column, k[f], seg, touched)
+    return _WallFaces(face=f, edge=e, segment=seg, row=row, edges=edges_of, segments=segments)
+
+
+def _edge_segments(length: np.ndarray, cell_w: float, e: np.ndarray, col: np.ndarray, t: np.ndarray,
+                   half: np.ndarray) -> np.ndarray:
+    """Segments of each edge of one footprint: `segments_of`, less where the voxel columns that show the
+    edge (faces `e`, `col`, centre `t` along it, half width `half`) overlap more segments than there are
+    columns (an edge under 1 m per column, off the grid): then the most segments that they overlap no
+    more of than their number, so that every overlapped segment can get a column of its own."""
+    n_seg = segments_of(length, cell_w)
+    _, at = np.unique(np.stack([e, col], axis=1), axis=0, return_index=True)
+    ce, ct, ch = e[at], t[at], half[at]
+    columns = np.bincount(ce, minlength=len(length))
+    for g in np.flatnonzero(n_seg > columns).tolist():
+        te, he = ct[ce == g], ch[ce == g]
+        if len(te) == 0:
+            continue
+        n = int(n_seg[g])
+        while n > len(te):
+            w = length[g] / n
+            lo = np.clip(np.floor((te - he + GEOMETRY_TOL_M) / w), 0, n - 1)
+            hi = np.clip(np.ceil((te + he - GEOMETRY_TOL_M) / w) - 1, lo, n - 1)
+            hit = np.zeros(n + 1, np.int64)
+            np.add.at(hit, lo.astype(np.int64), 1)
+            np.add.at(hit, hi.astype(np.int64) + 1, -1)
+            if (np.cumsum(hit)[:n] > 0).sum() <= len(te):
+                break
+            n -= 1
+        n_seg[g] = n
+    return n_seg
 
 
 def segments_of(length: np.ndarray, cell_w: float) -> np.ndarray:
@@ -267,15 +304,17 @@ def segments_of(length: np.ndarray, cell_w: float) -> np.ndarray:
     return np.maximum(1, np.floor(np.asarray(length) / cell_w + 0.5)).astype(np.int64)
 
 
-def _fill_segments(group: np.ndarray, g_off: np.ndarray, g_seg: np.ndarray, t: np.ndarray, k: np.ndarray,
-                   segment: np.ndarray, touched: np.ndarray) -> np.ndarray:
+def _fill_segments(group: np.ndarray, g_off: np.ndarray, g_seg: np.ndarray, t: np.ndarray, column: np.ndarray,
+                   k: np.ndarray, segment: np.ndarray, touched: np.ndarray) -> np.ndarray:
     """Hand faces along within each group (edge, row) so that every touched segment gets one.
 
     `segment` is each face's natural segment (the one its centre projects into, always a touched one).
-    In a group with a touched segment left empty, the faces, in order along the edge, take the touched
-    segments in order: face `i` takes its natural one if that is at most one past the previous face's,
-    else the one after the previous face's, and never falls so far behind that the faces left could not
-    reach the last. A group with fewer faces than touched segments keeps the natural segments."""
+    In a group with a touched segment left empty, the face columns (the faces of one voxel column, which
+    one loop at any altitude of the row sees together), in order along the edge, take the touched
+    segments in order: each takes its natural one if that is at most one past the previous column's,
+    else the one after it, and never falls so far behind that the columns left could not reach the last
+    segment. With fewer columns than touched segments the single faces are handed along instead; with
+    fewer faces, the group keeps its natural segments."""
     slot = g_off[group] + segment
     empty = touched & (np.bincount(slot, minlength=len(touched)) == 0)
     if not empty.any():
@@ -283,20 +322,26 @@ def _fill_segments(group: np.ndarray, g_off: np.ndarray, g_seg: np.ndarray, t: n
     slot_group = np.repeat(np.arange(len(g_seg)), g_seg)
     bad = np.unique(slot_group[empty])
     segment = segment.copy()
-    order = np.lexsort((k, t, group))
+    order = np.lexsort((k, column, t, group))
     g_sorted = group[order]
     for g, a, z in zip(bad.tolist(), np.searchsorted(g_sorted, bad).tolist(),
                        np.searchsorted(g_sorted, bad, side="right").tolist()):
         faces = order[a:z]
         segs = np.flatnonzero(touched[g_off[g]:g_off[g] + g_seg[g]])
-        m, n = len(segs), len(faces)
+        new_unit = np.r_[True, column[faces[1:]] != column[faces[:-1]]]
+        if new_unit.sum() < len(segs):
+            new_unit[:] = True  # too few columns: hand single faces along
+        unit = np.cumsum(new_unit) - 1
+        m, n = len(segs), int(unit[-1]) + 1
         if n < m:
             continue
-        pos = np.minimum(np.searchsorted(segs, segment[faces]), m - 1).tolist()
+        pos = np.minimum(np.searchsorted(segs, segment[faces][new_unit]), m - 1).tolist()
+        take = np.empty(n, np.int64)
         prev = -1
         for x in range(n):
             prev = max(prev, min(pos[x], prev + 1), m - n + x)
-            segment[faces[x]] = segs[prev]
+            take[x] = segs[prev]
+        segment[faces] = take[unit]
     return segment
 
 
@@ -365,7 +410,7 @@ def build_facade_cells(grid: np.ndarray, cell: tuple[int, int], buildings: Seque
             at = wb == bi
             c, e, s, r = wall_cells[at], we[at], ws[at], wr[at]
             fp = buildings[bi].footprint
-            width = edges.length[e] / segments_of(edges.length[e], cell_w)
+            width = edges.length[e] / walls.segments[bi][e]
             vec = (edges.p1[e] - edges.p0[e]) / edges.length[e][:, None]
             mid = edges.p0[e] + ((s + 0.5) * width)[:, None] * vec
             z0, z1 = np.maximum(r * cell_h, fp.bottom), np.minimum((r + 1) * cell_h, fp.height)
