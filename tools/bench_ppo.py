@@ -74,6 +74,9 @@ class BenchArgs:
     """rows for the update's variants: Adam kernels, bf16 autocast, larger minibatches, torch.compile"""
     compare_one_thread: bool = True
     """also run PPO end to end with one torch thread (CPU only)"""
+    thread_rows_only: bool = False
+    """of the PPO runs, only those the thread checks compare (the defaults and the pinned counts), for a
+    quicker --repeats measurement of the two checks"""
     spin_row: bool = True
     """also run the defaults with OpenMP threads that spin longer before they sleep (GOMP_SPINCOUNT; CPU only)"""
     processes: tuple[int, ...] = ()
@@ -160,12 +163,13 @@ def main() -> None:
     # full PPO, as a user runs it: before (float32, for-loop Adam, every core), today's defaults, pinned counts
     before = [*ISSUE_SETTINGS, "--precision", "fp32", "--adam", "for-loop", "--threads", str(threads)]
     runs = [(1, before, f"PPO before ({threads} thr, fp32)", {}),
-            (1, ISSUE_SETTINGS, "PPO defaults, issue's settings", {}), (1, [], "PPO defaults", {})]
+            (1, ISSUE_SETTINGS, "PPO defaults, issue's settings", {})] if not b.thread_rows_only else []
+    runs.append((1, [], "PPO defaults", {}))
     pinned = ([1] if b.compare_one_thread else []) + ([threads] if threads > 1 else []) if b.device == "cpu" else []
     runs += [(1, ["--threads", str(n)], f"PPO defaults, {n} thr", {}) for n in pinned]
-    if b.spin_row and b.device == "cpu":
+    if b.spin_row and b.device == "cpu" and not b.thread_rows_only:
         runs.append((1, [], f"PPO defaults, spin {LONG_SPIN}", {"GOMP_SPINCOUNT": LONG_SPIN}))
-    runs += [(p, [], f"PPO defaults, {p} processes", {}) for p in b.processes if p > 1]
+    runs += [(p, [], f"PPO defaults, {p} processes", {}) for p in b.processes if p > 1 and not b.thread_rows_only]
     loads = [0] + ([b.background_load] if b.background_load > 0 else [])
     checks = []
     for load in loads:
