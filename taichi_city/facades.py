@@ -9,9 +9,11 @@ free. Every exposed face belongs to exactly one cell, and a cell is one of two k
   these cells only (a 10 x 10 x 8 m box with 1 x 2 m cells has 4 x 10 x 4 = 160), exactly as before true
   walls existed.
 - A *wall cell* lies on one of the other edges of a footprint (turned, or off the integer grid): the edge
-  of length `L` is split into `max(1, round(L / cell_w))` equal segments, and each segment into the same
-  rows as voxel cells (`row = k // cell_h`, clipped to the building's bottom and top), so the cells'
-  area is the wall's area whatever its angle. Its centre is on the real wall (segment middle, row
+  of length `L` is split into `max(1, round(L / cell_w))` equal segments (halves rounded up; fewer when
+  the voxel columns that show the edge overlap more segments than they number, as 2 columns under a
+  2.5 m off-grid edge: then the most segments they can each fill), and each segment into the same rows
+  as voxel cells (`row = k // cell_h`, clipped to the building's bottom and top), so the cells' area is
+  the wall's area whatever its angle. Its centre is on the real wall (segment middle, row
   middle), its normal the edge's outward unit normal, `direction` the heading nearest to that normal
   (the lower index on a tie), `plane` -1, `u` the segment, `edge` the edge's index in the building
   (outer ring first, then each hole's), `span` the segment as a vector, `height` the row's height.
