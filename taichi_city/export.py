@@ -2,8 +2,9 @@
 
 Files written into the output folder by `export_coverage` (any of Open3D, MeshLab or CloudCompare opens
 the PLY files):
-- `coverage.ply`: every exposed 1 m voxel face of every facade cell sampled as a `s x s` grid of points
-  (`s = points_per_m`), so a 1 x 2 m cell holds `2 s^2` points. Colour: `INSPECTED_RGB` or `MISSED_RGB`,
+- `coverage.ply`: every exposed 1 m voxel face of every voxel cell sampled as a `s x s` grid of points
+  (`s = points_per_m`), so a 1 x 2 m cell holds `2 s^2` points; a wall cell (on a turned footprint edge,
+  `facades`) is sampled on its rectangle on the true wall, `s` points per metre each way. Colour: `INSPECTED_RGB` or `MISSED_RGB`,
   darkened by `CHECKER_SHADE` on every other cell (by `u + row`) so the cell grid reads on a wall.
   Per-point int attributes: `cell` (index into `FacadeCells`), `building`, `inspected_step` (route row at
   which the cell was inspected; -1 never; 0 inspected at an unknown step, e.g. flags of a live env).
@@ -15,7 +16,8 @@ the PLY files):
 - `coverage.png` (oblique view) and `coverage_top.png` (top-down view): rendered offscreen by Open3D in
   a child process (a renderer that cannot start must not take the caller down); when that fails, drawn
   with matplotlib instead, and one line says so. The pictures draw each exposed voxel face as one flat
-  quad in its cell's colour (two triangles), not the dense points of coverage.ply.
+  quad in its cell's colour (two triangles), and each wall cell as its rectangle on the true wall, not the
+  dense points of coverage.ply.
 - `coverage.json`: the summary (cells, inspected, coverage, per building, path length, files; with
   `quality`, a `camera` entry: the required GSD, the share of all cells seen at or under it, the median and
   worst best-GSD and the median incidence of the cells seen).
@@ -130,14 +132,18 @@ class CoverageSummary:
 # ------------------------------------------------------------------------------------------ geometry
 
 
-def _exposed_faces_by_direction(grid: np.ndarray, cells: FacadeCells):
+def _exposed_faces_by_direction(grid: np.ndarray, cells: FacadeCells, true_walls: bool = True):
     """Per direction with exposed faces: `(base float32 (f, 3), along (3,), face_cell (f,))`, where a face
-    spans `base + a * along + b * z` for a, b in [0, 1] (metres) and belongs to cell `face_cell`."""
+    spans `base + a * along + b * z` for a, b in [0, 1] (metres) and belongs to cell `face_cell`; with
+    `true_walls`, the faces of wall cells are left out (`_wall_rectangles` draws those cells)."""
     for d, vox in enumerate(exposed_faces(grid)):
         if len(vox) == 0:
             continue
         i, j, k = vox.T
         face_cell = cells.slot_cell[cells.column_base[i, j, d] + k]
+        if true_walls:
+            keep = ~cells.is_wall[face_cell]
+            vox, face_cell, (i, j, k) = vox[keep], face_cell[keep], vox[keep].T
         dx, dy = DIRECTIONS[d]
         base = vox.astype(np.float32)
         base[:, 0] += max(dx, 0)  # the face's plane: x = i + 1 for +x, x = i for -x (likewise y)
@@ -146,10 +152,20 @@ def _exposed_faces_by_direction(grid: np.ndarray, cells: FacadeCells):
         yield base, along, face_cell
 
 
-def facade_points(grid: np.ndarray, cells: FacadeCells, points_per_m: int = DEFAULT_POINTS_PER_M):
-    """Sample every exposed voxel face as an `s x s` grid of points on the face (metres).
+def _wall_rectangles(cells: FacadeCells) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The wall cells as rectangles on the true wall: float32 low corner `(w, 3)`, width vector `(w, 3)`,
+    height vector `(w, 3)` and the cell of each (`facades.FacadeCells`: centre, `span`, `height`)."""
+    cell = np.flatnonzero(cells.is_wall).astype(np.int32)
+    up = np.zeros((len(cell), 3), np.float32)
+    up[:, 2] = cells.height[cell]
+    return cells.centre[cell] - 0.5 * cells.span[cell] - 0.5 * up, cells.span[cell], up, cell
 
-    Returns `(points float32 (m, 3), cell int32 (m,))`, sorted by cell; `m = faces * s^2`.
+
+def facade_points(grid: np.ndarray, cells: FacadeCells, points_per_m: int = DEFAULT_POINTS_PER_M):
+    """Sample every exposed voxel face of a voxel cell as an `s x s` grid of points on the face (metres),
+    and every wall cell as a grid of `s` points per metre each way on its rectangle on the true wall.
+
+    Returns `(points float32 (m, 3), cell int32 (m,))`, sorted by cell; for voxel cells `m = faces * s^2`.
     """
     s = int(points_per_m)
     if s < 1:
@@ -162,21 +178,37 @@ def facade_points(grid: np.ndarray, cells: FacadeCells, points_per_m: int = DEFA
         pts = (base[:, None, :] + grid_ab[None, :, 0:1] * along + grid_ab[None, :, 1:2] * np.float32([0, 0, 1]))
         all_points.append(pts.reshape(-1, 3))
         all_cells.append(np.repeat(face_cell, s * s))
+    lo, span, up, wall_cell = _wall_rectangles(cells)
+    if len(wall_cell):  # an na x nb grid per wall cell, na and nb from its width and height
+        na = np.maximum(1, np.round(np.linalg.norm(span, axis=1) * s)).astype(np.int64)
+        nb = np.maximum(1, np.round(up[:, 2] * s)).astype(np.int64)
+        per = na * nb
+        owner = np.repeat(np.arange(len(wall_cell)), per)
+        idx = np.arange(per.sum()) - np.repeat(np.cumsum(per) - per, per)
+        a, b = (idx // nb[owner] + 0.5) / na[owner], (idx % nb[owner] + 0.5) / nb[owner]
+        all_points.append(lo[owner] + a[:, None] * span[owner] + b[:, None] * up[owner])
+        all_cells.append(wall_cell[owner])
     points = np.concatenate(all_points).astype(np.float32)
     cell = np.concatenate(all_cells).astype(np.int32)
     order = np.argsort(cell, kind="stable")
     return points[order], cell[order]
 
 
-def facade_quads(grid: np.ndarray, cells: FacadeCells) -> tuple[np.ndarray, np.ndarray]:
+def facade_quads(grid: np.ndarray, cells: FacadeCells, true_walls: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Every exposed voxel face as two triangles, for the pictures: float32 `(t, 3, 3)` corners and the
-    cell of each triangle (`t = 2 * faces`)."""
+    cell of each triangle (`t = 2 * faces`); with `true_walls`, a wall cell is its rectangle on the true
+    wall instead of its voxel faces (two triangles per cell)."""
     up = np.float32([0, 0, 1])
     tris, tri_cells = [], []
-    for base, along, face_cell in _exposed_faces_by_direction(grid, cells):
+    for base, along, face_cell in _exposed_faces_by_direction(grid, cells, true_walls):
         c00, c10, c11, c01 = base, base + along, base + along + up, base + up
         tris.append(np.stack([np.stack([c00, c10, c11], 1), np.stack([c00, c11, c01], 1)], 1).reshape(-1, 3, 3))
         tri_cells.append(np.repeat(face_cell, 2))
+    lo, span, height, wall_cell = _wall_rectangles(cells) if true_walls else (None, None, None, ())
+    if len(wall_cell):
+        c00, c10, c11, c01 = lo, lo + span, lo + span + height, lo + height
+        tris.append(np.stack([np.stack([c00, c10, c11], 1), np.stack([c00, c11, c01], 1)], 1).reshape(-1, 3, 3))
+        tri_cells.append(np.repeat(wall_cell, 2))
     if not tris:
         return np.zeros((0, 3, 3), np.float32), np.zeros(0, np.int32)
     return np.concatenate(tris).astype(np.float32), np.concatenate(tri_cells).astype(np.int32)

@@ -216,10 +216,12 @@ class _WallFaces:
 def _wall_faces(i: np.ndarray, j: np.ndarray, k: np.ndarray, d: np.ndarray, b: np.ndarray,
                 buildings: Sequence[Building], cell: tuple[int, int]) -> _WallFaces | None:
     """Match the faces of footprint buildings to their walls (module docstring); None when no footprint
-    has an off-grid edge."""
+    has an off-grid edge. The geometry is done once per face column (voxel column and direction), which
+    every layer shares."""
     cell_w, cell_h = cell
     order = np.argsort(b, kind="stable")
     bounds = np.searchsorted(b[order], np.arange(len(buildings) + 1))
+    column = (i.astype(np.int64) * (int(j.max()) + 1) + j) * 4 + d
     parts: list[tuple[np.ndarray, ...]] = []
     edges_of: dict[int, FootprintEdges] = {}
     segments: dict[int, np.ndarray] = {}
@@ -232,34 +234,39 @@ def _wall_faces(i: np.ndarray, j: np.ndarray, k: np.ndarray, d: np.ndarray, b: n
         if edges.on_grid.all():
             continue
         f = order[lo:hi]
-        dvec = DIRECTIONS[d[f]]
-        centre = np.stack([i[f] + 0.5 + 0.5 * dvec[:, 0], j[f] + 0.5 + 0.5 * dvec[:, 1]], axis=1)
+        col, at, face_col = np.unique(column[f], return_index=True, return_inverse=True)
+        dvec = DIRECTIONS[d[f[at]]]
+        centre = np.stack([i[f[at]] + 0.5 + 0.5 * dvec[:, 0], j[f[at]] + 0.5 + 0.5 * dvec[:, 1]], axis=1)
         on_grid, e = _nearest_agreeing_edge(centre, dvec, edges)
         wall = ~on_grid & (e >= 0)
         if not wall.any():
             continue
         edges_of[bi] = edges
-        f, e, centre, dvec = f[wall], e[wall], centre[wall], dvec[wall]
-        length = edges.length[e]
-        along = (edges.p1[e] - edges.p0[e]) / length[:, None]
-        t = np.clip(((centre - edges.p0[e]) * along).sum(axis=1), 0.0, length)
-        half = 0.5 * np.abs((dvec * edges.normal[e]).sum(axis=1))  # the face's half width along the edge
-        col = (i[f].astype(np.int64) * (int(j.max()) + 1) + j[f]) * 4 + d[f]
-        segments[bi] = _edge_segments(edges.length, cell_w, e, col, t, half)
-        n_seg = segments[bi][e]
-        width = length / n_seg
-        seg = np.clip(np.floor(t / width), 0, n_seg - 1).astype(np.int64)
-        first = np.clip(np.floor((t - half + GEOMETRY_TOL_M) / width), 0, n_seg - 1).astype(np.int64)
-        last = np.clip(np.ceil((t + half - GEOMETRY_TOL_M) / width) - 1, first, n_seg - 1).astype(np.int64)
-        parts.append((f, np.full(len(f), bi, np.int64), e, seg, first, last, n_seg, t, (k[f] // cell_h).astype(np.int64)))
+        length = edges.length[e[wall]]
+        along = (edges.p1[e[wall]] - edges.p0[e[wall]]) / length[:, None]
+        t = np.zeros(len(col))
+        half = np.zeros(len(col))
+        t[wall] = np.clip(((centre[wall] - edges.p0[e[wall]]) * along).sum(axis=1), 0.0, length)
+        half[wall] = 0.5 * np.abs((dvec[wall] * edges.normal[e[wall]]).sum(axis=1))  # half width along the edge
+        segments[bi] = _edge_segments(edges.length, cell_w, e[wall], t[wall], half[wall])
+        # per face of the wall columns
+        keep = wall[face_col]
+        f, c = f[keep], face_col[keep]
+        fe, ft, fh = e[c], t[c], half[c]
+        n_seg = segments[bi][fe]
+        width = edges.length[fe] / n_seg
+        seg = np.clip(np.floor(ft / width), 0, n_seg - 1).astype(np.int64)
+        first = np.clip(np.floor((ft - fh + GEOMETRY_TOL_M) / width), 0, n_seg - 1).astype(np.int64)
+        last = np.clip(np.ceil((ft + fh - GEOMETRY_TOL_M) / width) - 1, first, n_seg - 1).astype(np.int64)
+        parts.append((f, np.full(len(f), bi, np.int64), fe, seg, first, last, n_seg, ft,
+                      (k[f] // cell_h).astype(np.int64)))
     if not parts:
         return None
     f, wb, e, seg, first, last, n_seg, t, row = (np.concatenate(c) for c in zip(*parts))
     # Groups (building, edge, row), each with its run of global segment slots.
-    group_key = np.stack([wb, e, row], axis=1)
-    uniq, group = np.unique(group_key, axis=0, return_inverse=True)
+    _, group = np.unique((wb * (int(e.max()) + 1) + e) * (int(row.max()) + 1) + row, return_inverse=True)
     group = group.reshape(-1)
-    g_seg = np.zeros(len(uniq), np.int64)
+    g_seg = np.zeros(int(group.max()) + 1, np.int64)
     g_seg[group] = n_seg
     g_off = np.cumsum(g_seg) - g_seg
     n_slots = int(g_seg.sum())
@@ -267,23 +274,19 @@ def _wall_faces(i: np.ndarray, j: np.ndarray, k: np.ndarray, d: np.ndarray, b: n
     np.add.at(cover, g_off[group] + first, 1)
     np.add.at(cover, g_off[group] + last + 1, -1)
     touched = np.cumsum(cover)[:n_slots] > 0
-    column = (i[f].astype(np.int64) * (int(j.max()) + 1) + j[f]) * 4 + d[f]
-    seg = _fill_segments(group, g_off, g_seg, t, column, k[f], seg, touched)
+    seg = _fill_segments(group, g_off, g_seg, t, column[f], k[f], seg, touched)
     return _WallFaces(face=f, edge=e, segment=seg, row=row, edges=edges_of, segments=segments)
 
 
-def _edge_segments(length: np.ndarray, cell_w: float, e: np.ndarray, col: np.ndarray, t: np.ndarray,
-                   half: np.ndarray) -> np.ndarray:
-    """Segments of each edge of one footprint: `segments_of`, less where the voxel columns that show the
-    edge (faces `e`, `col`, centre `t` along it, half width `half`) overlap more segments than there are
-    columns (an edge under 1 m per column, off the grid): then the most segments that they overlap no
-    more of than their number, so that every overlapped segment can get a column of its own."""
+def _edge_segments(length: np.ndarray, cell_w: float, e: np.ndarray, t: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """Segments of each edge of one footprint: `segments_of`, less where the face columns that show the
+    edge (`e`, centre `t` along it, half width `half`, one entry per column) overlap more segments than
+    there are columns (an edge under 1 m per column, off the grid): then the most segments that they
+    overlap no more of than their number, so that every overlapped segment can get a column of its own."""
     n_seg = segments_of(length, cell_w)
-    _, at = np.unique(np.stack([e, col], axis=1), axis=0, return_index=True)
-    ce, ct, ch = e[at], t[at], half[at]
-    columns = np.bincount(ce, minlength=len(length))
+    columns = np.bincount(e, minlength=len(length))
     for g in np.flatnonzero(n_seg > columns).tolist():
-        te, he = ct[ce == g], ch[ce == g]
+        te, he = t[e == g], half[e == g]
         if len(te) == 0:
             continue
         n = int(n_seg[g])

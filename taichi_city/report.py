@@ -139,7 +139,7 @@ def wall_instances(grid: np.ndarray, cells: FacadeCells) -> dict[str, np.ndarray
     Returns `base` uint16 `(m, 3)` (the quad's corner with the smallest coordinates, metres), `shape`
     uint16 `(m, 4)` (width along the wall, height, direction 0..3, checker 0/1) and `cell` uint32 `(m,)`.
     """
-    tris, tri_cell = facade_quads(grid, cells)
+    tris, tri_cell = facade_quads(grid, cells, true_walls=False)  # axis-aligned quads: wall cells by their faces
     base = tris[0::2, 0].astype(np.int64)  # corner c00 of each face's first triangle
     along_y = (tris[0::2, 1] - tris[0::2, 0])[:, 1] > 0.5
     face_cell = tri_cell[0::2].astype(np.int64)
@@ -154,7 +154,7 @@ def wall_instances(grid: np.ndarray, cells: FacadeCells) -> dict[str, np.ndarray
     np.maximum.at(z_hi, face_cell, z)
     faces_per_cell = np.bincount(face_cell, minlength=n)
     width, height = a_hi - a_lo + 1, z_hi - z_lo + 1
-    whole = faces_per_cell == width * height
+    whole = (faces_per_cell == width * height) & ~cells.is_wall  # a wall cell's staircase is drawn face by face
 
     # one quad per whole cell: any of its faces, moved to the rectangle's low corner
     first_face = np.full(n, -1)
@@ -172,7 +172,10 @@ def wall_instances(grid: np.ndarray, cells: FacadeCells) -> dict[str, np.ndarray
     w_all = np.concatenate([width[cw], np.ones(len(loose), np.int64)])
     h_all = np.concatenate([height[cw], np.ones(len(loose), np.int64)])
     checker = (cells.u[cell_all] + cells.row[cell_all]) % 2
-    shape = np.stack([w_all, h_all, cells.direction[cell_all], checker], axis=1)
+    # a face of a wall cell faces the way of its wall normal's component across the face
+    across_x, normal = np.concatenate([cy, along_y[loose]]), cells.normal[cell_all]
+    face_dir = np.where(across_x, np.where(normal[:, 0] > 0, 0, 2), np.where(normal[:, 1] > 0, 1, 3))
+    shape = np.stack([w_all, h_all, np.where(cells.is_wall[cell_all], face_dir, cells.direction[cell_all]), checker], axis=1)
     return {"base": base_all.astype(np.uint16), "shape": shape.astype(np.uint16), "cell": cell_all.astype(np.uint32)}
 
 
