@@ -4,7 +4,8 @@ Files written into the output folder by `export_coverage` (any of Open3D, MeshLa
 the PLY files):
 - `coverage.ply`: every exposed 1 m voxel face of every voxel cell sampled as a `s x s` grid of points
   (`s = points_per_m`), so a 1 x 2 m cell holds `2 s^2` points; a wall cell (on a turned footprint edge,
-  `facades`) is sampled on its rectangle on the true wall, `s` points per metre each way. Colour: `INSPECTED_RGB` or `MISSED_RGB`,
+  `facades`) is sampled on its rectangle on the true wall, `s` points per metre each way. Colour:
+  `INSPECTED_RGB` or `MISSED_RGB`,
   darkened by `CHECKER_SHADE` on every other cell (by `u + row`) so the cell grid reads on a wall.
   Per-point int attributes: `cell` (index into `FacadeCells`), `building`, `inspected_step` (route row at
   which the cell was inspected; -1 never; 0 inspected at an unknown step, e.g. flags of a live env).

@@ -167,7 +167,8 @@ class FootprintEdges:
         keep = length > GEOMETRY_TOL_M
         p0, p1, delta, length = p0[keep], p1[keep], delta[keep], length[keep]
         normal = np.stack([delta[:, 1], -delta[:, 0]], axis=1) / length[:, None]
-        whole = (np.abs(p0 - np.round(p0)) < GEOMETRY_TOL_M).all(axis=1) & (np.abs(p1 - np.round(p1)) < GEOMETRY_TOL_M).all(axis=1)
+        whole = ((np.abs(p0 - np.round(p0)) < GEOMETRY_TOL_M)
+                 & (np.abs(p1 - np.round(p1)) < GEOMETRY_TOL_M)).all(axis=1)
         axis = (np.abs(delta[:, 0]) < GEOMETRY_TOL_M) | (np.abs(delta[:, 1]) < GEOMETRY_TOL_M)
         return cls(p0, p1, normal, length, whole & axis)
 

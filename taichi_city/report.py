@@ -175,7 +175,8 @@ def wall_instances(grid: np.ndarray, cells: FacadeCells) -> dict[str, np.ndarray
     # a face of a wall cell faces the way of its wall normal's component across the face
     across_x, normal = np.concatenate([cy, along_y[loose]]), cells.normal[cell_all]
     face_dir = np.where(across_x, np.where(normal[:, 0] > 0, 0, 2), np.where(normal[:, 1] > 0, 1, 3))
-    shape = np.stack([w_all, h_all, np.where(cells.is_wall[cell_all], face_dir, cells.direction[cell_all]), checker], axis=1)
+    direction = np.where(cells.is_wall[cell_all], face_dir, cells.direction[cell_all])
+    shape = np.stack([w_all, h_all, direction, checker], axis=1)
     return {"base": base_all.astype(np.uint16), "shape": shape.astype(np.uint16), "cell": cell_all.astype(np.uint32)}
 
 

@@ -2,6 +2,8 @@
 are on the grid, cell area = facade area at any angle, a face for every cell, and every consumer (planner,
 Taichi env against the numpy reference, camera rule) working on turned footprints."""
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -88,8 +90,8 @@ def test_boxes_and_on_grid_footprints_keep_their_voxel_cells():
     assert paper.cells.n == 9600 and not paper.cells.is_wall.any()
     assert_same_cells(paper.cells, build_facade_cells(paper.grid, paper.cell))
     axis = city_of([{"footprint": [[4, 4], [20, 4], [20, 12], [12, 12], [12, 20], [4, 20]], "height": 7},
-                    {"footprint": [[26, 4], [40, 4], [40, 18], [26, 18]], "holes": [[[30, 8], [36, 8], [36, 14], [30, 14]]],
-                     "height": 6, "bottom": 1},
+                    {"footprint": [[26, 4], [40, 4], [40, 18], [26, 18]], "height": 6, "bottom": 1,
+                     "holes": [[[30, 8], [36, 8], [36, 14], [30, 14]]]},
                     {"footprint": [[20, 30], [30, 30], [30, 36], [20, 36]], "height": 9},  # terraced: touching
                     {"footprint": [[30, 30], [38, 30], [38, 36], [30, 36]], "height": 5},
                     {"min": [50, 50, 0], "max": [56, 58, 4]}])
@@ -206,7 +208,8 @@ def test_camera_sees_a_turned_wall_and_matches_the_reference(monkeypatch):
     seen, _ = first_view(cfg, spec)  # facing +y, then +x again
     c = city.cells
     p = np.array(spec["start"], np.float32)
-    want = set(np.flatnonzero(in_view(cfg.camera, c.centre, c.normal, p, 1) | in_view(cfg.camera, c.centre, c.normal, p, 0)))
+    view = [in_view(cfg.camera, c.centre, c.normal, p, yaw) for yaw in (1, 0)]
+    want = set(np.flatnonzero(view[0] | view[1]))
     assert len(seen) >= 6 and seen == want
     monkeypatch.setattr(camera, "WALL_OCCLUSION_TOL_M", camera.OCCLUSION_TOL_M)
     ref = ReferenceEnv(city, 1, cfg)
@@ -217,3 +220,12 @@ def test_camera_sees_a_turned_wall_and_matches_the_reference(monkeypatch):
                                          required_gsd_mm=None))
     (counts,) = fly_routes(city_of(**TURNED), wide, [None], n_envs=2, n_steps=150)
     assert counts["inspections"] > 20, counts
+
+
+def test_bench_walls_tool_smoke():
+    """tools/bench_walls.py at its smallest: the 45 degree square, both kinds of cells (as a user runs it)."""
+    out = subprocess.run([sys.executable, str(ROOT / "tools" / "bench_walls.py"), "--angles", "45", "--cities"],
+                         capture_output=True, text=True, timeout=120, check=True).stdout
+    rows = [line for line in out.splitlines() if line.startswith("| square_45deg")]
+    assert [r.split("|")[2].strip() for r in rows] == ["voxel", "wall"]
+    assert rows[0].split("|")[3].strip() == "608" and rows[1].split("|")[3].strip() == "448"

@@ -1,6 +1,6 @@
 """Facade cells on the true walls against voxel-face cells: a turned square and the imported cities.
 
-    python tools/bench_walls.py                                  # the 28 m square at 0-60 degrees, cities/geojson/*.json
+    python tools/bench_walls.py                           # the 28 m square at 0-60 degrees, cities/geojson/*.json
     python tools/bench_walls.py --angles 0 45 --cities           # the squares only
 
 One row per (city, cells): `voxel` cuts every exposed voxel face into cells (what footprints had before wall
@@ -28,6 +28,7 @@ from taichi_city.facades import FacadeCells, build_facade_cells, exposed_faces
 from taichi_city.planners import PlanInput, build_view_table, lower_bound, plan_route
 
 ROOT = Path(__file__).resolve().parents[1]
+GEOJSON = ROOT / "cities" / "geojson"
 
 
 def turned_square(angle_deg: float, side_m: float = 28.0, height_m: int = 8, field_m: int = 64) -> City:
@@ -59,11 +60,11 @@ def exposed_area_m2(city: City) -> float:
     for b, (building, poly) in enumerate(zip(city.buildings, polys)):
         if poly is None:
             continue
-        fp = building.footprint
+        fp, fps = building.footprint, [x.footprint for x in city.buildings]
         near = [tree_ids[n] for n in tree.query(poly) if tree_ids[n] != b]
         cache: dict[frozenset, float] = {}
         for k in range(fp.bottom, fp.height):
-            others = frozenset(o for o in near if city.buildings[o].footprint.bottom <= k < city.buildings[o].footprint.height)
+            others = frozenset(o for o in near if fps[o].bottom <= k < fps[o].height)
             if others not in cache:
                 cover = shapely.union_all([polys[o] for o in others]).buffer(0.01) if others else None
                 cache[others] = poly.boundary.difference(cover).length if cover is not None else poly.boundary.length
@@ -77,7 +78,8 @@ def exposed_area_m2(city: City) -> float:
 def row(city: City, kind: str, inp: PlanInput) -> str:
     plan = plan_route(city, "2opt", inp=inp)
     bound = lower_bound(inp)
-    return (f"| {city.name} | {kind} | {inp.cells.n:,} | {cell_area_m2(inp.cells):,.0f} | {exposed_area_m2(city):,.0f} | "
+    return (f"| {city.name} | {kind} | {inp.cells.n:,} | {cell_area_m2(inp.cells):,.0f} | "
+            f"{exposed_area_m2(city):,.0f} | "
             f"{plan.coverage:.1%} | {plan.path_length_m:,} | {plan.turns:,} | {bound.total_m:,} | "
             f"{plan.path_length_m / bound.total_m - 1:+.1%} |")
 
@@ -86,7 +88,7 @@ def row(city: City, kind: str, inp: PlanInput) -> str:
 class WallsArgs:
     angles: tuple[float, ...] = (0.0, 10.0, 22.5, 30.0, 45.0, 60.0)
     """turns of the 28 m square, degrees"""
-    cities: tuple[Path, ...] = field(default_factory=lambda: tuple(sorted((ROOT / "cities" / "geojson").glob("*.json"))))
+    cities: tuple[Path, ...] = field(default_factory=lambda: tuple(sorted(GEOJSON.glob("*.json"))))
     """city files"""
     kinds: tuple[str, ...] = ("voxel", "wall")
     """which cells: voxel (voxel faces only), wall (City.cells)"""
@@ -106,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, ValueError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
-    print("| city | cells | count | cell area m² | exposed facade m² | coverage | path m | turns | lower bound m | gap |")
+    print("| city | cells | count | cell area m² | exposed facade m² | coverage | path m | turns | lower bound m "
+          "| gap |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     distance = EnvConfig().inspect_distance
     for city in cities:
