@@ -19,9 +19,11 @@ from taichi_city.camera import in_view
 from taichi_city.city import City, city_from_dict, load_city
 from taichi_city.config import CameraConfig, EnvConfig
 from taichi_city.env import InspectionEnv
+from taichi_city.export import facade_points, facade_quads
 from taichi_city.facades import FootprintEdges, _fill_segments, build_facade_cells, exposed_faces, segments_of
 from taichi_city.planners import PlanInput, lower_bound, plan_route
 from taichi_city.reference import ReferenceEnv
+from taichi_city.report import wall_instances
 
 ROOT = Path(__file__).resolve().parents[1]
 ANGLES = (10.0, 22.5, 30.0, 45.0, 60.0)
@@ -229,3 +231,25 @@ def test_bench_walls_tool_smoke():
     rows = [line for line in out.splitlines() if line.startswith("| square_45deg")]
     assert [r.split("|")[2].strip() for r in rows] == ["voxel", "wall"]
     assert rows[0].split("|")[3].strip() == "608" and rows[1].split("|")[3].strip() == "448"
+
+
+def test_export_samples_and_the_report_draws_wall_cells():
+    """coverage.ply points and picture quads lie on the true wall (8 points per 1 x 2 m cell at 2 per
+    metre); the report's axis-aligned quads are the cell's voxel faces, each facing its own way."""
+    city = square(30.0)
+    c = city.cells
+    points, point_cell = facade_points(city.grid, c, 2)
+    assert (np.bincount(point_cell, minlength=c.n) == 8).all()
+    ring = shapely.Polygon(city.buildings[0].footprint.outer).exterior
+    assert shapely.distance(ring, shapely.points(points[:, :2].astype(np.float64))).max() < 1e-4
+    tris, tri_cell = facade_quads(city.grid, c)
+    assert len(tris) == 2 * c.n and (np.bincount(tri_cell) == 2).all()
+    walls = wall_instances(city.grid, c)
+    assert (walls["shape"][:, :2] == 1).all(), "no wall cell drawn as one rectangle of voxel faces"
+    got = sorted(zip(*walls["base"].astype(int).T, walls["shape"][:, 2].astype(int), walls["cell"].astype(int)))
+    want = []
+    for d, v in enumerate(exposed_faces(city.grid)):
+        cell = c.slot_cell[c.column_base[v[:, 0], v[:, 1], d] + v[:, 2]]
+        plane = v + [[d == 0, d == 1, 0]]
+        want += [(x, y, z, d, int(n)) for (x, y, z), n in zip(plane.tolist(), cell)]
+    assert got == sorted(want)
