@@ -425,7 +425,9 @@ def test_mission_structure_and_limits(town):
     m = build_mission(c, poses, city_frame(c), max_waypoints=40)
     assert sum(len(f.photos) for f in m.files) == m.photo_points  # every first sighting has its photo
     one = build_mission(c, poses, city_frame(c), max_waypoints=400)  # one file: no transits between files
-    assert len(one.files) == 1 and one.per_km(one.waypoints) * 5 <= one.per_km(one.lattice_poses)
+    # 4.5: the turned tower's wall cells (facades.py) are first seen at uneven steps along its staircase,
+    # so a few more photos are single captures at waypoints (151 waypoints for 717 poses; voxel cells: 143, 777)
+    assert len(one.files) == 1 and one.per_km(one.waypoints) * 4.5 <= one.per_km(one.lattice_poses)
     assert one.waypoints == sum(it.command == NAV_WAYPOINT for it in one.files[0].items)
     assert one.holds == sum(it.command == NAV_DELAY for it in one.files[0].items) > 0
     seq = [it.command for it in one.files[0].items]
