@@ -22,10 +22,12 @@ The face lookup (`column_base` / `slot_cell`) gives the cell of every exposed fa
 (the forward ray's first face) inspects wall cells through the voxel faces that show them. A face of a
 footprint building that does not lie on one of its integer axis-aligned edges goes to the wall it shows:
 among the edges whose outward normal has a positive dot product with the face's (a staircase face of a
-45 degree wall agrees with it either way), the nearest to the face's centre (segment distance); then
+45 degree wall agrees with it either way), the nearest to the face's centre measured along the face's
+normal (segment distance over that dot product, so a face nearly across a wall does not take it); then
 the segment its centre projects into. Then every segment that some face of its edge and row overlaps
 (projected extent) gets at least one face: where the projection leaves one empty (a wall at 10 degrees
-has faces every 1 / cos 10 m), faces of its group are handed along, in order, to fill it. A segment no
+has faces every 1 / cos 10 m), the face columns of its group are handed along, in order, to fill it
+(a voxel column's faces stay together, so one loop at any altitude of the row sees the cell). A segment no
 face overlaps (a wall covered by a touching building, a part of a very short edge that the neighbouring
 edge's faces are nearer to) has no cell, since no pose could inspect it under the paper's rule; a group
 with fewer faces than overlapped segments keeps the cells its faces fall in. Concave corners and holes
