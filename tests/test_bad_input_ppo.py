@@ -263,7 +263,7 @@ def test_huge_num_envs_is_refused_before_allocating(zygote, tmp_path):
 
 def test_huge_eval_episodes_are_refused_before_allocating(zygote, tmp_path):
     r = zygote.run("--eval", "--checkpoint", str(BODY_CKPT), "--city", CITY, "--episodes", str(10**9),
-                   "--out", str(tmp_path / "eval"))
+                   "--stochastic", "--out", str(tmp_path / "eval"))
     assert_refused(r, "--episodes 1000000000", "memory")
 
 
@@ -351,7 +351,8 @@ def test_eval_flies_the_checkpoints_preset_when_none_is_given(zygote, tmp_path):
     r = zygote.run(*eval_args(tmp_path, PAPER_CKPT))
     assert r["rc"] == 0, r["stderr"][-2000:]
     summary = json.loads((tmp_path / "eval" / "summary.json").read_text())
-    assert len(summary["episodes"]) == 2
+    assert len(summary["episodes"]) == 1 and summary["policy"] == "greedy"  # one greedy flight: 2 would repeat it
+    assert "flying 1, not 2" in r["stdout"] + r["stderr"]
 
 
 def test_eval_needs_checkpoint_and_city(zygote, tmp_path):

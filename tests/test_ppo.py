@@ -162,7 +162,8 @@ def test_bundled_one_building_policy_still_flies(tmp_path):
 
     summary = evaluate(ROOT / "checkpoints" / "ppo_body_one_building.pt", ROOT / "cities/curriculum/01_1_building.json",
                        episodes=2, out=tmp_path, export=False, progress=False, log=lambda *a: None)
-    assert summary["successes"] == 2 and summary["mean_coverage"] == 1.0
+    assert summary["successes"] == 1 == len(summary["episodes"])  # greedy: one flight, the others would repeat it
+    assert summary["mean_coverage"] == 1.0
     assert summary["path_length_m"]["mean"] < 300  # the README's 220 m; a sweep flies 216 m
 
 

@@ -263,6 +263,9 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
 
     if seed is not None:
         torch.manual_seed(seed)
+    if not stochastic and episodes > 1:  # the policy, the env and the start are deterministic
+        log(f"greedy flights of one city are all the same: flying 1, not {episodes} (--stochastic samples {episodes})")
+        episodes = 1
     limits = mission_limits(mission_safety_radius_m, mission_min_altitude_m) if mission else None  # before flying
     agent, cfg = load_policy(checkpoint, device, steps_per_cell)
     city_obj = city if isinstance(city, City) else load_city(city)
@@ -292,7 +295,10 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
     if export:
         from ..export import export_coverage
 
-        for e in range(episodes):
+        from tqdm import tqdm
+
+        for e in tqdm(range(episodes), desc="coverage exports", unit="flight", disable=not progress or episodes < 2,
+                      dynamic_ncols=True, leave=False):
             step = flights.inspected_step(e, env.n_cells)
             folder = out_dir / f"coverage_{e:02d}"
             export_coverage(folder, city_obj, step >= 0, flights.route(e), cells=city_obj.cells, grid=city_obj.grid,
