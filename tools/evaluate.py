@@ -165,7 +165,8 @@ def main(argv: list[str] | None = None) -> int:
         from taichi_city.rl.suite import main as suite_main
 
         return suite_main(argv[1:])
-    args = tyro.cli(EvalArgs, args=argv, description=__doc__.split("\n\n")[0])
+    args = tyro.cli(EvalArgs, args=argv, description=__doc__.split("\n\n")[0] + " (`tools/evaluate.py suite --help`: "
+                    "a checkpoint over a suite of cities, issue 10's judged table)")
     try:
         check_args(args)
         return run(args)
