@@ -158,22 +158,60 @@ class Mission:
 # ------------------------------------------------------------------------------------------ building
 
 
+class CameraViews:
+    """The camera rule's seeing for missions (`EnvConfig(inspection="camera")`): a camera pose sees many
+    cells, occlusion included, so a route is replayed in a one-env `InspectionEnv` with every cell in view
+    counting (the rule the camera sweep's summary and the coverage export use). Needs Taichi initialised."""
+
+    def __init__(self, city: City, cfg: EnvConfig):
+        from .env import InspectionEnv
+
+        self.city = city
+        self.env = InspectionEnv(city, 1, replace(cfg, one_building=False), quality=True)
+        self._last: tuple[bytes, np.ndarray] | None = None
+
+    def first_seen(self, poses: np.ndarray) -> np.ndarray:
+        """Per cell, the route row at which the camera first sees it (-1 never); the last route's answer
+        is kept (the mission asks twice)."""
+        from .routes import poses_to_actions
+
+        poses = np.ascontiguousarray(poses, dtype=np.int64)
+        if self._last is None or self._last[0] != poses.tobytes():
+            self._last = (poses.tobytes(), self.env.replay_steps(poses_to_actions(self.city, poses)))
+        return self._last[1].copy()
+
+
 def view_table(city: City, cfg: EnvConfig | None = None):
-    """The env's view table of `city` (which pose sees which cell), as the planners build it."""
+    """What sees what under `cfg`'s inspection rule: the env's view table (which pose sees which cell, as
+    the planners build it) for the paper's rule, `CameraViews` for the camera's."""
     from .planners.lattice import build_view_table
 
-    return build_view_table(city.grid, city.cells, (cfg or EnvConfig()).inspect_distance)
+    cfg = cfg or EnvConfig()
+    if cfg.inspection == "camera":
+        return CameraViews(city, cfg)
+    return build_view_table(city.grid, city.cells, cfg.inspect_distance)
+
+
+def cells_seen_by(table, poses: np.ndarray) -> set[int]:
+    """The cells route `poses` sees (its first row, the take-off, excluded) under `view_table`'s rule."""
+    if isinstance(table, CameraViews):
+        return set(np.flatnonzero(table.first_seen(poses) >= 1).tolist())
+    return set(table.cells_seen(np.asarray(poses, dtype=np.int64)[1:]).tolist()) - {-1}
 
 
 def photo_rows(city: City, poses: np.ndarray, cfg: EnvConfig | None = None, table=None) -> np.ndarray:
     """Bool per route row: the pose sees a facade cell that no earlier pose saw (the start pose excluded,
-    as the env inspects after each action)."""
+    as the env inspects after each action); under the camera rule, a row where the camera sees a new cell."""
     table = view_table(city, cfg) if table is None else table
+    out = np.zeros(len(poses), dtype=bool)
+    if isinstance(table, CameraViews):
+        step = table.first_seen(poses)
+        out[np.unique(step[step >= 1])] = True
+        return out
     seen = table.cells_seen(np.asarray(poses, dtype=np.int64))
     seen[0] = -1
     rows = np.flatnonzero(seen >= 0)
     _, first = np.unique(seen[rows], return_index=True)
-    out = np.zeros(len(poses), dtype=bool)
     out[rows[first]] = True
     return out
 
@@ -530,19 +568,21 @@ def transit_height(city: City, limits: SafetyLimits, ground_z: float) -> float:
 
 def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: SafetyLimits | None = None,
                   cfg: EnvConfig | None = None, max_waypoints: int = 200, acceptance_m: float = 0.5,
-                  facing_legs: bool = True) -> Mission:
+                  facing_legs: bool = True, table=None) -> Mission:
     """The mission of lattice `poses` (the module docstring), split into files of at most `max_waypoints`
-    positional items; `facing_legs=False` keeps every leg on the lattice."""
+    positional items; `facing_legs=False` keeps every leg on the lattice; `table`: `view_table(city, cfg)`
+    where the caller has it."""
     limits = limits or SafetyLimits()
     if max_waypoints < 8:
         raise MissionError(f"max waypoints per file must be at least 8 (take-off, transits and one leg), "
                            f"got {max_waypoints}")
     poses = check_flyable(poses)
-    table = view_table(city, cfg)
+    table = view_table(city, cfg) if table is None else table
     obstacles = Obstacles(city)
     photo = photo_rows(city, poses, table=table)
+    camera = isinstance(table, CameraViews)  # a camera leg off the lattice is not checked cell by cell: lattice legs
     facing = _facing_legs(city, poses[np.r_[True, np.any(poses[1:] != poses[:-1], axis=1)]], table, obstacles,
-                          limits.safety_radius_m) if facing_legs else {}
+                          limits.safety_radius_m) if facing_legs and not camera else {}
     stops = _stops(poses, photo, facing)
     groups = _groups(stops)
     home = tuple(float(c) for c in poses[0, :3] + 0.5)
@@ -1020,15 +1060,14 @@ def export_route_mission(city: City, poses: np.ndarray, out: str | Path, fmt: st
 
     if not route_report.ok:
         refuse(route_report, "the route")
-    mission = build_mission(city, poses, frame, limits, cfg, cap)
+    mission = build_mission(city, poses, frame, limits, cfg, cap, table=table)
     reports = check_mission(city, mission, obstacles)
     for k, r in enumerate(reports):
         if not r.ok:
             refuse(r, f"mission file {k + 1}")
     expanded = expand_items([(it.command, it.xyz, it.params) for f in mission.files for it in f.items], frame,
                             tuple(int(v) for v in poses[0]))
-    seen_route = set(table.cells_seen(poses[1:]).tolist()) - {-1}
-    seen_mission = set(table.cells_seen(expanded[1:]).tolist()) - {-1}
+    seen_route, seen_mission = cells_seen_by(table, poses), cells_seen_by(table, expanded)
     if seen_route != seen_mission:
         raise MissionError(f"the mission re-expanded on the lattice sees {len(seen_mission):,} cells, the route "
                            f"{len(seen_route):,}: a bug, please report it with the route")

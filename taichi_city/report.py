@@ -411,27 +411,75 @@ def read_route_files(city: City, paths: Iterable[str | Path]) -> list[tuple[Path
     return loaded
 
 
+def planned_rule(route_path: str | Path):
+    """The inspection rule `tools/plan_route.py` recorded in the summary.json beside `route_path` as an
+    `EnvConfig` (the camera and its fields, or the paper's rule and its inspect distance); None where there
+    is no such file or it records no rule."""
+    from .config import CameraConfig, EnvConfig
+
+    try:
+        data = json.loads(Path(route_path).with_name("summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(data, dict):
+        return None
+    try:
+        if data.get("inspection") == "camera" and isinstance(data.get("camera"), dict):
+            return EnvConfig(inspection="camera", camera=CameraConfig(**data["camera"]))
+        distance = data.get("inspect_distance_m")
+        if isinstance(distance, (int, float)) and distance > 0:
+            return EnvConfig(inspect_distance=float(distance))
+    except (TypeError, ValueError):  # a summary of another version: no rule read from it
+        return None
+    return None
+
+
+def rule_name(cfg) -> str:
+    """One line naming an inspection rule (`EnvConfig`), for the page's notes and the tools' output."""
+    if cfg.inspection == "camera":
+        c = cfg.camera
+        gsd = f", GSD <= {c.required_gsd_mm:g} mm/px" if c.required_gsd_mm is not None else ""
+        return (f"camera ({c.hfov_deg:g} deg, {c.width_px} x {c.height_px} px, {c.min_range_m:g}-{c.max_range_m:g} m, "
+                f"incidence <= {c.max_incidence_deg:g} deg{gsd})")
+    return f"paper (forward ray within {cfg.inspect_distance:g} m)"
+
+
 def replay_routes(city: City, loaded: list[tuple[Path, np.ndarray]], *, one_building: bool = False,
-                  progress: Callable[[str], None] | None = None) -> list[ReportRoute]:
-    """Replay `read_route_files`' routes with the env's own rule in one shared one-env `InspectionEnv`
-    (`RouteError` naming the file and line for a step the env refuses). Needs Taichi initialised."""
+                  progress: Callable[[str], None] | None = None, rules=None) -> list[ReportRoute]:
+    """Replay `read_route_files`' routes with the env's own rule in a one-env `InspectionEnv` per rule
+    (`RouteError` naming the file and line for a step the env refuses). `rules`: the inspection rule
+    (`EnvConfig`; its `one_building` is `one_building`) of all routes, or one per route, None the paper's
+    default. Needs Taichi initialised."""
+    from dataclasses import replace
+
     from .config import EnvConfig
     from .env import InspectionEnv
-    from .routes import replay_route
+    from .routes import Replay, poses_to_actions, replay_route
 
-    env = InspectionEnv(city, 1, EnvConfig(one_building=one_building))
+    per_route = list(rules) if isinstance(rules, (list, tuple)) else [rules] * len(loaded)
+    envs: dict[Any, Any] = {}
     routes = []
-    for name, (p, poses) in zip(_route_names([p for p, _ in loaded]), loaded):
+    for name, (p, poses), rule in zip(_route_names([p for p, _ in loaded]), loaded, per_route):
+        cfg = replace(rule or EnvConfig(), one_building=one_building)
+        key = repr(cfg)
+        if key not in envs:
+            envs[key] = InspectionEnv(city, 1, cfg, quality=cfg.inspection == "camera")
+        env = envs[key]
         if progress:
             progress(f"replay {name}")
-        replay = replay_route(env, poses, source=str(p))
-        routes.append(ReportRoute.from_replay(name, poses, replay, env, file=str(p)))
+        if cfg.inspection == "camera":
+            step = env.replay_steps(poses_to_actions(city, poses, source=str(p)))
+            replay = Replay(step, path_length_m(poses), len(poses) - 1, turn_count(poses))
+        else:
+            replay = replay_route(env, poses, source=str(p))
+        routes.append(ReportRoute.from_replay(name, poses, replay, env, file=str(p), inspection=rule_name(cfg)))
     return routes
 
 
-def replay_route_files(city: City, paths: Iterable[str | Path], *, one_building: bool = False) -> list[ReportRoute]:
+def replay_route_files(city: City, paths: Iterable[str | Path], *, one_building: bool = False,
+                       rules=None) -> list[ReportRoute]:
     """`replay_routes(city, read_route_files(city, paths))`: route CSVs as `ReportRoute`s."""
-    return replay_routes(city, read_route_files(city, paths), one_building=one_building)
+    return replay_routes(city, read_route_files(city, paths), one_building=one_building, rules=rules)
 
 
 def _route_names(paths: list[Path]) -> list[str]:

@@ -10,6 +10,11 @@ scripts) means both.
 Geo-referencing uses the city's `origin_lonlat`; generated cities need `--origin LON LAT`. More files than
 one (`--max-waypoints`) are numbered `NAME_01.plan`, `NAME_02.plan`, ... Bad input ends with one line and
 exit status 2; a refused unsafe route with exit status 1.
+
+Photo points follow the route's inspection rule: `--inspection auto` (the default) takes the one
+`tools/plan_route.py` recorded in the summary.json beside the route (the camera of a camera sweep, the
+inspect distance of a `--standoff` sweep), else the paper's; `--inspection camera` with `--camera.*` (as
+plan_route has them) places a photo wherever that camera sees a new cell (replayed in the env).
 """
 
 from __future__ import annotations
@@ -22,11 +27,19 @@ from typing import Literal
 import tyro
 
 from taichi_city.city import CityError, load_city
-from taichi_city.config import EnvConfig
+from taichi_city.config import INSPECTIONS, CameraConfig, EnvConfig
 from taichi_city.geo import GeoError
 from taichi_city.mission import MissionError, city_frame, export_route_mission
 from taichi_city.routes import RouteError, poses_to_actions, read_route_csv
+from taichi_city.report import planned_rule, rule_name
 from taichi_city.safety import LimitError, SafetyError, SafetyLimits
+
+
+class CameraArgs(CameraConfig):
+    """`CameraConfig` as parsed, checked in `run` (one line naming the field)."""
+
+    def __post_init__(self) -> None:
+        pass
 
 
 @dataclass
@@ -59,8 +72,14 @@ class Args:
     """Hover per photo at a waypoint, s (for the flight time)."""
     max_waypoints: int = 200
     """Waypoints per file at most (Litchi: 99 at most)."""
-    inspect_distance: float = EnvConfig.inspect_distance
-    """Inspect distance the route was planned with, m (plan_route.py --standoff raises it)."""
+    inspection: Literal[("auto", *INSPECTIONS)] = "auto"  # type: ignore[valid-type]
+    """Inspection rule of the photo points: the one plan_route recorded beside the route (else the paper's),
+    the paper's forward ray, or the camera of --camera.*."""
+    camera: CameraArgs = CameraArgs()
+    """The camera of --inspection camera."""
+    inspect_distance: float | None = None
+    """Paper rule: inspect distance the route was planned with, m (plan_route.py --standoff raises it;
+    default: the one recorded beside the route, else 3 m)."""
     firmware: Literal["ardupilot", "px4"] = "ardupilot"
     """firmwareType of the .plan file."""
     gimbal_pitch: float = 0.0
@@ -75,14 +94,36 @@ class Args:
     """Also draw the mission over the footprints in longitude / latitude into this PNG."""
 
 
+def mission_rule(args: Args) -> EnvConfig:
+    """The inspection rule of the photo points (module docstring); ValueError naming a bad option."""
+    if args.inspection == "camera":
+        if args.inspect_distance is not None:
+            raise ValueError("--inspect-distance: the paper rule's, not with --inspection camera")
+        problem = args.camera.problem()
+        if problem:
+            raise ValueError(problem)
+        return EnvConfig(inspection="camera",
+                         camera=CameraConfig(**{f: getattr(args.camera, f) for f in CameraConfig.__dataclass_fields__}))
+    if args.inspect_distance is not None:
+        if not args.inspect_distance > 0:
+            raise ValueError(f"--inspect-distance {args.inspect_distance}: must be > 0")
+        return EnvConfig(inspect_distance=args.inspect_distance)
+    recorded = planned_rule(args.route) if args.inspection == "auto" else None
+    return recorded or EnvConfig()
+
+
 def run(args: Args) -> int:
+    cfg = mission_rule(args)
     city = load_city(args.city)
     limits = SafetyLimits(args.drone_radius, args.position_error, args.min_altitude, args.max_altitude,
                           args.speed, args.max_speed, args.photo_stop)
     frame = city_frame(city, args.origin, args.rotation)
     poses = read_route_csv(args.route, city, force=args.force_city or args.force)
     poses_to_actions(city, poses, source=str(args.route))  # the route fits this city, one move at a time
-    cfg = EnvConfig(inspect_distance=args.inspect_distance)
+    if cfg.inspection == "camera":  # the camera's photo points come from a replay in the env
+        from taichi_city.runtime import init_taichi
+
+        init_taichi("cpu")
     done = export_route_mission(city, poses, args.out, args.format, frame, limits, cfg, args.max_waypoints,
                                 args.force_unsafe or args.force, args.firmware, args.gimbal_pitch)
     if args.plot:
@@ -91,7 +132,7 @@ def run(args: Args) -> int:
         plot_mission(city, done.mission, args.plot)
     for note in done.notes:
         print(f"export_mission: {note}", file=sys.stderr)
-    print(f"{city.name}: {done.text()}")
+    print(f"{city.name}: {done.text()}; photo points by the {rule_name(cfg)} rule")
     return 0
 
 

@@ -37,7 +37,7 @@ from typing import Literal
 import numpy as np
 import tyro
 
-from taichi_city.city import CityError, load_city
+from taichi_city.city import EMPTY, CityError, load_city
 from taichi_city.config import INSPECTIONS, CameraConfig, EnvConfig
 from taichi_city.export import RENDERERS, ExportError
 from taichi_city.geo import GeoError
@@ -158,6 +158,7 @@ def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str]):
 
     summary = {
         "city": str(args.city),
+        "inspection": "paper",
         "order_method": args.order,
         "seed": args.seed,
         "buildings": inp.cells.n_buildings,
@@ -178,8 +179,19 @@ def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str]):
         "sweep_standoff_voxels": inp.sweep_standoff,
         "safety_radius_m": args.safety_radius,
         "min_altitude_m": args.min_altitude,
-        "cells_seen": int(len(set(inp.table.cells_seen(plan.poses[1:]).tolist()) - {-1})),
     }
+    seen_step = first_seen_rows(inp.table, plan.poses, inp.cells.n)
+    seeable = seeable_cells(inp)
+    seen = seen_step >= 0
+    summary.update({
+        "coverage_rule": "one building at a time in the planned order (the env's training rule, paper 3.4)",
+        "cells_seen": int(seen.sum()),
+        "coverage_cells_seen": float(seen.mean()) if len(seen) else 1.0,
+        "cells_seen_rule": "every cell in view counts (as tools/export_coverage.py and tools/report.py count)",
+        "unseeable_cells": int((~seeable).sum()),
+        "missed_seeable_cells": int((seeable & ~seen).sum()),
+        "coverage_of_seeable": float(seen[seeable].mean()) if seeable.any() else 1.0,
+    })
     if args.env_replay:
         from taichi_city.env import InspectionEnv
         from taichi_city.routes import replay_route
@@ -193,12 +205,35 @@ def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str]):
         summary["env_replay"] = {"coverage": replay.coverage, "path_length_m": replay.path_length_m,
                                  "turns": replay.turns, "steps": replay.steps, "collisions": stats["collisions"],
                                  "seconds": round(time.perf_counter() - t0, 2)}
-        inspected_step = replay.inspected_step
-    else:
-        inspected_step = plan.inspected_step
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     written.append("summary.json")
-    return summary, plan, bound, inp, inspected_step
+    return summary, plan, bound, inp, seen_step
+
+
+def first_seen_rows(table, poses: np.ndarray, n_cells: int) -> np.ndarray:
+    """Per cell, the route row whose pose first sees it under the paper's rule with every cell in view
+    counting (-1 never): what the coverage export and the report count, the take-off row excluded."""
+    seen = table.cells_seen(poses)
+    seen[0] = -1
+    rows = np.flatnonzero(seen >= 0)
+    cells, first = np.unique(seen[rows], return_index=True)
+    out = np.full(n_cells, -1, np.int64)
+    out[cells] = rows[first]
+    return out
+
+
+def seeable_cells(inp: PlanInput) -> np.ndarray:
+    """Bool per cell: some pose the route may reach (free, or allowed by the safety radius and minimum
+    altitude, and connected to the take-off) sees it under the paper's rule."""
+    from scipy import ndimage
+
+    free = inp.grid == EMPTY if inp.allowed is None else inp.allowed
+    labels, _ = ndimage.label(free)
+    reach = labels == labels[tuple(inp.city.start_voxel)]
+    pos = inp.table.positions()
+    out = np.zeros(inp.cells.n, bool)
+    out[inp.table.cell[reach[pos[:, 0], pos[:, 1], pos[:, 2]]]] = True
+    return out
 
 
 def plan_camera_and_replay(args: PlanArgs, city, out: Path, written: list[str]):
@@ -264,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         city = load_city(args.city)
     except CityError as e:
-        print(e, file=sys.stderr)
+        print(f"plan_route: error: {e}", file=sys.stderr)
         return 2
     out = Path(args.out)
     written: list[str] = []
@@ -283,7 +318,8 @@ def main(argv: list[str] | None = None) -> int:
                 camera = dict(quality=plan.quality, required_gsd_mm=args.camera.required_gsd_mm)
             export_coverage(out, city, inspected_step >= 0, plan.poses, cells=inp.cells, grid=inp.grid,
                             inspected_step=inspected_step, renderer=args.renderer,
-                            extra={"planner": f"{planner_name(args)} + {args.order}"}, **camera)
+                            extra={"planner": f"{planner_name(args)} + {args.order}", "one_building": False,
+                                   "inspection": args.inspection}, **camera)
         except (ExportError, OSError) as e:
             print(f"plan_route: error: the export failed ({e}); wrote only {', '.join(written)} in {out}",
                   file=sys.stderr)
@@ -299,29 +335,47 @@ def main(argv: list[str] | None = None) -> int:
         except (ReportError, OSError) as e:
             print(f"plan_route: error: the report failed ({e}); the plan's files are in {out}", file=sys.stderr)
             return 2
+    replayed = "env_replay" in summary
     env_cov = summary.get("env_replay", {}).get("coverage", plan.coverage)
     if args.inspection == "camera":
         geo = plan.geometry
+        rule = "env replay, camera rule" if replayed else "the planner's own tracking, camera rule"
         print(f"{city.name}: camera sweep + {args.order}: {plan.path_length_m:,} m ({summary['flight_time_s']:,.0f} s at "
               f"{args.speed:g} m/s), {plan.turns:,} turns, {plan.photos:,} photos, {plan.loops:,} loops "
-              f"{geo.spacing_m} m apart at {geo.distance_m:g} m from the walls, coverage {env_cov:.4f} (env replay, "
-              f"camera rule; {len(plan.unseeable)} cells no free pose sees), planned in {plan.timings['total_s']:.2f} s "
+              f"{geo.spacing_m} m apart at {geo.distance_m:g} m from the walls, coverage {env_cov:.4f} ({rule}; "
+              f"{len(plan.unseeable)} cells no free pose sees), planned in {plan.timings['total_s']:.2f} s "
               f"-> {out}")
         if args.mission:
-            status = write_mission_files(args, city, plan, EnvConfig(), out)
+            if not replayed:  # the mission replays the route in the env under the camera rule
+                from taichi_city.runtime import init_taichi
+
+                init_taichi(args.device)
+            cfg = EnvConfig(inspection="camera", camera=CameraConfig(**dataclasses.asdict(args.camera)))
+            status = write_mission_files(args, city, plan, cfg, out)
             if status:
                 return status
         return 0 if summary.get("env_replay", {}).get("coverage_of_seeable", plan.coverage) == 1.0 else 1
-    seen = summary["cells_seen"] / max(inp.cells.n, 1)
+    rule = "env replay" if replayed else "numpy replay"
     print(f"{city.name}: sweep + {args.order}: {plan.path_length_m:,} m, {plan.turns:,} turns, {plan.steps:,} steps, "
-          f"coverage {env_cov:.4f} (env replay; {seen:.4f} of the cells in view), lower bound {bound.total_m:,} m "
-          f"(+{summary['gap_to_lower_bound']:.1%}), planned in {plan.timings['total_s']:.2f} s -> {out}")
+          f"coverage {env_cov:.4f} ({rule}, one building at a time in order), cells seen "
+          f"{summary['coverage_cells_seen']:.4f} (every cell in view, as export_coverage and report count), lower "
+          f"bound {bound.total_m:,} m (+{summary['gap_to_lower_bound']:.1%}), planned in "
+          f"{plan.timings['total_s']:.2f} s -> {out}")
+    missed, unseeable = summary["missed_seeable_cells"], summary["unseeable_cells"]
+    if unseeable:
+        pilot = args.safety_radius > 0 or args.min_altitude > 0
+        why = ("no pose the safety radius and minimum altitude allow sees them within the inspect distance "
+               f"{summary['inspect_distance_m']:g} m; a larger --standoff raises the inspect distance to match"
+               if pilot else "no pose reachable from the take-off sees them (walled in)")
+        print(f"plan_route: {unseeable:,} of {inp.cells.n:,} cells cannot be seen: {why}", file=sys.stderr)
+    if missed:
+        print(f"plan_route: the route misses {missed:,} cells some reachable pose sees (coverage of the seeable "
+              f"cells {summary['coverage_of_seeable']:.4f})", file=sys.stderr)
     if args.mission:
         status = write_mission_files(args, city, plan, EnvConfig(inspect_distance=summary["inspect_distance_m"]), out)
         if status:
             return status
-    pilot = args.safety_radius > 0 or args.min_altitude > 0  # some cells may have no safe view: see cells_seen
-    return 0 if env_cov == 1.0 or (pilot and summary["cells_seen"] > 0) else 1
+    return 0 if missed == 0 else 1
 
 
 def planner_name(args: PlanArgs) -> str:

@@ -6,6 +6,11 @@
 Each route is replayed with the environment's own inspection rule (`taichi_city.routes.replay_route`, as
 `tools/export_coverage.py` does); the page is described in `taichi_city/report.py`. Bad input (city, route,
 output file) ends with one line and exit status 2.
+
+The rule: `--inspection auto` (the default) takes the one `tools/plan_route.py` recorded in the summary.json
+beside each route (its camera for a camera sweep, its inspect distance for a `--standoff` sweep), else the
+paper's; `--inspection paper` or `--inspection camera` (with `--camera.*`) sets it for every route. The lower
+bound is the paper rule's and is left out for camera routes.
 """
 
 from __future__ import annotations
@@ -19,9 +24,18 @@ import tyro
 from tqdm import tqdm
 
 from taichi_city.city import CityError, load_city
+from taichi_city.config import INSPECTIONS, CameraConfig, EnvConfig
 from taichi_city.report import (DEFAULT_SPEED_M_S, DEFAULT_TURN_S, ReportError, check_writable, compute_lower_bound,
-                                missing_browser, read_route_files, replay_routes, screenshot, write_report)
+                                missing_browser, planned_rule, read_route_files, replay_routes, rule_name, screenshot,
+                                write_report)
 from taichi_city.routes import RouteError
+
+
+class CameraArgs(CameraConfig):
+    """`CameraConfig` as parsed, checked in `run` (one line naming the field)."""
+
+    def __post_init__(self) -> None:
+        pass
 
 
 @dataclass
@@ -43,6 +57,11 @@ class Args:
     one_building: bool = False
     """Count only the current building's cells until it is complete (the paper's training rule). Off by
     default: every cell the forward ray sees within range counts, as in the coverage export."""
+    inspection: Literal[("auto", *INSPECTIONS)] = "auto"  # type: ignore[valid-type]
+    """Inspection rule of the replay: the one plan_route recorded beside each route (else the paper's), the
+    paper's forward ray, or the camera of --camera.*."""
+    camera: CameraArgs = CameraArgs()
+    """The camera of --inspection camera."""
     title: str | None = None
     """Title of the page (default: "Inspection report: CITY")."""
     device: Literal["cpu", "cuda"] = "cpu"
@@ -73,9 +92,23 @@ def run(args: Args) -> int:
         reason = missing_browser()
         if reason:
             raise ReportError(f"--screenshot: {reason}")
+    if args.inspection == "camera":
+        problem = args.camera.problem()
+        if problem:
+            raise ReportError(problem)
+        rules = [EnvConfig(inspection="camera", camera=CameraConfig(**{f: getattr(args.camera, f) for f in
+                                                                     CameraConfig.__dataclass_fields__}))]
+        rules *= len(args.route)
+    elif args.inspection == "paper":
+        rules = [EnvConfig()] * len(args.route)
+    else:
+        rules = [planned_rule(r) or EnvConfig() for r in args.route]
     out = check_writable(args.out)
     city = load_city(args.city)
     loaded = read_route_files(city, args.route)  # bad files fail here, before Taichi starts
+    for r, rule in zip(args.route, rules):
+        print(f"{r}: inspection rule {rule_name(rule)}")
+    camera_only = all(rule.inspection == "camera" for rule in rules)
     from taichi_city.runtime import init_taichi  # imports Taichi: only once the input is known to be good
 
     with tqdm(total=len(args.route) + 3, desc="report", unit="stage", disable=None, leave=False) as bar:
@@ -87,11 +120,11 @@ def run(args: Args) -> int:
         bar.set_postfix_str("facade cells")
         city.cells  # noqa: B018  (built once, shared by the replay, the bound and the page)
         init_taichi(args.device)
-        routes = replay_routes(city, loaded, one_building=args.one_building, progress=stage)
+        routes = replay_routes(city, loaded, one_building=args.one_building, progress=stage, rules=rules)
         for route, name in zip(routes, args.name):
             route.name = name
         stage("lower bound")
-        bound = compute_lower_bound(city) if args.lower_bound else None
+        bound = compute_lower_bound(city) if args.lower_bound and not camera_only else None
         stage("write")
         summary = write_report(out, city, routes, lower_bound=bound, speed_m_s=args.speed, turn_s=args.turn_seconds,
                                title=args.title)
