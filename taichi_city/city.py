@@ -9,7 +9,10 @@ A city file is JSON (see the README for the format). A building is one of
   and outside its holes (even-odd rule, a centre on an edge counts for the polygon on its +x / +y side, so
   two polygons sharing an edge never share a voxel); it is extruded from z = `bottom` to `height` (a part
   that starts above the ground, like a tower's `building:part` with `min_height`). A box starts above the
-  ground when its `min` z is above 0.
+  ground when its `min` z is above 0. `"clipped": true` marks a footprint cut at the field's ceiling (the
+  real building is taller, e.g. cut by the GeoJSON import's `--max-height`): its `height` must then be the
+  field's height, so its voxels reach the ceiling and nothing flies over it, and the safety check
+  (`safety.Obstacles`) treats it as unbounded upwards.
 
 Buildings made of boxes keep at least 1 m from every other building. Two footprint buildings may touch
 (terraced rows) but not share voxels; a wall they share has no exposed face, hence no facade cells.
@@ -87,7 +90,7 @@ TOP_KEYS = {"name", "size", "cell", "start", "buildings"}
 OPTIONAL_TOP_KEYS = {"start_yaw_deg", "origin_lonlat", "description"}
 BOX_KEYS = {"min", "max"}
 FOOTPRINT_KEYS = {"footprint"}
-OPTIONAL_FOOTPRINT_KEYS = {"holes", "height", "bottom"}
+OPTIONAL_FOOTPRINT_KEYS = {"holes", "height", "bottom", "clipped"}
 
 DEFAULT_FOOTPRINT_HEIGHT_M = 8
 """Height of a footprint building without `"height"`: the paper's 8 m."""
@@ -119,13 +122,15 @@ class Box:
 class Footprint:
     """An extruded polygon: outer ring and holes in local metres (x east, y north), from z = `bottom` to `height`.
 
-    Rings are stored without a repeated closing vertex; their orientation does not matter.
+    Rings are stored without a repeated closing vertex; their orientation does not matter. `clipped`: the real
+    building goes on above `height`, which is the field's ceiling (see the module docstring).
     """
 
     outer: Ring
     holes: tuple[Ring, ...] = ()
     height: int = DEFAULT_FOOTPRINT_HEIGHT_M
     bottom: int = 0
+    clipped: bool = False
 
     def columns(self, max_columns: int = MAX_COLUMNS) -> np.ndarray:
         """`(m, 2)` int64 voxel columns `(i, j)` whose centre `(i + .5, j + .5)` is inside, sorted.
@@ -312,6 +317,8 @@ def _footprint_json(fp: Footprint) -> dict[str, Any]:
     out["height"] = fp.height
     if fp.bottom:
         out["bottom"] = fp.bottom
+    if fp.clipped:
+        out["clipped"] = True
     return out
 
 
@@ -533,8 +540,8 @@ class _Validator:
                     building,
                 )
         if hi[2] > size[2] - EDGE_MARGIN_M:
-            self.fail(f"{prefix}max", f"top z = {hi[2]} is closer than {EDGE_MARGIN_M} m to the ceiling "
-                      f"{size[2]}", building)
+            where = "above" if hi[2] > size[2] else f"closer than {EDGE_MARGIN_M} m to"
+            self.fail(f"{prefix}max", f"top z = {hi[2]} is {where} the ceiling {size[2]}", building)
         return Box(lo, hi)  # type: ignore[arg-type]
 
     def building(self, i: int, raw: Any, size: tuple[int, ...]) -> Building:
@@ -597,13 +604,21 @@ class _Validator:
         height = self.whole("height", raw.get("height", DEFAULT_FOOTPRINT_HEIGHT_M), i, "of metres, at least 1")
         if height < 1:
             self.fail("height", f"must be a whole number of metres, at least 1, got {height!r}", i)
-        if height > size[2] - EDGE_MARGIN_M:
-            self.fail("height", f"{show(height)} m is closer than {EDGE_MARGIN_M} m to the ceiling {size[2]}", i)
+        clipped = raw.get("clipped", False)
+        if not isinstance(clipped, bool):
+            self.fail("clipped", f"must be true or false, got {show(clipped)}", i)
+        if clipped and height != size[2]:
+            self.fail("height", f"{show(height)} m, but a clipped building stands to the ceiling: its height must be "
+                      f"the field's, {size[2]} m", i)
+        if not clipped and height > size[2] - EDGE_MARGIN_M:
+            where = "above" if height > size[2] else f"closer than {EDGE_MARGIN_M} m to"
+            self.fail("height", f"{show(height)} m is {where} the ceiling {size[2]} (a building cut at the ceiling "
+                      f"is marked \"clipped\": true)", i)
         bottom = self.whole("bottom", raw.get("bottom", 0), i, f"of metres from 0 to below the height {height}")
         if not 0 <= bottom < height:
             self.fail("bottom", f"must be a whole number of metres from 0 to below the height {height}, "
                       f"got {show(bottom)}", i)
-        building = Building.from_footprint(Footprint(outer, tuple(holes), height, bottom))
+        building = Building.from_footprint(Footprint(outer, tuple(holes), height, bottom, clipped))
         if not building.boxes:
             self.fail("footprint", "covers no voxel centre (a building needs at least one 1 m column)", i)
         b = building.bounds()

@@ -5,7 +5,9 @@ per problem, each naming the feature by index and id. `strict=True` refuses the 
 The rules, in the order they are applied (the README lists them with the figures of the bundled extracts):
 
 1. Features that are not Polygon / MultiPolygon features are skipped; rings that are not valid polygons
-   are repaired with shapely's `make_valid` (the reason is in the note). Each Polygon, and each part of a
+   are repaired with shapely's `make_valid` (the reason is in the note), outline and holes apart: a hole
+   only removes area (one outside its outline is dropped with a note) and zero-area spurs are left out. A
+   geometry GEOS still cannot clean skips its feature with a note. Each Polygon, and each part of a
    MultiPolygon, is one building.
 2. An exact duplicate (same geometry, heights and `building:part` as an earlier feature) is dropped.
 3. Heights: the top is `height` (metres), else `building:levels` x `LEVEL_HEIGHT_M`, else the default; the
@@ -13,11 +15,14 @@ The rules, in the order they are applied (the README lists them with the figures
    negative or not a number counts as missing (with a note). Both are rounded to whole metres; a part
    thinner than 1 m is kept 1 m thick, one with a bottom but no top is one storey thick.
 4. Coordinates become local metres, x east and y north, in the `LocalFrame` (transverse Mercator, pyproj)
-   about the field's (0, 0) corner `origin_lonlat`; vertices under 1 cm apart are merged and every vertex
+   about the field's (0, 0) corner `origin_lonlat` (the field is sized about the footprints' mean vertex,
+   its longitude a circular mean, so a city across the antimeridian is one field); vertices under 1 cm apart are merged and every vertex
    is snapped to the centimetre (shapely `remove_repeated_points`, `set_precision`).
 5. `size` clips the footprints to a field of that size centred on `start` (or on the footprints);
-   `max_height` cuts every building at that altitude. The field's extent is checked against the voxel
-   budget before anything is rasterised.
+   `max_height` cuts every building at that altitude, and the ceiling of `size` cuts those that would come
+   closer than 1 m to it. A cut building is marked `"clipped"` and stands to the field's ceiling (city.py's
+   format), so no flight and no planner passes over its cut roof and the safety check gives it no top.
+   The field's extent is checked against the voxel budget before anything is rasterised.
 6. An outline (a feature without `building:part`) that holds `building:part` features is replaced by its
    parts, as in OSM's Simple 3D Buildings; what no part covers stays at the outline's height.
 7. Overlaps, taken from the tallest building down: where two solids overlap in plan and in height, the
@@ -153,6 +158,7 @@ class _Solid:
     bottom: int
     part: bool
     notes: list[Note] = field(default_factory=list)
+    clipped: bool = False  # cut by --max-height or the --size ceiling: the real building goes on above `top`
 
 
 class _Report:
@@ -198,8 +204,12 @@ def city_from_geojson(
         rep.fail("margin, headroom and default height must be at least 1 m")
     if max_height is not None and max_height < 1:
         rep.fail(f"--max-height must be at least 1 m, got {max_height}")
-    if size is not None and min(size) < 2 * margin + 1:
-        rep.fail(f"--size {list(size)} leaves no room inside the {margin} m margin")
+    if size is not None and min(size[:2]) < 2 * margin + 1:
+        rep.fail(f"--size {list(size)}: X and Y must be at least {2 * margin + 1} m, to leave room inside the "
+                 f"{margin} m margin (--margin) on each side")
+    if size is not None and size[2] < 2 * EDGE_MARGIN_M + 1:
+        rep.fail(f"--size {list(size)}: Z must be at least {2 * EDGE_MARGIN_M + 1} m (buildings taller than Z - "
+                 f"{EDGE_MARGIN_M} m are cut at the ceiling, each with a note)")
     if not isinstance(data, dict) or data.get("type") != "FeatureCollection":
         rep.fail("top level must be a GeoJSON FeatureCollection")
     features = data.get("features")
@@ -221,7 +231,7 @@ def city_from_geojson(
 
     # Project about the footprints' centre to size the field; then re-project about the field's corner.
     lonlat = np.concatenate([np.asarray(p.exterior.coords)[:-1] for s in solids for p in shapely.get_parts(s.geom)])
-    centre = LocalFrame((float(lonlat[:, 0].mean()), float(lonlat[:, 1].mean())))  # mean outer-ring vertex
+    centre = LocalFrame((_mean_longitude(lonlat[:, 0]), float(lonlat[:, 1].mean())))  # mean outer-ring vertex
     plans = [_to_local(s.geom, centre) for s in solids]
     lo = np.min([shapely.bounds(p)[:2] for p in plans], axis=0)
     hi = np.max([shapely.bounds(p)[2:] for p in plans], axis=0)
@@ -244,7 +254,11 @@ def city_from_geojson(
     origin = (round(float(lon0), 9), round(float(lat0), 9))
     frame = LocalFrame(origin)
     for s in solids:
-        s.geom = _clean(_to_local(s.geom, frame), s, rep)
+        try:
+            s.geom = _clean(_to_local(s.geom, frame), s, rep)
+        except shapely.errors.GEOSException as e:  # a geometry GEOS cannot repair: that feature only is lost
+            rep.note("skipped", s.label, f"skipped: its geometry cannot be cleaned ({e})")
+            s.geom = Polygon()
     solids = [s for s in solids if not s.geom.is_empty]
 
     if size is not None:
@@ -269,6 +283,10 @@ def city_from_geojson(
     else:
         far = np.max([np.max(b["footprint"], axis=0) for b in buildings], axis=0)
         city_size = [int(math.ceil(far[0])) + margin, int(math.ceil(far[1])) + margin, tallest + headroom]
+    for b, s in zip(buildings, owners):
+        if s.clipped:  # it stands to the ceiling, so that nothing flies over its cut roof (city.py's format)
+            b["height"] = city_size[2]
+            b["clipped"] = True
     city = {
         "name": name,
         "size": city_size,
@@ -447,8 +465,10 @@ def _cap_height(solids: list[_Solid], cap: int, rep: _Report, why: str | None = 
             rep.note("outside", s.label, f"dropped: it starts at {s.bottom} m, at or above {why}")
             continue
         if s.top > cap:
-            rep.note("clipped", s.label, f"clipped from {s.top} m to {cap} m ({why})")
+            rep.note("clipped", s.label, f"{s.top} m tall, cut at {cap} m ({why}): it is marked clipped and stands "
+                     f"to the field's ceiling, so nothing flies over it")
             s.top = cap
+            s.clipped = True
         out.append(s)
     return out
 
@@ -460,22 +480,45 @@ def _to_local(geom: Any, frame: LocalFrame) -> Any:
     return shapely.transform(geom, lambda xy: np.column_stack(frame.to_local(xy[:, 0], xy[:, 1])))
 
 
-def _polygonal(geom: Any) -> Any:
-    """The polygons of any geometry, as one (Multi)Polygon (empty when there are none)."""
+def _mean_longitude(lon: np.ndarray) -> float:
+    """The circular mean of longitudes (degrees in [-180, 180]), so that a city across the antimeridian is
+    centred on it rather than on the other side of the globe."""
+    rad = np.radians(lon)
+    return float(np.degrees(np.arctan2(np.sin(rad).mean(), np.cos(rad).mean())))
+
+
+def _polygonal(geom: Any, min_area: float = 0.0) -> Any:
+    """The polygons of any geometry with an area above `min_area`, as one (Multi)Polygon (empty when none)."""
     parts = [g for g in shapely.get_parts(geom) if isinstance(g, (Polygon, MultiPolygon)) and not g.is_empty]
-    polys = [p for g in parts for p in shapely.get_parts(g)]
+    polys = [p for g in parts for p in shapely.get_parts(g) if p.area > min_area]
     if not polys:
         return Polygon()
     return polys[0] if len(polys) == 1 else MultiPolygon(polys)
 
 
 def _clean(geom: Any, s: _Solid, rep: _Report) -> Any:
-    """Valid, without vertices under 1 cm apart, on the centimetre grid; notes any repair."""
+    """Valid, without vertices under 1 cm apart, on the centimetre grid; notes any repair.
+
+    An invalid polygon is repaired ring by ring: its outline with `make_valid`, less its holes (each repaired
+    alike), so a hole only ever removes area (one outside its outline is dropped, with a note) and the
+    zero-area spurs `make_valid` returns beside the polygon are left out."""
     if not geom.is_valid:
         reason = shapely.is_valid_reason(geom)
-        geom = _polygonal(shapely.make_valid(geom, method="structure", keep_collapsed=False))
+        pieces, stray = [], []
+        for poly in shapely.get_parts(geom):
+            outline = _valid_ring(poly.exterior)
+            for h, ring in enumerate(poly.interiors):
+                hole = _valid_ring(ring)
+                if shapely.intersection(hole, outline).area <= COORD_GRID_M**2:
+                    stray.append(h)
+                outline = _polygonal(shapely.difference(outline, hole), COORD_GRID_M**2)
+            pieces.append(outline)
+        geom = _polygonal(shapely.union_all(pieces), COORD_GRID_M**2)
         rep.note("repaired", s.label, f"not a valid polygon ({reason}); repaired with make_valid")
-    geom = shapely.remove_repeated_points(geom, COORD_GRID_M)
+        if stray:
+            holes = f"hole {stray[0]} lies" if len(stray) == 1 else f"holes {', '.join(map(str, stray))} lie"
+            rep.note("repaired", s.label, f"{holes} outside the outline: dropped (a hole only removes area)")
+    geom = shapely.remove_repeated_points(_polygonal(geom, COORD_GRID_M**2), COORD_GRID_M)
     geom = _polygonal(shapely.set_precision(geom, COORD_GRID_M))
     n_points = max((len(r.coords) for p in shapely.get_parts(geom) for r in (p.exterior, *p.interiors)), default=0)
     if n_points > MAX_RING_POINTS:
@@ -489,6 +532,11 @@ def _clean(geom: Any, s: _Solid, rep: _Report) -> Any:
     if geom.is_empty:
         rep.note("tiny", s.label, "dropped: nothing is left of it on the centimetre grid")
     return geom
+
+
+def _valid_ring(ring: Any) -> Any:
+    """The valid polygon a ring encloses (`make_valid`, zero-area spurs left out)."""
+    return _polygonal(shapely.make_valid(Polygon(ring), method="structure", keep_collapsed=False), COORD_GRID_M**2)
 
 
 def _check_budget(field_xy: np.ndarray, height_z: int, solids: list[_Solid], plans: list, sized: bool,
@@ -596,6 +644,7 @@ def _resolve_overlaps(solids: list[_Solid], rep: _Report) -> list[_Solid]:
                 continue
             if p.bottom > s.bottom and shapely.difference(s.geom, p.geom).area < SLIVER_M2:
                 s.top = p.bottom
+                s.clipped = False
                 rep.note("stacked", s.label, f"stands under {p.label}: its top is lowered to that bottom, "
                          f"{p.bottom} m")
                 continue

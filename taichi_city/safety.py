@@ -6,7 +6,8 @@ local metres; each segment's clearance to an obstacle is `hypot(d_xy, d_z)`, wit
 distance between the segment's ground projection and the polygon and `d_z` the gap between the segment's
 altitude range and the obstacle's `[bottom, top]`. That is exact for horizontal and vertical segments
 (every lattice move and every mission leg is one or the other) and never more than the true distance
-for others, so a path that passes is safe.
+for others, so a path that passes is safe. A footprint marked `clipped` (cut at the field's ceiling, e.g. by
+the GeoJSON import's `--max-height`: the real building is taller) has no top: nothing may pass over it.
 
 Altitude limits are measured from the ground under the take-off point (the floor of the route's first
 voxel, where the drone arms and zeroes its altitude), as the mission files state altitudes.
@@ -91,16 +92,18 @@ class SafetyLimits:
 
 
 class Obstacles:
-    """The city's buildings as shapely polygons with a bottom and top altitude, in an STR tree."""
+    """The city's buildings as shapely polygons with a bottom and top altitude, in an STR tree (the top of a
+    clipped footprint is `inf`: its real roof is above the field)."""
 
     def __init__(self, city: City):
         geoms, bottom, top, building = [], [], [], []
+        self.clipped = {k for k, b in enumerate(city.buildings) if b.footprint is not None and b.footprint.clipped}
         for b_id, b in enumerate(city.buildings):
             fp = b.footprint
             if fp is not None:
                 geoms.append(shapely.Polygon(fp.outer, fp.holes))
                 bottom.append(float(getattr(fp, "bottom", 0)))
-                top.append(float(fp.height))
+                top.append(math.inf if fp.clipped else float(fp.height))
                 building.append(b_id)
             else:
                 for box in b.boxes:
@@ -209,8 +212,12 @@ def check_path(city: City, points: np.ndarray, labels: list[str], limits: Safety
     if n:
         clear, near = obstacles.clearance(a, b, max(REPORT_DISTANCE_M, radius))
         for s in np.flatnonzero(clear < radius).tolist():
-            problems.append((s, f"{where(s)} passes {clear[s]:.2f} m from building {near[s]}, closer than the "
-                                f"safety radius {radius:.2f} m"))
+            what = f"building {near[s]}"
+            if near[s] in obstacles.clipped:
+                what += (f" (clipped at the field's ceiling {city.size[2]} m: the real building is taller, so nothing "
+                         f"may fly over it)")
+            problems.append((s, f"{where(s)} passes {clear[s]:.2f} m from {what}, closer than the safety radius "
+                                f"{radius:.2f} m"))
         size = np.array(city.size, dtype=np.float64)
         outside = np.any((a < 0) | (a > size) | (b < 0) | (b > size), axis=1)
         for s in np.flatnonzero(outside).tolist():

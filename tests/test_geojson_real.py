@@ -247,8 +247,14 @@ def test_a_self_intersecting_ring_is_repaired_with_its_reason():
 def test_max_height_cuts_and_sets_the_ceiling():
     data = fc(feature(rect(0, 0, 10, 10), "tower", height=320), feature(rect(30, 0, 10, 10), "house", height=9))
     city, notes = city_from_geojson(data, "t", "t.geojson", max_height=120, headroom=10)
-    assert [b["height"] for b in city["buildings"]] == [120, 9] and city["size"][2] == 130
-    assert str(notes[0]) == "features[0] (id 'tower'): clipped from 320 m to 120 m (--max-height 120 m)"
+    # The cut tower is marked clipped and stands to the ceiling: no voxel above its cut roof is free.
+    assert [b["height"] for b in city["buildings"]] == [130, 9] and city["size"][2] == 130
+    assert [b.get("clipped", False) for b in city["buildings"]] == [True, False]
+    assert str(notes[0]).startswith("features[0] (id 'tower'): 320 m tall, cut at 120 m (--max-height 120 m): it is "
+                                    "marked clipped")
+    grid = city_from_dict(city).grid
+    tower = grid[:, :, -1] == 0
+    assert tower.sum() >= 81 and (grid[tower] == 0).all()  # its columns are solid from the ground to the top
     with pytest.raises(GeoJSONError, match=r"--max-height 5 m is below every building \(the lowest roof is 9 m\)"):
         city_from_geojson(data, "t", "t.geojson", max_height=5)
 
@@ -331,3 +337,58 @@ def test_a_ring_of_too_many_vertices_is_simplified_with_a_note():
     assert [n.kind for n in notes] == ["repaired"] and "simplified" in str(notes[0])
     disc = Polygon(city["buildings"][0]["footprint"])
     assert len(city["buildings"][0]["footprint"]) <= 5_000 and abs(disc.area - np.pi * 400) < 0.01 * np.pi * 400
+
+
+def test_a_ring_with_millimetre_spurs_is_repaired_not_a_traceback():
+    # OSM way with 5 mm spur vertices: make_valid leaves a zero-area part beside the polygon, which the
+    # centimetre cleaning used to collapse into a 2-point ring (GEOSException).
+    ring = [[11.576440526, 48.137759731], [11.576574886, 48.13775973], [11.576574954, 48.13775973],
+            [11.576574888, 48.137831677], [11.576440527, 48.137831678], [11.576440581, 48.137831678],
+            [11.576440526, 48.137759731]]
+    city, notes = city_from_geojson(fc(feature(ring, "spur", height=5)), "t", "t.geojson")
+    assert [n.kind for n in notes] == ["repaired"] and "(id 'spur')" in str(notes[0])
+    (b,) = city["buildings"]
+    assert len(b["footprint"]) == 4 and Polygon(b["footprint"]).area == pytest.approx(10 * 8, rel=0.01)
+
+
+def test_a_hole_outside_its_outline_is_dropped_not_a_building():
+    stray = {"type": "Feature", "id": "way/7", "properties": {"height": 6},
+             "geometry": {"type": "Polygon", "coordinates": [rect(0, 0, 10, 10), rect(20, 0, 4, 4)]}}
+    city, notes = city_from_geojson(fc(stray), "t", "t.geojson")
+    (b,) = city["buildings"]
+    assert Polygon(b["footprint"]).area == pytest.approx(100, rel=0.01) and "holes" not in b
+    assert str(notes[-1]) == "features[0] (id 'way/7'): hole 0 lies outside the outline: dropped (a hole only " \
+                             "removes area)"
+    # A hole across the outline's edge still removes what it covers.
+    across = {**stray, "geometry": {"type": "Polygon", "coordinates": [rect(0, 0, 10, 10), rect(8, 2, 4, 4)]}}
+    (b,) = city_from_geojson(fc(across), "t", "t.geojson")[0]["buildings"]
+    assert Polygon(b["footprint"], b.get("holes", [])).area == pytest.approx(100 - 8, rel=0.01)
+
+
+def test_a_city_across_the_antimeridian_is_centred_on_it():
+    lat = -16.8
+    m_lon = Geod(ellps="WGS84").inv(180 - 1e-3, lat, 180, lat)[2] * 1e3
+
+    def square(x: float) -> list[list[float]]:  # 15 x 10 m, x metres east of the antimeridian (wrapped)
+        pts = [(x, 0), (x + 15, 0), (x + 15, 10), (x, 10), (x, 0)]
+        return [[(180 + px / m_lon + 180) % 360 - 180, lat + py / 1.1e5] for px, py in pts]
+
+    city, notes = city_from_geojson(fc(feature(square(-25), "west", height=6), feature(square(10), "east",
+                                                                                       height=6)), "t", "t.geojson")
+    assert not notes and city["size"][0] < 100
+    a, b = polygons(city)
+    assert a.area == pytest.approx(150, rel=0.02) and a.distance(b) == pytest.approx(20, abs=0.1)
+
+
+def test_size_z_needs_only_room_above_the_buildings():
+    data = fc(feature(rect(0, 0, 10, 10), "low", height=9), feature(rect(30, 0, 10, 10), "tall", height=40))
+    city, notes = city_from_geojson(data, "t", "t.geojson", size=(100, 100, 20))
+    assert city["size"] == [100, 100, 20]
+    low, tall = city["buildings"]
+    assert low["height"] == 9 and "clipped" not in low
+    assert tall["height"] == 20 and tall["clipped"] is True  # cut at the ceiling: it stands to the top
+    assert [n.kind for n in notes] == ["clipped"] and "the --size ceiling 20 m" in str(notes[0])
+    with pytest.raises(GeoJSONError, match=r"Z must be at least 3 m"):
+        city_from_geojson(data, "t", "t.geojson", size=(100, 100, 2))
+    with pytest.raises(GeoJSONError, match=r"X and Y must be at least 21 m.*10 m margin"):
+        city_from_geojson(data, "t", "t.geojson", size=(20, 100, 30))

@@ -2,6 +2,7 @@
 inflation and standoff, the checks' messages and the check_route CLI."""
 
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -169,3 +170,37 @@ def test_check_route_cli(tmp_path):
     assert "safe:" in good.stdout and "flight time" in good.stdout
     limits = tool("--city", path, "--route", tmp_path / "pilot.csv", "--speed", "30")
     assert limits.returncode == 2 and "--speed 30 m/s is above --max-speed" in limits.stderr.strip().splitlines()[-1]
+
+
+TOWER = [[10.5, 10.5], [20.5, 10.5], [20.5, 20.5], [10.5, 20.5]]
+
+
+def test_a_clipped_building_has_no_top():
+    """A footprint cut at the ceiling (`"clipped": true`) stands to the field's top, and a leg over it, even
+    above the field, fails the check in a line that names it; over an unclipped roof the same leg only
+    leaves the field."""
+    clipped = city([{"footprint": TOWER, "height": 12, "clipped": True}])
+    assert (clipped.grid[15, 15, :] == 0).all() and clipped.to_json()["buildings"][0]["clipped"] is True
+    plain = city([{"footprint": TOWER, "height": 11}])
+    assert "clipped" not in plain.to_json()["buildings"][0]  # files without the key load and save unchanged
+    limits = SafetyLimits(max_altitude_m=150)
+    over = np.array([[2.5, 15.5, 30.0], [35.5, 15.5, 30.0]])  # a transit 18 m above the field's ceiling
+    r = check_path(clipped, over, ["transit"], limits, 0.0)
+    tower = [p for p in r.problems if "building 0" in p]
+    assert len(tower) == 1 and "passes 0.00 m from building 0 (clipped at the field's ceiling 12 m" in tower[0]
+    assert Obstacles(clipped).top[0] == math.inf
+    r = check_path(plain, over, ["transit"], limits, 0.0)
+    assert len(r.problems) == 1 and "leaves the field" in r.problems[0]
+
+
+@pytest.mark.parametrize("building, message", [
+    ({"height": 11, "clipped": True}, "a clipped building stands to the ceiling: its height must be the field's, 12"),
+    ({"height": 12, "clipped": "yes"}, "clipped: must be true or false"),
+    ({"height": 12}, "12 m is closer than 1 m to the ceiling 12"),
+    ({"height": 14}, "14 m is above the ceiling 12"),
+])
+def test_clipped_buildings_are_validated(building, message):
+    from taichi_city.city import CityError
+
+    with pytest.raises(CityError, match=re.escape(message)):
+        city([{"footprint": TOWER, **building}])

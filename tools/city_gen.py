@@ -80,7 +80,8 @@ class Args:
                                                   f"the footprints' extent"))] = None
     """field size in metres (Z must leave at least 1 m above the tallest building). With --from-geojson: a field
     of X by Y centred on --start if given, else on the footprints (those crossing its edge are clipped, those
-    outside dropped, each with a note), and a ceiling of Z"""
+    outside dropped, each with a note), and a ceiling of Z (a building that reaches Z - 1 m is cut there, marked
+    clipped and stands to the ceiling)"""
     seed: int = DEFAULTS.seed
     """random seed (at least 0): same options and seed, same file"""
     style: Style = DEFAULTS.style
@@ -123,8 +124,9 @@ class Args:
     headroom: int = DEFAULT_HEADROOM_M
     """free air above the tallest imported building"""
     max_height: Annotated[Optional[int], tyro.conf.arg(metavar="M", help_behavior_hint="(default: no cap)")] = None
-    """altitude cap for the import (e.g. 120 m): buildings are cut there, so only what is below is inspected,
-    and the ceiling is the cap plus --headroom (a cap below every building is refused)"""
+    """altitude cap for the import (e.g. 120 m): the ceiling is the cap plus --headroom; a taller building is cut
+    there, marked clipped and stands to the ceiling, so nothing flies over it (a cap below every building is
+    refused)"""
     strict: bool = False
     """refuse a GeoJSON file at its first problem instead of importing what can be imported"""
 
