@@ -555,8 +555,10 @@ def check_flyable(poses: np.ndarray) -> np.ndarray:
 
 def transit_height(city: City, limits: SafetyLimits, ground_z: float) -> float:
     """Local height of the transit legs: above the tallest roof by the safety radius and a margin, on a
-    voxel centre, inside the field and under the maximum altitude; `MissionError` when there is none."""
-    top = max(float(b.bounds().max[2]) for b in city.buildings)
+    voxel centre, inside the field and under the maximum altitude; `MissionError` when there is none.
+    A clipped building (cut at the ceiling) has no roof to clear: the safety check refuses a transit across it."""
+    top = max((float(b.bounds().max[2]) for b in city.buildings if b.footprint is None or not b.footprint.clipped),
+              default=0.0)
     k = math.ceil(top + limits.safety_radius_m + TRANSIT_MARGIN_M - 0.5)
     z = k + 0.5
     if z > city.size[2] or z - ground_z > limits.max_altitude_m:

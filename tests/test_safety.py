@@ -204,3 +204,15 @@ def test_clipped_buildings_are_validated(building, message):
 
     with pytest.raises(CityError, match=re.escape(message)):
         city([{"footprint": TOWER, **building}])
+
+
+def test_transits_clear_the_roofs_but_not_a_clipped_building():
+    from taichi_city.mission import TRANSIT_MARGIN_M, transit_height
+
+    c = city([{"footprint": TOWER, "height": 12, "clipped": True}, {"min": [25, 5, 0], "max": [30, 10, 6]}])
+    limits = SafetyLimits()
+    z = transit_height(c, limits, 0.0)  # over the 6 m roof; the clipped tower has no roof to clear
+    assert 6 + limits.safety_radius_m + TRANSIT_MARGIN_M <= z < 12
+    leg = np.array([[2.5, 15.5, z], [35.5, 15.5, z]])
+    r = check_path(c, leg, ["transit"], limits, 0.0)
+    assert len(r.problems) == 1 and "building 0 (clipped" in r.problems[0]
