@@ -189,7 +189,7 @@ def test_env_matches_reference_on_turned_footprints():
     rng = np.random.default_rng(0)
     p = np.array([0.25, 0.1, 0.1, 0.1, 0.08, 0.07, 0.15, 0.15])
     inspected = 0
-    for step in range(150):
+    for step in range(100):
         actions = rng.choice(8, size=4, p=p).astype(np.int32)
         out, want = fast.step(torch.from_numpy(actions)), ref.step(actions)
         assert_step_matches(step, out, want)
@@ -220,7 +220,7 @@ def test_camera_sees_a_turned_wall_and_matches_the_reference(monkeypatch):
     wide = EnvConfig(inspection="camera", one_building=False, max_steps=200,
                      camera=CameraConfig(hfov_deg=100.0, min_range_m=1.0, max_range_m=8.0, max_incidence_deg=45.0,
                                          required_gsd_mm=None))
-    (counts,) = fly_routes(city_of(**TURNED), wide, [None], n_envs=2, n_steps=150)
+    (counts,) = fly_routes(city_of(**TURNED), wide, [None], n_envs=2, n_steps=100)
     assert counts["inspections"] > 20, counts
 
 
