@@ -1,31 +1,46 @@
-"""Shared fixtures: Taichi on the CPU, started once per test session and started again between test
-modules once many field trees exist.
+"""Shared fixtures: Taichi on the CPU, started afresh for every test module, with a kernel cache of its own.
 
-Every Taichi field allocated after a kernel has run opens a new SNode tree, and a Taichi program holds at
-most 512 of them (more crash the process in `from_numpy`); the suite builds several hundred envs, so it
-starts a fresh program between modules when the count passes `TREES_BEFORE_RESTART`.
+Compiling a Taichi kernel takes most of the suite's time, and Taichi's offline cache only finds a kernel
+again when its fields have the same SNode ids, that is when the same fields were allocated before it in
+the same order. A fresh Taichi program per module makes each module's ids depend on that module alone,
+so the cache hits whatever ran before it (another module, another xdist worker, a `-k` selection), and a
+program never reaches Taichi's limit of 512 SNode trees (more crash the process in `from_numpy`).
+
+The suite compiles more kernels than Taichi's default 100 MB cache holds (least recently used entries are
+dropped, so every run missed), so the tests and the scripts they start (they inherit the environment) use
+their own cache folder, `TEST_KERNEL_CACHE`, of up to `TEST_KERNEL_CACHE_BYTES`. Set
+`TI_OFFLINE_CACHE_FILE_PATH` or `TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES` to override either.
 """
 
 import os
+from pathlib import Path
 
 import pytest
 
-from taichi_city.runtime import init_taichi
+TEST_KERNEL_CACHE = Path.home() / ".cache" / "taichi-city-tests"
+TEST_KERNEL_CACHE_BYTES = 2**31 - 1  # the most Taichi takes (a 32-bit int)
+os.environ.setdefault("TI_OFFLINE_CACHE_FILE_PATH", str(TEST_KERNEL_CACHE))
+os.environ.setdefault("TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES", str(TEST_KERNEL_CACHE_BYTES))
 
-TREES_BEFORE_RESTART = int(os.environ.get("TAICHI_CITY_TEST_TREES", "256"))
-"""SNode trees after which the next test module starts a fresh Taichi program (a module adds well under 256)."""
-
-
-@pytest.fixture(scope="session", autouse=True)
-def taichi_cpu():
-    init_taichi("cpu")
+from taichi_city.runtime import init_taichi  # noqa: E402  (Taichi reads the variables above at ti.init)
 
 
 @pytest.fixture(scope="module", autouse=True)
-def taichi_trees_bounded(taichi_cpu):
+def taichi_cpu():
+    """A fresh Taichi program on the CPU for each module (see the module docstring)."""
     import taichi as ti
 
-    if ti.lang.impl.get_runtime().prog.get_snode_tree_size() > TREES_BEFORE_RESTART:
-        ti.reset()
-        init_taichi("cpu")
+    ti.reset()
+    init_taichi("cpu")
     yield
+
+
+LONGEST_MODULES = ("test_ppo_cli.py", "test_ppo.py", "test_drawn.py", "test_env_parity.py", "test_env_pool.py",
+                   "test_camera_env.py", "test_report.py", "test_gym.py", "test_env_bench.py")
+"""Run first, so that the two xdist workers (`-n 2` in pyproject.toml) finish together rather than one of
+them starting a long module last; measured with `--durations` (README, Tests). Only the order changes."""
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    first = {name: i for i, name in enumerate(LONGEST_MODULES)}
+    items.sort(key=lambda item: first.get(item.path.name, len(first)))  # stable: each module stays in one piece
