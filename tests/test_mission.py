@@ -649,3 +649,71 @@ def test_evaluation_missions_take_the_limits_and_note_write_errors(town, tmp_pat
     assert blocked[0]["mission"].startswith("not written: cannot write") and "\n" not in blocked[0]["mission"]
     with pytest.raises(EvaluationError, match="--safety-radius -1"):
         mission_limits(-1.0)
+
+
+# ------------------------------------------------------------------------------------------ camera missions
+
+
+@pytest.fixture(scope="module")
+def camera_town():
+    """The town's camera sweep planned for a 1 m safety radius and 1 m minimum altitude."""
+    from taichi_city.planners.camera_sweep import plan_camera_sweep
+
+    c = city_from_dict(TOWN)
+    cfg = EnvConfig(inspection="camera")
+    plan = plan_camera_sweep(c, cfg, inp=PlanInput.build(c, safety_radius_m=1.0, min_altitude_m=1.0))
+    return c, cfg, plan
+
+
+def camera_first_seen(city, cfg, poses):
+    """An env replay of `poses` under the camera rule, every cell in view counting: route row per cell
+    (one env per city)."""
+    from dataclasses import replace
+
+    from taichi_city.env import InspectionEnv
+    from taichi_city.routes import poses_to_actions
+
+    key = ("camera", city.name)
+    if key not in _ENVS:
+        _ENVS[key] = InspectionEnv(city, 1, replace(cfg, one_building=False), quality=True)
+    return _ENVS[key].replay_steps(poses_to_actions(city, poses))
+
+
+def test_camera_mission_takes_its_photos_where_the_camera_sees_new_cells(camera_town, tmp_path):
+    c, cfg, plan = camera_town
+    limits = SafetyLimits(drone_radius_m=1.0, position_error_m=0.0, min_altitude_m=1.0)
+    done = export_route_mission(c, plan.poses, tmp_path / "cam.plan", "plan", city_frame(c), limits, cfg)
+    step = camera_first_seen(c, cfg, plan.poses)
+    rows = sorted(set(step[step >= 1].tolist()))
+    photos = sorted(row for f in done.mission.files for _, _, row in f.photos)
+    assert photos == rows and done.mission.photo_points == len(rows)
+    assert step.min() >= 1 or set(np.flatnonzero(step < 0)) <= set(plan.unreachable)
+    paper = build_mission(c, plan.poses, city_frame(c), limits, facing_legs=False)
+    assert paper.photo_points < len(rows) / 3  # the paper's one cell per pose: far fewer photos
+    # the file read back and re-expanded sees, under the camera, every cell the route sees
+    items = read_back("plan", done.paths, city_frame(c), done.mission.ground_z)
+    expanded = expand_items(items, city_frame(c), c.start_pose)
+    again = camera_first_seen(c, cfg, expanded)
+    assert set(np.flatnonzero(again >= 1)) == set(np.flatnonzero(step >= 1))
+
+
+def test_camera_mission_clis_carry_the_camera(camera_town, tmp_path):
+    c, _, _ = camera_town
+    (tmp_path / "town.json").write_text(json.dumps(c.to_json()))
+    out = tmp_path / "plan"
+    run = tool("plan_route.py", "--city", tmp_path / "town.json", "--out", out, "--inspection", "camera",
+               "--no-export", "--no-env-replay", "--mission", "wpl", "--safety-radius", "1", "--min-altitude", "1")
+    assert run.returncode == 0, run.stderr
+    planned = int(run.stdout.split("photo points")[0].rsplit(",", 1)[-1].replace(",", "").strip())
+    assert planned > 50
+    cmd = ["--city", tmp_path / "town.json", "--route", out / "route.csv", "--format", "wpl", "--drone-radius", "1",
+           "--position-error", "0"]
+    auto = tool("export_mission.py", *cmd, "--out", tmp_path / "auto.waypoints")  # the camera from summary.json
+    assert auto.returncode == 0, auto.stderr
+    assert f"{planned:,} photo points" in auto.stdout and "photo points by the camera (84 deg" in auto.stdout
+    paper = tool("export_mission.py", *cmd, "--out", tmp_path / "paper.waypoints", "--inspection", "paper",
+                 "--camera.hfov-deg", "0")  # the camera options are not read under the paper rule
+    assert paper.returncode == 0 and "by the paper (forward ray within 3 m) rule" in paper.stdout, paper.stderr
+    bad = tool("export_mission.py", *cmd, "--out", tmp_path / "bad.waypoints", "--inspection", "camera",
+               "--camera.hfov-deg", "0")
+    assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1].startswith("export_mission: error: camera hfov_deg")

@@ -388,3 +388,35 @@ def test_bench_plan_small():
     rows = [ln for ln in run.stdout.splitlines() if ln.startswith("| small |")]
     assert [r.split(" | ")[3] for r in rows] == list(ORDERS)
     assert all("| 1.0000 |" in r and "(ok," in r for r in rows)
+
+
+TURNED = {"name": "turned_rect", "size": [40, 56, 12], "cell": [1, 2], "start": [0.5, 0.5, 0.5],
+          "buildings": [{"footprint": [[8.66, 6.94], [27.45, 13.78], [23.34, 25.06], [4.55, 18.22]], "height": 8},
+                        {"footprint": [[8.66, 36.94], [27.45, 43.78], [23.34, 55.06 - 2], [4.55, 48.22 - 2]],
+                         "height": 6}]}
+"""Two rectangles turned about 20 degrees: a 1 m safety radius keeps the drone from some of their steps'
+faces, so neither building completes."""
+
+
+def test_safety_radius_counts_unseeable_cells_and_exports_cells_seen(tmp_path):
+    """plan_route with --safety-radius on a turned wall: the cells no allowed pose sees are counted apart and
+    named with a hint, the exit status says whether every other cell was seen, and coverage.json counts
+    every cell in view, as tools/export_coverage.py does for the same route."""
+    path = tmp_path / "city.json"
+    path.write_text(json.dumps(TURNED))
+    out = tmp_path / "plan"
+    run = tool("plan_route.py", "--city", path, "--out", out, "--safety-radius", "1", "--renderer", "none",
+               "--order", "nn")
+    assert run.returncode == 0, run.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["unseeable_cells"] > 0 and s["missed_seeable_cells"] == 0 and s["coverage_of_seeable"] == 1.0
+    assert s["cells_seen"] + s["unseeable_cells"] == s["cells"]
+    assert f"{s['unseeable_cells']} of {s['cells']} cells cannot be seen" in run.stderr and "--standoff" in run.stderr
+    assert s["env_replay"]["coverage"] < s["coverage_cells_seen"]  # the building after the incomplete one
+    ours = json.loads((out / "coverage.json").read_text())
+    assert ours["inspected"] == s["cells_seen"] and "cells seen" in run.stdout
+    again = tool("export_coverage.py", "--city", path, "--route", out / "route.csv", "--out", tmp_path / "ec",
+                 "--renderer", "none")
+    assert again.returncode == 0, again.stderr
+    theirs = json.loads((tmp_path / "ec" / "coverage.json").read_text())
+    assert [b["inspected"] for b in theirs["buildings"]] == [b["inspected"] for b in ours["buildings"]]

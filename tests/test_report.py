@@ -205,6 +205,34 @@ def test_plan_route_writes_a_report(files, tmp_path):
     assert r["path_length_m"] == json.loads((tmp_path / "plan" / "summary.json").read_text())["path_length_m"]
 
 
+def test_camera_routes_are_replayed_under_their_camera(files, tmp_path):
+    """A camera sweep's route: `--inspection auto` reads the camera plan_route recorded beside it and counts
+    what the camera saw (all of it), `--inspection paper` the forward ray's one cell per pose (a fraction)."""
+    from taichi_city.config import EnvConfig
+    from taichi_city.report import planned_rule
+
+    out = tmp_path / "cam"
+    plan = subprocess.run([sys.executable, str(ROOT / "tools" / "plan_route.py"), "--city", str(files / "city.json"),
+                           "--out", str(out), "--inspection", "camera", "--camera.max-range-m", "12", "--no-export",
+                           "--no-env-replay"], capture_output=True, text=True, timeout=120)
+    assert plan.returncode == 0, plan.stderr
+    rule = planned_rule(out / "route.csv")
+    assert rule.inspection == "camera" and rule.camera.max_range_m == 12
+    assert planned_rule(files / "wall.csv") is None  # no summary.json beside it
+    city = city_from_dict(CITY)
+    cam, paper = replay_route_files(city, [out / "route.csv"] * 2, rules=[rule, EnvConfig()])
+    assert (cam.inspected_step >= 0).all() and (paper.inspected_step >= 0).mean() < 0.5
+    assert cam.notes["inspection"].startswith("camera (84 deg") and paper.notes["inspection"].startswith("paper")
+    res = run_cli("--city", files / "city.json", "--route", out / "route.csv", "--out", tmp_path / "r.html")
+    assert res.returncode == 0, res.stderr
+    assert f"coverage 100.0 % ({city.cells.n} / {city.cells.n} cells)" in res.stdout
+    assert "inspection rule camera (84 deg, 4000 x 3000 px, 2-12 m" in res.stdout
+    assert page_data(tmp_path / "r.html")["lower_bound_m"] is None  # the bound is the paper rule's
+    res = run_cli("--city", files / "city.json", "--route", out / "route.csv", "--out", tmp_path / "p.html",
+                  "--inspection", "camera", "--camera.pitch-deg", "95")
+    assert res.returncode == 2 and res.stderr.strip().splitlines()[-1].startswith("report: error: camera pitch_deg")
+
+
 # ------------------------------------------------------------------------------------------ the page in a browser
 
 
