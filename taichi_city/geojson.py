@@ -70,6 +70,11 @@ MAX_RING_POINTS = 5_000
 """Rings with more vertices are simplified, with a note: building outlines have a few hundred at most, and the
 city format refuses buildings of over `city.MAX_POINTS_PER_BUILDING` points."""
 PART_SHARE = 0.5
+FOOT_M = 0.3048
+"""One international foot, metres: OSM allows `height` in feet ("40 ft", "40'", "12'6\"")."""
+FEET = re.compile(r"(\d+(?:\.\d+)?)\s*(?:ft|feet|foot|')\s*(?:(\d+(?:\.\d+)?)\s*(?:in|inch|inches|\"))?")
+LENGTH_KEYS = frozenset({"height", "min_height"})
+"""Properties that are lengths (feet are converted); the `building:*level` ones count storeys."""
 """A `building:part` belongs to the outline that holds at least this share of its area."""
 
 
@@ -98,6 +103,7 @@ NOTE_KINDS = {
     "skipped": "skipped: not a polygon, or unusable geometry",
     "duplicate": "dropped: exact duplicate of an earlier feature",
     "height": "height or bottom missing, zero or unparsable: fallback used",
+    "feet": "height given in feet: converted to metres",
     "repaired": "invalid polygon repaired (make_valid) or simplified",
     "parts": "outline replaced by its building:parts",
     "stacked": "stacked on the roof of the building it stands in",
@@ -110,7 +116,7 @@ NOTE_KINDS = {
     "gap": f"closer than {GAP_M:g} m to another building: the voxels close the gap",
 }
 """Every note kind, with what it means (the README table's columns)."""
-INFO_KINDS = frozenset({"parts", "stacked"})
+INFO_KINDS = frozenset({"parts", "stacked", "feet"})
 """Note kinds that describe the data's own structure, not a problem: `strict` accepts them."""
 
 
@@ -210,8 +216,9 @@ def city_from_geojson(
     if size is not None and size[2] < 2 * EDGE_MARGIN_M + 1:
         rep.fail(f"--size {list(size)}: Z must be at least {2 * EDGE_MARGIN_M + 1} m (buildings taller than Z - "
                  f"{EDGE_MARGIN_M} m are cut at the ceiling, each with a note)")
-    if not isinstance(data, dict) or data.get("type") != "FeatureCollection":
-        rep.fail("top level must be a GeoJSON FeatureCollection")
+    data = as_feature_collection(data)
+    if data is None:
+        rep.fail("top level must be a GeoJSON FeatureCollection, Feature or geometry (RFC 7946)")
     features = data.get("features")
     if not isinstance(features, list) or not features:
         rep.fail("the FeatureCollection has no features")
@@ -219,7 +226,8 @@ def city_from_geojson(
     solids = _read_features(features, default_height, rep)
     solids = _drop_duplicates(solids, rep)
     if not solids:
-        rep.fail(f"none of the {len(features)} features is a usable building polygon; nothing to import",
+        what = "the feature is not" if len(features) == 1 else f"none of the {len(features):,} features is"
+        rep.fail(f"{what} a usable building polygon; nothing to import",
                  explained_by_notes=True)
 
     if max_height is not None:
@@ -294,7 +302,7 @@ def city_from_geojson(
         "start": _start_voxel(start, frame, city_size, rep),
         "start_yaw_deg": 0,
         "origin_lonlat": list(origin),
-        "description": f"{len(buildings)} footprints imported from {Path(source).name} (tools/city_gen.py "
+        "description": f"{len(buildings)} footprint{'s' if len(buildings) != 1 else ''} imported from {Path(source).name} (tools/city_gen.py "
                        f"--from-geojson); local metres about origin_lonlat, x east, y north",
         "buildings": buildings,
     }
@@ -306,6 +314,28 @@ def city_from_geojson(
         where = f" ({owners[building].label})" if building is not None else ""
         raise GeoJSONError(f"{e}{where}") from None
     return city, rep.notes
+
+
+GEOMETRY_TYPES = frozenset({"Point", "MultiPoint", "LineString", "MultiLineString", "Polygon", "MultiPolygon",
+                            "GeometryCollection"})
+
+
+def as_feature_collection(data: Any) -> dict | None:
+    """The FeatureCollection of a GeoJSON text's top level: itself, a lone Feature in one, or a bare geometry as
+    one feature without properties (a GeometryCollection as one feature per member); None for anything else."""
+    if not isinstance(data, dict):
+        return None
+    kind = data.get("type")
+    if kind == "FeatureCollection":
+        return data
+    if kind == "Feature":
+        return {"type": "FeatureCollection", "features": [data]}
+    if kind == "GeometryCollection" and isinstance(data.get("geometries"), list):
+        return {"type": "FeatureCollection",
+                "features": [{"type": "Feature", "properties": {}, "geometry": g} for g in data["geometries"]]}
+    if kind in GEOMETRY_TYPES:
+        return {"type": "FeatureCollection", "features": [{"type": "Feature", "properties": {}, "geometry": data}]}
+    return None
 
 
 def summarize(notes: list[Note]) -> dict[str, int]:
@@ -355,6 +385,11 @@ def _measure(props: dict, keys: tuple[tuple[str, float], ...], label: str, rep: 
         if props.get(key) is None:
             continue
         value = _number(props[key])
+        if value is None and key in LENGTH_KEYS and isinstance(props[key], str):
+            feet = FEET.fullmatch(props[key].strip().replace(",", "."))
+            if feet:
+                value = (float(feet[1]) + float(feet[2] or 0) / 12) * FOOT_M
+                rep.note("feet", label, f"property {key} {props[key][:40]!r} read as {value:.2f} m (feet)")
         if value is not None and value > 0:
             return value * scale
         shown = repr(props[key])

@@ -104,7 +104,7 @@ def test_sample_hole_is_empty_and_terrace_walls_are_shared():
 
 
 @pytest.mark.parametrize("mutate, message, fatal", [
-    (lambda d: d.update(type="Feature"), "top level must be a GeoJSON FeatureCollection", True),
+    (lambda d: d.update(type="Topology"), "top level must be a GeoJSON FeatureCollection, Feature or geometry", True),
     (lambda d: d.update(features=[]), "has no features", True),
     (lambda d: d["features"][2].update(geometry={"type": "Point", "coordinates": [139.7, 35.68]}),
      "features[2] (id 'terrace/3'): skipped: geometry type 'Point' is not a Polygon or MultiPolygon", False),

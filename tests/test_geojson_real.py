@@ -392,3 +392,24 @@ def test_size_z_needs_only_room_above_the_buildings():
         city_from_geojson(data, "t", "t.geojson", size=(100, 100, 2))
     with pytest.raises(GeoJSONError, match=r"X and Y must be at least 21 m.*10 m margin"):
         city_from_geojson(data, "t", "t.geojson", size=(20, 100, 30))
+
+
+@pytest.mark.parametrize("height, metres", [("40 ft", 12), ("40'", 12), ("12'6\"", 4), ("39.5 feet", 12)])
+def test_heights_in_feet_are_converted(height, metres):
+    city, notes = city_from_geojson(fc(feature(rect(0, 0, 10, 10), "us", height=height)), "t", "t.geojson",
+                                    strict=True)  # a conversion is not a problem
+    assert city["buildings"][0]["height"] == metres
+    assert [n.kind for n in notes] == ["feet"] and f"property height {height!r} read as" in str(notes[0])
+
+
+def test_a_lone_feature_or_geometry_is_a_collection_of_one(tmp_path):
+    one = feature(rect(0, 0, 10, 10), "only", height=7)
+    for data in (one, one["geometry"], {"type": "GeometryCollection", "geometries": [one["geometry"]]}):
+        city, notes = city_from_geojson(data, "t", "t.geojson")
+        assert len(city["buildings"]) == 1 and not notes
+    src = tmp_path / "one.geojson"
+    src.write_text(json.dumps(one))
+    r = run_tool("--from-geojson", str(src), "-o", str(tmp_path / "one.json"), "--no-png")
+    assert r.returncode == 0 and "(1 building, field" in r.stdout and "; 1 feature, notes" in r.stdout, r.stderr
+    with pytest.raises(GeoJSONError, match="top level must be a GeoJSON FeatureCollection, Feature or geometry"):
+        city_from_geojson({"type": "Topology"}, "t", "t.geojson")

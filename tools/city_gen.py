@@ -36,7 +36,14 @@ from taichi_city.citygen import (
     plot_city,
 )
 from taichi_city.geo import GeoError
-from taichi_city.geojson import DEFAULT_HEADROOM_M, GeoJSONError, city_from_geojson, load_geojson, summarize
+from taichi_city.geojson import (
+    DEFAULT_HEADROOM_M,
+    GeoJSONError,
+    as_feature_collection,
+    city_from_geojson,
+    load_geojson,
+    summarize,
+)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULTS = LayoutParams()
@@ -56,7 +63,8 @@ class Args:
     Without a mode option, places N buildings at random; lengths are whole metres."""
 
     from_geojson: Annotated[Optional[Path], MODE, tyro.conf.arg(metavar="FILE", help_behavior_hint="")] = None
-    """import a GeoJSON FeatureCollection of building (Multi)Polygons in WGS84 lon/lat: height from 'height' (m),
+    """import a GeoJSON FeatureCollection (or one Feature or geometry) of building (Multi)Polygons in WGS84 lon/lat:
+    height from 'height' (m, or feet: '40 ft', "40'"),
     else 'building:levels' x 3 m, else --default-height; 'min_height' / 'building:min_level' lift a part off the
     ground. Every problem is a note and what can be imported is (see the README's rules); --strict refuses"""
     curriculum_from: Annotated[Optional[Path], MODE, tyro.conf.arg(metavar="CITY", help_behavior_hint="")] = None
@@ -192,6 +200,11 @@ def write_city(data: dict, path: Path, png: bool) -> City:
     return city
 
 
+def plural(n: int, noun: str) -> str:
+    """"1 building", "2 buildings"."""
+    return f"{n:,} {noun}{'' if n == 1 else 's'}"
+
+
 def relative(path: Path) -> str:
     """`path` relative to the repository root (as the curriculum manifest records it)."""
     return Path(os.path.relpath(path.resolve(), REPO_ROOT)).as_posix()
@@ -242,7 +255,8 @@ def run(args: Args) -> None:
         for note in notes:
             print(f"note: {note}", file=sys.stderr)
         counts = ", ".join(f"{kind} {n}" for kind, n in summarize(notes).items()) or "no notes"
-        summary = f"; {len(geojson['features'])} features, notes: {counts}"
+        n_features = len(as_feature_collection(geojson)["features"])
+        summary = f"; {plural(n_features, 'feature')}, notes: {counts}"
     else:
         params = LayoutParams(
             n_buildings=args.buildings, size=args.size or DEFAULTS.size, seed=args.seed, style=args.style,
@@ -253,7 +267,7 @@ def run(args: Args) -> None:
         )
         data = generate_city(params, progress=args.buildings >= PROGRESS_MIN_BUILDINGS)
     city = write_city(data, args.out, png)
-    print(f"wrote {args.out} ({len(city.buildings)} buildings, field {list(city.size)})"
+    print(f"wrote {args.out} ({plural(len(city.buildings), 'building')}, field {list(city.size)})"
           + (f" and {args.out.with_suffix('.png')}" if png else "") + summary)
 
 
