@@ -6,9 +6,11 @@ From lattice poses (`routes`) to a mission:
   the spot, as a MAVLink CONDITION_YAW with its turning direction, one per turn kept by the route.
   Beside a wall off the lattice, where the route zig-zags and turns at every step, a stretch becomes one
   straight leg facing the wall's real normal (a facing leg), and a staircase at one yaw one straight leg,
-  each within `PARALLEL_TOL_DEG` of parallel to the wall and re-expanding to the cells the stretch saw.
+  each within `PARALLEL_TOL_DEG` of parallel to the wall and re-expanding to the cells the stretch saw
+  (paper rule only: a camera mission keeps its legs on the lattice).
 - Photo points: every pose that sees a facade cell first (the env's rule with every cell in view
-  counting) takes one photo facing that wall. A photo at a waypoint is IMAGE_START_CAPTURE; photos
+  counting: the forward ray's cell, or with `EnvConfig(inspection="camera")` every cell in the camera's
+  view, replayed in the env by `CameraViews`) takes one photo facing that wall. A photo at a waypoint is IMAGE_START_CAPTURE; photos
   inside a leg evenly spaced from the leg's start are a distance trigger (DO_SET_CAM_TRIGG_DIST at that
   spacing, param 3 = 0 so it does not shoot at the start, switched off at the leg's end) when it shoots
   exactly those points (its last shot may be the end's photo); irregularly spaced ones a waypoint and a

@@ -10,6 +10,14 @@ Taichi env's own replay of the route), and unless `--no-export`, the coverage ex
 export, so a failed export leaves the plan's files in place; the one-line message says so.
 Errors (bad city, unwritable folder, failed replay or export) print one line and exit 2.
 
+Two coverages, labelled apart: `coverage` (and `env_replay.coverage`) is the env's training rule, one
+building at a time in the planned order (a cell of a later building counts only once every earlier one is
+complete); `coverage_cells_seen` counts every cell in view, as `tools/export_coverage.py` and
+`tools/report.py` do, and is what the coverage export and `--report` show. `unseeable_cells` are the cells
+no pose the route may fly (free, or kept by `--safety-radius` / `--min-altitude`, and connected to the
+take-off) sees; they are printed with a hint. The exit status is 0 when the route sees every other cell
+(`missed_seeable_cells` 0), 1 otherwise.
+
 Camera: `--inspection camera` plans the camera sweep (`taichi_city.planners.camera_sweep`: standoff from
 the GSD target, loops spaced by the camera's vertical footprint less `--overlap`) for the camera given by
 `--camera.*` (default: 84 deg, 4000 x 3000 px, 2-20 m, incidence <= 30 deg, 2 mm/px) and replays it in the
@@ -17,7 +25,7 @@ env under the camera rule, every cell in view counting; summary.json adds photos
 flight time at `--speed`, the cells no free pose sees under the camera rule (in gaps narrower than the min
 range) and the share of cells at the required GSD; the exit status is 0 when every cell some pose sees was
 inspected. A camera that cannot work (zero field of view, a GSD it cannot reach within its range) is refused
-in one line.
+in one line. `--mission` writes the camera's photo points (a photo wherever the camera sees a new cell).
 
 Pilot options: `--standoff`, `--safety-radius` and `--min-altitude` plan a route that keeps its distance
 from the real footprints (`taichi_city.planners.plan`); `--mission FORMAT` then writes it as a mission
