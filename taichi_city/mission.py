@@ -148,9 +148,12 @@ class Mission:
         lon, lat = self.frame.to_lonlat(xyz[0], xyz[1])
         return float(lon), float(lat)
 
-    def summary(self) -> str:
+    def summary(self, fmt: str = "") -> str:
+        """The figures in one line; for `fmt` "litchi" without the holds (Litchi runs a waypoint's actions
+        before it flies on: the file has no NAV_DELAY)."""
+        holds = "" if fmt == "litchi" else f"; + {self.holds:,} NAV_DELAY holds after turns"
         return (f"{len(self.files)} file(s), {self.waypoints:,} waypoints (NAV_WAYPOINT, "
-                f"{self.per_km(self.waypoints):,.1f} per km; + {self.holds:,} NAV_DELAY holds after turns) "
+                f"{self.per_km(self.waypoints):,.1f} per km{holds}) "
                 f"for {self.lattice_poses:,} lattice poses ({self.per_km(self.lattice_poses):,.1f} per km, "
                 f"{self.lattice_poses / max(self.waypoints, 1):.1f}x fewer waypoints), {self.photo_points:,} photo points "
                 f"({self.images:,} images), "
@@ -1021,13 +1024,15 @@ class MissionExport:
     route_report: SafetyReport
     file_reports: list[SafetyReport]
     notes: list[str]
+    fmt: str = ""
+    """The format written (`FORMATS`)."""
 
     def text(self) -> str:
         worst = min((r.min_clearance_m for r in self.file_reports), default=math.inf)
         minutes = sum(r.flight_time_s for r in self.file_reports) / 60
         files = ", ".join(str(p) for p in self.paths[:3]) + (" ..." if len(self.paths) > 3 else "")
         verdict = "safe" if self.route_report.ok else "UNSAFE"
-        return (f"{self.mission.summary()}; route {verdict} (closest approach "
+        return (f"{self.mission.summary(self.fmt)}; route {verdict} (closest approach "
                 f"{self.route_report.min_clearance_m:.2f} m, safety radius {self.route_report.safety_radius_m:.2f} m); as flown with transits: closest approach "
                 f"{worst:.2f} m, {minutes:.1f} min of flight in all -> {files}")
 
@@ -1076,7 +1081,7 @@ def export_route_mission(city: City, poses: np.ndarray, out: str | Path, fmt: st
         raise MissionError(f"the mission re-expanded on the lattice sees {len(seen_mission):,} cells, the route "
                            f"{len(seen_route):,}: a bug, please report it with the route")
     paths = write_mission(mission, fmt, out, firmware, gimbal_pitch_deg)
-    return MissionExport(mission, paths, route_report, reports, notes)
+    return MissionExport(mission, paths, route_report, reports, notes, fmt)
 
 
 def plot_mission(city: City, mission: Mission, path: str | Path, title: str = "") -> Path:

@@ -315,6 +315,7 @@ def test_litchi_keeps_the_direction_of_long_turns(tmp_path, turns):
     assert sum(int(r[f"actiontype{n}"]) == 4 for r in rows for n in range(1, 16)) >= abs(turns)
     expanded = expand_items(items, m.frame, poses[0])
     assert np.array_equal(expanded[:len(poses)], np.array(poses))
+    assert m.holds > 0 and "NAV_DELAY" in m.summary("plan") and "NAV_DELAY" not in m.summary("litchi")
 
 
 @pytest.mark.parametrize("poses", [[(0, 0, 0, 0)], [(0, 0, 0, 0), (0, 0, 0, 1), (0, 0, 0, 2)]])

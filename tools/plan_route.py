@@ -44,6 +44,7 @@ from typing import Literal
 
 import numpy as np
 import tyro
+from tqdm import tqdm
 
 from taichi_city.city import EMPTY, CityError, load_city
 from taichi_city.config import INSPECTIONS, CameraConfig, EnvConfig
@@ -146,19 +147,22 @@ def parse_args(argv: list[str] | None = None) -> PlanArgs:
     return args
 
 
-def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str]):
+def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str], stage=lambda what: None):
     """Plan, write route.csv, order.json and summary.json (with the env replay unless switched off);
-    `written` collects the names of the files written so far."""
+    `written` collects the names of the files written so far, `stage(what)` is told each phase."""
     out.mkdir(parents=True, exist_ok=True)
     if args.inspection == "camera":
-        return plan_camera_and_replay(args, city, out, written)
+        return plan_camera_and_replay(args, city, out, written, stage)
+    stage("input: grid, facade cells, view table, distances")
 
     cfg = EnvConfig()
     if args.standoff is not None:
         cfg = EnvConfig(inspect_distance=max(cfg.inspect_distance, standoff_voxels(args.standoff) - 0.5))
     inp = PlanInput.build(city, cfg, standoff_m=args.standoff, safety_radius_m=args.safety_radius,
                           min_altitude_m=args.min_altitude)
+    stage(f"order ({args.order}) and sweep")
     plan = plan_route(city, args.order, seed=args.seed, time_limit_s=args.time_limit, inp=inp)
+    stage("lower bound")
     bound = lower_bound(inp)
     write_route_csv(out / "route.csv", plan.poses, city=city)
     (out / "order.json").write_text(json.dumps({"order": plan.order}))
@@ -201,6 +205,7 @@ def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str]):
         "coverage_of_seeable": float(seen[seeable].mean()) if seeable.any() else 1.0,
     })
     if args.env_replay:
+        stage("env replay")
         from taichi_city.env import InspectionEnv
         from taichi_city.routes import replay_route
         from taichi_city.runtime import init_taichi
@@ -244,14 +249,16 @@ def seeable_cells(inp: PlanInput) -> np.ndarray:
     return out
 
 
-def plan_camera_and_replay(args: PlanArgs, city, out: Path, written: list[str]):
+def plan_camera_and_replay(args: PlanArgs, city, out: Path, written: list[str], stage=lambda what: None):
     """`--inspection camera`: the camera sweep, its files and its replay in the env under the camera rule
     (every cell in view counts, as in the coverage export); same returns as `plan_and_replay`, the bound
     None (the lower bound is the paper rule's)."""
     from taichi_city.planners.camera_sweep import plan_camera_sweep
 
     cfg = EnvConfig(inspection="camera", camera=CameraConfig(**dataclasses.asdict(args.camera)))
+    stage("input: grid, facade cells, distances")
     inp = PlanInput.build(city, safety_radius_m=args.safety_radius, min_altitude_m=args.min_altitude)
+    stage(f"order ({args.order}) and camera sweep")
     plan = plan_camera_sweep(city, cfg, args.order, args.overlap, seed=args.seed, time_limit_s=args.time_limit,
                              inp=inp)
     write_route_csv(out / "route.csv", plan.poses, city=city)
@@ -272,6 +279,7 @@ def plan_camera_and_replay(args: PlanArgs, city, out: Path, written: list[str]):
     }
     quality = None
     if args.env_replay:
+        stage("env replay")
         from taichi_city.env import InspectionEnv
         from taichi_city.routes import poses_to_actions
         from taichi_city.runtime import init_taichi
@@ -311,13 +319,34 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = Path(args.out)
     written: list[str] = []
+    stages = 3 + args.env_replay + args.export + bool(args.report) - (args.inspection == "camera")
+    with tqdm(total=stages, desc="plan_route", unit="stage", disable=None, leave=False) as bar:
+        started: list[str] = []
+
+        def stage(what: str) -> None:
+            if started:  # the previous stage is done
+                bar.update()
+            started.append(what)
+            bar.set_postfix_str(what)
+
+        status = plan_export_report(args, city, out, written, stage)
+    if isinstance(status, int):
+        return status
+    summary, plan, bound, inp, inspected_step = status
+    return print_and_mission(args, city, out, summary, plan, bound, inp)
+
+
+def plan_export_report(args: PlanArgs, city, out: Path, written: list[str], stage):
+    """Plan and replay, then the coverage export and the report: their results, or the exit status 2 of a
+    failure (its one line printed)."""
     try:
-        summary, plan, bound, inp, inspected_step = plan_and_replay(args, city, out, written)
+        summary, plan, bound, inp, inspected_step = plan_and_replay(args, city, out, written, stage)
     except (RouteError, ValueError, RuntimeError, OSError) as e:
         done = f"; wrote only {', '.join(written)} in {out}" if written else ""
         print(f"plan_route: error: {e}{done}", file=sys.stderr)
         return 2
     if args.export:
+        stage("coverage export")
         from taichi_city.export import export_coverage
 
         try:
@@ -333,6 +362,7 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr)
             return 2
     if args.report:
+        stage("report")
         from taichi_city.report import ReportError, ReportRoute, write_report
 
         name = f"{planner_name(args)} + {args.order}"
@@ -343,6 +373,11 @@ def main(argv: list[str] | None = None) -> int:
         except (ReportError, OSError) as e:
             print(f"plan_route: error: the report failed ({e}); the plan's files are in {out}", file=sys.stderr)
             return 2
+    return summary, plan, bound, inp, inspected_step
+
+
+def print_and_mission(args: PlanArgs, city, out: Path, summary: dict, plan, bound, inp) -> int:
+    """The summary lines, the `--mission` file, and the exit status (module docstring)."""
     replayed = "env_replay" in summary
     env_cov = summary.get("env_replay", {}).get("coverage", plan.coverage)
     if args.inspection == "camera":
