@@ -411,7 +411,8 @@ def test_safety_radius_counts_unseeable_cells_and_exports_cells_seen(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["unseeable_cells"] > 0 and s["missed_seeable_cells"] == 0 and s["coverage_of_seeable"] == 1.0
     assert s["cells_seen"] + s["unseeable_cells"] == s["cells"]
-    assert f"{s['unseeable_cells']} of {s['cells']} cells cannot be seen" in run.stderr and "--standoff" in run.stderr
+    assert f"{s['unseeable_cells']} of {s['cells']} cells cannot be seen" in run.stderr
+    assert "--standoff 4 raises it far enough for every cell" in run.stderr  # 3.5 m (4 voxels) reaches them
     assert s["env_replay"]["coverage"] < s["coverage_cells_seen"]  # the building after the incomplete one
     ours = json.loads((out / "coverage.json").read_text())
     assert ours["inspected"] == s["cells_seen"] and "cells seen" in run.stdout

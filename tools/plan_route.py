@@ -235,18 +235,38 @@ def first_seen_rows(table, poses: np.ndarray, n_cells: int) -> np.ndarray:
     return out
 
 
-def seeable_cells(inp: PlanInput) -> np.ndarray:
+def seeable_cells(inp: PlanInput, table=None) -> np.ndarray:
     """Bool per cell: some pose the route may reach (free, or allowed by the safety radius and minimum
-    altitude, and connected to the take-off) sees it under the paper's rule."""
+    altitude, and connected to the take-off) sees it under the paper's rule (`table`: the plan's view table,
+    or one of another inspect distance)."""
     from scipy import ndimage
 
+    table = inp.table if table is None else table
     free = inp.grid == EMPTY if inp.allowed is None else inp.allowed
     labels, _ = ndimage.label(free)
     reach = labels == labels[tuple(inp.city.start_voxel)]
-    pos = inp.table.positions()
+    pos = table.positions()
     out = np.zeros(inp.cells.n, bool)
-    out[inp.table.cell[reach[pos[:, 0], pos[:, 1], pos[:, 2]]]] = True
+    out[table.cell[reach[pos[:, 0], pos[:, 1], pos[:, 2]]]] = True
     return out
+
+
+MAX_HINT_STANDOFF_M = 10
+"""The largest --standoff the hint for unseeable cells tries (pilots fly 3-10 m)."""
+
+
+def standoff_hint(inp: PlanInput, inspect_distance: float) -> int | None:
+    """The smallest whole --standoff (m, up to `MAX_HINT_STANDOFF_M`) whose inspect distance lets some
+    allowed pose see every cell, or None."""
+    from taichi_city.planners import build_view_table
+
+    for standoff in range(1, MAX_HINT_STANDOFF_M + 1):
+        distance = standoff_voxels(standoff) - 0.5
+        if distance <= inspect_distance:
+            continue
+        if seeable_cells(inp, build_view_table(inp.grid, inp.cells, distance)).all():
+            return standoff
+    return None
 
 
 def plan_camera_and_replay(args: PlanArgs, city, out: Path, written: list[str], stage=lambda what: None):
@@ -407,9 +427,13 @@ def print_and_mission(args: PlanArgs, city, out: Path, summary: dict, plan, boun
     missed, unseeable = summary["missed_seeable_cells"], summary["unseeable_cells"]
     if unseeable:
         pilot = args.safety_radius > 0 or args.min_altitude > 0
-        why = ("no pose the safety radius and minimum altitude allow sees them within the inspect distance "
-               f"{summary['inspect_distance_m']:g} m; a larger --standoff raises the inspect distance to match"
-               if pilot else "no pose reachable from the take-off sees them (walled in)")
+        why = "no pose reachable from the take-off sees them (walled in)"
+        if pilot:
+            hint = standoff_hint(inp, summary["inspect_distance_m"])
+            hint = (f"--standoff {hint} raises it far enough for every cell" if hint else
+                    f"no --standoff up to {MAX_HINT_STANDOFF_M} m reaches them all")
+            why = ("no pose the safety radius and minimum altitude allow sees them within the inspect distance "
+                   f"{summary['inspect_distance_m']:g} m; {hint}")
         print(f"plan_route: {unseeable:,} of {inp.cells.n:,} cells cannot be seen: {why}", file=sys.stderr)
     if missed:
         print(f"plan_route: the route misses {missed:,} cells some reachable pose sees (coverage of the seeable "
