@@ -271,6 +271,8 @@ def tiny_city_file(tmp_path_factory):
 @pytest.mark.parametrize("script, args, message", [
     ("plan_route.py", ["--time-limit", "0"], "must be > 0"),
     ("plan_route.py", ["--out", "{file}/plan"], "Not a directory"),
+    ("plan_route.py", ["--inspection", "camera", "--no-env-replay"], "plan_route: error: --no-env-replay: with"),
+    ("plan_route.py", ["--city", "{tmp}/missing.json"], "plan_route: error: "),
     ("evaluate.py", ["--flights", "0"], "at least 1"),
     ("evaluate.py", ["--checkpoint", "{tmp}/missing.pt"], "no such file"),
     ("evaluate.py", ["--checkpoint", "{file}", "--flights", "1", "--time-limit", "0.1"], "PPO evaluation (rl_only)"),

@@ -126,6 +126,9 @@ def check_args(args: PlanArgs) -> str | None:
         return f"--overlap {args.overlap}: must be in [0, 1)"
     if not args.speed > 0:
         return f"--speed {args.speed}: must be > 0"
+    if args.inspection == "camera" and not args.env_replay and (args.export or args.report):
+        return ("--no-env-replay: with --inspection camera the coverage export and the report come from the env "
+                "replay; add --no-export and leave out --report, or replay")
     if args.inspection == "camera" and args.standoff is not None:
         return "--standoff: not with --inspection camera (the camera sweep's standoff comes from the GSD target)"
     for flag, value in (("--time-limit", args.time_limit), ("--standoff", args.standoff)):
