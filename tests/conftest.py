@@ -6,9 +6,10 @@ the same order. A fresh Taichi program per module makes each module's ids depend
 so the cache hits whatever ran before it (another module, another xdist worker, a `-k` selection), and a
 program never reaches Taichi's limit of 512 SNode trees (more crash the process in `from_numpy`).
 
-The suite compiles more kernels than Taichi's default 100 MB cache holds (least recently used entries are
-dropped, so every run missed), so the tests and the scripts they start (they inherit the environment) use
-their own cache folder, `TEST_KERNEL_CACHE`, of up to `TEST_KERNEL_CACHE_BYTES`. Set
+Taichi's default cache (100 MB, least recently used entries dropped past that) is shared with every training
+and script on the machine, and the suite's kernels take about 66 MB, so the tests and the scripts they start
+(they inherit the environment) use a cache folder of their own, `TEST_KERNEL_CACHE`, of up to
+`TEST_KERNEL_CACHE_BYTES`. Set
 `TI_OFFLINE_CACHE_FILE_PATH` or `TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES` to override either.
 """
 
