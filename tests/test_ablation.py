@@ -15,7 +15,7 @@ import ablation  # noqa: E402
 
 def row(city: str, greedy: float, full: int, passed: bool, ratio: float | None) -> CityResult:
     return CityResult(city=city, file=f"{city}.json", buildings=3, cells=500, greedy_coverage=greedy, greedy_path_m=700.0,
-                      sampled_full=full, flights=10, sampled_mean_coverage=0.9, sampled_full_mean_path_m=650.0,
+                      loop_breaks=0, argmax_coverage=greedy, argmax_path_m=700.0, sampled_full=full, flights=10, sampled_mean_coverage=0.9, sampled_full_mean_path_m=650.0,
                       sweep_path_m=640, sweep_coverage=1.0, lower_bound_m=600, greedy_over_sweep=None,
                       sampled_over_sweep=ratio, passed=passed, fly_s=1.0, plan_s=0.0)
 
