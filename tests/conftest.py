@@ -11,6 +11,12 @@ and script on the machine, and the suite's kernels take about 66 MB, so the test
 (they inherit the environment) use a cache folder of their own, `TEST_KERNEL_CACHE`, of up to
 `TEST_KERNEL_CACHE_BYTES`. Set
 `TI_OFFLINE_CACHE_FILE_PATH` or `TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES` to override either.
+
+The suite compiles its kernels without Taichi's advanced optimisation (`TI_ADVANCED_OPTIMIZATION=0`, which
+`ti.init` reads, inherited by the scripts the tests start): the env's kernels compile about 12 times faster
+(paper60, nav, 64 envs: 3.9 s against 46.6 s) and step about 1.4 times slower, which the tests' small sizes do
+not feel. The semantics are the same, and the parity tests compare with the numpy reference either way;
+`TI_ADVANCED_OPTIMIZATION=1 pytest` runs the suite with the kernels users get.
 """
 
 import os
@@ -22,6 +28,7 @@ TEST_KERNEL_CACHE = Path.home() / ".cache" / "taichi-city-tests"
 TEST_KERNEL_CACHE_BYTES = 2**31 - 1  # the most Taichi takes (a 32-bit int)
 os.environ.setdefault("TI_OFFLINE_CACHE_FILE_PATH", str(TEST_KERNEL_CACHE))
 os.environ.setdefault("TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES", str(TEST_KERNEL_CACHE_BYTES))
+os.environ.setdefault("TI_ADVANCED_OPTIMIZATION", "0")
 
 from taichi_city.runtime import init_taichi  # noqa: E402  (Taichi reads the variables above at ti.init)
 
