@@ -130,15 +130,15 @@ def test_loop_breaker_rules_out_the_actions_tried_at_a_pose_until_a_cell_is_insp
     pose = torch.tensor([[0, 0, 0, 0], [3, 4, 2, 1]], dtype=torch.int32)
     logits = torch.zeros(2, len(ACTIONS))
     logits[1, TURN_LEFT], logits[1, FORWARD] = 2.0, 1.0
-    none = torch.tensor([-1, -1])
+    none, going = torch.tensor([-1, -1]), torch.tensor([False, False])
     breaker.rule_out(logits, pose)  # first visit: nothing ruled out
     assert logits.argmax(-1)[1] == TURN_LEFT
-    breaker.record(torch.tensor([0, TURN_LEFT]), none)
+    breaker.record(torch.tensor([0, TURN_LEFT]), none, going)
     again = logits.clone()
     breaker.rule_out(again, pose)  # back at the pose, no cell inspected since: turn_left is ruled out
     assert again[1, TURN_LEFT] == float("-inf") and again.argmax(-1)[1] == FORWARD and breaker.overrides[0] == 1
     assert torch.equal(again[0], logits[0])  # env 0 is not a greedy env of the breaker
-    breaker.record(torch.tensor([0, FORWARD]), torch.tensor([-1, 17]))  # it inspected cell 17: forget
+    breaker.record(torch.tensor([0, FORWARD]), torch.tensor([-1, 17]), going)  # it inspected cell 17: forget
     fresh = logits.clone()
     breaker.rule_out(fresh, pose)
     assert torch.equal(fresh, logits)
@@ -147,7 +147,7 @@ def test_loop_breaker_rules_out_the_actions_tried_at_a_pose_until_a_cell_is_insp
     masked[1, 1:6] = -1e9  # the action mask's blocked moves
     for a in (TURN_LEFT, FORWARD, ACTIONS.index("turn_right")):
         breaker.rule_out(masked.clone(), pose)
-        breaker.record(torch.tensor([0, a]), none)
+        breaker.record(torch.tensor([0, a]), none, going)
     last = masked.clone()
     breaker.rule_out(last, pose)
     assert torch.equal(last, masked)

@@ -70,20 +70,21 @@ class LoopBreaker:
     allowed action was tried there, that pose's record starts again). A deterministic policy in a
     deterministic env otherwise repeats one cycle of poses to the step budget; the rule is a no-repeat
     constraint on greedy decoding (as a language model's `no_repeat_ngram_size`), and `overrides` counts the
-    steps where it changed the policy's choice."""
+    steps where it changed the policy's choice in each env's first episode (the one `fly` records; after it an
+    env flies the plain most likely action)."""
 
     def __init__(self, envs: torch.Tensor, n_actions: int):
         self.envs = envs.long()
         self.tried: list[dict[tuple[int, ...], int]] = [{} for _ in range(len(envs))]
         self.overrides = np.zeros(len(envs), np.int64)
-        self._all = (1 << n_actions) - 1
+        self.done = np.zeros(len(envs), bool)
         self._bits = 1 << torch.arange(n_actions)
 
     def rule_out(self, logits: torch.Tensor, pose: torch.Tensor) -> None:
         """Set the logits of the actions already tried from each greedy env's current pose to -inf."""
         self._keys = [tuple(p) for p in pose[self.envs].tolist()]
         for n, key in enumerate(self._keys):
-            tried = self.tried[n].get(key, 0)
+            tried = 0 if self.done[n] else self.tried[n].get(key, 0)
             if not tried:
                 continue
             row = logits[self.envs[n]]
@@ -96,14 +97,22 @@ class LoopBreaker:
             else:  # every allowed action tried from here: start this pose's record again
                 self.tried[n][key] = 0
 
-    def record(self, actions: torch.Tensor, inspected: torch.Tensor) -> None:
-        """Note each greedy env's action at its pose; forget the record of an env that inspected a cell."""
+    def record(self, actions: torch.Tensor, inspected: torch.Tensor, ended: torch.Tensor) -> None:
+        """Note each greedy env's action at its pose; forget the record of an env that inspected a cell, and
+        stop following an env whose first episode `ended`."""
         acts, progress = actions[self.envs].tolist(), (inspected[self.envs] >= 0).tolist()
+        self.done |= ended[self.envs].cpu().numpy()
         for n, (key, a, new_cell) in enumerate(zip(self._keys, acts, progress)):
-            if new_cell:
+            if new_cell or self.done[n]:
                 self.tried[n].clear()
             else:
                 self.tried[n][key] = self.tried[n].get(key, 0) | (1 << a)
+
+    def per_env(self, n_envs: int) -> np.ndarray:
+        """`overrides` as an `(n_envs,)` array (0 for the envs the rule does not follow)."""
+        out = np.zeros(n_envs, np.int64)
+        out[self.envs.cpu().numpy()] = self.overrides
+        return out
 
 
 @dataclass
@@ -173,14 +182,9 @@ def fly(agent: Agent, env: InspectionEnv, stochastic: bool | torch.Tensor = Fals
     else:
         sample, sampling = None, bool(stochastic)
     noise = torch.empty((NOISE_CHUNK, E, n_actions), device=device)
-    greedy = (torch.ones(E, dtype=torch.bool) if sample is None and not sampling else
-              torch.zeros(E, dtype=torch.bool) if sample is None else sample[0, :, 0].cpu() == 0)
-    if isinstance(break_loops, torch.Tensor):
-        greedy &= break_loops.cpu().bool()
-    elif not break_loops:
-        greedy[:] = False
+    greedy = torch.full((E,), not sampling) if sample is None else sample[0, :, 0].cpu() == 0
+    greedy &= break_loops.cpu().bool() if isinstance(break_loops, torch.Tensor) else bool(break_loops)
     breaker = LoopBreaker(torch.nonzero(greedy).flatten(), n_actions) if bool(greedy.any()) else None
-    breaks = np.zeros(E, np.int64)
     own = env.outputs
     own_bar = bar is None
     if own_bar:
@@ -206,16 +210,13 @@ def fly(agent: Agent, env: InspectionEnv, stochastic: bool | torch.Tensor = Fals
                 breaker.rule_out(logits, poses[t])
             actions = logits.argmax(-1).to(torch.int32)
             out = env.step(actions, dataclasses.replace(own, pose=poses[t + 1], cell=cells[t]))
-            if breaker:
-                breaker.record(actions, cells[t])
             ended = out.terminated | out.truncated
+            if breaker:
+                breaker.record(actions, cells[t], ended)
             if ended.any():
                 done = ended & ~finished
                 final[done] = out.final[done]
                 steps[done] = t + 1
-                if breaker:
-                    breaks[breaker.envs.numpy()] = np.where(done[breaker.envs].cpu().numpy(), breaker.overrides,
-                                                             breaks[breaker.envs.numpy()])
                 finished |= done
                 n_done = int(finished.sum())
                 bar.set_postfix_str(f"{n_done}/{E} flights done", refresh=False)
@@ -227,11 +228,8 @@ def fly(agent: Agent, env: InspectionEnv, stochastic: bool | torch.Tensor = Fals
                 shown += BAR_EVERY
     if own_bar:
         bar.close()
-    if breaker:  # envs still flying at the budget's end
-        open_ = ~finished[breaker.envs].cpu().numpy()
-        breaks[breaker.envs.numpy()[open_]] = breaker.overrides[open_]
     return Flights(poses.cpu().numpy(), cells.cpu().numpy(), final.cpu().numpy(), steps.cpu().numpy(),
-                   breaks if breaker else None)
+                   breaker.per_env(E) if breaker else None)
 
 
 def _path_summary(eps: list[dict]) -> dict | None:
