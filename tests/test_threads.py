@@ -142,12 +142,14 @@ def test_evaluation_flights_choose_threads_the_same_way(monkeypatch):
     m.other, m.ours = 2.0, 0.0
     made = []
 
-    def fake_tuner(**kw):
+    def fake_tuner(**kw):  # re-reads at every step: a random policy's flight may end after one step
+        kw["interval_s"] = 0.0
         made.append(ThreadTuner(read=m.read, clock=lambda: m.advance(0.5) or m.t, sleep=m.advance, **kw))
         return made[-1]
 
     monkeypatch.setattr(evaluation, "ThreadTuner", fake_tuner)
     torch.set_num_threads(2)
+    torch.manual_seed(0)
     cfg = EnvConfig(max_steps=12)
     env = InspectionEnv(random_city(3, n_buildings=2), 2, cfg=cfg)
     evaluation.fly(Agent(obs_dim(cfg), len(ACTIONS), 8, 1).eval(), env)
