@@ -225,12 +225,15 @@ def test_camera_sees_a_turned_wall_and_matches_the_reference(monkeypatch):
 
 
 def test_bench_walls_tool_smoke():
-    """tools/bench_walls.py at its smallest: the 45 degree square, both kinds of cells (as a user runs it)."""
-    out = subprocess.run([sys.executable, str(ROOT / "tools" / "bench_walls.py"), "--angles", "45", "--cities"],
+    """tools/bench_walls.py at its smallest: the aligned and the 45 degree square, both kinds of cells, 4 and 8
+    headings (as a user runs it)."""
+    out = subprocess.run([sys.executable, str(ROOT / "tools" / "bench_walls.py"), "--angles", "0", "45", "--cities"],
                          capture_output=True, text=True, timeout=120, check=True).stdout
-    rows = [line for line in out.splitlines() if line.startswith("| square_45deg")]
-    assert [r.split("|")[2].strip() for r in rows] == ["voxel", "wall"]
-    assert rows[0].split("|")[3].strip() == "608" and rows[1].split("|")[3].strip() == "448"
+    rows = [[c.strip() for c in line.split("|")] for line in out.splitlines() if line.startswith("| square_45deg")]
+    assert [(r[2], r[3], r[4]) for r in rows] == [("voxel", "4", "608"), ("wall", "4", "448"),
+                                                  ("voxel", "8", "608"), ("wall", "8", "448")]
+    ratio = {(r[2], r[3]): float(r[-2]) for r in rows}
+    assert ratio["wall", "8"] <= 1.05 < ratio["wall", "4"]  # diagonal legs along the turned walls
 
 
 def test_export_samples_and_the_report_draws_wall_cells():

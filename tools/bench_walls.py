@@ -2,12 +2,15 @@
 
     python tools/bench_walls.py                           # the 28 m square at 0-60 degrees, cities/geojson/*.json
     python tools/bench_walls.py --angles 0 45 --cities           # the squares only
+    python tools/bench_walls.py --headings 4 8 --kinds wall      # the sweep with 4 and with 8 headings
 
-One row per (city, cells): `voxel` cuts every exposed voxel face into cells (what footprints had before wall
-cells, `facades.build_facade_cells` without buildings), `wall` is `City.cells` (footprint edges cut along the
-real walls). Columns: cells, their area, the exposed facade area of the real geometry (each footprint's
-outline, less what touching footprints cover, layer by layer; box buildings: their voxel faces), and the
-paper-rule sweep (`plan_route`, 2-opt order): coverage, path, turns, the lower bound and the gap to it.
+One row per (city, cells, headings): `voxel` cuts every exposed voxel face into cells (what footprints had
+before wall cells, `facades.build_facade_cells` without buildings), `wall` is `City.cells` (footprint edges
+cut along the real walls). Columns: cells, their area, the exposed facade area of the real geometry (each
+footprint's outline, less what touching footprints cover, layer by layer; box buildings: their voxel faces),
+and the paper-rule sweep (`plan_route`, 2-opt order) at `EnvConfig.headings` H: coverage, path, turns, the
+lower bound, the gap to it, and for a turned square the path over the 0 degree square's at the same H and
+cells (`turned/aligned`, when 0 is among the angles).
 """
 
 from __future__ import annotations
@@ -75,13 +78,21 @@ def exposed_area_m2(city: City) -> float:
     return total
 
 
-def row(city: City, kind: str, inp: PlanInput) -> str:
+def row(city: City, kind: str, inp: PlanInput, aligned: dict) -> str:
+    """One table row; `aligned` keeps the 0 degree square's path per (kind, headings) for the ratio column."""
     plan = plan_route(city, "2opt", inp=inp)
     bound = lower_bound(inp)
-    return (f"| {city.name} | {kind} | {inp.cells.n:,} | {cell_area_m2(inp.cells):,.0f} | "
+    path = plan.path_length_m
+    ratio = ""
+    if city.name.startswith("square_"):
+        if city.name == "square_0deg":
+            aligned[kind, inp.headings] = path
+        if (kind, inp.headings) in aligned:
+            ratio = f"{path / aligned[kind, inp.headings]:.3f}"
+    return (f"| {city.name} | {kind} | {inp.headings} | {inp.cells.n:,} | {cell_area_m2(inp.cells):,.0f} | "
             f"{exposed_area_m2(city):,.0f} | "
-            f"{plan.coverage:.1%} | {plan.path_length_m:,} | {plan.turns:,} | {bound.total_m:,} | "
-            f"{plan.path_length_m / bound.total_m - 1:+.1%} |")
+            f"{plan.coverage:.1%} | {path:,.1f} | {plan.turns:,} | {bound.total_m:,} | "
+            f"{path / bound.total_m - 1:+.1%} | {ratio} |")
 
 
 @dataclass
@@ -92,6 +103,8 @@ class WallsArgs:
     """city files"""
     kinds: tuple[str, ...] = ("voxel", "wall")
     """which cells: voxel (voxel faces only), wall (City.cells)"""
+    headings: tuple[int, ...] = (4, 8)
+    """EnvConfig.headings of the sweep and the bound: 4 (the paper's yaws), 8 (45 degrees, diagonal moves)"""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -101,6 +114,10 @@ def main(argv: list[str] | None = None) -> int:
     if bad:
         print(f"error: --kinds takes voxel and wall, got {', '.join(bad)}", file=sys.stderr)
         return 2
+    bad_h = sorted(set(args.headings) - {4, 8})
+    if bad_h or not args.headings:
+        print(f"error: --headings takes 4 and 8, got {', '.join(map(str, bad_h)) or 'nothing'}", file=sys.stderr)
+        return 2
     cities = [turned_square(a) for a in args.angles]
     for path in args.cities:
         try:
@@ -108,19 +125,22 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, ValueError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
-    print("| city | cells | count | cell area m² | exposed facade m² | coverage | path m | turns | lower bound m "
-          "| gap |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    distance = EnvConfig().inspect_distance
+    print("| city | cells | H | count | cell area m² | exposed facade m² | coverage | path m | turns | lower bound m "
+          "| gap | turned/aligned |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    aligned: dict = {}
     for city in cities:
-        inp = PlanInput.build(city, grid=city.grid)
-        for kind in args.kinds:
-            if kind == "voxel":
-                voxel = build_facade_cells(inp.grid, city.cell)
-                use = dataclasses.replace(inp, cells=voxel, table=build_view_table(inp.grid, voxel, distance))
-            else:
-                use = inp
-            print(row(city, kind, use), flush=True)
+        for h in args.headings:
+            cfg = EnvConfig(headings=h) if h != 4 else EnvConfig()
+            inp = PlanInput.build(city, cfg, grid=city.grid)
+            for kind in args.kinds:
+                if kind == "voxel":
+                    voxel = build_facade_cells(inp.grid, city.cell)
+                    table = build_view_table(inp.grid, voxel, cfg.inspect_distance, h)
+                    use = dataclasses.replace(inp, cells=voxel, table=table)
+                else:
+                    use = inp
+                print(row(city, kind, use, aligned), flush=True)
     return 0
 
 

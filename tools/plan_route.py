@@ -27,6 +27,11 @@ range) and the share of cells at the required GSD; the exit status is 0 when eve
 inspected. A camera that cannot work (zero field of view, a GSD it cannot reach within its range) is refused
 in one line. `--mission` writes the camera's photo points (a photo wherever the camera sees a new cell).
 
+Headings: `--headings 8` plans in the world of 8 yaws (45 degree turns, diagonal moves of sqrt(2) m without
+corner cutting, `EnvConfig.headings`): the sweep follows turned walls with diagonal legs, the bound is the
+8-heading one, and the env replay runs at 8 headings (route.csv yaws are multiples of 45 degrees). Not with
+`--inspection camera` or `--mission` (both plan for 4 headings).
+
 Pilot options: `--standoff`, `--safety-radius` and `--min-altitude` plan a route that keeps its distance
 from the real footprints (`taichi_city.planners.plan`); `--mission FORMAT` then writes it as a mission
 file (`tools/export_mission.py`), refused with exit status 1 when it fails the safety check.
@@ -115,6 +120,8 @@ class PlanArgs:
     """--inspection camera: share of the vertical footprint consecutive loops share, in [0, 1)"""
     speed: float = 5.0
     """m/s, for the flight time in summary.json (moves only)"""
+    headings: Literal[4, 8] = 4
+    """yaws of the world (EnvConfig.headings): 4 (90 degree turns, the paper's), 8 (45 degrees, diagonal moves)"""
 
 
 def check_args(args: PlanArgs) -> str | None:
@@ -129,6 +136,10 @@ def check_args(args: PlanArgs) -> str | None:
     if args.inspection == "camera" and not args.env_replay and (args.export or args.report):
         return ("--no-env-replay: with --inspection camera the coverage export and the report come from the env "
                 "replay; add --no-export and leave out --report, or replay")
+    if args.mission and args.headings != 4:
+        return "--mission: mission files are written for routes of 4 headings; leave out --headings 8"
+    if args.inspection == "camera" and args.headings != 4:
+        return "--headings 8: the camera sweep plans with 4 headings; leave out --headings or use --inspection paper"
     if args.inspection == "camera" and args.standoff is not None:
         return "--standoff: not with --inspection camera (the camera sweep's standoff comes from the GSD target)"
     for flag, value in (("--time-limit", args.time_limit), ("--standoff", args.standoff)):
@@ -158,22 +169,24 @@ def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str], stage=l
         return plan_camera_and_replay(args, city, out, written, stage)
     stage("input: grid, facade cells, view table, distances")
 
-    cfg = EnvConfig()
+    cfg = EnvConfig(headings=args.headings) if args.headings != 4 else EnvConfig()
     if args.standoff is not None:
-        cfg = EnvConfig(inspect_distance=max(cfg.inspect_distance, standoff_voxels(args.standoff) - 0.5))
+        cfg = dataclasses.replace(cfg, inspect_distance=max(cfg.inspect_distance, standoff_voxels(args.standoff) - 0.5))
     inp = PlanInput.build(city, cfg, standoff_m=args.standoff, safety_radius_m=args.safety_radius,
                           min_altitude_m=args.min_altitude)
     stage(f"order ({args.order}) and sweep")
     plan = plan_route(city, args.order, seed=args.seed, time_limit_s=args.time_limit, inp=inp)
     stage("lower bound")
     bound = lower_bound(inp)
-    write_route_csv(out / "route.csv", plan.poses, city=city)
+    at_h = {"headings": args.headings} if args.headings != 4 else {}  # a routes.py of before headings takes none
+    write_route_csv(out / "route.csv", plan.poses, city=city, **at_h)
     (out / "order.json").write_text(json.dumps({"order": plan.order}))
     written += ["route.csv", "order.json"]
 
     summary = {
         "city": str(args.city),
         "inspection": "paper",
+        "headings": args.headings,
         "order_method": args.order,
         "seed": args.seed,
         "buildings": inp.cells.n_buildings,
@@ -422,7 +435,8 @@ def print_and_mission(args: PlanArgs, city, out: Path, summary: dict, plan, boun
                 return status
         return 0 if summary.get("env_replay", {}).get("coverage_of_seeable", plan.coverage) == 1.0 else 1
     rule = "env replay" if replayed else "numpy replay"
-    print(f"{city.name}: sweep + {args.order}: {plan.path_length_m:,} m, {plan.turns:,} turns, {plan.steps:,} steps, "
+    print(f"{city.name}: sweep + {args.order} ({args.headings} headings): {plan.path_length_m:,.1f} m, "
+          f"{plan.turns:,} turns, {plan.steps:,} steps, "
           f"coverage {env_cov:.4f} ({rule}, one building at a time in order), cells seen "
           f"{summary['coverage_cells_seen']:.4f} (every cell in view, as export_coverage and report count), lower "
           f"bound {bound.total_m:,} m (+{summary['gap_to_lower_bound']:.1%}), planned in "

@@ -1,8 +1,8 @@
 """Classical inspection routes: facade sweeps, lattice travel, building orders and a lower bound.
 
 `plan_route(city, order)` gives a `Plan` (poses, building order, numpy replay of the env's rule);
-`lower_bound(inp)` a provable bound on the path length of any route that inspects every cell.
-Plain numpy; no Taichi.
+`lower_bound(inp)` a provable bound on the path length of any route that inspects every cell. Both at
+4 or 8 headings (`EnvConfig.headings`). Plain numpy; no Taichi.
 """
 
 from .bound import LowerBound, lower_bound

@@ -12,6 +12,9 @@ footprints inflated), which keeps every 1 m move between two such centres at lea
 edge or corner (the nearest point of an edge or corner to a move is within 0.5 m, along the move, of
 one of its ends); `min_altitude_m` keeps the flight that high above the take-off point outside the
 take-off column. Defaults are the paper's.
+
+`EnvConfig.headings` 8 plans in the world of 8 yaws: view table, sweep, travel and bound at 8 headings
+(diagonal moves of sqrt(2) m); `path_length_m` is a float either way.
 """
 
 from __future__ import annotations
@@ -25,8 +28,7 @@ import numpy as np
 from ..city import EMPTY, City
 from ..config import EnvConfig
 from ..facades import FacadeCells, build_facade_cells
-from ..routes import path_length_m, turn_count
-from .lattice import ViewTable, build_view_table, simulate_inspection
+from .lattice import ViewTable, build_view_table, headings_of, route_length_m, simulate_inspection
 from .order import building_distances, path_cost, solve_order
 from .sweep import BuildingSlots, RouteBuilder, choose_entries, sweep_building
 
@@ -46,6 +48,8 @@ class PlanInput:
     None: every free voxel (the paper)."""
     sweep_standoff: int = 1
     """Voxels from the wall to the sweep's slots (1 = adjacent, 0.5 m from the face)."""
+    headings: int = 4
+    """`EnvConfig.headings`: the yaws of the view table and the route (8: diagonal moves too)."""
 
     @classmethod
     def build(cls, city: City, cfg: EnvConfig | None = None, grid: np.ndarray | None = None,
@@ -56,7 +60,8 @@ class PlanInput:
         cfg = cfg or EnvConfig()
         grid = city.voxelize() if grid is None else grid
         cells = build_facade_cells(grid, city.cell, city.buildings)
-        table = build_view_table(grid, cells, cfg.inspect_distance)
+        headings = headings_of(cfg)
+        table = build_view_table(grid, cells, cfg.inspect_distance, headings)
         distances = building_distances(grid, city.start_voxel)
         standoff = 1 if standoff_m is None else standoff_voxels(standoff_m)
         if standoff - 0.5 > cfg.inspect_distance:
@@ -76,25 +81,31 @@ class PlanInput:
             allowed[:, :, low] = False
             allowed[i, j] |= climb
             allowed[i, j, k] = True  # the take-off point itself
-        return cls(city, grid, cells, table, distances, time.perf_counter() - t0, allowed, standoff)
+        return cls(city, grid, cells, table, distances, time.perf_counter() - t0, allowed, standoff, headings)
 
     @property
     def start_pose(self) -> tuple[int, int, int, int]:
-        return self.city.start_pose
+        """The city's start pose, its yaw an index of `headings`."""
+        i, j, k, yaw = self.city.start_pose
+        return (i, j, k, yaw * (self.headings // 4))
 
 
 class RouteFigures:
     """Path, turns and steps of a plan's `poses` (one computation for every planner's result)."""
 
     poses: np.ndarray
+    headings: int = 4
 
     @property
-    def path_length_m(self) -> int:
-        return int(path_length_m(self.poses))
+    def path_length_m(self) -> float:
+        """Metres: 1 per axis move, sqrt(2) per diagonal move (the env's path counter)."""
+        return route_length_m(self.poses)
 
     @property
     def turns(self) -> int:
-        return turn_count(self.poses)
+        """Turns of one yaw step (90 or 45 degrees)."""
+        poses = np.asarray(self.poses)
+        return int((np.diff(poses[:, 3]) % self.headings != 0).sum()) if len(poses) > 1 else 0
 
     @property
     def steps(self) -> int:
@@ -114,6 +125,7 @@ class Plan(RouteFigures):
     order_cost: int
     """Sum of the order's lattice distances (what the order solver minimised)."""
     timings: dict[str, float] = field(default_factory=dict)
+    headings: int = 4
 
     @property
     def coverage(self) -> float:
@@ -133,7 +145,7 @@ def plan_route(city: City, order: str = "2opt", seed: int = 0, time_limit_s: flo
     ids = solve_order(inp.distances, order, seed=seed, time_limit_s=time_limit_s)
     has_cells = cells.count[ids] > 0
     ids = [b for b, h in zip(ids, has_cells) if h] + [b for b, h in zip(ids, has_cells) if not h]
-    slots = BuildingSlots(inp.table, cells, inp.allowed, inp.sweep_standoff)
+    slots = BuildingSlots(inp.table, cells, inp.allowed, inp.sweep_standoff, inp.grid)
     if inp.allowed is not None:  # buildings with cells no allowed pose sees never complete: take them last
         done = np.zeros(cells.n, dtype=bool)
         done[inp.table.cell[np.argsort(cells.building[inp.table.cell], kind="stable")][slots.is_slot]] = True
@@ -158,6 +170,7 @@ def plan_route(city: City, order: str = "2opt", seed: int = 0, time_limit_s: flo
             "check_s": t4 - t3,
             "total_s": t_input + (t4 - t0),
         },
+        headings=inp.headings,
     )
 
 
@@ -172,8 +185,8 @@ def standoff_voxels(standoff_m: float) -> int:
 def fly_order(inp: PlanInput, ids: list[int], slots: BuildingSlots | None = None) -> RouteBuilder:
     """Travel to and sweep each building of `ids` in turn, from the start pose."""
     free = inp.grid == EMPTY if inp.allowed is None else inp.allowed
-    slots = slots or BuildingSlots(inp.table, inp.cells, inp.allowed, inp.sweep_standoff)
-    rb = RouteBuilder(free, inp.start_pose)
+    slots = slots or BuildingSlots(inp.table, inp.cells, inp.allowed, inp.sweep_standoff, inp.grid)
+    rb = RouteBuilder(free, inp.start_pose, inp.headings)
     entries = choose_entries(slots, ids, inp.start_pose[:2])
     for b, entry in zip(ids, entries):
         n = int(inp.cells.count[b])

@@ -18,27 +18,45 @@ its direction; when none is adjacent (a corner, the end of a wall), a small brea
 loop's plane finds the nearest one (around an outside corner that is 2 steps through the corner voxel);
 failing that, the shortest 3D path (`lattice.shortest_path`). Because the sweep tracks every cell the
 drone sees on the way (also from 2 or 3 voxels away, also while travelling in), it skips what is done.
+
+At 8 headings (`EnvConfig.headings`) the same loop runs on the 8-connected lattice: slots are the poses
+in the ring of voxels touching the building (Chebyshev distance 1 in their layer, `BuildingSlots`), the
+walk steps to any of the 8 neighbours without corner cutting (straight on first, then the smallest
+turn), and every position turns, for free, to each yaw that sees a cell still to inspect. Along a
+45 degree wall the loop flies the diagonal line just outside the staircase's corners with diagonal
+legs: from there the diagonal heading sees the x face of the corner ahead (its y face is covered) and
+the two axis headings see the faces two voxels away, so the loop is as long as the wall, not the
+staircase's 1.41 times; the notch voxels of the staircase (where the two axis headings each see a face
+and the diagonal heading meets a corner) are not flown. A diagonal move needs an odd yaw and an axis
+move an even one, so the builder turns 45 degrees first where they differ (no path length).
 """
 
 from __future__ import annotations
 
+import heapq
 from collections import deque
 
 import numpy as np
 
 from ..facades import DIRECTIONS, FacadeCells
-from .lattice import ViewTable, shortest_path
+from ..city import EMPTY
+from .lattice import SQRT2, ViewTable, heading_vectors, shortest_path
 
 BFS_RADIUS = 8
 """Lattice steps the in-plane search for the next slot explores before falling back to 3D travel."""
 
 
 class RouteBuilder:
-    """The route as it is built: poses, moves, turns, and the cells of the watched building seen so far."""
+    """The route as it is built: poses, moves, turns, and the cells of the watched building seen so far.
 
-    def __init__(self, free: np.ndarray, start_pose: tuple[int, int, int, int]):
+    `headings` is the H of the yaw indices; at 8 a horizontal move is along a heading of the kept yaw's
+    body frame (axis moves at even yaws, diagonal ones at odd yaws), so `step_to` first turns 45 degrees
+    when the move's kind and the yaw's parity differ."""
+
+    def __init__(self, free: np.ndarray, start_pose: tuple[int, int, int, int], headings: int = 4):
         self.free = free
         self.shape = free.shape
+        self.headings = headings
         self.x, self.y, self.z, self.yaw = (int(v) for v in start_pose)
         self.poses: list[tuple[int, int, int, int]] = [(self.x, self.y, self.z, self.yaw)]
         self.watch: dict[int, int] = {}
@@ -49,7 +67,7 @@ class RouteBuilder:
     # --------------------------------------------------------------------------------- recording
 
     def key(self, x: int, y: int, z: int, yaw: int) -> int:
-        return ((x * self.shape[1] + y) * self.shape[2] + z) * 4 + yaw
+        return ((x * self.shape[1] + y) * self.shape[2] + z) * self.headings + yaw
 
     def watch_building(self, watch: dict[int, int], n_cells: int) -> None:
         """From now on, mark the cells of this building (pose key -> local cell) seen along the route."""
@@ -63,6 +81,13 @@ class RouteBuilder:
             self.unseen -= 1
 
     def step_to(self, v: tuple[int, int, int]) -> None:
+        if self.headings == 8 and v[2] == self.z:
+            diagonal = v[0] != self.x and v[1] != self.y
+            if diagonal != bool(self.yaw % 2):  # turn towards the move's heading first
+                h = heading_index(v[0] - self.x, v[1] - self.y, 8)
+                diff = (h - self.yaw) % 8
+                self.yaw = (self.yaw + (1 if diff <= 4 else -1)) % 8
+                self._record()
         self.x, self.y, self.z = v
         self._record()
 
@@ -71,14 +96,16 @@ class RouteBuilder:
             self.step_to(v)
 
     def face(self, yaw: int) -> None:
-        """Turn in place to `yaw` (one or two 90 degree turns)."""
-        diff = (yaw - self.yaw) % 4
-        for _ in range({0: 0, 1: 1, 2: 2, 3: 1}[diff]):
-            self.yaw = (self.yaw + (1 if diff in (1, 2) else -1)) % 4
+        """Turn in place to `yaw` the shorter way (to the left at half a turn), one yaw step a pose."""
+        h = self.headings
+        diff = (yaw - self.yaw) % h
+        left = diff <= h // 2
+        for _ in range(diff if left else h - diff):
+            self.yaw = (self.yaw + (1 if left else -1)) % h
             self._record()
 
     def travel(self, target: tuple[int, int, int]) -> bool:
-        path = shortest_path(self.free, (self.x, self.y, self.z), target)
+        path = shortest_path(self.free, (self.x, self.y, self.z), target, self.headings)
         if path is None:
             return False
         self.follow(path)
@@ -94,22 +121,37 @@ class BuildingSlots:
     A cell's slots are its poses at the sweep standoff (voxels from the wall; 1 in the paper), or, where
     none of those may be flown (`allowed`: inflated footprints, minimum altitude, a narrow street), at the
     nearest standoff above it, else the farthest below it that may be flown.
+
+    At 8 headings a pose's standoff is its ring: the Chebyshev distance in its layer to the nearest
+    building voxel (`plane_clearance`), whatever the yaw and the distance along the ray. So the ring of a
+    45 degree staircase holds both the voxels in its notches (which see one face each way along the axes)
+    and the diagonal line just outside its corners (which sees the x face ahead diagonally and the faces
+    two voxels away along the axes); the notches (`pocket`: two perpendicular building neighbours) are
+    dropped for every cell that has another slot, so the loop follows the diagonal line with diagonal
+    moves instead of the staircase.
     """
 
-    def __init__(self, table: ViewTable, cells: FacadeCells, allowed: np.ndarray | None = None, standoff: int = 1):
+    def __init__(self, table: ViewTable, cells: FacadeCells, allowed: np.ndarray | None = None, standoff: int = 1,
+                 grid: np.ndarray | None = None):
         self.cells = cells
+        self.headings = table.headings
         b_of_entry = cells.building[table.cell]
         order = np.argsort(b_of_entry, kind="stable")
         self.b_sorted = b_of_entry[order]
         self.key = table.key[order]
         self.local = (table.cell[order] - cells.first[self.b_sorted]).astype(np.int64)
-        self.standoff = table.standoff[order].astype(np.int64)
         pos = table.positions()[order]
         self.pos = pos
-        self.yaw = (table.key[order] % 4).astype(np.int64)
+        self.yaw = (table.key[order] % table.headings).astype(np.int64)
         self.bounds = np.searchsorted(self.b_sorted, np.arange(cells.n_buildings + 1))
         ok = np.ones(len(pos), dtype=bool) if allowed is None else allowed[pos[:, 0], pos[:, 1], pos[:, 2]]
         cell = table.cell[order]
+        if self.headings == 8:
+            if grid is None:
+                raise ValueError("BuildingSlots at 8 headings needs the grid (the slots' ring distance)")
+            self.standoff = plane_clearance(grid, pos, int(table.standoff.max()) if len(pos) else 1)
+        else:
+            self.standoff = table.standoff[order].astype(np.int64)
         big = np.iinfo(np.int64).max
         above = np.full(cells.n, big)
         np.minimum.at(above, cell[ok & (self.standoff >= standoff)], self.standoff[ok & (self.standoff >= standoff)])
@@ -117,6 +159,9 @@ class BuildingSlots:
         np.maximum.at(below, cell[ok & (self.standoff < standoff)], self.standoff[ok & (self.standoff < standoff)])
         chosen = np.where(above < big, above, below)
         self.is_slot = ok & (self.standoff == chosen[cell])
+        if self.headings == 8:
+            notch = pocket(grid, pos)
+            self.is_slot &= ~notch | ~_has_other(cell, self.is_slot & ~notch, cells.n)
 
     def watch(self, b: int) -> dict[int, int]:
         lo, hi = self.bounds[b], self.bounds[b + 1]
@@ -163,6 +208,57 @@ def sweep_building(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tup
             return
 
 
+def plane_clearance(grid: np.ndarray, pos: np.ndarray, r_max: int) -> np.ndarray:
+    """Per position `(m, 3)`: the smallest `r <= r_max` with a building voxel within Chebyshev distance `r`
+    in its own layer, else `r_max + 1`."""
+    out = np.full(len(pos), r_max + 1, dtype=np.int64)
+    i, j, k = pos.T
+    nx, ny = grid.shape[:2]
+    for r in range(r_max, 0, -1):
+        hit = np.zeros(len(pos), dtype=bool)
+        for di in range(-r, r + 1):
+            for dj in range(-r, r + 1):
+                if max(abs(di), abs(dj)) != r:
+                    continue
+                a, b = i + di, j + dj
+                inside = (a >= 0) & (a < nx) & (b >= 0) & (b < ny)
+                hit[inside] |= grid[a[inside], b[inside], k[inside]] != EMPTY
+        out[hit] = r  # scanned from the outside in: the nearest ring is written last
+    return out
+
+
+def pocket(grid: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """Per position: two perpendicular horizontal neighbours (inside the field) are building voxels (the
+    notch of a staircase, an inside corner)."""
+    i, j, k = pos.T
+    nx, ny = grid.shape[:2]
+
+    def solid(di, dj):
+        a, b = i + di, j + dj
+        inside = (a >= 0) & (a < nx) & (b >= 0) & (b < ny)
+        out = np.zeros(len(pos), dtype=bool)
+        out[inside] = grid[a[inside], b[inside], k[inside]] != EMPTY
+        return out
+
+    east, north, west, south = solid(1, 0), solid(0, 1), solid(-1, 0), solid(0, -1)
+    return (east | west) & (north | south)
+
+
+def _has_other(cell: np.ndarray, good: np.ndarray, n_cells: int) -> np.ndarray:
+    """Per entry: its cell has some entry where `good` holds."""
+    has = np.zeros(n_cells, dtype=bool)
+    has[cell[good]] = True
+    return has[cell]
+
+
+def heading_index(dx: int, dy: int, headings: int) -> int:
+    """The yaw index of the heading `(dx, dy)` (a vector of `heading_vectors(headings)`; 0 if none)."""
+    for d, (ux, uy) in enumerate(heading_vectors(headings).tolist()):
+        if (dx, dy) == (ux, uy):
+            return d
+    return 0
+
+
 def _walk_plane(rb: RouteBuilder, pos: np.ndarray, yaw: np.ndarray, local: np.ndarray, first: int,
                 loops_left: int = 1, entry_xy=None) -> None:
     """Visit every slot of one altitude whose cell is unseen, following the ring (module docstring).
@@ -171,7 +267,10 @@ def _walk_plane(rb: RouteBuilder, pos: np.ndarray, yaw: np.ndarray, local: np.nd
     in the middle of a wall (two slot neighbours) counts `loops_left` steps farther than the end of a
     wall: a loop entered mid-wall must pass every corner to come back, one entered at an end passes
     one corner fewer, and the following loops start where it stops. With `entry_xy`, the slot nearest
-    to that column is the entry instead."""
+    to that column is the entry instead. At 8 headings the neighbours are the 8 heading steps (no corner
+    cutting) and distances are octile."""
+    h = rb.headings
+    vec = heading_vectors(h)
     z = int(pos[0, 2])
     targets: dict[tuple[int, int], list[tuple[int, int]]] = {}
     for (x, y, _), w, c in zip(pos.tolist(), yaw.tolist(), local.tolist()):
@@ -182,42 +281,50 @@ def _walk_plane(rb: RouteBuilder, pos: np.ndarray, yaw: np.ndarray, local: np.nd
     def live(xy) -> bool:
         return any(not seen[c] for _, c in targets.get(xy, ()))
 
+    # preferred order of the next step: straight on, then the smallest turns, left first
+    turns = [0] + [s * t for t in range(1, h // 2) for s in (1, -1)] + [h // 2]
     last_dir = 0
     while rb.unseen:
         xy = (rb.x, rb.y)
         if rb.z == z and live(xy):
-            todo = sorted({w for w, c in targets[xy] if not seen[c]}, key=lambda w: min((w - rb.yaw) % 4, (rb.yaw - w) % 4))
+            todo = sorted({w for w, c in targets[xy] if not seen[c]},
+                          key=lambda w: min((w - rb.yaw) % h, (rb.yaw - w) % h))
             for w in todo:
                 rb.face(w)
             targets.pop(xy)
             continue
         nxt = None
         if rb.z == z:
-            for d in (last_dir, (last_dir + 1) % 4, (last_dir + 3) % 4, (last_dir + 2) % 4):
-                n = (xy[0] + int(DIRECTIONS[d, 0]), xy[1] + int(DIRECTIONS[d, 1]))
-                if live(n):
+            for t in turns:
+                d = (last_dir + t) % h
+                n = (xy[0] + int(vec[d, 0]), xy[1] + int(vec[d, 1]))
+                if live(n) and _can_step(rb.free, xy, n, z):
                     nxt = d
                     break
         if nxt is not None:
-            rb.step_to((xy[0] + int(DIRECTIONS[nxt, 0]), xy[1] + int(DIRECTIONS[nxt, 1]), z))
+            rb.step_to((xy[0] + int(vec[nxt, 0]), xy[1] + int(vec[nxt, 1]), z))
             last_dir = nxt
             continue
         if all(seen[c] for c in plane_cells):
             return
-        path = _bfs_plane(rb.free, (rb.x, rb.y, rb.z), z, live) if rb.z == z else None
+        path = _bfs_plane(rb.free, (rb.x, rb.y, rb.z), z, live, h) if rb.z == z else None
         if path:
             rb.follow(path)
-            last_dir = _direction(path[-2] if len(path) > 1 else (xy[0], xy[1], z), path[-1])
+            last_dir = _direction(path[-2] if len(path) > 1 else (xy[0], xy[1], z), path[-1], h)
             continue
         remaining = [p for p in targets if live(p)]
         if not remaining:
             return
         r = np.array(remaining)
-        d1 = np.abs(r[:, 0] - rb.x) + np.abs(r[:, 1] - rb.y) + abs(z - rb.z)
+        if h == 8:
+            dx, dy = np.abs(r[:, 0] - rb.x), np.abs(r[:, 1] - rb.y)
+            d1 = SQRT2 * np.minimum(dx, dy) + np.abs(dx - dy) + abs(z - rb.z)
+        else:
+            d1 = np.abs(r[:, 0] - rb.x) + np.abs(r[:, 1] - rb.y) + abs(z - rb.z)
         if rb.z != z or (rb.x, rb.y) not in targets:  # entering the plane from elsewhere
             live_set = set(remaining)
-            mid = [sum((x + ux, y + uy) in live_set for ux, uy in ((1, 0), (0, 1), (-1, 0), (0, -1))) >= 2
-                   for x, y in remaining]
+            steps = vec.tolist()
+            mid = [sum((x + ux, y + uy) in live_set for ux, uy in steps) >= 2 for x, y in remaining]
             d1 = d1 + loops_left * np.array(mid, dtype=np.int64)
             if entry_xy is not None:
                 d1 = d1 + (1 << 20) * (np.abs(r[:, 0] - entry_xy[0]) + np.abs(r[:, 1] - entry_xy[1]))
@@ -231,17 +338,27 @@ def _walk_plane(rb: RouteBuilder, pos: np.ndarray, yaw: np.ndarray, local: np.nd
                     rb.unreachable.append(first + c)
 
 
-def _direction(a, b) -> int:
-    dx, dy = b[0] - a[0], b[1] - a[1]
-    for d, (ux, uy) in enumerate(DIRECTIONS.tolist()):
-        if (dx, dy) == (ux, uy):
-            return d
-    return 0
+def _can_step(free: np.ndarray, a: tuple[int, int], b: tuple[int, int], z: int) -> bool:
+    """A horizontal move from `a` to neighbour `b` at layer `z` moves: `b` free, and for a diagonal both
+    side voxels free (no corner cutting)."""
+    sx, sy = free.shape[0], free.shape[1]
+    if not (0 <= b[0] < sx and 0 <= b[1] < sy) or not free[b[0], b[1], z]:
+        return False
+    if a[0] != b[0] and a[1] != b[1]:
+        return bool(free[b[0], a[1], z] and free[a[0], b[1], z])
+    return True
 
 
-def _bfs_plane(free: np.ndarray, start: tuple[int, int, int], z: int, goal, radius: int = BFS_RADIUS):
+def _direction(a, b, headings: int = 4) -> int:
+    return heading_index(b[0] - a[0], b[1] - a[1], headings)
+
+
+def _bfs_plane(free: np.ndarray, start: tuple[int, int, int], z: int, goal, headings: int = 4,
+               radius: int = BFS_RADIUS):
     """Shortest in-plane path (start excluded) to the nearest pixel where `goal(xy)` holds, within
-    `radius` steps, or None."""
+    `radius` steps (at 8 headings: metres, by Dijkstra over moves of 1 and sqrt(2) m), or None."""
+    if headings == 8:
+        return _dijkstra_plane(free, start, z, goal, radius)
     sx, sy = free.shape[0], free.shape[1]
     parent = {(start[0], start[1]): None}
     frontier = deque([(start[0], start[1], 0)])
@@ -264,14 +381,41 @@ def _bfs_plane(free: np.ndarray, start: tuple[int, int, int], z: int, goal, radi
     return None
 
 
+def _dijkstra_plane(free: np.ndarray, start: tuple[int, int, int], z: int, goal, radius: float):
+    s = (start[0], start[1])
+    dist = {s: 0.0}
+    parent: dict = {s: None}
+    heap = [(0.0, s)]
+    steps = [(ux, uy, SQRT2 if ux and uy else 1.0) for ux, uy in heading_vectors(8).tolist()]
+    while heap:
+        d, p = heapq.heappop(heap)
+        if d > dist[p] + 1e-12:
+            continue
+        if p != s and goal(p):
+            path = []
+            while p != s:
+                path.append((p[0], p[1], z))
+                p = parent[p]
+            return path[::-1]
+        for ux, uy, w in steps:
+            n = (p[0] + ux, p[1] + uy)
+            nd = d + w
+            if nd > radius + 1e-9 or nd >= dist.get(n, np.inf) - 1e-12 or not _can_step(free, p, n, z):
+                continue
+            dist[n], parent[n] = nd, p
+            heapq.heappush(heap, (nd, n))
+    return None
+
+
 def choose_entries(slots: BuildingSlots, ids: list[int], start: tuple[int, int]) -> list[tuple[int, int] | None]:
     """Per building of `ids`, the column where its sweep should start, by dynamic programming over the
     sequence (Viterbi): candidates are the building's standoff-1 columns; a sweep ends next to where it
-    started, so consecutive buildings cost the Manhattan distance between their entry columns, plus
-    one step per loop for an entry in the middle of a wall (see `_walk_plane`)."""
+    started, so consecutive buildings cost the Manhattan distance between their entry columns (octile at
+    8 headings), plus one step per loop for an entry in the middle of a wall (see `_walk_plane`)."""
+    h = slots.headings
     out: list[tuple[int, int] | None] = []
     prev = np.array([start], dtype=np.int64)
-    cost = np.zeros(1, dtype=np.int64)
+    cost = np.zeros(1, dtype=np.int64 if h == 4 else np.float64)
     back: list[np.ndarray] = []
     cands: list[np.ndarray] = []
     for b in ids:
@@ -284,9 +428,13 @@ def choose_entries(slots: BuildingSlots, ids: list[int], start: tuple[int, int])
         n_loops = len(np.unique(slots.cells.row[slots.cells.first[b] + local]))
         key = xy[:, 0] * (1 << 20) + xy[:, 1]
         mid = np.zeros(len(xy), np.int64)
-        for ux, uy in ((1, 0), (0, 1), (-1, 0), (0, -1)):
+        for ux, uy in heading_vectors(h).tolist():
             mid += np.isin(key + ux * (1 << 20) + uy, key)
-        step = np.abs(prev[:, None, :] - xy[None, :, :]).sum(axis=2) + cost[:, None]
+        gap = np.abs(prev[:, None, :] - xy[None, :, :])
+        if h == 8:
+            step = SQRT2 * gap.min(axis=2) + np.abs(gap[..., 0] - gap[..., 1]) + cost[:, None]
+        else:
+            step = gap.sum(axis=2) + cost[:, None]
         arg = np.argmin(step, axis=0)
         cost = step[arg, np.arange(len(xy))] + n_loops * (mid >= 2)
         back.append(arg)
