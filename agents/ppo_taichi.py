@@ -131,6 +131,8 @@ class Args:
     camera)"""
     camera: CameraConfig = CameraConfig()
     """the camera of --inspection camera"""
+    headings: Literal[4, 8] = 4
+    """yaw steps per turn: 4 (90 degrees, the paper's) or 8 (45 degrees, diagonal moves; README: headings)"""
 
     # --- the algorithm (paper Table 2 where it says)
     total_timesteps: int = 100_000_000
@@ -255,7 +257,7 @@ class Timer:
 def env_config(args: Args) -> EnvConfig:
     return EnvConfig(steps_per_cell=args.steps_per_cell, ray_azimuths_deg=tuple(args.ray_azimuths_deg),
                      ray_elevations_deg=tuple(args.ray_elevations_deg), obs_preset=args.obs_preset,
-                     inspection=args.inspection, camera=args.camera)
+                     inspection=args.inspection, camera=args.camera, headings=args.headings)
 
 
 def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:

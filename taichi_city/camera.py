@@ -15,8 +15,7 @@ import math
 
 import numpy as np
 
-from .config import CameraConfig
-from .facades import DIRECTIONS
+from .config import CameraConfig, heading_units
 
 F32 = np.float32
 
@@ -51,12 +50,12 @@ def camera_constants(cam: CameraConfig) -> dict[str, float]:
     return {k: float(F32(v)) for k, v in values.items()}
 
 
-def camera_basis(cam: CameraConfig) -> np.ndarray:
-    """float32 `(4 yaws, 3, 3)`: per yaw index the camera's forward, left and up unit vectors (world)."""
-    out = np.zeros((4, 3, 3), np.float64)
+def camera_basis(cam: CameraConfig, headings: int = 4) -> np.ndarray:
+    """float32 `(H yaws, 3, 3)`: per yaw index (`headings` H of them) the camera's forward, left and up unit
+    vectors (world)."""
+    out = np.zeros((headings, 3, 3), np.float64)
     cp, sp = math.cos(math.radians(cam.pitch_deg)), math.sin(math.radians(cam.pitch_deg))
-    for yaw in range(4):
-        f = DIRECTIONS[yaw].astype(np.float64)
+    for yaw, f in enumerate(heading_units(headings)):
         out[yaw, 0] = (cp * f[0], cp * f[1], sp)
         out[yaw, 1] = (-f[1], f[0], 0.0)
         out[yaw, 2] = (-sp * f[0], -sp * f[1], cp)
@@ -64,11 +63,12 @@ def camera_basis(cam: CameraConfig) -> np.ndarray:
     return out.astype(F32)
 
 
-def in_view(cam: CameraConfig, centre: np.ndarray, normal: np.ndarray, position: np.ndarray, yaw: int) -> np.ndarray:
+def in_view(cam: CameraConfig, centre: np.ndarray, normal: np.ndarray, position: np.ndarray, yaw: int,
+            headings: int = 4) -> np.ndarray:
     """bool `(m,)`: cells (float32 centres and unit normals `(m, 3)`) inside the frustum, range and incidence
-    of the camera at `position` (m) facing yaw index `yaw`; occlusion is not tested (see `visible`)."""
+    of the camera at `position` (m) facing yaw index `yaw` of `headings`; occlusion is not tested (see `visible`)."""
     k = camera_constants(cam)
-    fwd, left, up = camera_basis(cam)[yaw]
+    fwd, left, up = camera_basis(cam, headings)[yaw]
     q = (np.asarray(centre, F32) - np.asarray(position, F32)).astype(F32)
     d2 = q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2]
     x = q[:, 0] * fwd[0] + q[:, 1] * fwd[1] + q[:, 2] * fwd[2]

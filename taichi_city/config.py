@@ -27,6 +27,11 @@ import numpy as np
 TARGET_METHODS = ("A", "B", "C")
 OBS_PRESETS = ("paper", "body", "nav")
 INSPECTIONS = ("paper", "camera")
+HEADINGS = (4, 8)
+"""Allowed `EnvConfig.headings`: the paper's 90 degree yaw steps, or 45 degree steps with diagonal moves."""
+
+SQRT2 = math.sqrt(2.0)
+"""Metres of one diagonal move (an axis move is 1 m)."""
 
 TARGET_DISTANCE_SCALE_M = 10.0
 """`body` preset: a target d metres away reads d / (d + TARGET_DISTANCE_SCALE_M), in [0, 1)."""
@@ -63,7 +68,8 @@ TERM = {name: i for i, name in enumerate(REWARD_TERMS)}
 """Column of each reward term in the per-episode term sums."""
 
 ACTIONS = ("forward", "backward", "left", "right", "up", "down", "turn_left", "turn_right")
-"""Discrete actions; moves are 1 m in the body frame, turns are 90 degrees."""
+"""Discrete actions; moves are one voxel step along the body frame's heading vectors (`heading_vectors`),
+turns are 360 / `EnvConfig.headings` degrees."""
 
 STAY = len(ACTIONS)
 """A no-op used only when replaying recorded routes (a row that repeats the pose: a blocked move)."""
@@ -75,7 +81,24 @@ MOVE_BODY = np.array(
 """Per action (and STAY): (forward, left, up) components of the move in voxels."""
 
 TURN = np.array([0, 0, 0, 0, 0, 0, 1, -1, 0], dtype=np.int32)
-"""Per action (and STAY): change of the yaw index (+1 = 90 degrees to the left)."""
+"""Per action (and STAY): change of the yaw index (+1 = one heading, 360 / H degrees, to the left)."""
+
+
+def heading_vectors(headings: int) -> np.ndarray:
+    """int `(H, 2)`: per yaw index the xy voxel step of a forward move, CCW from +x (diagonal at odd yaws
+    when H = 8); forward is `V[yaw]`, left `V[(yaw + H // 4) % H]`."""
+    if headings == 4:
+        return np.array([[1, 0], [0, 1], [-1, 0], [0, -1]], dtype=np.int64)
+    if headings == 8:
+        return np.array([[1, 0], [1, 1], [0, 1], [-1, 1], [-1, 0], [-1, -1], [0, -1], [1, -1]], dtype=np.int64)
+    raise ValueError(f"headings must be one of {HEADINGS}, got {headings!r}")
+
+
+def heading_units(headings: int) -> np.ndarray:
+    """float64 `(H, 2)`: per yaw index the unit heading (cos theta, sin theta), theta = 2 pi yaw / H, with
+    exact zeros (so axis headings are exactly the integer vectors)."""
+    v = heading_vectors(headings).astype(np.float64)
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
 
 
 @dataclass(frozen=True)
@@ -199,10 +222,15 @@ class EnvConfig:
     cell in `camera`'s view counts (see `CameraConfig`), each with the paper's per-cell reward term."""
     camera: CameraConfig = field(default_factory=CameraConfig)
     """The camera of the "camera" inspection (ignored by "paper"); a dict is read as its fields."""
+    headings: int = 4
+    """Yaw steps per turn: 4 (90 degrees, the paper's world) or 8 (45 degrees: at odd yaws the body-frame moves
+    are diagonal, without corner cutting, sqrt(2) m each); a stored config without it reads as 4."""
 
     def __post_init__(self) -> None:
         if isinstance(self.camera, dict):  # as `dataclasses.asdict` stores it (checkpoints)
             object.__setattr__(self, "camera", CameraConfig(**self.camera))
+        if isinstance(self.headings, bool) or not isinstance(self.headings, int) or self.headings not in HEADINGS:
+            raise ValueError(f"headings must be one of {HEADINGS}, got {self.headings!r}")
         if self.inspection not in INSPECTIONS:
             raise ValueError(f"inspection must be one of {INSPECTIONS}, got {self.inspection!r}")
         if self.target_method not in TARGET_METHODS:
@@ -225,10 +253,12 @@ class EnvConfig:
 
 
 def ray_directions(cfg: EnvConfig) -> np.ndarray:
-    """World-frame unit ray directions, float32 `(4 yaws, n_rays, 3)`, elevation-major order."""
-    out = np.zeros((4, cfg.n_rays, 3), dtype=np.float64)
-    for yaw in range(4):
-        fwd = np.array([math.cos(yaw * math.pi / 2), math.sin(yaw * math.pi / 2)])
+    """World-frame unit ray directions, float32 `(H yaws, n_rays, 3)`, elevation-major order."""
+    h = cfg.headings
+    out = np.zeros((h, cfg.n_rays, 3), dtype=np.float64)
+    for yaw in range(h):
+        theta = yaw * (2 * math.pi / h)  # at H = 4 the same float64 as yaw * pi / 2
+        fwd = np.array([math.cos(theta), math.sin(theta)])
         left = np.array([-fwd[1], fwd[0]])
         r = 0
         for el in cfg.ray_elevations_deg:
@@ -255,7 +285,7 @@ def observation_layout(cfg: EnvConfig) -> list[tuple[str, slice, str]]:
         r = cfg.n_rays
         return [
             ("position", slice(0, 3), "drone position (m) / field size per axis, in [0, 1)"),
-            ("yaw", slice(3, 4), "yaw / 360 deg: 0, 0.25, 0.5, 0.75"),
+            ("yaw", slice(3, 4), f"yaw index / {cfg.headings} (yaw / 360 deg)"),
             ("to_target", slice(4, 7), "target cell centre - drone (m) / field size per axis, in (-1, 1)"),
             ("rays", slice(7, 7 + r), f"distance to the first building along each ray / {cfg.ray_range} m; 1 = none"),
         ]

@@ -42,13 +42,15 @@ from .config import (  # the action table lives in config; re-exported here for 
     TARGET_DISTANCE_SCALE_M,
     TERM,
     TURN,
+    SQRT2,
     EnvConfig,
+    heading_units,
+    heading_vectors,
     inverse_directions,
     obs_dim,
     observation_layout,
     ray_directions,
 )
-from .facades import DIRECTIONS
 from .pool import CityArrays, CityPool, PoolCapacity, start_choice
 from .camera import OCCLUSION_TOL_M, WALL_OCCLUSION_TOL_M, camera_basis, camera_constants
 from .rays import MISS, VoxelGrid
@@ -137,9 +139,10 @@ class FacadeIndex:
         self.column_off = ti.field(ti.i32, shape=s)
         self.face_off = ti.field(ti.i32, shape=s)
 
-    def put(self, pool: CityPool, slot: int, max_steps: int) -> None:
+    def put(self, pool: CityPool, slot: int, max_steps: int, yaw_scale: int = 1) -> None:
         """Copy `slot` of the host pool into the fields (its whole regions, so what a larger city left is
-        overwritten), with its episode budget; the building order is cleared."""
+        overwritten), with its episode budget; the building order is cleared. The start's yaw index (of 4)
+        is multiplied by `yaw_scale` (`headings // 4`)."""
         cap = self.capacity
         parts = (("cells", ("cell_centre", "cell_building", "cell_row", "cell_direction", "cell_normal")),
                  ("buildings", ("building_first", "building_count")), ("columns4", ("column_base",)),
@@ -154,7 +157,8 @@ class FacadeIndex:
                 regions[name] = np.ascontiguousarray(getattr(pool, name)[lo:lo + per[what]])
         normal = regions["cell_normal"]  # a wall cell's true normal (camera incidence)
         lo, hi = cell_bounds(regions["cell_centre"], regions["building_first"], regions["building_count"])
-        meta = np.array([*pool.size[slot], *pool.start[slot], pool.n_cells[slot], pool.n_buildings[slot], max_steps,
+        start = [*pool.start[slot][:3], pool.start[slot][3] * yaw_scale]
+        meta = np.array([*pool.size[slot], *start, pool.n_cells[slot], pool.n_buildings[slot], max_steps,
                          pool.start_building[slot], pool.start_target[slot], pool.cell_offset[slot],
                          pool.building_offset[slot], pool.column_offset[slot], pool.face_offset[slot]], dtype=np.int32)
         self._put(slot, meta, regions["cell_centre"], regions["cell_building"], regions["cell_row"],
@@ -270,8 +274,9 @@ class InspectionEnv:
 
         self.voxels = VoxelGrid(slots=capacity.slots, voxels=capacity.voxels)
         self.index = FacadeIndex(capacity)
-        self.ray_dir = ti.Vector.field(3, ti.f32, shape=(4, cfg.n_rays))
-        self.ray_inv = ti.Vector.field(3, ti.f32, shape=(4, cfg.n_rays))
+        self.H = h = cfg.headings  # yaw indices 0..H-1 (a compile-time constant of the kernels)
+        self.ray_dir = ti.Vector.field(3, ti.f32, shape=(h, cfg.n_rays))
+        self.ray_inv = ti.Vector.field(3, ti.f32, shape=(h, cfg.n_rays))
         rays = ray_directions(cfg)
         self.ray_dir.from_numpy(rays)
         self.ray_inv.from_numpy(inverse_directions(rays))
@@ -280,15 +285,23 @@ class InspectionEnv:
         self.move_body.from_numpy(MOVE_BODY)
         self.turn = ti.field(ti.i32, shape=len(TURN))
         self.turn.from_numpy(TURN)
-        self.directions = ti.Vector.field(2, ti.i32, shape=4)
-        self.directions.from_numpy(DIRECTIONS.astype(np.int32))
+        self.directions = ti.Vector.field(2, ti.i32, shape=h)  # xy voxel step of a forward move per yaw
+        self.directions.from_numpy(heading_vectors(h).astype(np.int32))
+        units = heading_units(h)
+        self.heading_scale = ti.field(ti.f32, shape=h)  # 1 / |directions[yaw]|: 1, or 1 / sqrt(2) diagonally
+        self.heading_scale.from_numpy((1.0 / np.linalg.norm(heading_vectors(h), axis=1)).astype(np.float32))
+        heading = np.concatenate([units, np.zeros((h, 1))], axis=1).astype(np.float32)
+        self.heading_dir = ti.Vector.field(3, ti.f32, shape=h)  # unit forward ray (cos theta, sin theta, 0)
+        self.heading_dir.from_numpy(heading)
+        self.heading_inv = ti.Vector.field(3, ti.f32, shape=h)
+        self.heading_inv.from_numpy(inverse_directions(heading))
 
         n = num_envs
         self.env_slot = ti.field(ti.i32, shape=n)  # the slot (city) env e flies
         self.env_slot.from_numpy(env_slots)
         self.env_slots = env_slots
         self.pos = ti.Vector.field(3, ti.i32, shape=n)  # voxel index; position in m is pos + 0.5
-        self.yaw = ti.field(ti.i32, shape=n)  # 0..3, x 90 degrees, 0 faces +x
+        self.yaw = ti.field(ti.i32, shape=n)  # 0..H-1, x 360 / H degrees, 0 faces +x
         # A cell is inspected in the current episode when its stamp equals the env's epoch (1..255):
         # a reset only bumps the epoch, and clears the stamps once every 255 episodes.
         self.inspected = ti.field(ti.u8, shape=(n, capacity.cells))
@@ -301,7 +314,7 @@ class InspectionEnv:
         self.last_cell = ti.field(ti.i32, shape=n)  # last inspected cell, -1 at episode start
         self.steps = ti.field(ti.i32, shape=n)
         self.limit = ti.field(ti.i32, shape=n)  # the step at which this episode is truncated
-        self.path = ti.field(ti.i32, shape=n)  # metres flown (1 m per successful move)
+        self.path = ti.field(ti.f32, shape=n)  # metres flown (1 m per axis move, sqrt(2) m per diagonal one)
         self.collisions = ti.field(ti.i32, shape=n)
         self.ep_return = ti.field(ti.f32, shape=n)
         self.term_sum = ti.field(ti.f32, shape=(n, len(REWARD_TERMS)))
@@ -347,8 +360,8 @@ class InspectionEnv:
     def _camera_fields(self, cfg: EnvConfig) -> None:
         """The camera's basis per yaw (forward, left, up) and its constants (`camera.camera_constants`)."""
         self.cam = SimpleNamespace(**camera_constants(cfg.camera))
-        basis = camera_basis(cfg.camera)
-        self.cam_basis = ti.Vector.field(3, ti.f32, shape=(4, 3))
+        basis = camera_basis(cfg.camera, cfg.headings)
+        self.cam_basis = ti.Vector.field(3, ti.f32, shape=(cfg.headings, 3))
         self.cam_basis.from_numpy(basis)
 
     # ------------------------------------------------------------------------------------ public API
@@ -407,7 +420,7 @@ class InspectionEnv:
     def _put_city(self, slot: int, city: City | CityArrays | None, arrays: CityArrays) -> None:
         self.pool.put(slot, arrays)
         self.voxels.put(slot, arrays.clearance, arrays.size)
-        self.index.put(self.pool, slot, self.cfg.episode_steps(arrays.n_cells))
+        self.index.put(self.pool, slot, self.cfg.episode_steps(arrays.n_cells), self.H // 4)
         self.cities[slot] = city if isinstance(city, City) else None
         self._march_start_rays(slot)
 
@@ -596,7 +609,7 @@ class InspectionEnv:
                 final[e, STAT["success"]] = ti.cast(success, ti.f32)
                 n_cells = self.index.n_cells[s]
                 final[e, STAT["coverage"]] = ti.cast(n_cells - self.remaining[e], ti.f32) / n_cells
-                final[e, STAT["path_length_m"]] = ti.cast(self.path[e], ti.f32)
+                final[e, STAT["path_length_m"]] = self.path[e]
                 final[e, STAT["steps"]] = ti.cast(self.steps[e], ti.f32)
                 final[e, STAT["collisions"]] = ti.cast(self.collisions[e], ti.f32)
                 final[e, STAT["return"]] = self.ep_return[e]
@@ -645,11 +658,8 @@ class InspectionEnv:
         # --- move or collide
         p = self.drone_position(e)
         to_target = self.centre(e, self.target[e]) - p
-        f = self.directions[self.yaw[e]]
-        left = self.directions[(self.yaw[e] + 1) % 4]
-        mb = self.move_body[a]
-        delta = ti.math.ivec3(mb[0] * f[0] + mb[1] * left[0], mb[0] * f[1] + mb[1] * left[1], mb[2])
-        self.yaw[e] = (self.yaw[e] + self.turn[a] + 4) % 4
+        delta = self.move_delta(self.yaw[e], a)
+        self.yaw[e] = (self.yaw[e] + self.turn[a] + self.H) % self.H
         if ti.static(self.cfg.obs_preset == "nav"):
             self.last_action[e] = a if a < N_ACTIONS else -1  # STAY (route replay) is no action
             self.blocked[e] = 0
@@ -657,17 +667,21 @@ class InspectionEnv:
             self.rays_stale[e] = 1
         out_of_range = 0
         moved = 0
+        length = ti.f32(1.0)  # m
+        if ti.static(self.H == 8):
+            if delta[0] != 0 and delta[1] != 0:
+                length = ti.f32(SQRT2)
         if delta.any():
-            new = self.pos[e] + delta
-            if not self.voxels.inside_in(s, new):
+            result = self.voxels.move_in(s, self.pos[e], delta)
+            if result == 1:
                 out_of_range = 1
-            elif self.voxels.occupied_in(s, new):
+            elif result == 2:
                 self.collisions[e] += 1
                 if ti.static(self.cfg.obs_preset == "nav"):
                     self.blocked[e] = 1
             else:
-                self.pos[e] = new
-                self.path[e] += 1
+                self.pos[e] += delta
+                self.path[e] += length
                 moved = 1
                 self.rays_stale[e] = 1
         self.steps[e] += 1
@@ -675,7 +689,7 @@ class InspectionEnv:
         if moved:
             norm = to_target.norm()
             if norm > 0:
-                cos = ti.cast(delta, ti.f32).dot(to_target) / norm
+                cos = ti.cast(delta, ti.f32).dot(to_target) / (norm * length)  # length 1: as before
                 r += self.add_reward(e, TERM["toward_target"], ti.f32(self.cfg.rewards.toward_target) * cos)
         success = 0
         cell = -1
@@ -713,6 +727,14 @@ class InspectionEnv:
                         self.current[e] = self.cell_building(e, self.target[e])
         self.ep_return[e] += r
         return r, out_of_range, success, cell
+
+    @ti.func
+    def move_delta(self, yaw, a) -> ti.math.ivec3:
+        """The voxel step of action `a` at yaw index `yaw`: `MOVE_BODY[a]` on (forward, left, up)."""
+        f = self.directions[yaw]
+        left = self.directions[(yaw + self.H // 4) % self.H]
+        mb = self.move_body[a]
+        return ti.math.ivec3(mb[0] * f[0] + mb[1] * left[0], mb[0] * f[1] + mb[1] * left[1], mb[2])
 
     @ti.func
     def add_reward(self, e, term: ti.template(), value) -> ti.f32:
@@ -817,13 +839,22 @@ class InspectionEnv:
             _r, first = self.camera_scan(e, at, yaw, False)
             return first
         s = self.env_slot[e]
-        f = self.directions[yaw]
-        d = ti.math.vec3(ti.cast(f[0], ti.f32), ti.cast(f[1], ti.f32), 0.0)
-        t, v = self.voxels.march_in(s, at, d, d, ti.f32(self.cfg.inspect_distance))
-        cell = -1
-        if t <= self.cfg.inspect_distance:
-            c = self.index.cell_of_face(s, v, (yaw + 2) % 4)
-            if c >= 0 and not self.is_inspected(e, c):
+        cell, c = -1, -1
+        if ti.static(self.H == 4):  # axis rays: the entry face is always the one facing the drone
+            f = self.directions[yaw]
+            d = ti.math.vec3(ti.cast(f[0], ti.f32), ti.cast(f[1], ti.f32), 0.0)
+            t, v = self.voxels.march_in(s, at, d, d, ti.f32(self.cfg.inspect_distance))
+            if t <= self.cfg.inspect_distance:
+                c = self.index.cell_of_face(s, v, (yaw + 2) % 4)
+        else:
+            d, inv = self.heading_dir[yaw], self.heading_inv[yaw]
+            t, v = self.voxels.march_in(s, at, d, inv, ti.f32(self.cfg.inspect_distance))
+            if t <= self.cfg.inspect_distance:
+                face = self.voxels.entry_face_in(s, v, ti.cast(at, ti.f32) + 0.5, d, inv, t)
+                if face >= 0:
+                    c = self.index.cell_of_face(s, v, face)
+        if c >= 0:
+            if not self.is_inspected(e, c):
                 if ti.static(self.cfg.one_building):
                     if self.cell_building(e, c) == self.current[e]:
                         cell = c
@@ -965,18 +996,28 @@ class InspectionEnv:
             for a in ti.static(range(3)):
                 obs[e, ti.static(self.slot["position"] + a)] = p[a] / size[a]
                 obs[e, ti.static(self.slot["to_target"] + a)] = to_target[a] / size[a]
-            obs[e, ti.static(self.slot["yaw"])] = ti.cast(yaw, ti.f32) * 0.25
+            obs[e, ti.static(self.slot["yaw"])] = ti.cast(yaw, ti.f32) * ti.static(1.0 / self.H)
         else:  # "body" and "nav"
+            # forward and left are the integer heading vectors times their scale (1 or 1 / sqrt(2)): the
+            # products are exact, so the sums round the same in the reference
             f = ti.cast(self.directions[yaw], ti.f32)
-            left = ti.cast(self.directions[(yaw + 1) % 4], ti.f32)
+            left = ti.cast(self.directions[(yaw + self.H // 4) % self.H], ti.f32)
             body = ti.math.vec3(to_target[0] * f[0] + to_target[1] * f[1],
                                 to_target[0] * left[0] + to_target[1] * left[1], to_target[2])
+            if ti.static(self.H == 8):
+                body[0] *= self.heading_scale[yaw]
+                body[1] *= self.heading_scale[yaw]
             d = to_target.norm()
             for a in ti.static(range(3)):
                 obs[e, ti.static(self.slot["to_target_dir"] + a)] = body[a] / d if d > 0 else 0.0
             obs[e, ti.static(self.slot["to_target_distance"])] = d / (d + TARGET_DISTANCE_SCALE_M)
-            normal = self.index.direction[self.index.cell_off[s] + target]
-            rel = ti.cast(self.directions[(normal - yaw + 4) % 4], ti.f32)
+            rel = ti.math.vec2(0.0)
+            if ti.static(self.H == 4):  # the cell's direction index relative to the yaw, as before
+                normal = self.index.direction[self.index.cell_off[s] + target]
+                rel = ti.cast(self.directions[(normal - yaw + 4) % 4], ti.f32)
+            else:  # the cell's true outward normal in the drone's frame
+                n = self.index.normal[self.index.cell_off[s] + target]
+                rel = ti.math.vec2(n[0] * f[0] + n[1] * f[1], n[0] * left[0] + n[1] * left[1]) * self.heading_scale[yaw]
             obs[e, ti.static(self.slot["target_normal"])] = rel[0]
             obs[e, ti.static(self.slot["target_normal"] + 1)] = rel[1]
             obs[e, ti.static(self.slot["altitude"])] = p[2] / size[2]
@@ -999,19 +1040,20 @@ class InspectionEnv:
         """The `nav` preset's slots past the body ones (`config.observation_layout`)."""
         v, yaw = self.pos[e], self.yaw[e]
         f = self.directions[yaw]
-        left = self.directions[(yaw + 1) % 4]
+        left = self.directions[(yaw + self.H // 4) % self.H]
         free0, view0 = ti.static(self.slot["free_moves"], self.slot["view_cells"])
         for a in range(MOVE_ACTIONS):  # runtime loops: each helper is inlined once, not unrolled
-            mb = self.move_body[a]
-            w = v + ti.math.ivec3(mb[0] * f[0] + mb[1] * left[0], mb[0] * f[1] + mb[1] * left[1], mb[2])
-            free = 1 - self.voxels.solid_in(s, w)
+            delta = self.move_delta(yaw, a)
+            w = v + delta
+            free = ti.cast(self.voxels.move_in(s, v, delta) == 0, ti.i32)
             obs[e, free0 + a] = ti.cast(free, ti.f32)
             seen = 0
             if free:
                 seen = ti.cast(self.cell_seen(e, w, yaw) >= 0, ti.i32)
             obs[e, view0 + 3 + a] = ti.cast(seen, ti.f32)
-        for r in range(3):  # turned left, behind, turned right
-            obs[e, view0 + r] = ti.cast(self.cell_seen(e, v, (yaw + 1 + r) % 4) >= 0, ti.f32)
+        for r in range(3):  # turned left (yaw + 1), behind (yaw + H / 2), turned right (yaw - 1)
+            turned = (yaw + 1 + r * (self.H // 2 - 1)) % self.H
+            obs[e, view0 + r] = ti.cast(self.cell_seen(e, v, turned) >= 0, ti.f32)
         last0 = ti.static(self.slot["last_action"])
         for a in range(N_ACTIONS):
             obs[e, last0 + a] = ti.cast(self.last_action[e] == a, ti.f32)

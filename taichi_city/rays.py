@@ -102,6 +102,44 @@ class VoxelGrid:
         return out
 
     @ti.func
+    def move_in(self, s, v, delta) -> ti.i32:
+        """The move rule from free voxel `v` of slot `s` by voxel step `delta`: 0 it moves, 1 it leaves the
+        field (out of range), 2 it is blocked by a building voxel: the target, or for a horizontal diagonal
+        step either side voxel `v + (dx, 0, 0)`, `v + (0, dy, 0)` (no corner cutting; both are inside the
+        field whenever the target is)."""
+        w = v + delta
+        out = 0
+        if not self.inside_in(s, w):
+            out = 1
+        elif self.occupied_in(s, w):
+            out = 2
+        elif delta[0] != 0 and delta[1] != 0:
+            if self.occupied_in(s, ti.math.ivec3(w[0], v[1], v[2])) or self.occupied_in(s, ti.math.ivec3(v[0], w[1], v[2])):
+                out = 2
+        return out
+
+    @ti.func
+    def entry_face_in(self, s, v, o, d, inv_d, t) -> ti.i32:
+        """The face through which the ray from `o` (m) along horizontal `d` enters building voxel `v` of slot
+        `s` at time `t` (`march_in`'s hit): among the axes whose entry plane of `v` is reached exactly at `t`
+        (the `plane_time` formula), the first in x, y order whose face is exposed (the neighbour the ray
+        comes from across it is free and in the field). Returns the face's outward normal as a direction
+        index (0 +x, 1 +y, 2 -x, 3 -y), or -1: no exposed entry face (the ray slipped between two covered
+        faces at a corner)."""
+        face = -1
+        for a in ti.static(range(2)):
+            if face < 0 and d[a] != 0:
+                step = 1 if d[a] > 0 else -1
+                entry = v[a] if d[a] > 0 else v[a] + 1
+                if plane_time(entry, o[a], inv_d[a]) == t:
+                    w = ti.math.ivec3(v[0], v[1], v[2])
+                    w[a] -= step
+                    if self.inside_in(s, w):
+                        if not self.occupied_in(s, w):
+                            face = a + (2 if d[a] > 0 else 0)  # the normal points back along -d[a]
+        return face
+
+    @ti.func
     def all_miss_in(self, s, start, max_t) -> ti.i32:
         """Whether every ray from the centre of free voxel `start` meets no building within `max_t`
         metres, read from the clearance alone: `march`'s first box face is at least `D - 0.5` metres away

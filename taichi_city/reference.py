@@ -18,16 +18,38 @@ from .config import (
     MOVE_BODY,
     PATCH_HALF,
     REWARD_TERMS,
+    SQRT2,
     TURN,
     TARGET_DISTANCE_SCALE_M,
     EnvConfig,
+    heading_units,
+    heading_vectors,
     inverse_directions,
     obs_dim,
     ray_directions,
 )
-from .facades import DIRECTIONS
-
 F32 = np.float32
+
+
+def entry_face(grid: np.ndarray, start: np.ndarray, d: np.ndarray, v: np.ndarray, t: float) -> int:
+    """The face (outward normal as a direction index: 0 +x, 1 +y, 2 -x, 3 -y) through which the horizontal
+    ray from the centre of `start` along `d` enters building voxel `v` at `t` (`march`'s hit): of the axes
+    whose entry plane of `v` is reached exactly at `t` (float32, the march's formula), the first in x, y
+    order whose neighbour back across the face is free and in the field; -1 for none."""
+    inv = inverse_directions(d)
+    t = F32(t)
+    for a in range(2):
+        if d[a] == 0:
+            continue
+        step = 1 if d[a] > 0 else -1
+        entry = v[a] if d[a] > 0 else v[a] + 1
+        if (F32(entry) - (F32(start[a]) + F32(0.5))) * inv[a] != t:
+            continue
+        w = np.array(v)
+        w[a] -= step
+        if all(0 <= w[b] < grid.shape[b] for b in range(3)) and grid[w[0], w[1], w[2]] == EMPTY:
+            return a + (2 if d[a] > 0 else 0)
+    return -1
 
 
 def march(grid: np.ndarray, start: np.ndarray, d: np.ndarray, max_t: float) -> tuple[float, np.ndarray | None]:
@@ -69,10 +91,14 @@ class ReferenceEnv:
         self.rays = ray_directions(self.cfg)
         self.size = np.array(city.size, dtype=F32)
         self.order = building_order
+        self.H = self.cfg.headings
+        self.V = heading_vectors(self.H)  # forward voxel step per yaw index
+        self.scale = (1.0 / np.linalg.norm(self.V, axis=1)).astype(F32)  # 1 / |V[yaw]|
+        self.heading = np.concatenate([heading_units(self.H), np.zeros((self.H, 1))], axis=1).astype(F32)
         self.camera = self.cfg.inspection == "camera"
         if self.camera:
             self.cam = {k: F32(v) for k, v in camera_constants(self.cfg.camera).items()}
-            self.cam_basis = camera_basis(self.cfg.camera)
+            self.cam_basis = camera_basis(self.cfg.camera, self.H)
             self.normal = c.normal.astype(F32)
         self.reset()
 
@@ -83,9 +109,9 @@ class ReferenceEnv:
     def _fresh_state(self) -> dict:
         s = {
             "pos": np.array(self.city.start_pose[:3], dtype=np.int64),
-            "yaw": self.city.start_pose[3],
+            "yaw": self.city.start_pose[3] * (self.H // 4),
             "inspected": np.zeros(self.n_cells, dtype=bool),
-            "steps": 0, "path": 0, "collisions": 0, "ret": F32(0), "last": -1, "order_pos": 0,
+            "steps": 0, "path": F32(0), "collisions": 0, "ret": F32(0), "last": -1, "order_pos": 0,
             "last_action": -1, "blocked": 0,
             "terms": {t: F32(0) for t in REWARD_TERMS},
         }
@@ -185,12 +211,14 @@ class ReferenceEnv:
             first = self._camera_cells(s, yaw, first_only=True)
             return first[0] if first else None
         yaw = s["yaw"] if yaw is None else yaw
-        fwd = DIRECTIONS[yaw]
-        d = np.array([fwd[0], fwd[1], 0], dtype=F32)
+        d = self.heading[yaw]
         t, v = march(self.grid, s["pos"], d, self.cfg.inspect_distance)
         if v is None or t > self.cfg.inspect_distance:
             return None
-        base = int(self.cells.column_base[v[0], v[1], (yaw + 2) % 4])  # the face lookup: the face's cell
+        face = entry_face(self.grid, s["pos"], d, v, t)  # at H = 4 always (yaw + 2) % 4
+        if face < 0:
+            return None
+        base = int(self.cells.column_base[v[0], v[1], face])  # the face lookup: the face's cell
         cell = int(self.cells.slot_cell[base + v[2]]) if base >= 0 else -1
         if cell < 0 or s["inspected"][cell]:
             return None
@@ -243,12 +271,17 @@ class ReferenceEnv:
             t, _ = march(self.grid, s["pos"], d, self.cfg.ray_range)
             rays.append(min(F32(t), rng) / rng)
         if self.cfg.obs_preset == "paper":
-            head = [p / self.size, [F32(s["yaw"]) * F32(0.25)], to_target / self.size]
-        else:  # "body" and "nav": the target in the drone's frame
-            fwd, left = DIRECTIONS[s["yaw"]].astype(F32), DIRECTIONS[(s["yaw"] + 1) % 4].astype(F32)
-            body = np.array([to_target[:2] @ fwd, to_target[:2] @ left, to_target[2]], dtype=F32)
+            head = [p / self.size, [F32(s["yaw"]) * F32(1.0 / self.H)], to_target / self.size]
+        else:  # "body" and "nav": the target in the drone's frame (integer heading vectors times their scale)
+            fwd, left = self._frame(s["yaw"])
+            sc = self.scale[s["yaw"]]
+            body = np.array([(to_target[:2] @ fwd) * sc, (to_target[:2] @ left) * sc, to_target[2]], dtype=F32)
             d = np.sqrt(to_target @ to_target)
-            rel = DIRECTIONS[(self.cells.direction[s["target"]] - s["yaw"]) % 4].astype(F32)
+            if self.H == 4:  # the cell's direction index relative to the yaw
+                rel = self.V[(self.cells.direction[s["target"]] - s["yaw"]) % 4].astype(F32)
+            else:  # the cell's true outward normal in the drone's frame
+                n = self.cells.normal[s["target"], :2].astype(F32)
+                rel = np.array([(n @ fwd) * sc, (n @ left) * sc], dtype=F32)
             head = [body / d if d > 0 else np.zeros(3, F32), [d / (d + F32(TARGET_DISTANCE_SCALE_M))], rel,
                     [p[2] / self.size[2]]]
         tail = [self._nav(s)] if self.cfg.obs_preset == "nav" else []
@@ -260,16 +293,41 @@ class ReferenceEnv:
         """A building voxel or outside the field."""
         return not all(0 <= v[a] < self.city.size[a] for a in range(3)) or self.grid[v[0], v[1], v[2]] != EMPTY
 
+    def _frame(self, yaw: int) -> tuple[np.ndarray, np.ndarray]:
+        """float32 integer forward and left heading vectors at yaw index `yaw`."""
+        return self.V[yaw].astype(F32), self.V[(yaw + self.H // 4) % self.H].astype(F32)
+
+    def _delta(self, yaw: int, a: int) -> np.ndarray:
+        """The voxel step of action `a` at yaw index `yaw`."""
+        fwd, left = self.V[yaw], self.V[(yaw + self.H // 4) % self.H]
+        fb, lb, ub = MOVE_BODY[a]
+        return np.array([fb * fwd[0] + lb * left[0], fb * fwd[1] + lb * left[1], ub])
+
+    def _move(self, pos: np.ndarray, delta: np.ndarray) -> str:
+        """"move", "out" (leaves the field) or "blocked" (a building voxel: the target, or for a diagonal step
+        either side voxel, no corner cutting)."""
+        new = pos + delta
+        if not all(0 <= new[i] < self.city.size[i] for i in range(3)):
+            return "out"
+        if self.grid[new[0], new[1], new[2]] != EMPTY:
+            return "blocked"
+        if delta[0] != 0 and delta[1] != 0 and (self.grid[new[0], pos[1], pos[2]] != EMPTY
+                                                or self.grid[pos[0], new[1], pos[2]] != EMPTY):
+            return "blocked"
+        return "move"
+
     def _nav(self, s: dict) -> np.ndarray:
         """The `nav` preset's slots after the rays (see `config.observation_layout`)."""
-        fwd, left = DIRECTIONS[s["yaw"]], DIRECTIONS[(s["yaw"] + 1) % 4]
+        fwd, left = self._frame(s["yaw"])
+        fwd, left = fwd.astype(np.int64), left.astype(np.int64)
 
         def world(f: int, l: int, u: int) -> np.ndarray:
             return s["pos"] + np.array([f * fwd[0] + l * left[0], f * fwd[1] + l * left[1], u])
 
-        free = [0.0 if self._solid(world(*MOVE_BODY[a])) else 1.0 for a in range(MOVE_ACTIONS)]
+        free = [1.0 if self._move(s["pos"], self._delta(s["yaw"], a)) == "move" else 0.0 for a in range(MOVE_ACTIONS)]
         last = [1.0 if s["last_action"] == a else 0.0 for a in range(len(ACTIONS))]
-        view = [0.0 if self._cell_in_view(s, (s["yaw"] + r) % 4) is None else 1.0 for r in (1, 2, 3)]
+        h = self.H
+        view = [0.0 if self._cell_in_view(s, (s["yaw"] + r) % h) is None else 1.0 for r in (1, h // 2, h - 1)]
         for a in range(MOVE_ACTIONS):
             w = world(*MOVE_BODY[a])
             view.append(0.0 if free[a] == 0 or self._cell_in_view(dict(s, pos=w)) is None else 1.0)
@@ -291,28 +349,27 @@ class ReferenceEnv:
             a = int(actions[e])
             p = self._position(s)
             to_target = self.cells.centre[s["target"]] - p
-            fwd, left = DIRECTIONS[s["yaw"]], DIRECTIONS[(s["yaw"] + 1) % 4]
-            fb, lb, ub = MOVE_BODY[a]
-            delta = np.array([fb * fwd[0] + lb * left[0], fb * fwd[1] + lb * left[1], ub])
-            s["yaw"] = (s["yaw"] + TURN[a]) % 4
+            delta = self._delta(s["yaw"], a)
+            length = F32(SQRT2) if delta[0] != 0 and delta[1] != 0 else F32(1.0)  # m
+            s["yaw"] = (s["yaw"] + TURN[a]) % self.H
             s["last_action"], s["blocked"] = (a if a < len(ACTIONS) else -1), 0
             out_of_range = moved = False
             if delta.any():
-                new = s["pos"] + delta
-                if not all(0 <= new[i] < self.city.size[i] for i in range(3)):
+                result = self._move(s["pos"], delta)
+                if result == "out":
                     out_of_range = True
-                elif self.grid[new[0], new[1], new[2]] != EMPTY:
+                elif result == "blocked":
                     s["collisions"] += 1
                     s["blocked"] = 1
                 else:
-                    s["pos"], moved = new, True
-                    s["path"] += 1
+                    s["pos"], moved = s["pos"] + delta, True
+                    s["path"] += length
             s["steps"] += 1
             r = self._add_reward(s, "per_step", F32(rw.per_step))
             if moved:
                 norm = np.sqrt(to_target @ to_target)
                 if norm > 0:
-                    cos = delta.astype(F32) @ to_target / norm
+                    cos = delta.astype(F32) @ to_target / (norm * length)
                     r += self._add_reward(s, "toward_target", F32(rw.toward_target) * cos)
             success = False
             if out_of_range:
