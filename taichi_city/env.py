@@ -11,6 +11,12 @@ with the camera model, which inspects every new cell in view, the first of them)
 `final` and `final_obs` are written only for envs that finished on this step; their other rows keep
 whatever they held (read them through `terminated | truncated`).
 
+Headings (`EnvConfig.headings`, 4 or 8, a compile-time constant of the kernels): yaw is an index of H
+headings, forward the heading vector `config.heading_vectors(H)[yaw]`, diagonal at odd yaws when H = 8;
+a diagonal move needs its target and both side voxels free (no corner cutting) and counts sqrt(2) m. The
+paper ray's cell is that of the entry face (`rays.VoxelGrid.entry_face_in`); at H = 4 it is the face facing
+the drone, and every output is what it was before headings existed.
+
 Cities live in fixed-capacity slots, every index relative to its city, so `set_city` swaps a city into a
 slot by copying its arrays: no field changes shape and nothing is compiled again.
 
@@ -397,8 +403,18 @@ class InspectionEnv:
 
     @property
     def start_pose(self) -> tuple[int, int, int, int]:
+        """The city's start pose with the yaw as an index of `cfg.headings` (`City.start_pose`'s is of 4)."""
         self._only("start_pose")
-        return self.cities[0].start_pose
+        i, j, k, yaw = self.cities[0].start_pose
+        return i, j, k, yaw * (self.H // 4)
+
+    @property
+    def start_poses(self) -> np.ndarray:
+        """int32 `(N, 4)`: each env's start pose (its slot's city), the yaw an index of `cfg.headings`, as
+        `StepOutputs.pose` gives poses (a route's first row)."""
+        out = self.pool.start[self.env_slots].astype(np.int32)
+        out[:, 3] *= self.H // 4
+        return out
 
     @property
     def field_size(self) -> tuple[float, float, float]:

@@ -4,7 +4,7 @@
     envs = gym.make_vec("taichi_city/Inspection-v0", num_envs=64, city="cities/paper60.json", obs_preset="body")
 
 Every keyword besides `num_envs`, `city`, `device`, `array_type`, `building_order` and `config` is an
-`EnvConfig` field (`steps_per_cell=3`, `target_method="B"`, `rewards={"all_done": 2.0}`, ...). Only
+`EnvConfig` field (`steps_per_cell=3`, `target_method="B"`, `headings=8`, `rewards={"all_done": 2.0}`, ...). Only
 `make_vec` builds it (`num_envs=1` for one drone): the env is batched, `gymnasium.make` has no entry point.
 
 Autoreset: `AutoresetMode.SAME_STEP`, declared in `metadata["autoreset_mode"]`, because that is what the

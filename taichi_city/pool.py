@@ -15,8 +15,9 @@ Per slot, what the env reads (flat, C order):
 - per cell (`cell_offset + c`): `cell_centre` (f32 x 3, metres), `cell_building`, `cell_row`,
   `cell_direction` (the outward normal as a yaw index), `cell_normal` (f32 x 3, the outward unit normal).
 - per building (`building_offset + b`): `building_first`, `building_count` (its cells, city indices).
-- per slot: `size` (sx, sy, sz), `start` (i, j, k, yaw index), `n_cells`, `n_buildings`, and the start's
-  building and target cell when no building order is given (`start_choice`).
+- per slot: `size` (sx, sy, sz), `start` (i, j, k, yaw index of 4, the city's: the env scales the yaw to its
+  `headings`), `n_cells`, `n_buildings`, and the start's building and target cell when no building order is
+  given (`start_choice`).
 
 `CityArrays.from_city(city)` builds one city's arrays (numpy), `CityPool.put(slot, arrays)` copies them
 in, `CityPool.city_arrays(slot)` reads them back.

@@ -232,3 +232,58 @@ def test_ppo_trains_at_eight_headings(tmp_path):
     (ckpt,) = tmp_path.glob("*/checkpoint.pt")
     saved = torch.load(ckpt, weights_only=False)
     assert saved["env_config"]["headings"] == 8 and saved["args"]["headings"] == 8
+
+
+def test_pool_of_cities_at_eight_headings_swaps_without_compiling():
+    """Three cities in one env at 8 headings (each start yaw scaled to the 8-heading index), against a reference
+    per city; then a city swapped into a slot compiles nothing and flies on in parity."""
+    from test_env_pool import PooledReference, compiled_kernels
+
+    from taichi_city.pool import CityArrays, PoolCapacity
+
+    cfg = EnvConfig(headings=8, obs_preset="nav", max_steps=100)
+    cities = [random_city(s, size=(16, 14, 7), n_buildings=3) for s in (61, 62, 63)]
+    spare = random_city(64, size=(16, 14, 7), n_buildings=3)
+    capacity = PoolCapacity.fitting([CityArrays.from_city(c) for c in cities + [spare]], slots=3)
+    env_slots = np.array([2, 0, 1, 1, 0, 2])
+    fast = InspectionEnv(cities, len(env_slots), cfg, capacity=capacity, env_slots=env_slots)
+    ref = PooledReference(cities, env_slots, cfg)
+    want = np.array([[*c.start_pose[:3], 2 * c.start_pose[3]] for c in cities])[env_slots]
+    np.testing.assert_array_equal(fast.start_poses, want)
+    assert {c.start_pose[3] for c in cities} != {0}, "some start faces another way than +x"
+    rng = np.random.default_rng(1)
+
+    def fly(steps):
+        for t in range(steps):
+            actions = rng.integers(0, len(ACTIONS), len(env_slots)).astype(np.int32)
+            assert_step_matches(t, fast.step(torch.from_numpy(actions)), ref.step(actions))
+
+    fly(120)
+    before = compiled_kernels()
+    fast.set_city(1, spare)
+    ref.replace(1, spare, cfg)
+    fly(120)
+    assert compiled_kernels() == before
+
+
+def test_one_city_start_pose_and_gym_at_eight_headings():
+    import gymnasium as gym
+
+    import taichi_city.gym  # noqa: F401  (registers the env)
+
+    city = random_city(3)
+    env = InspectionEnv(city, 2, EnvConfig(headings=8))
+    assert env.start_pose == (*city.start_pose[:3], 2 * city.start_pose[3])
+    assert env.outputs.obs.numpy()[0, 3] == np.float32(2 * city.start_pose[3] / 8)  # the paper's yaw slot
+    path = ROOT / "cities" / "curriculum" / "01_1_building.json"
+    envs = gym.make_vec("taichi_city/Inspection-v0", num_envs=2, city=str(path), headings=8, max_steps=4)
+    inner = envs.unwrapped.env
+    assert inner.cfg.headings == 8
+    ref = ReferenceEnv(inner.city, 2, inner.cfg)
+    envs.reset()
+    ref.reset()
+    for a in ("turn_left", "forward", "forward", "forward"):
+        _obs, _r, _term, trunc, infos = envs.step(np.full(2, A[a]))
+        want = ref.step(np.full(2, A[a]))
+    path = want["final"][:, STAT["path_length_m"]]
+    assert trunc.all() and (infos["final_info"]["path_length_m"] == path).all() and path.min() > 1.4
