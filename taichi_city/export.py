@@ -13,7 +13,7 @@ the PLY files):
   (the best GSD the cell was seen at, mm/px) and `incidence_deg` (at that view), NaN where never seen.
 - `coverage_cells.csv`: the same per cell (index, building, direction, u, row, centre, inspected_step).
 - `route.ply` (with poses): an Open3D LineSet, one vertex per pose (voxel centres, metres), one line per
-  step, coloured by time (viridis: dark at the start, yellow at the end).
+  step (axis, or with 8 headings diagonal), coloured by time (viridis: dark at the start, yellow at the end).
 - `coverage.png` (oblique view) and `coverage_top.png` (top-down view): rendered offscreen by Open3D in
   a child process (a renderer that cannot start must not take the caller down); when that fails, drawn
   with matplotlib instead, and one line says so. The pictures draw each exposed voxel face as one flat
@@ -44,7 +44,7 @@ import numpy as np
 
 from .city import City
 from .facades import DIRECTIONS, FacadeCells, build_facade_cells, exposed_faces
-from .routes import path_length_m, turn_count
+from .routes import headings_of, path_length_m, turn_count
 
 INSPECTED_RGB = np.array([40, 170, 70], dtype=np.uint8)
 """Colour of an inspected cell (green)."""
@@ -364,6 +364,7 @@ def export_coverage(
     log=print,
     quality: dict | None = None,
     required_gsd_mm: float | None = None,
+    headings: int = 4,
 ) -> CoverageSummary:
     """Write coverage.ply, coverage_cells.csv, route.ply (with poses), coverage.png, coverage_top.png
     and coverage.json into `out_dir`; return the summary.
@@ -374,7 +375,8 @@ def export_coverage(
     `renderer`: "auto" (Open3D, matplotlib if it cannot start), "open3d", "matplotlib" or "none".
     `extra`: more fields for coverage.json. `log`: where the one-line renderer fallback notice goes.
     `quality`: a camera replay's per-cell record (`InspectionEnv.cell_quality`: `gsd_mm`, `incidence_deg`),
-    written per point and summarised against `required_gsd_mm` (module docstring).
+    written per point and summarised against `required_gsd_mm` (module docstring). `headings`: H of the
+    poses' world (`EnvConfig.headings`, for the turn count; the path length counts diagonal moves sqrt(2) m).
     Raises `ExportError` when the flags or poses do not fit the city, or when `renderer="open3d"`
     cannot render.
     """
@@ -415,7 +417,7 @@ def export_coverage(
     if poses is not None:
         summary.path_length_m = path_length_m(poses)
         summary.steps = len(poses) - 1
-        summary.turns = turn_count(poses)
+        summary.turns = turn_count(poses, headings)
 
     points, point_cell = facade_points(grid, cells, points_per_m)
     write_coverage_ply(out / "coverage.ply", points, point_cell, cells, inspected, inspected_step, quality)
@@ -453,12 +455,14 @@ def export_coverage(
 
 def export_env(env, i: int, out_dir: str | Path, poses: np.ndarray | None = None, **kw) -> CoverageSummary:
     """`export_coverage` of env `i` of an `InspectionEnv` (its current episode's inspected flags)."""
+    kw.setdefault("headings", headings_of(getattr(env, "cfg", None)))
     return export_coverage(out_dir, env.city, env.inspected_flags(i), poses, cells=env.cells, **kw)
 
 
-def replay_route_file(city: City, route_path: str | Path, one_building: bool = False, camera=None):
-    """Read a route CSV and replay it in a fresh one-env `InspectionEnv` with the env's own rule, or with
-    the camera model when `camera` (a `CameraConfig`) is given.
+def replay_route_file(city: City, route_path: str | Path, one_building: bool = False, camera=None,
+                      headings: int = 4):
+    """Read a route CSV of `headings` (4 or 8) and replay it in a fresh one-env `InspectionEnv` with the env's
+    own rule, or with the camera model when `camera` (a `CameraConfig`) is given.
 
     Returns `(poses, replay, env)`; raises `RouteError` naming the line for a bad file or a route that
     does not fit the city. Needs Taichi initialised (`taichi_city.runtime.init_taichi`). With the camera,
@@ -466,15 +470,16 @@ def replay_route_file(city: City, route_path: str | Path, one_building: bool = F
     """
     from .config import EnvConfig
     from .env import InspectionEnv
-    from .routes import Replay, poses_to_actions, read_route_csv, replay_route
+    from .routes import Replay, poses_to_actions, read_route_csv, replay_route, with_headings
 
-    poses = read_route_csv(route_path, city=city)  # a route that names another city is refused
-    actions = poses_to_actions(city, poses, source=str(route_path))  # validate before building the env
+    poses = read_route_csv(route_path, city=city, headings=headings)  # a route that names another city is refused
+    actions = poses_to_actions(city, poses, source=str(route_path), headings=headings)  # before building the env
     if camera is None:
-        env = InspectionEnv(city, 1, EnvConfig(one_building=one_building))
+        env = InspectionEnv(city, 1, with_headings(EnvConfig(one_building=one_building), headings))
         return poses, replay_route(env, poses, source=str(route_path)), env
-    env = InspectionEnv(city, 1, EnvConfig(one_building=one_building, inspection="camera", camera=camera), quality=True)
-    replay = Replay(env.replay_steps(actions), path_length_m(poses), len(poses) - 1, turn_count(poses))
+    cfg = with_headings(EnvConfig(one_building=one_building, inspection="camera", camera=camera), headings)
+    env = InspectionEnv(city, 1, cfg, quality=True)
+    replay = Replay(env.replay_steps(actions), path_length_m(poses), len(poses) - 1, turn_count(poses, headings))
     return poses, replay, env
 
 

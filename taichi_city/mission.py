@@ -8,6 +8,10 @@ From lattice poses (`routes`) to a mission:
   straight leg facing the wall's real normal (a facing leg), and a staircase at one yaw one straight leg,
   each within `PARALLEL_TOL_DEG` of parallel to the wall and re-expanding to the cells the stretch saw
   (paper rule only: a camera mission keeps its legs on the lattice).
+- Headings (`EnvConfig.headings`): with 8, yaws come in 45 degree steps and a route moves diagonally at odd
+  yaws (sqrt(2) m a move); a run of one diagonal move becomes one straight leg like an axis run, turns on the
+  spot are 45 degrees each, and there are no facing legs (the route's own diagonals and 45 degree yaws already
+  follow a wall turned by 45 degrees).
 - Photo points: every pose that sees a facade cell first (the env's rule with every cell in view
   counting: the forward ray's cell, or with `EnvConfig(inspection="camera")` every cell in the camera's
   view, replayed in the env by `CameraViews`) takes one photo facing that wall. A photo at a waypoint is IMAGE_START_CAPTURE; photos
@@ -47,6 +51,7 @@ from tqdm import tqdm
 from .city import EMPTY, City
 from .config import EnvConfig
 from .geo import LocalFrame
+from .routes import headings_of, path_length_m, yaw_step_deg
 from .safety import Obstacles, SafetyLimits, SafetyReport, check_path
 
 FORMATS = ("plan", "wpl", "kml", "litchi")
@@ -82,7 +87,8 @@ class Item:
     label: str = ""
     """What the item comes from ("route step 57", "transit"), for the safety messages."""
     turn_deg: float = 0.0
-    """CONDITION_YAW: the turn the route makes here (90 or 180 degrees), for the flight time."""
+    """CONDITION_YAW: the turn the route makes here (a multiple of 90, or with 8 headings of 45 degrees), for
+    the flight time."""
     settle: bool = False
     """A NAV_DELAY that keeps the drone at the last waypoint while the turn (and photos) before it run:
     ArduPilot executes the commands after a waypoint during the next navigation command."""
@@ -172,6 +178,7 @@ class CameraViews:
         from .env import InspectionEnv
 
         self.city = city
+        self.headings = headings_of(cfg)
         self.env = InspectionEnv(city, 1, replace(cfg, one_building=False), quality=True)
         self._last: tuple[bytes, np.ndarray] | None = None
 
@@ -182,7 +189,8 @@ class CameraViews:
 
         poses = np.ascontiguousarray(poses, dtype=np.int64)
         if self._last is None or self._last[0] != poses.tobytes():
-            self._last = (poses.tobytes(), self.env.replay_steps(poses_to_actions(self.city, poses)))
+            actions = poses_to_actions(self.city, poses, headings=self.headings)
+            self._last = (poses.tobytes(), self.env.replay_steps(actions))
         return self._last[1].copy()
 
 
@@ -194,7 +202,14 @@ def view_table(city: City, cfg: EnvConfig | None = None):
     cfg = cfg or EnvConfig()
     if cfg.inspection == "camera":
         return CameraViews(city, cfg)
-    return build_view_table(city.grid, city.cells, cfg.inspect_distance)
+    headings = headings_of(cfg)
+    if headings == 4:
+        return build_view_table(city.grid, city.cells, cfg.inspect_distance)
+    try:
+        return build_view_table(city.grid, city.cells, cfg.inspect_distance, headings=headings)
+    except TypeError:
+        raise MissionError("the planners' view table has no 8 headings here (planners.lattice.build_view_table "
+                           "without `headings`): use --inspection camera, or 4 headings") from None
 
 
 def cells_seen_by(table, poses: np.ndarray) -> set[int]:
@@ -448,7 +463,7 @@ class _Stop:
     yaw: int
     """Lattice yaw after this stop (for a facing leg: the yaw its re-expansion ends with)."""
     turn: int = 0
-    """Quarter turns on the spot that reached this yaw: +1 / +2 left, -1 / -2 right, 0 a move."""
+    """Yaw steps (360 / H degrees each) turned on the spot to reach this yaw: > 0 left, < 0 right, 0 a move."""
     photo: bool = False
     facing_deg: float | None = None
     """The leg arriving here is flown facing a wall at this local angle (degrees), not on the lattice."""
@@ -460,9 +475,12 @@ class _Stop:
     """This stop's photo is the last shot of the distance trigger on the leg arriving here (no capture)."""
 
 
-def _stops(poses: np.ndarray, photo: np.ndarray, facing: dict[int, tuple] | None = None) -> list[_Stop]:
+def _stops(poses: np.ndarray, photo: np.ndarray, facing: dict[int, tuple] | None = None,
+           headings: int = 4) -> list[_Stop]:
     """The poses where the motion changes and the facing legs (see the module docstring), with photo and
-    trigger data. `facing` maps rows of the route without its repeated poses to (end row, angle)."""
+    trigger data. `facing` maps rows of the route without its repeated poses to (end row, angle); yaws are
+    indices of `headings`."""
+    step_deg = yaw_step_deg(headings)
     keep = np.r_[True, np.any(poses[1:] != poses[:-1], axis=1)]  # drop blocked moves / STAY
     idx = np.flatnonzero(keep)
     p, ph = poses[idx], photo[idx]
@@ -471,10 +489,10 @@ def _stops(poses: np.ndarray, photo: np.ndarray, facing: dict[int, tuple] | None
     at = [0]  # index into p of each stop
     d = np.diff(p, axis=0)
     if len(d):
-        d[:, 3] = (d[:, 3] + 1) % 4 - 1  # a turn as +1 (left) or -1 (right)
+        d[:, 3] = (d[:, 3] + 1) % headings - 1  # a turn as +1 (left) or -1 (right)
 
     def add(t: int, yaw: int, turn_dir: int, photo_here: bool, facing_deg=None) -> None:
-        turn = turn_dir * (((yaw - stops[-1].yaw) * turn_dir) % 4) if turn_dir else 0
+        turn = turn_dir * (((yaw - stops[-1].yaw) * turn_dir) % headings) if turn_dir else 0
         stops.append(_Stop(int(idx[t]), p[t, :3] + 0.5, yaw, turn, photo_here, facing_deg))
         at.append(t)
 
@@ -501,11 +519,11 @@ def _stops(poses: np.ndarray, photo: np.ndarray, facing: dict[int, tuple] | None
         if n_ph:
             length = float(np.linalg.norm(p[e, :2] - p[t0, :2]))
             a.trigger_m = length / n_ph
-            angle = 90.0 * int(p[t0, 3]) if phi is None else phi
+            angle = step_deg * int(p[t0, 3]) if phi is None else phi
             a.leg_photos = [(tuple(a.xyz + (p[e, :3] + 0.5 - a.xyz) * (q + 1) / n_ph), angle, int(idx[t0]))
                             for q in range(n_ph)]
         if int(p[e, 3]) != stops[-1].yaw:
-            diff = (int(p[e, 3]) - stops[-1].yaw) % 4
+            diff = (int(p[e, 3]) - stops[-1].yaw) % headings
             add(e, int(p[e, 3]), 1 if diff == 1 else -1, False)
         u = e
     lattice(u, len(p) - 1)
@@ -518,8 +536,10 @@ def _stops(poses: np.ndarray, photo: np.ndarray, facing: dict[int, tuple] | None
         inner = [q for q in range(ka + 1, kb) if ph[q]]
         if not inner:
             continue
-        offsets = [int(np.abs(p[q, :3] - p[ka, :3]).sum()) for q in inner]
-        step, length = math.gcd(*offsets), int(np.abs(p[kb, :3] - p[ka, :3]).sum())
+        # a lattice leg is a run of one move (axis or diagonal): offsets count its moves, each `unit` metres
+        offsets = [int(np.abs(p[q, :3] - p[ka, :3]).max()) for q in inner]
+        step, length = math.gcd(*offsets), int(np.abs(p[kb, :3] - p[ka, :3]).max())
+        unit = float(np.linalg.norm(p[ka + 1, :3] - p[ka, :3]))
         end = stops[k + 1]
         # the trigger shoots every `step` metres from the leg's start (not at it) until it is switched off at
         # the leg's end: every photo point when they are evenly spaced from `step` on, and past the last one
@@ -527,8 +547,8 @@ def _stops(poses: np.ndarray, photo: np.ndarray, facing: dict[int, tuple] | None
         even = offsets == [step * (q + 1) for q in range(len(offsets))]
         at_end = (length - offsets[-1]) % step == 0 and end.photo and not end.turn
         if even:
-            a.trigger_m = float(step)
-            a.leg_photos = [(tuple(p[q, :3] + 0.5), 90.0 * int(p[q, 3]), int(idx[q])) for q in inner]
+            a.trigger_m = float(step) if unit == 1.0 else step * unit
+            a.leg_photos = [(tuple(p[q, :3] + 0.5), step_deg * int(p[q, 3]), int(idx[q])) for q in inner]
             end.by_trigger = at_end
         else:  # irregular spacing: a waypoint and one capture per photo point
             out += [_Stop(int(idx[q]), p[q, :3] + 0.5, int(p[q, 3]), 0, True) for q in inner]
@@ -584,18 +604,20 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
         raise MissionError(f"max waypoints per file must be at least 8 (take-off, transits and one leg), "
                            f"got {max_waypoints}")
     poses = check_flyable(poses)
+    headings = headings_of(cfg)
+    step_deg = yaw_step_deg(headings)
     table = view_table(city, cfg) if table is None else table
     obstacles = Obstacles(city)
     photo = photo_rows(city, poses, table=table)
     camera = isinstance(table, CameraViews)  # a camera leg off the lattice is not checked cell by cell: lattice legs
     facing = _facing_legs(city, poses[np.r_[True, np.any(poses[1:] != poses[:-1], axis=1)]], table, obstacles,
-                          limits.safety_radius_m) if facing_legs and not camera else {}
-    stops = _stops(poses, photo, facing)
+                          limits.safety_radius_m) if facing_legs and not camera and headings == 4 else {}
+    stops = _stops(poses, photo, facing, headings)
     groups = _groups(stops)
     home = tuple(float(c) for c in poses[0, :3] + 0.5)
     ground_z = float(poses[0, 2])  # the take-off voxel's floor: altitude 0
     transit_z = transit_height(city, limits, ground_z)
-    heading = lambda yaw: float(frame.compass_heading_deg(90.0 * yaw))  # noqa: E731
+    heading = lambda yaw: float(frame.compass_heading_deg(step_deg * yaw))  # noqa: E731
     compass = lambda phi: float(frame.compass_heading_deg(phi))  # noqa: E731
     hold = limits.photo_stop_s
 
@@ -623,7 +645,7 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
             if s.turn:
                 direction = TURN_LEFT if s.turn > 0 else TURN_RIGHT
                 items.append(Item(CONDITION_YAW, None, (heading(s.yaw), limits.yaw_rate_deg_s, direction, 0), label,
-                                  90.0 * abs(s.turn)))
+                                  step_deg * abs(s.turn)))
             if s.photo and not (n == 0 and skip_first_move):
                 if not s.by_trigger:
                     items.append(Item(IMAGE_START_CAPTURE, None, (0, 0, 1, 0), label))
@@ -672,7 +694,7 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
             face = g[0].facing_deg
             if face is not None:  # turn to the wall, fly along it
                 items.append(Item(CONDITION_YAW, None, (compass(face), limits.yaw_rate_deg_s, 0, 0), label,
-                                  abs((face - 90.0 * yaw + 180.0) % 360.0 - 180.0)))
+                                  abs((face - step_deg * yaw + 180.0) % 360.0 - 180.0)))
                 settle(items)
             if trig:
                 items.append(Item(DO_SET_CAM_TRIGG_DIST, None, (trig, 0, 0, 0), label))  # param 3 = 0: no shot now
@@ -700,7 +722,7 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
         items = [replace(it, params=(*it.params[:3], float(next(seq)))) if it.command == IMAGE_START_CAPTURE else it
                  for it in items]
         files.append(MissionFile(items, photos, images))
-    length = float(np.abs(np.diff(poses[:, :3], axis=0)).sum())
+    length = path_length_m(poses)
     n_photos = int(photo.sum())
     return Mission(frame, home, ground_z, files, limits, city.size, len(poses), length, transit_z, n_photos)
 
@@ -891,8 +913,9 @@ LITCHI_COLUMNS = (["latitude", "longitude", "altitude(m)", "heading(deg)", "curv
 
 
 def _litchi(mission: Mission, f: MissionFile, gimbal_pitch_deg: float) -> str:
-    """Litchi waypoint CSV: a row per waypoint, its on-the-spot turns (a rotate action per 90 degrees, so
-    the direction is kept) and photos as actions, distance triggers as the row's photo_distinterval.
+    """Litchi waypoint CSV: a row per waypoint, its on-the-spot turns (a rotate action per 90 degrees, or per
+    45 for a turn of an odd number of 45 degree steps, so the direction is kept) and photos as actions,
+    distance triggers as the row's photo_distinterval.
     Altitudes above take-off (altitudemode 0); Litchi flies home itself after the last row."""
     rows: list[dict] = []
     for it in f.items:
@@ -903,9 +926,10 @@ def _litchi(mission: Mission, f: MissionFile, gimbal_pitch_deg: float) -> str:
             rows.append({"lat": lat, "lon": lon, "alt": alt, "heading": it.params[3], "actions": [], "dist": -1})
         elif it.command == CONDITION_YAW:
             target, sense = it.params[0], it.params[2]
-            steps = int(round(it.turn_deg / 90.0)) if sense and it.turn_deg % 90 == 0 else 1
-            for k in range(steps - 1, -1, -1):  # each 90 degree step (Litchi turns the short way), in order
-                rows[-1]["actions"].append((LITCHI_ROTATE_AIRCRAFT, round((target - 90 * k * sense) % 360, 2)))
+            unit = next((u for u in (90.0, 45.0) if it.turn_deg % u == 0), None)
+            steps = int(round(it.turn_deg / unit)) if sense and unit and it.turn_deg else 1
+            for k in range(steps - 1, -1, -1):  # each 90 (45) degree step (Litchi turns the short way), in order
+                rows[-1]["actions"].append((LITCHI_ROTATE_AIRCRAFT, round((target - (unit or 0) * k * sense) % 360, 2)))
         elif it.command == IMAGE_START_CAPTURE:
             rows[-1]["actions"].append((LITCHI_TAKE_PHOTO, 0))
         elif it.command == DO_SET_CAM_TRIGG_DIST and it.params[0] > 0:
@@ -940,25 +964,29 @@ def local_angle(frame: LocalFrame, heading_deg: float) -> float:
     return (90.0 - float(heading_deg) - frame.rotation_deg) % 360.0
 
 
-def on_lattice(frame: LocalFrame, heading_deg: float, tol_deg: float = FACING_MARGIN_DEG / 2) -> bool:
-    """Whether a compass heading is one of the four lattice yaws (else it faces a wall off the lattice)."""
-    a = local_angle(frame, heading_deg) % 90.0
-    return min(a, 90.0 - a) < tol_deg
+def on_lattice(frame: LocalFrame, heading_deg: float, tol_deg: float = FACING_MARGIN_DEG / 2,
+               headings: int = 4) -> bool:
+    """Whether a compass heading is one of the `headings` lattice yaws (else it faces a wall off the lattice)."""
+    step = yaw_step_deg(headings)
+    a = local_angle(frame, heading_deg) % step
+    return min(a, step - a) < tol_deg
 
 
-def heading_to_yaw(frame: LocalFrame, heading_deg: float) -> int:
-    """Lattice yaw index (0 = +x, counter-clockwise) nearest to a compass heading."""
-    return int(round(local_angle(frame, heading_deg) / 90.0)) % 4
+def heading_to_yaw(frame: LocalFrame, heading_deg: float, headings: int = 4) -> int:
+    """Lattice yaw index of `headings` (0 = +x, counter-clockwise) nearest to a compass heading."""
+    return int(round(local_angle(frame, heading_deg) / yaw_step_deg(headings))) % headings
 
 
-def expand_items(items, frame: LocalFrame, start_pose: tuple[int, int, int, int]) -> np.ndarray:
-    """Lattice poses `(T, 4)` of mission items `(command, local xyz or None, params 1-4)` flown from
-    `start_pose` (the take-off), e.g. read back from any of the four files:
-    - a positional item at the drone's altitude flies the straight line (`line_cells`); one whose heading
-      is off the lattice is a facing leg (`facing_leg_poses`); others move one axis at a time (z, x, y
-      when climbing; x, y, z otherwise);
-    - CONDITION_YAW on the lattice turns in 90 degree steps in its direction (param 3; 0: the short way);
-      off the lattice (facing a wall before a facing leg) it changes no lattice pose;
+def expand_items(items, frame: LocalFrame, start_pose: tuple[int, int, int, int], headings: int = 4) -> np.ndarray:
+    """Lattice poses `(T, 4)` (yaw indices of `headings`) of mission items `(command, local xyz or None,
+    params 1-4)` flown from `start_pose` (the take-off), e.g. read back from any of the four files:
+    - a positional item at the drone's altitude flies the straight line (`line_cells`; with 8 headings a
+      45 degree line as diagonal moves); one whose heading is off the lattice is a facing leg
+      (`facing_leg_poses`); others move one axis at a time (z, x, y when climbing; x, y, z otherwise; with
+      8 headings diagonally first, and at a yaw of the other kind turned one step right and, after the
+      horizontal part, back, as the env moves only along the heading's vectors);
+    - CONDITION_YAW on the lattice turns in steps of 360 / `headings` degrees in its direction (param 3; 0:
+      the short way); off the lattice (facing a wall before a facing leg) it changes no lattice pose;
     - return to launch flies home at its altitude and lands.
     Several files in a row re-expand into one route."""
     i, j, k, yaw = (int(v) for v in start_pose)
@@ -968,16 +996,56 @@ def expand_items(items, frame: LocalFrame, start_pose: tuple[int, int, int, int]
     def go(target) -> None:
         nonlocal i, j, k
         goal = tuple(target)
+        if headings == 8:
+            go8(goal)
+            return
         for axis in ((2, 0, 1) if goal[2] > k else (0, 1, 2)):
             while (i, j, k)[axis] != goal[axis]:
                 step = 1 if goal[axis] > (i, j, k)[axis] else -1
                 i, j, k = (i + step * (axis == 0), j + step * (axis == 1), k + step * (axis == 2))
                 out.append((i, j, k, yaw))
 
+    def go8(goal) -> None:
+        nonlocal i, j, k, yaw
+        keep = yaw
+
+        def turn_to(parity: int) -> None:  # one step right to an odd (diagonal) or even (axis) yaw
+            nonlocal yaw
+            if yaw % 2 != parity:
+                yaw = (yaw - 1) % 8
+                out.append((i, j, k, yaw))
+
+        while k < goal[2]:  # climbing: up first
+            k += 1
+            out.append((i, j, k, yaw))
+        while i != goal[0] and j != goal[1]:  # diagonal moves: at odd yaws the forward / left vectors
+            turn_to(1)
+            i, j = i + (1 if goal[0] > i else -1), j + (1 if goal[1] > j else -1)
+            out.append((i, j, k, yaw))
+        if (i, j) != goal[:2]:  # axis moves: at even yaws
+            turn_to(0)
+        for axis in (0, 1):
+            while (i, j)[axis] != goal[axis]:
+                step = 1 if goal[axis] > (i, j)[axis] else -1
+                i, j = i + step * (axis == 0), j + step * (axis == 1)
+                out.append((i, j, k, yaw))
+        while yaw != keep:  # back to the yaw the leg was flown with
+            yaw = (yaw + 1) % 8
+            out.append((i, j, k, yaw))
+        while k > goal[2]:
+            k -= 1
+            out.append((i, j, k, yaw))
+
     for command, xyz, params in items:
         if command in POSITIONAL:
             target = tuple(int(round(c - 0.5)) for c in xyz)
-            if command == NAV_WAYPOINT and not on_lattice(frame, params[3]) and target[2] == k:
+            if headings == 8 and target[2] == k and abs(target[0] - i) == abs(target[1] - j) != 0 and yaw % 2:
+                sx, sy = (1 if target[0] > i else -1), (1 if target[1] > j else -1)  # a diagonal leg of the route
+                out += [(i + n * sx, j + n * sy, k, yaw) for n in range(1, abs(target[0] - i) + 1)]
+                i, j = target[:2]
+            elif headings == 8:
+                go(target)
+            elif command == NAV_WAYPOINT and not on_lattice(frame, params[3]) and target[2] == k:
                 poses = facing_leg_poses((i, j, k, yaw), target[:2], facing_pair(local_angle(frame, params[3])))
                 out += poses
                 i, j, k, yaw = poses[-1]
@@ -986,11 +1054,12 @@ def expand_items(items, frame: LocalFrame, start_pose: tuple[int, int, int, int]
                 i, j = target[:2]
             else:
                 go(target)
-        elif command == CONDITION_YAW and on_lattice(frame, params[0]):
-            target = heading_to_yaw(frame, params[0])
-            step = {TURN_LEFT: 1, TURN_RIGHT: -1}.get(int(params[2]), 1 if (target - yaw) % 4 in (1, 2) else -1)
+        elif command == CONDITION_YAW and on_lattice(frame, params[0], headings=headings):
+            target = heading_to_yaw(frame, params[0], headings)
+            short = 1 if 0 < (target - yaw) % headings <= headings // 2 else -1
+            step = {TURN_LEFT: 1, TURN_RIGHT: -1}.get(int(params[2]), short)
             while yaw != target:
-                yaw = (yaw + step) % 4
+                yaw = (yaw + step) % headings
                 out.append((i, j, k, yaw))
         elif command == NAV_RETURN_TO_LAUNCH:
             go((home[0], home[1], k))
@@ -1058,7 +1127,9 @@ def export_route_mission(city: City, poses: np.ndarray, out: str | Path, fmt: st
     table = view_table(city, cfg)
     obstacles = Obstacles(city)
     notes: list[str] = []
-    route_report = check_route(city, poses, limits, int(photo_rows(city, poses, table=table).sum()), obstacles)
+    headings = headings_of(cfg)
+    route_report = check_route(city, poses, limits, int(photo_rows(city, poses, table=table).sum()), obstacles,
+                               headings)
 
     def refuse(report: SafetyReport, what: str) -> None:
         first = report.problems[0]
@@ -1075,7 +1146,7 @@ def export_route_mission(city: City, poses: np.ndarray, out: str | Path, fmt: st
         if not r.ok:
             refuse(r, f"mission file {k + 1}")
     expanded = expand_items([(it.command, it.xyz, it.params) for f in mission.files for it in f.items], frame,
-                            tuple(int(v) for v in poses[0]))
+                            tuple(int(v) for v in poses[0]), headings)
     seen_route, seen_mission = cells_seen_by(table, poses), cells_seen_by(table, expanded)
     if seen_route != seen_mission:
         raise MissionError(f"the mission re-expanded on the lattice sees {len(seen_mission):,} cells, the route "

@@ -17,6 +17,9 @@ calls whatever the city:
 (`ReportRoute.from_replay` for a route replayed with `taichi_city.routes.replay_route`,
 `ReportRoute.from_step_cells` for a live rollout's cell per step). `replay_route_files` replays route CSVs in
 one env (`read_route_files` checks them without Taichi first, as `tools/report.py` does).
+A route of the 8-heading world (`ReportRoute.headings`, from the replaying env's `EnvConfig`) has 45 degree
+yaws and diagonal moves of sqrt(2) m; its moves are coded with `moves_table(8)`, and the lower bound (of
+the 4-heading lattice) gives it no gap.
 """
 
 from __future__ import annotations
@@ -52,12 +55,13 @@ from .export import (
     time_colours,
 )
 from .facades import FacadeCells
-from .routes import path_length_m, turn_count
+from .routes import headings_of, path_length_m, start_pose, turn_count
 
 DEFAULT_SPEED_M_S = 3.0
 """Cruise speed for the flight time, m/s: a slow inspection pace (every step of a route is 1 m)."""
 DEFAULT_TURN_S = 0.0
-"""Seconds added per 90 degree turn in the flight time (0: turns are free, as in the path length)."""
+"""Seconds added per turn (90 degrees, or 45 with 8 headings) in the flight time (0: turns are free, as in the
+path length)."""
 DIRECTION_SHADE = (1.0, 0.86, 0.93, 0.79)
 """Brightness of walls facing +x, +y, -x, -y, so the sides of a building read apart (no lighting)."""
 ROUTE_RGB = ((31, 119, 180), (255, 127, 14), (148, 103, 189), (140, 86, 75), (227, 119, 194), (127, 127, 127),
@@ -87,17 +91,24 @@ class ReportRoute:
     collisions: int = 0
     notes: dict[str, Any] = field(default_factory=dict)
     """Shown under the route's name: e.g. source file, planner, seed, episode, success."""
+    headings: int = 4
+    """H of the route's world (`EnvConfig.headings`): its yaw indices are of 360 / H degrees."""
 
     @classmethod
-    def from_replay(cls, name: str, poses: np.ndarray, replay, env=None, **notes: Any) -> ReportRoute:
-        """From `routes.replay_route(env, poses)`; `env` (the replaying `InspectionEnv`) gives collisions."""
+    def from_replay(cls, name: str, poses: np.ndarray, replay, env=None, headings: int | None = None,
+                    **notes: Any) -> ReportRoute:
+        """From `routes.replay_route(env, poses)`; `env` (the replaying `InspectionEnv`) gives collisions and,
+        unless `headings` is given, the headings."""
         collisions = int(env.episode_stats(0)["collisions"]) if env is not None else 0
-        return cls(name, np.asarray(poses), np.asarray(replay.inspected_step), collisions, dict(notes))
+        if headings is None:
+            headings = headings_of(getattr(env, "cfg", None))
+        return cls(name, np.asarray(poses), np.asarray(replay.inspected_step), collisions, dict(notes), headings)
 
     @classmethod
     def from_step_cells(cls, name: str, poses: np.ndarray, step_cells: np.ndarray, n_cells: int,
-                        collisions: int = 0, **notes: Any) -> ReportRoute:
-        """From a rollout: `step_cells[t]` is the cell inspected by action t (-1 none), which leads to row t + 1."""
+                        collisions: int = 0, headings: int = 4, **notes: Any) -> ReportRoute:
+        """From a rollout: `step_cells[t]` is the cell inspected by action t (-1 none), which leads to row t + 1;
+        `headings`: the rollout's `EnvConfig.headings`."""
         step_cells = np.asarray(step_cells, dtype=np.int64)
         inspected_step = np.full(n_cells, -1, dtype=np.int64)
         t = np.flatnonzero(step_cells >= 0)
@@ -105,7 +116,7 @@ class ReportRoute:
             raise ReportError(f"route {name!r}: cell {step_cells[t].max()} inspected, but the city has {n_cells}")
         seen, first = np.unique(step_cells[t], return_index=True)  # the first step that saw a cell counts
         inspected_step[seen] = t[first] + 1
-        return cls(name, np.asarray(poses), inspected_step, int(collisions), dict(notes))
+        return cls(name, np.asarray(poses), inspected_step, int(collisions), dict(notes), headings)
 
 
 @dataclass
@@ -202,19 +213,33 @@ def roof_instances(grid: np.ndarray) -> dict[str, np.ndarray]:
 
 MOVES = np.array([[0, 0, 0, 0], [1, 0, 0, 0], [-1, 0, 0, 0], [0, 1, 0, 0], [0, -1, 0, 0], [0, 0, 1, 0], [0, 0, -1, 0],
                   [0, 0, 0, 1], [0, 0, 0, 3]])
-"""Pose change of each move code the page decodes a route from: stay, +-x, +-y, +-z, turn left, turn right."""
+"""Pose change of each move code the page decodes a route from: stay, +-x, +-y, +-z, turn left, turn right
+(the yaw change modulo 4; `moves_table(8)` for 8 headings)."""
+DIAGONAL_MOVES = np.array([[1, 1, 0, 0], [-1, 1, 0, 0], [-1, -1, 0, 0], [1, -1, 0, 0]])
 
 
-def encode_moves(poses: np.ndarray, name: str) -> np.ndarray:
-    """uint8 move code per step (`MOVES`); `ReportError` for a step that is not one lattice move or turn."""
+def moves_table(headings: int = 4) -> np.ndarray:
+    """The move codes of a route of `headings`: `MOVES` for 4; for 8 the turn right as 7 and the four
+    diagonal moves after them (codes 9-12)."""
+    if headings == 4:
+        return MOVES
+    table = MOVES.copy()
+    table[8, 3] = headings - 1
+    return np.concatenate([table, DIAGONAL_MOVES])
+
+
+def encode_moves(poses: np.ndarray, name: str, headings: int = 4) -> np.ndarray:
+    """uint8 move code per step (`moves_table(headings)`); `ReportError` for a step that is not one lattice
+    move or turn."""
+    table = moves_table(headings)
     d = np.diff(poses, axis=0)
-    d[:, 3] %= 4
-    match = np.all(d[:, None, :] == MOVES[None, :, :], axis=2)
+    d[:, 3] %= headings
+    match = np.all(d[:, None, :] == table[None, :, :], axis=2)
     bad = ~match.any(axis=1)
     if bad.any():
         t = int(np.argmax(bad)) + 1
-        raise ReportError(f"route {name!r}: row {t} {tuple(poses[t])} is not one lattice move or one 90 degree turn "
-                          f"from row {t - 1} {tuple(poses[t - 1])}")
+        raise ReportError(f"route {name!r}: row {t} {tuple(poses[t])} is not one lattice move or one "
+                          f"{360 // headings} degree turn from row {t - 1} {tuple(poses[t - 1])} ({headings} headings)")
     return np.argmax(match, axis=1).astype(np.uint8)
 
 
@@ -232,11 +257,12 @@ def route_figures(route: ReportRoute, n_cells: int, lower_bound_m: int | None, s
                   turn_s: float) -> dict[str, Any]:
     """The side panel's figures of one route (also what `ReportSummary.routes` lists)."""
     poses = route.poses
-    path, turns = path_length_m(poses), turn_count(poses)
+    path, turns = path_length_m(poses), turn_count(poses, route.headings)
     step = route.inspected_step
     inspected = int((step >= 0).sum())
     coverage = inspected / n_cells if n_cells else 0.0
-    gap = path / lower_bound_m - 1 if lower_bound_m and inspected == n_cells else None
+    four = route.headings == 4  # the bound is the 4-heading lattice's: no gap for a route with diagonal moves
+    gap = path / lower_bound_m - 1 if lower_bound_m and inspected == n_cells and four else None
     return {"name": route.name, "path_length_m": path, "steps": len(poses) - 1, "turns": turns,
             "flight_time_s": path / speed_m_s + turns * turn_s, "coverage": coverage, "inspected": inspected,
             "photos": int(len(np.unique(step[step >= 0]))), "collisions": int(route.collisions), "gap": gap}
@@ -249,9 +275,10 @@ def check_route(city: City, route: ReportRoute, n_cells: int) -> None:
         raise ReportError(f"route {route.name!r}: poses must be a (T, 4) array of voxel poses, got shape {poses.shape}")
     if len(poses) < 2:
         raise ReportError(f"route {route.name!r}: only {len(poses)} pose(s), nothing was flown")
-    if tuple(int(v) for v in poses[0]) != city.start_pose:
+    start = start_pose(city, route.headings)
+    if tuple(int(v) for v in poses[0]) != start:
         raise ReportError(f"route {route.name!r}: starts at voxel pose {tuple(int(v) for v in poses[0])}, but "
-                          f"{city.name!r} starts at {city.start_pose}; is it a route of another city?")
+                          f"{city.name!r} starts at {start}; is it a route of another city?")
     outside = ~np.all((poses[:, :3] >= 0) & (poses[:, :3] < np.array(city.size)), axis=1)
     if outside.any():
         t = int(np.argmax(outside))
@@ -290,7 +317,9 @@ def report_data(city: City, routes: list[ReportRoute], *, grid: np.ndarray | Non
         route_data.append({
             **fig, "colour": list(ROUTE_RGB[n % len(ROUTE_RGB)]), "start": poses[0].tolist(),
             "notes": {k: str(v) for k, v in r.notes.items()},
-            "moves": _pack(encode_moves(poses, r.name), "u1"),
+            "moves": _pack(encode_moves(poses, r.name, r.headings), "u1"),
+            "headings": int(r.headings),
+            **({} if r.headings == 4 else {"moves_table": moves_table(r.headings).tolist()}),
             "cell_step": _pack(np.asarray(r.inspected_step), "i4"),
         })
     data = {
@@ -389,24 +418,27 @@ def compute_lower_bound(city: City):
     return lower_bound(PlanInput.build(city, grid=city.grid))
 
 
-def read_route_files(city: City, paths: Iterable[str | Path]) -> list[tuple[Path, np.ndarray]]:
+def read_route_files(city: City, paths: Iterable[str | Path], headings=4) -> list[tuple[Path, np.ndarray]]:
     """Read route CSVs and look for another city's route (start, field, buildings), without Taichi.
+    `headings`: H of every route (4 or 8), or one per route.
 
     Returns `(path, poses)` per file; raises `RouteError` naming the file and line (`replay_routes` then
     checks every step with the env's own rules).
     """
     from .routes import RouteError, poses_to_actions, read_route_csv
 
+    paths = list(paths)
+    per_route = list(headings) if isinstance(headings, (list, tuple)) else [headings] * len(paths)
     loaded = []
-    for p in paths:
-        poses = read_route_csv(p, city=city)  # a file that names another city is refused here
+    for p, h in zip(paths, per_route):
+        poses = read_route_csv(p, city=city, headings=h)  # a file that names another city is refused here
         if len(poses) < 2:
             raise RouteError(f"{p}: only the start pose, nothing was flown")
         inside = np.all((poses[:, :3] >= 0) & (poses[:, :3] < np.array(city.size)), axis=1)
         blocked = ~inside
         blocked[inside] = city.grid[tuple(poses[inside, :3].T)] != EMPTY
-        if tuple(int(v) for v in poses[0]) != city.start_pose or blocked.any():
-            poses_to_actions(city, poses, grid=city.grid, source=str(p))  # raises, naming the line
+        if tuple(int(v) for v in poses[0]) != start_pose(city, h) or blocked.any() or h != 4:
+            poses_to_actions(city, poses, grid=city.grid, source=str(p), headings=h)  # raises, naming the line
         loaded.append((Path(p), poses))
     return loaded
 
@@ -416,6 +448,7 @@ def planned_rule(route_path: str | Path):
     `EnvConfig` (the camera and its fields, or the paper's rule and its inspect distance); None where there
     is no such file or it records no rule."""
     from .config import CameraConfig, EnvConfig
+    from .routes import with_headings
 
     try:
         data = json.loads(Path(route_path).with_name("summary.json").read_text())
@@ -423,15 +456,20 @@ def planned_rule(route_path: str | Path):
         return None
     if not isinstance(data, dict):
         return None
+    headings = data.get("headings") if data.get("headings") in (4, 8) else None
+    rule = None
     try:
         if data.get("inspection") == "camera" and isinstance(data.get("camera"), dict):
-            return EnvConfig(inspection="camera", camera=CameraConfig(**data["camera"]))
-        distance = data.get("inspect_distance_m")
-        if isinstance(distance, (int, float)) and distance > 0:
-            return EnvConfig(inspect_distance=float(distance))
+            rule = EnvConfig(inspection="camera", camera=CameraConfig(**data["camera"]))
+        else:
+            distance = data.get("inspect_distance_m")
+            if isinstance(distance, (int, float)) and distance > 0:
+                rule = EnvConfig(inspect_distance=float(distance))
+        if headings not in (None, 4):  # the route's world (a summary of 8 headings), with or without a rule
+            rule = with_headings(rule or EnvConfig(), headings)
     except (TypeError, ValueError):  # a summary of another version: no rule read from it
         return None
-    return None
+    return rule
 
 
 def rule_name(cfg) -> str:
@@ -448,8 +486,8 @@ def replay_routes(city: City, loaded: list[tuple[Path, np.ndarray]], *, one_buil
                   progress: Callable[[str], None] | None = None, rules=None) -> list[ReportRoute]:
     """Replay `read_route_files`' routes with the env's own rule in a one-env `InspectionEnv` per rule
     (`RouteError` naming the file and line for a step the env refuses). `rules`: the inspection rule
-    (`EnvConfig`; its `one_building` is `one_building`) of all routes, or one per route, None the paper's
-    default. Needs Taichi initialised."""
+    (`EnvConfig`; its `one_building` is `one_building`; its headings the routes' H, as read) of all routes,
+    or one per route, None the paper's default. Needs Taichi initialised."""
     from dataclasses import replace
 
     from .config import EnvConfig
@@ -468,8 +506,9 @@ def replay_routes(city: City, loaded: list[tuple[Path, np.ndarray]], *, one_buil
         if progress:
             progress(f"replay {name}")
         if cfg.inspection == "camera":
-            step = env.replay_steps(poses_to_actions(city, poses, source=str(p)))
-            replay = Replay(step, path_length_m(poses), len(poses) - 1, turn_count(poses))
+            headings = headings_of(cfg)
+            step = env.replay_steps(poses_to_actions(city, poses, source=str(p), headings=headings))
+            replay = Replay(step, path_length_m(poses), len(poses) - 1, turn_count(poses, headings))
         else:
             replay = replay_route(env, poses, source=str(p))
         routes.append(ReportRoute.from_replay(name, poses, replay, env, file=str(p), inspection=rule_name(cfg)))
@@ -478,8 +517,12 @@ def replay_routes(city: City, loaded: list[tuple[Path, np.ndarray]], *, one_buil
 
 def replay_route_files(city: City, paths: Iterable[str | Path], *, one_building: bool = False,
                        rules=None) -> list[ReportRoute]:
-    """`replay_routes(city, read_route_files(city, paths))`: route CSVs as `ReportRoute`s."""
-    return replay_routes(city, read_route_files(city, paths), one_building=one_building, rules=rules)
+    """`replay_routes(city, read_route_files(city, paths))`: route CSVs as `ReportRoute`s, read with the
+    headings of their rules."""
+    paths = list(paths)
+    per_route = list(rules) if isinstance(rules, (list, tuple)) else [rules] * len(paths)
+    loaded = read_route_files(city, paths, [headings_of(r) for r in per_route])
+    return replay_routes(city, loaded, one_building=one_building, rules=rules)
 
 
 def _route_names(paths: list[Path]) -> list[str]:

@@ -6,8 +6,13 @@ local metres; each segment's clearance to an obstacle is `hypot(d_xy, d_z)`, wit
 distance between the segment's ground projection and the polygon and `d_z` the gap between the segment's
 altitude range and the obstacle's `[bottom, top]`. That is exact for horizontal and vertical segments
 (every lattice move and every mission leg is one or the other) and never more than the true distance
-for others, so a path that passes is safe. A footprint marked `clipped` (cut at the field's ceiling, e.g. by
-the GeoJSON import's `--max-height`: the real building is taller) has no top: nothing may pass over it.
+for others, so a path that passes is safe. The rule is on segments, not on their end points: a diagonal
+move (8 headings: one voxel along x and one along y, sqrt(2) m) passes a wall corner between its ends
+nearer than either end voxel's centre, so voxels that keep the radius (`Obstacles.free_voxels`, the
+planners' inflation) do not make a diagonal move safe; `Obstacles.free_diagonals` says which diagonal
+moves keep it, with the same segment distance. Yaws (90 or 45 degree steps) only cost turning time.
+A footprint marked `clipped` (cut at the field's ceiling, e.g. by the GeoJSON import's `--max-height`: the
+real building is taller) has no top: nothing may pass over it.
 
 Altitude limits are measured from the ground under the take-off point (the floor of the route's first
 voxel, where the drone arms and zeroes its altitude), as the mission files state altitudes.
@@ -165,6 +170,43 @@ class Obstacles:
         return free
 
 
+    def free_diagonals(self, size: tuple[int, int, int], radius_m: float) -> np.ndarray:
+        """Bool `size + (4,)`: True where the horizontal segment from the voxel's centre to the centre of its
+        diagonal neighbour along `DIAGONALS[d]` keeps `radius_m` from every obstacle (the module docstring's
+        segment distance; the end voxels' own check is `free_voxels`). A neighbour outside the field is
+        False."""
+        nx, ny, nz = size
+        free = np.ones((nx, ny, nz, len(DIAGONALS)), dtype=bool)
+        for d, (dx, dy) in enumerate(DIAGONALS):  # the neighbour beyond the field's edge
+            free[-1 if dx > 0 else 0, :, :, d] = False
+            free[:, -1 if dy > 0 else 0, :, d] = False
+        if radius_m <= 0:
+            return free
+        zc = np.arange(nz) + 0.5
+        for g, z0, z1 in zip(self.geoms, self.bottom, self.top):
+            x0, y0, x1, y1 = g.bounds
+            i = np.arange(max(0, math.floor(x0 - radius_m) - 1), min(nx, math.ceil(x1 + radius_m) + 1))
+            j = np.arange(max(0, math.floor(y0 - radius_m) - 1), min(ny, math.ceil(y1 + radius_m) + 1))
+            if not len(i) or not len(j):
+                continue
+            ii, jj = (v.ravel() for v in np.meshgrid(i, j, indexing="ij"))
+            for d, (dx, dy) in enumerate(DIAGONALS):
+                a = np.stack([ii + 0.5, jj + 0.5], axis=1)
+                lines = shapely.linestrings(np.stack([a, a + (dx, dy)], axis=1))
+                dist = shapely.distance(lines, g)
+                close = dist < radius_m
+                if not close.any():
+                    continue
+                h = np.sqrt(radius_m * radius_m - dist[close] ** 2)  # vertical reach of the radius there
+                blocked = (zc[None, :] > z0 - h[:, None]) & (zc[None, :] < z1 + h[:, None])
+                free[ii[close], jj[close], :, d] &= ~blocked
+        return free
+
+
+DIAGONALS = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=np.int64)
+"""The four diagonal moves of the 8-heading world (odd yaw indices 1, 3, 5, 7), as `free_diagonals` orders them."""
+
+
 @dataclass
 class SafetyReport:
     """The verdict on one path: problems (one line each, first step first) and what it costs to fly."""
@@ -245,14 +287,15 @@ def _xyz(p: np.ndarray) -> str:
     return ", ".join(f"{c:g}" for c in np.round(p, 2))
 
 
-def route_segments(poses: np.ndarray) -> tuple[np.ndarray, list[str], int]:
-    """A lattice route `(T, 4)` as its polyline of straight runs: points (voxel centres, metres), one label
-    per run naming its route steps and CSV lines, and the number of 90 degree turns."""
+def route_segments(poses: np.ndarray, headings: int = 4) -> tuple[np.ndarray, list[str], int]:
+    """A lattice route `(T, 4)` as its polyline of straight runs (a run of one move: axis or diagonal):
+    points (voxel centres, metres), one label per run naming its route steps and CSV lines, and the number
+    of turns (360 / `headings` degrees each)."""
     poses = np.asarray(poses, dtype=np.int64)
     keep = np.r_[True, np.any(poses[1:, :3] != poses[:-1, :3], axis=1)]
     idx = np.flatnonzero(keep)
     xyz = poses[idx, :3]
-    turns = int((np.diff(poses[:, 3]) % 4 != 0).sum())  # lattice turns are 90 degrees each
+    turns = int((np.diff(poses[:, 3]) % headings != 0).sum())
     if len(idx) < 2:
         return xyz + 0.5, [], turns
     move = np.diff(xyz, axis=0)
@@ -268,10 +311,11 @@ def route_segments(poses: np.ndarray) -> tuple[np.ndarray, list[str], int]:
 
 
 def check_route(city: City, poses: np.ndarray, limits: SafetyLimits, photo_stops: int = 0,
-                obstacles: Obstacles | None = None) -> SafetyReport:
-    """Check a lattice route (voxel poses, the first the take-off) as it would be flown, run by run."""
+                obstacles: Obstacles | None = None, headings: int = 4) -> SafetyReport:
+    """Check a lattice route (voxel poses, the first the take-off; yaw indices of `headings`) as it would
+    be flown, run by run: every segment, diagonal ones included, against the real polygons."""
     poses = np.asarray(poses, dtype=np.int64)
-    points, labels, turns = route_segments(poses)
+    points, labels, turns = route_segments(poses, headings)
     takeoff_z = float(poses[0, 2])  # the take-off voxel's floor: altitude 0
     exempt = np.zeros(len(labels), dtype=bool)
     start_xy = points[0, :2]
@@ -286,4 +330,5 @@ def check_route(city: City, poses: np.ndarray, limits: SafetyLimits, photo_stops
             exempt[s] = True
         else:
             break
-    return check_path(city, points, labels, limits, takeoff_z, exempt, photo_stops, 90.0 * turns, obstacles)
+    return check_path(city, points, labels, limits, takeoff_z, exempt, photo_stops, 360.0 / headings * turns,
+                      obstacles)

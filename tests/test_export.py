@@ -244,3 +244,46 @@ def test_cli_smoke(city_file, tmp_path):
     assert res.returncode == 2
     assert "Traceback" not in res.stderr
     assert res.stderr.strip().count("\n") == 0 and "line 3" in res.stderr
+
+
+# ------------------------------------------------------------------------------------------ 8 headings
+
+
+
+def diagonal_poses():
+    """8 headings: climb, turn to 45 degrees and fly two diagonal moves, turn to face north and strafe east
+    along building 0's south wall 2.5 m from it (as `south_wall_poses`)."""
+    poses = [(0, 0, 0, 0), (0, 0, 1, 0), (0, 0, 1, 1), (1, 1, 1, 1), (2, 2, 1, 1), (2, 2, 1, 2)]
+    poses += [(i, 2, 1, 2) for i in range(3, 10)]
+    return np.array(poses)
+
+
+def test_eight_heading_route_export(tmp_path):
+    city = city_from_dict(CITY)
+    path = tmp_path / "diagonal.csv"
+    write_route_csv(path, diagonal_poses(), headings=8)
+    poses, replay, env = replay_route_file(city, path, headings=8)
+    assert np.array_equal(poses, diagonal_poses()) and env.cfg.headings == 8
+    c = env.cells
+    np.testing.assert_array_equal(replay.inspected, (c.building == 0) & (c.direction == 3) & (c.row == 0))
+    summary = export_coverage(tmp_path / "out", city, replay.inspected, poses, cells=c,
+                              inspected_step=replay.inspected_step, renderer="none", headings=8)
+    data = json.loads((tmp_path / "out" / "coverage.json").read_text())
+    assert data["path_length_m"] == summary.path_length_m == pytest.approx(1 + 2 * np.sqrt(2) + 7)
+    assert summary.turns == 2 and summary.steps == len(poses) - 1
+    lines = o3d.io.read_line_set(str(tmp_path / "out" / "route.ply"))
+    assert np.asarray(lines.points)[4].tolist() == [2.5, 2.5, 1.5]  # a diagonal line from (1.5, 1.5, 1.5)
+    with pytest.raises(RouteError, match=r"line 4: pose \(0.5, 0.5, 1.5, 45 deg\).*--headings 8"):
+        replay_route_file(city, path)  # 4 headings
+
+
+def test_cli_takes_the_headings(city_file, tmp_path):
+    route = tmp_path / "diagonal.csv"
+    write_route_csv(route, diagonal_poses(), headings=8)
+    res = _cli("--city", city_file, "--route", route, "--out", tmp_path / "out", "--renderer", "none",
+               "--headings", 8)
+    assert res.returncode == 0, res.stderr
+    assert "4 / " in res.stdout and "10.8" in res.stdout  # 4 cells, 10.83 m flown
+    res = _cli("--city", city_file, "--route", route, "--out", tmp_path / "four", "--renderer", "none")
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert res.stderr.strip().count("\n") == 0 and "45 deg" in res.stderr and "--headings 8" in res.stderr

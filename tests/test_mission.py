@@ -718,3 +718,95 @@ def test_camera_mission_clis_carry_the_camera(camera_town, tmp_path):
     bad = tool("export_mission.py", *cmd, "--out", tmp_path / "bad.waypoints", "--inspection", "camera",
                "--camera.hfov-deg", "0")
     assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1].startswith("export_mission: error: camera hfov_deg")
+
+
+# ------------------------------------------------------------------------------------------ 8 headings
+
+DIAMOND_TOWN = {"name": "diamond_town", "size": [40, 30, 10], "cell": [1, 2], "start": [22.5, 10.5, 0.5],
+                "start_yaw_deg": 90, "origin_lonlat": [8.5417, 47.3769],
+                "buildings": [{"footprint": [[25.25, 15], [20.25, 20], [15.25, 15], [20.25, 10]], "height": 2}]}
+"""A square footprint turned 45 degrees, one row of cells high, the start 1.24 m off its south-east wall (as in
+tests/test_routes_headings.py): a route at 1.5 m sees every cell it passes, the climb after it none."""
+
+
+def diamond_poses() -> np.ndarray:
+    """8 headings: climb to 1.5 m, turn to 135 degrees (facing the south-east wall) and strafe right along it
+    (diagonal moves), turn to 180 and move along y round the east corner, turn to 225 (facing the north-east
+    wall) and strafe along it."""
+    p = [(22, 10, 0, 2), (22, 10, 1, 2), (22, 10, 1, 3)] + [(22 + n, 10 + n, 1, 3) for n in range(1, 5)]
+    p += [(26, 14, 1, 4), (26, 15, 1, 4), (26, 15, 1, 5)] + [(26 - n, 15 + n, 1, 5) for n in range(1, 5)]
+    return np.array(p)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_eight_heading_missions_fly_diagonal_legs_at_45_degree_yaws(tmp_path, fmt):
+    from taichi_city.mission import cells_seen_by, view_table
+    from taichi_city.routes import start_pose
+
+    c, poses, cfg = city_from_dict(DIAMOND_TOWN), diamond_poses(), EnvConfig(headings=8)
+    frame = city_frame(c)
+    done = export_route_mission(c, poses, tmp_path / f"diamond{SUFFIX[fmt]}", fmt, frame, SafetyLimits(), cfg)
+    assert done.route_report.ok and all(r.ok for r in done.file_reports)
+    assert done.mission.route_length_m == pytest.approx(1 + 8 * math.sqrt(2) + 1)
+    items = done.mission.files[0].items
+    legs = [it for it in items if it.command == NAV_WAYPOINT and it.label.startswith("route")]
+    # a straight run is one leg, diagonal or not: the first diagonal run with a photo at each of its moves (a
+    # distance trigger every sqrt(2) m), the move along y, the second diagonal run with its photo points at
+    # irregular spacing (the first cell it passes was seen from the corner): a waypoint and a capture each
+    assert [it.xyz for it in legs] == [(26.5, 14.5, 1.5), (26.5, 15.5, 1.5), (24.5, 17.5, 1.5), (23.5, 18.5, 1.5),
+                                       (22.5, 19.5, 1.5)]
+    assert [it.params[3] for it in legs] == pytest.approx([315.0, 270.0, 225.0, 225.0, 225.0])  # local 135, 180, 225
+    triggers = [it.params[0] for it in items if it.command == DO_SET_CAM_TRIGG_DIST and it.params[0] > 0]
+    assert triggers == [pytest.approx(math.sqrt(2))]
+    turns = [it for it in items if it.command == CONDITION_YAW and it.label.startswith("route")]
+    assert [(it.params[0], it.params[2], it.turn_deg) for it in turns] == [(315.0, -1, 45.0), (270.0, -1, 45.0),
+                                                                           (225.0, -1, 45.0)]
+    photos = done.mission.files[0].photos
+    assert len(photos) == done.mission.photo_points == 8 and {round(h, 6) % 45 for _, h, _ in photos} == {0}
+    # read back by each format's own reader, re-expanded with 8 headings: the route itself, the same cells
+    back = read_back(fmt, done.paths, frame, done.mission.ground_z)
+    expanded = expand_items(back, frame, start_pose(c, 8), headings=8)
+    assert np.array_equal(expanded[:len(poses)], poses)
+    table = view_table(c, cfg)
+    assert cells_seen_by(table, expanded) == cells_seen_by(table, poses) != set()
+
+
+def test_litchi_turns_in_45_degree_steps(tmp_path):
+    """A turn of 135 degrees on the spot (three 45 degree steps) is three rotate actions, so the short way of
+    each re-expands to the route's direction; a 90 degree turn is one."""
+    c = city_from_dict(DIAMOND_TOWN)
+    poses = [(22, 10, 0, 2), (22, 10, 1, 2), (22, 10, 1, 1), (22, 10, 1, 0), (22, 10, 1, 7)]  # right 135 degrees
+    poses += [(22 + n, 10 - n, 1, 7) for n in range(1, 4)]  # forward (1, -1)
+    poses += [(25, 7, 1, 0), (25, 7, 1, 1)] + [(25 + n, 7 + n, 1, 1) for n in range(1, 3)]  # left 90, forward
+    limits = SafetyLimits(min_altitude_m=0.0)
+    m = build_mission(c, np.array(poses), city_frame(c), limits, cfg=EnvConfig(headings=8), table=_NoCells())
+    turns = [it for it in m.files[0].items if it.command == CONDITION_YAW and it.label.startswith("route")]
+    assert [(it.turn_deg, it.params[2]) for it in turns] == [(135.0, 1), (90.0, -1)]
+    (path,) = write_mission(m, "litchi", tmp_path / "turns.csv")
+    rows, items = read_litchi(path, m.frame, m.ground_z)
+    rotations = [float(r[f"actionparam{n}"]) for r in rows for n in range(1, 16) if int(r[f"actiontype{n}"]) == 4]
+    assert rotations[:4] == pytest.approx([45.0, 90.0, 135.0, 45.0])  # compass: 90 - local angle
+    expanded = expand_items(items, m.frame, poses[0], headings=8)
+    assert np.array_equal(expanded[:len(poses)], np.array(poses))
+
+
+class _NoCells:
+    """A view table in which no pose sees a cell (the legs and turns alone)."""
+
+    def cells_seen(self, poses):
+        return np.full(len(poses), -1)
+
+
+def test_export_cli_takes_the_headings(tmp_path):
+    c = city_from_dict(DIAMOND_TOWN)
+    (tmp_path / "diamond.json").write_text(json.dumps(c.to_json()))
+    write_route_csv(tmp_path / "diamond.csv", diamond_poses(), city=c, headings=8)
+    args = ["--city", tmp_path / "diamond.json", "--route", tmp_path / "diamond.csv", "--format", "wpl"]
+    four = tool("export_mission.py", *args, "--out", tmp_path / "four.waypoints")
+    assert four.returncode == 2 and "Traceback" not in four.stderr
+    last = four.stderr.strip().splitlines()
+    assert len(last) == 1 and "line 4: pose (22.5, 10.5, 1.5, 135 deg) is not on the lattice of 4 headings" in last[0]
+    assert "--headings 8" in last[0]
+    eight = tool("export_mission.py", *args, "--out", tmp_path / "eight.waypoints", "--headings", "8")
+    assert eight.returncode == 0, eight.stderr
+    assert "route safe" in eight.stdout and (tmp_path / "eight.waypoints").exists()

@@ -309,3 +309,57 @@ def test_report_in_headless_chromium(files, browser, tmp_path):
     screenshot(browser)
     errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
     assert not errors, errors
+
+
+# ------------------------------------------------------------------------------------------ 8 headings
+
+
+def diagonal_poses():
+    """8 headings in CITY: climb, turn to 45 degrees, three diagonal moves, turn to 0 and one move along x,
+    turn to -45 degrees and one diagonal move, a blocked move (the row repeated)."""
+    poses = [(0, 0, 0, 0), (0, 0, 1, 0), (0, 0, 1, 1)] + [(n, n, 1, 1) for n in range(1, 4)]
+    poses += [(3, 3, 1, 0), (4, 3, 1, 0), (4, 3, 1, 7), (5, 2, 1, 7), (5, 2, 1, 7)]
+    return np.array(poses)
+
+
+def test_eight_heading_routes_decode_with_their_move_table():
+    from taichi_city.report import moves_table, report_data
+
+    city = city_from_dict(CITY)
+    poses = diagonal_poses()
+    route = ReportRoute("diagonal", poses, np.full(city.cells.n, -1), headings=8)
+    data, (fig,) = report_data(city, [route], lower_bound=10)
+    r = data["routes"][0]
+    assert r["headings"] == 8 and r["moves_table"] == moves_table(8).tolist() and len(r["moves_table"]) == 13
+    decoded = [poses[0]]
+    for m in unpack(r["moves"]):  # what the page does with a route's own table
+        p = decoded[-1] + np.array(r["moves_table"][m])
+        p[3] %= 8
+        decoded.append(p)
+    assert np.array_equal(np.array(decoded), poses)
+    assert fig["path_length_m"] == pytest.approx(1 + 4 * np.sqrt(2) + 1) and fig["turns"] == 3
+    assert fig["gap"] is None  # the lower bound is the 4-heading lattice's
+    with pytest.raises(ReportError, match=r"row 3 .* not one lattice move or one 90 degree turn"):
+        encode_moves(poses, "diagonal")  # read as 4 headings: yaw index 1 -> 1 is no turn, (1, 1) no move
+    four, _ = report_data(city, [ReportRoute("wall", wall_poses(), np.full(city.cells.n, -1))], lower_bound=None)
+    assert four["routes"][0]["headings"] == 4 and "moves_table" not in four["routes"][0]
+    assert four["moves_table"] == MOVES.tolist()
+
+
+@pytest.mark.browser
+def test_eight_heading_route_in_headless_chromium(browser, tmp_path):
+    city = city_from_dict(CITY)
+    poses = diagonal_poses()
+    out = tmp_path / "diagonal.html"
+    write_report(out, city, [ReportRoute("diagonal", poses, np.full(city.cells.n, -1), headings=8)], lower_bound=None)
+    open_report(browser, out)
+    for t in (2, 5, 7, 9, len(poses) - 1):
+        browser.execute_script(f"window.report.setTime({t})")
+        time.sleep(0.2)  # the frame that turns the drone
+        got = browser.execute_script(f"return window.report.pose(0, {t})")
+        assert got["pose"] == poses[t].tolist()
+        assert got["flown"] == pytest.approx(float(np.hypot(*np.diff(poses[: t + 1, :2], axis=0).T).sum()
+                                                   + np.abs(np.diff(poses[: t + 1, 2])).sum()))
+        assert got["drone_yaw"] == pytest.approx(poses[t, 3] * np.pi / 4)
+    errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+    assert not errors, errors

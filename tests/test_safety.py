@@ -5,6 +5,7 @@ import math
 import re
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -216,3 +217,67 @@ def test_transits_clear_the_roofs_but_not_a_clipped_building():
     leg = np.array([[2.5, 15.5, z], [35.5, 15.5, z]])
     r = check_path(c, leg, ["transit"], limits, 0.0)
     assert len(r.problems) == 1 and "building 0 (clipped" in r.problems[0]
+
+
+# ------------------------------------------------------------------------------------------ 8 headings
+
+FLATIRON = {"footprint": [[21, 11.2], [23.144, 19.2], [18.856, 19.2]], "height": 6}
+"""A wedge with a 30 degree corner at (21, 11.2) pointing south: it reaches 0.14 m from the diagonal move
+(20, 10) -> (21, 11) (centres (20.5, 10.5) -> (21.5, 11.5), midpoint (21, 11)), 0.41 m from its nearer end
+and covers neither end nor the side voxels (21, 10) and (20, 11)."""
+
+
+def test_a_diagonal_move_past_a_corner_is_checked_on_its_segment():
+    from taichi_city.routes import poses_to_actions
+
+    c = city([FLATIRON], start=[20.5, 10.5, 0.5])
+    poses = np.array([(20, 10, 0, 0), (20, 10, 0, 1), (21, 11, 0, 1)])  # turn to 45 degrees, forward (1, 1)
+    poses_to_actions(c, poses, headings=8)  # the env flies it: both ends and both side voxels are free
+    limits = SafetyLimits(drone_radius_m=0.3, position_error_m=0.0, min_altitude_m=0.0)
+    obs = Obstacles(c)
+    ends, _ = obs.clearance(poses[1:, :3] + 0.5, poses[1:, :3] + 0.5)
+    assert ends.min() == pytest.approx(0.405, abs=1e-3) and ends.min() > limits.safety_radius_m  # points: fine
+    free = obs.free_voxels(c.size, 0.3)
+    assert free[20, 10, 0] and free[21, 11, 0]  # the planners' inflation keeps both ends
+    report = check_route(c, poses, limits, headings=8)
+    assert not report.ok and len(report.problems) == 1
+    assert report.problems[0].startswith("route steps 1-2 (CSV lines 3-4): (20.5, 10.5, 0.5) -> (21.5, 11.5, 0.5) "
+                                         "passes 0.14 m from building 0, closer than the safety radius 0.30 m")
+    assert report.min_clearance_m == pytest.approx(0.2 / math.sqrt(2), abs=1e-3)
+    diagonal = obs.free_diagonals(c.size, 0.3)  # (1, 1) is DIAGONALS[0]
+    assert not diagonal[20, 10, 0, 0] and diagonal[20, 10, 0, 1] and diagonal[20, 10, 7, 0]  # above the roof
+    assert not diagonal[-1, :, :, 0].any() and not diagonal[:, -1, :, 0].any()  # no neighbour beyond the edge
+    assert check_route(c, poses, replace(limits, drone_radius_m=0.1), headings=8).ok
+
+
+def test_free_diagonals_match_the_segment_clearance():
+    c = city([FLATIRON, {"min": [28, 5, 0], "max": [34, 12, 6]}])
+    obs = Obstacles(c)
+    from taichi_city.safety import DIAGONALS
+
+    diagonal = obs.free_diagonals(c.size, 1.0)
+    rng = np.random.default_rng(0)
+    for i, j, k, d in zip(rng.integers(0, 39, 400), rng.integers(0, 29, 400), rng.integers(0, 12, 400),
+                          rng.integers(0, 4, 400)):
+        a = np.array([i + 0.5, j + 0.5, k + 0.5])
+        b = a + [*DIAGONALS[d], 0]
+        if not (0 <= b[0] < 40 and 0 <= b[1] < 30):
+            assert not diagonal[i, j, k, d]
+            continue
+        clear = obs.clearance(a[None], b[None])[0][0]
+        assert diagonal[i, j, k, d] == (clear >= 1.0), (i, j, k, d, clear)
+
+
+def test_diagonal_runs_are_one_segment_and_45_degree_turns_take_their_time():
+    from taichi_city.safety import route_segments
+
+    c = city([BOX])
+    poses = np.array([(2, 2, 1, 0), (2, 2, 1, 1)] + [(2 + n, 2 + n, 1, 1) for n in range(1, 5)]
+                     + [(6, 6, 1, 2), (6, 7, 1, 2), (6, 8, 1, 2)])
+    points, labels, turns = route_segments(poses, headings=8)
+    assert points.tolist() == [[2.5, 2.5, 1.5], [6.5, 6.5, 1.5], [6.5, 8.5, 1.5]] and turns == 2
+    assert labels == ["route steps 1-5 (CSV lines 3-7)", "route steps 6-8 (CSV lines 8-10)"]
+    limits = SafetyLimits(min_altitude_m=0.0)
+    report = check_route(c, poses, limits, headings=8)
+    assert report.ok and report.length_m == pytest.approx(4 * math.sqrt(2) + 2)
+    assert report.flight_time_s == pytest.approx(report.length_m / limits.speed_m_s + 2 * 45 / limits.yaw_rate_deg_s)

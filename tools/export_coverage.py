@@ -13,6 +13,9 @@ walls, facing them, once per cell row. It is a picture, not a planner.
 `--inspection camera` replays under the camera model (`--camera.*`, default: the camera of issue 11):
 coverage.ply gains per-point `gsd_mm` and `incidence_deg`, coverage.json the share of cells at the
 required GSD. A camera that cannot work is refused in one line.
+
+`--headings 8` replays a route of the 8-heading world (45 degree yaws, diagonal moves; the route file does not
+say which world it is of); the demo route then turns in 45 degree steps.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import tyro
 from taichi_city.city import EMPTY, City, CityError, load_city
 from taichi_city.config import INSPECTIONS, CameraConfig
 from taichi_city.export import DEFAULT_IMAGE_SIZE, DEFAULT_POINTS_PER_M, ExportError, export_coverage
-from taichi_city.routes import RouteError, write_route_csv
+from taichi_city.routes import RouteError, start_pose, write_route_csv
 
 RING_GAP_VOXELS = 2
 """Free voxels between a wall and the demo loop: the drone's centre is 2.5 m from the wall."""
@@ -66,15 +69,17 @@ class Args:
     """Inspection rule of the replay: the paper's forward ray, or the camera of --camera.*."""
     camera: CameraArgs = CameraArgs()
     """The camera of --inspection camera."""
+    headings: Literal[4, 8] = 4
+    """Headings of the route's world: 4, or 8 (45 degree yaws and diagonal moves)."""
 
 
-def demo_route(city: City, grid: np.ndarray, n_buildings: int) -> np.ndarray:
-    """Voxel poses `(T, 4)` of the demo loop described in the module docstring."""
+def demo_route(city: City, grid: np.ndarray, n_buildings: int, headings: int = 4) -> np.ndarray:
+    """Voxel poses `(T, 4)` (yaw indices of `headings`) of the demo loop described in the module docstring."""
     g = RING_GAP_VOXELS + 1
     transit_k = max(b.bounds().max[2] for b in city.buildings) + 1
     if transit_k >= city.size[2]:
         raise ExportError(f"no room above the roofs of {city.name!r} for the demo route")
-    poses = [city.start_pose]
+    poses = [start_pose(city, headings)]
 
     def go(axis: int, target: int) -> None:
         i, j, k, yaw = poses[-1]
@@ -83,10 +88,10 @@ def demo_route(city: City, grid: np.ndarray, n_buildings: int) -> np.ndarray:
             p[axis] += 1 if target > p[axis] else -1
             poses.append((*p, yaw))
 
-    def face(yaw: int) -> None:
-        while poses[-1][3] != yaw:
+    def face(quarter: int) -> None:  # face the quarter's axis direction (yaw 90 * quarter degrees)
+        while poses[-1][3] != quarter * headings // 4:
             i, j, k, y = poses[-1]
-            poses.append((i, j, k, (y + 1) % 4))
+            poses.append((i, j, k, (y + 1) % headings))
 
     free_column = np.all(grid == EMPTY, axis=2)
     loops = []
@@ -135,12 +140,14 @@ def run(args: Args) -> int:
     route = args.route
     if route is None:
         route = args.out / "route.csv"
-        write_route_csv(route, demo_route(city, city.voxelize(), args.demo_route))
-    poses, replay, env = replay_route_file(city, route, one_building=args.one_building, camera=camera)
+        demo = demo_route(city, city.voxelize(), args.demo_route, args.headings)
+        write_route_csv(route, demo, headings=args.headings)
+    poses, replay, env = replay_route_file(city, route, one_building=args.one_building, camera=camera,
+                                           headings=args.headings)
     quality = dict(quality=env.cell_quality(0), required_gsd_mm=camera.required_gsd_mm) if camera else {}
     summary = export_coverage(
         args.out, city, replay.inspected, poses, cells=env.cells, inspected_step=replay.inspected_step,
-        image_size=args.size, points_per_m=args.points_per_m, renderer=args.renderer,
+        image_size=args.size, points_per_m=args.points_per_m, renderer=args.renderer, headings=args.headings,
         extra={"route": str(route), "one_building": args.one_building, "inspection": args.inspection}, **quality,
     )
     print(summary.text())

@@ -15,6 +15,8 @@ Photo points follow the route's inspection rule: `--inspection auto` (the defaul
 `tools/plan_route.py` recorded in the summary.json beside the route (the camera of a camera sweep, the
 inspect distance of a `--standoff` sweep), else the paper's; `--inspection camera` with `--camera.*` (as
 plan_route has them) places a photo wherever that camera sees a new cell (replayed in the env).
+`--headings 8` reads a route of the 8-heading world (45 degree yaws, diagonal moves); the default takes
+the one recorded beside the route, else 4.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from taichi_city.city import CityError, load_city
 from taichi_city.config import INSPECTIONS, CameraConfig, EnvConfig
 from taichi_city.geo import GeoError
 from taichi_city.mission import MissionError, city_frame, export_route_mission
-from taichi_city.routes import RouteError, poses_to_actions, read_route_csv
+from taichi_city.routes import RouteError, headings_of, poses_to_actions, read_route_csv, with_headings
 from taichi_city.report import planned_rule, rule_name
 from taichi_city.safety import LimitError, SafetyError, SafetyLimits
 
@@ -92,10 +94,19 @@ class Args:
     """Both --force-unsafe and --force-city (the single option of earlier versions)."""
     plot: Path | None = None
     """Also draw the mission over the footprints in longitude / latitude into this PNG."""
+    headings: Literal[4, 8] | None = None
+    """Headings of the route's world (8: 45 degree yaws and diagonal moves); default: the one plan_route
+    recorded beside the route, else 4."""
 
 
 def mission_rule(args: Args) -> EnvConfig:
-    """The inspection rule of the photo points (module docstring); ValueError naming a bad option."""
+    """The inspection rule of the photo points and the route's headings (module docstring); ValueError
+    naming a bad option."""
+    recorded = planned_rule(args.route)
+    return with_headings(_inspection_rule(args, recorded), args.headings or headings_of(recorded))
+
+
+def _inspection_rule(args: Args, recorded) -> EnvConfig:
     if args.inspection == "camera":
         if args.inspect_distance is not None:
             raise ValueError("--inspect-distance: the paper rule's, not with --inspection camera")
@@ -108,8 +119,7 @@ def mission_rule(args: Args) -> EnvConfig:
         if not args.inspect_distance > 0:
             raise ValueError(f"--inspect-distance {args.inspect_distance}: must be > 0")
         return EnvConfig(inspect_distance=args.inspect_distance)
-    recorded = planned_rule(args.route) if args.inspection == "auto" else None
-    return recorded or EnvConfig()
+    return (recorded if args.inspection == "auto" else None) or EnvConfig()
 
 
 def run(args: Args) -> int:
@@ -118,8 +128,9 @@ def run(args: Args) -> int:
     limits = SafetyLimits(args.drone_radius, args.position_error, args.min_altitude, args.max_altitude,
                           args.speed, args.max_speed, args.photo_stop)
     frame = city_frame(city, args.origin, args.rotation)
-    poses = read_route_csv(args.route, city, force=args.force_city or args.force)
-    poses_to_actions(city, poses, source=str(args.route))  # the route fits this city, one move at a time
+    headings = headings_of(cfg)
+    poses = read_route_csv(args.route, city, force=args.force_city or args.force, headings=headings)
+    poses_to_actions(city, poses, source=str(args.route), headings=headings)  # fits this city, one move at a time
     if cfg.inspection == "camera":  # the camera's photo points come from a replay in the env
         from taichi_city.runtime import init_taichi
 

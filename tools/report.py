@@ -10,7 +10,9 @@ output file) ends with one line and exit status 2.
 The rule: `--inspection auto` (the default) takes the one `tools/plan_route.py` recorded in the summary.json
 beside each route (its camera for a camera sweep, its inspect distance for a `--standoff` sweep), else the
 paper's; `--inspection paper` or `--inspection camera` (with `--camera.*`) sets it for every route. The lower
-bound is the paper rule's and is left out for camera routes.
+bound is the paper rule's and is left out for camera routes. `--headings 8` reads and replays every route in
+the 8-heading world (45 degree yaws, diagonal moves); the default takes each route's from its summary.json,
+else 4.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from taichi_city.config import INSPECTIONS, CameraConfig, EnvConfig
 from taichi_city.report import (DEFAULT_SPEED_M_S, DEFAULT_TURN_S, ReportError, check_writable, compute_lower_bound,
                                 missing_browser, planned_rule, read_route_files, replay_routes, rule_name, screenshot,
                                 write_report)
-from taichi_city.routes import RouteError
+from taichi_city.routes import RouteError, headings_of, with_headings
 
 
 class CameraArgs(CameraConfig):
@@ -51,7 +53,7 @@ class Args:
     speed: float = DEFAULT_SPEED_M_S
     """Cruise speed for the flight time, m/s (the page can change it)."""
     turn_seconds: float = DEFAULT_TURN_S
-    """Seconds added per 90 degree turn in the flight time."""
+    """Seconds added per turn (90 degrees, or 45 with 8 headings) in the flight time."""
     lower_bound: bool = True
     """Compute the lower bound on the path (taichi_city.planners.lower_bound) and the gap to it."""
     one_building: bool = False
@@ -74,6 +76,9 @@ class Args:
     """Camera preset of the screenshot."""
     screenshot_size: tuple[int, int] = (1600, 900)
     """Width and height of the screenshot's browser window, pixels."""
+    headings: Literal[4, 8] | None = None
+    """Headings of the routes' world (8: 45 degree yaws and diagonal moves); default: the one plan_route
+    recorded beside each route, else 4."""
 
 
 def run(args: Args) -> int:
@@ -103,9 +108,14 @@ def run(args: Args) -> int:
         rules = [EnvConfig()] * len(args.route)
     else:
         rules = [planned_rule(r) or EnvConfig() for r in args.route]
+    try:
+        rules = [with_headings(rule, args.headings or headings_of(planned_rule(r)))
+                 for rule, r in zip(rules, args.route)]
+    except ValueError as e:
+        raise ReportError(f"--headings: {e}") from None
     out = check_writable(args.out)
     city = load_city(args.city)
-    loaded = read_route_files(city, args.route)  # bad files fail here, before Taichi starts
+    loaded = read_route_files(city, args.route, [headings_of(r) for r in rules])  # bad files fail here, before Taichi
     for r, rule in zip(args.route, rules):
         print(f"{r}: inspection rule {rule_name(rule)}")
     camera_only = all(rule.inspection == "camera" for rule in rules)

@@ -50,15 +50,18 @@
       const T = moves.length + 1;
       const poses = new Int32Array(4 * T);
       const flownAt = new Float64Array(T), turnsAt = new Int32Array(T);
+      // H headings (4, or 8: 45-degree yaws and diagonal moves of sqrt(2) m, with the route's own move table)
+      const H = r.headings || 4, table = r.moves_table || D.moves_table;
       poses.set(r.start, 0);
       for (let t = 1; t < T; t++) {
-        const m = D.moves_table[moves[t - 1]];
+        const m = table[moves[t - 1]];
         for (let a = 0; a < 3; a++) poses[4 * t + a] = poses[4 * (t - 1) + a] + m[a];
-        poses[4 * t + 3] = (poses[4 * (t - 1) + 3] + m[3]) % 4;
-        flownAt[t] = flownAt[t - 1] + Math.abs(m[0]) + Math.abs(m[1]) + Math.abs(m[2]);
+        poses[4 * t + 3] = (poses[4 * (t - 1) + 3] + m[3]) % H;
+        const diagonal = m[0] !== 0 && m[1] !== 0;
+        flownAt[t] = flownAt[t - 1] + (diagonal ? Math.SQRT2 : Math.abs(m[0]) + Math.abs(m[1]) + Math.abs(m[2]));
         turnsAt[t] = turnsAt[t - 1] + (m[3] ? 1 : 0);
       }
-      d.routes.push({ ...r, T, poses, flownAt, turnsAt, step: await unpack(r.cell_step), visible: true });
+      d.routes.push({ ...r, H, T, poses, flownAt, turnsAt, step: await unpack(r.cell_step), visible: true });
     }
     d.nB = D.city.buildings;
     d.cellsPerBuilding = new Int32Array(d.nB);
@@ -301,7 +304,7 @@
         rt.lineGeo.instanceCount = t;
         const p = 4 * t;
         rt.drone.position.set(rt.poses[p] + 0.5, rt.poses[p + 1] + 0.5, rt.poses[p + 2] + 0.5);
-        rt.drone.rotation.z = (rt.poses[p + 3] * Math.PI) / 2;
+        rt.drone.rotation.z = (rt.poses[p + 3] * 2 * Math.PI) / rt.H;
       }
     }
 
@@ -623,6 +626,12 @@
     hook.screenOf = (x, y, z) => (view ? view.screenOf(x, y, z) : null);
     hook.setVisible = setVisible;
     hook.view = (name) => $("view-" + name).click();
+    hook.pose = (r, t) => {
+      // route r at row t as decoded: voxel pose, metres flown and turns so far, the drone cone's yaw (radians)
+      const rt = d.routes[r], p = 4 * t;
+      return { pose: Array.from(rt.poses.slice(p, p + 4)), flown: rt.flownAt[t], turns: rt.turnsAt[t],
+               drone_yaw: rt.drone ? rt.drone.rotation.z : null };
+    };
   }
 
   main().catch((e) => {
