@@ -219,6 +219,10 @@ def test_old_checkpoint_config_reads_as_four_headings():
     d["headings"] = 5
     with pytest.raises(Exception, match="headings"):
         env_config_from_dict(d)
+    bundled = ROOT / "checkpoints" / "ppo_body_one_building.pt"  # trained before headings existed
+    if bundled.exists():
+        stored = torch.load(bundled, weights_only=False)["env_config"]
+        assert "headings" not in stored and env_config_from_dict(stored).headings == 4
 
 
 def test_ppo_trains_at_eight_headings(tmp_path):
@@ -287,3 +291,37 @@ def test_one_city_start_pose_and_gym_at_eight_headings():
         want = ref.step(np.full(2, A[a]))
     path = want["final"][:, STAT["path_length_m"]]
     assert trunc.all() and (infos["final_info"]["path_length_m"] == path).all() and path.min() > 1.4
+
+
+def test_entry_face_kernel_matches_the_reference_on_random_cities():
+    """`VoxelGrid.entry_face_in` after the skipping march against `reference.entry_face` after the unit-step
+    DDA, from every free voxel of random cities along the four diagonal headings (ties at every corner)."""
+    import taichi as ti
+
+    from taichi_city.config import inverse_directions
+    from taichi_city.rays import MISS, VoxelGrid
+
+    @ti.kernel
+    def faces(grid: ti.template(), starts: ti.types.ndarray(), d: ti.math.vec3, inv: ti.math.vec3, max_t: ti.f32,
+              out: ti.types.ndarray()):
+        for n in range(starts.shape[0]):
+            v0 = ti.math.ivec3(starts[n, 0], starts[n, 1], starts[n, 2])
+            t, v = grid.march(v0, d, inv, max_t)
+            out[n] = -2
+            if t < MISS:
+                out[n] = grid.entry_face_in(0, v, ti.cast(v0, ti.f32) + 0.5, d, inv, t)
+
+    seen = set()
+    for seed in (1, 2):
+        city = random_city(seed, size=(14, 12, 3), n_buildings=5)
+        grid = VoxelGrid(city.grid)
+        starts = np.argwhere(city.grid == EMPTY).astype(np.int32)
+        for yaw in (1, 3, 5, 7):
+            d = np.array([*heading_units(8)[yaw], 0.0], F32)
+            got = np.zeros(len(starts), np.int32)
+            faces(grid, starts, ti.math.vec3(*d), ti.math.vec3(*inverse_directions(d)), 6.0, got)
+            for p, g in zip(starts, got):
+                t, v = march(city.grid, p, d, 6.0)
+                assert g == (-2 if v is None else entry_face(city.grid, p, d, v, t)), (seed, yaw, p)
+            seen |= set(got.tolist())
+    assert seen == {-2, -1, 0, 1, 2, 3}, "misses, covered corners and every face"
