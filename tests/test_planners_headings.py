@@ -24,12 +24,9 @@ sys.path.insert(0, str(ROOT / "tools"))
 from bench_walls import turned_square  # noqa: E402
 
 F32 = np.float32
-HAS_HEADINGS = "headings" in EnvConfig.__dataclass_fields__
 
 
 def config(headings: int, **kw) -> EnvConfig:
-    if not HAS_HEADINGS:
-        pytest.skip("EnvConfig has no headings field yet")
     return EnvConfig(headings=headings, **kw)
 
 
@@ -103,10 +100,7 @@ def test_view_table_matches_the_reference_env_at_8_headings():
     from taichi_city.reference import ReferenceEnv
 
     city = VIEW_CITIES["diamond"]()
-    try:
-        ref = ReferenceEnv(city, 1, config(8, one_building=False))
-    except (TypeError, ValueError) as e:  # a reference without 8 headings yet
-        pytest.skip(f"reference env at 8 headings: {e}")
+    ref = ReferenceEnv(city, 1, config(8, one_building=False))
     table = PlanInput.build(city, config(8)).table
     for v in np.argwhere(ref.grid == EMPTY):
         for yaw in range(8):
@@ -277,11 +271,8 @@ def test_route_replays_in_the_reference_env_at_8_headings(squares):
     from taichi_city.routes import poses_to_actions
 
     inp, plan = squares[45.0, 8]
-    try:
-        ref = ReferenceEnv(inp.city, 1, config(8), building_order=plan.order)
-        actions = poses_to_actions(inp.city, plan.poses, inp.grid, headings=8)
-    except TypeError as e:
-        pytest.skip(f"reference or routes without 8 headings yet: {e}")
+    ref = ReferenceEnv(inp.city, 1, config(8), building_order=plan.order)
+    actions = poses_to_actions(inp.city, plan.poses, inp.grid, headings=8)
     done = False
     for action in actions:
         assert not done

@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     aligned: dict = {}
     for city in cities:
         for h in args.headings:
-            cfg = EnvConfig(headings=h) if h != 4 else EnvConfig()
+            cfg = EnvConfig(headings=h)
             inp = PlanInput.build(city, cfg, grid=city.grid)
             for kind in args.kinds:
                 if kind == "voxel":

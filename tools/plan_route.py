@@ -169,7 +169,7 @@ def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str], stage=l
         return plan_camera_and_replay(args, city, out, written, stage)
     stage("input: grid, facade cells, view table, distances")
 
-    cfg = EnvConfig(headings=args.headings) if args.headings != 4 else EnvConfig()
+    cfg = EnvConfig(headings=args.headings)
     if args.standoff is not None:
         cfg = dataclasses.replace(cfg, inspect_distance=max(cfg.inspect_distance, standoff_voxels(args.standoff) - 0.5))
     inp = PlanInput.build(city, cfg, standoff_m=args.standoff, safety_radius_m=args.safety_radius,
@@ -178,8 +178,7 @@ def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str], stage=l
     plan = plan_route(city, args.order, seed=args.seed, time_limit_s=args.time_limit, inp=inp)
     stage("lower bound")
     bound = lower_bound(inp)
-    at_h = {"headings": args.headings} if args.headings != 4 else {}  # a routes.py of before headings takes none
-    write_route_csv(out / "route.csv", plan.poses, city=city, **at_h)
+    write_route_csv(out / "route.csv", plan.poses, city=city, headings=args.headings)
     (out / "order.json").write_text(json.dumps({"order": plan.order}))
     written += ["route.csv", "order.json"]
 

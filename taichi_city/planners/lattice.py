@@ -26,28 +26,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..city import EMPTY
+from ..config import heading_vectors
 from ..facades import DIRECTIONS, FacadeCells, exposed_faces
-
-try:
-    from ..config import heading_vectors
-except ImportError:  # until EnvConfig.headings lands in config.py: the contract's table
-    def heading_vectors(headings: int) -> np.ndarray:
-        if headings not in (4, 8):
-            raise ValueError(f"headings must be one of (4, 8), got {headings!r}")
-        if headings == 4:
-            return DIRECTIONS.copy()
-        return np.array([[1, 0], [1, 1], [0, 1], [-1, 1], [-1, 0], [-1, -1], [0, -1], [1, -1]], dtype=np.int64)
+from ..routes import path_length_m
 
 SQRT2 = float(np.sqrt(2.0))
 """Metres of one diagonal move."""
 
 MOVES_3D = np.array([[1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.int64)
 """The six lattice moves; the first four in `DIRECTIONS` order."""
-
-
-def headings_of(cfg) -> int:
-    """`EnvConfig.headings` (4 for a config without the field)."""
-    return int(getattr(cfg, "headings", 4)) if cfg is not None else 4
 
 
 def max_standoff(inspect_distance: float) -> int:
@@ -66,16 +53,9 @@ def max_diagonal_standoff(inspect_distance: float) -> int:
     return n
 
 
-def step_lengths_m(poses: np.ndarray) -> np.ndarray:
-    """Metres of each step of poses `(T, 3+)`: sqrt(2) per diagonal move, 1 per axis move, 0 otherwise."""
-    d = np.abs(np.diff(np.asarray(poses)[:, :3], axis=0))
-    diagonal = (d[:, 0] == 1) & (d[:, 1] == 1) & (d[:, 2] == 0)
-    return np.where(diagonal, SQRT2, d.sum(axis=1).astype(np.float64))
-
-
 def route_length_m(poses: np.ndarray) -> float:
-    """Metres flown along poses `(T, 3+)` (the env's path counter)."""
-    return float(step_lengths_m(poses).sum()) if len(poses) > 1 else 0.0
+    """Metres flown along poses `(T, 3+)`: `routes.path_length_m` (1 per axis move, sqrt(2) per diagonal)."""
+    return path_length_m(poses)
 
 
 def first_bad_step(free: np.ndarray, poses: np.ndarray, headings: int = 4) -> int | None:

@@ -28,7 +28,8 @@ import numpy as np
 from ..city import EMPTY, City
 from ..config import EnvConfig
 from ..facades import FacadeCells, build_facade_cells
-from .lattice import ViewTable, build_view_table, headings_of, route_length_m, simulate_inspection
+from ..routes import headings_of, turn_count
+from .lattice import ViewTable, build_view_table, route_length_m, simulate_inspection
 from .order import building_distances, path_cost, solve_order
 from .sweep import BuildingSlots, RouteBuilder, choose_entries, sweep_building
 
@@ -104,8 +105,7 @@ class RouteFigures:
     @property
     def turns(self) -> int:
         """Turns of one yaw step (90 or 45 degrees)."""
-        poses = np.asarray(self.poses)
-        return int((np.diff(poses[:, 3]) % self.headings != 0).sum()) if len(poses) > 1 else 0
+        return turn_count(self.poses, self.headings)
 
     @property
     def steps(self) -> int:
