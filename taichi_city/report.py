@@ -18,8 +18,9 @@ calls whatever the city:
 `ReportRoute.from_step_cells` for a live rollout's cell per step). `replay_route_files` replays route CSVs in
 one env (`read_route_files` checks them without Taichi first, as `tools/report.py` does).
 A route of the 8-heading world (`ReportRoute.headings`, from the replaying env's `EnvConfig`) has 45 degree
-yaws and diagonal moves of sqrt(2) m; its moves are coded with `moves_table(8)`, and the lower bound (of
-the 4-heading lattice) gives it no gap.
+yaws and diagonal moves of sqrt(2) m; its moves are coded with `moves_table(8)`. The lower bound is of the
+routes' headings: the 8-heading one where any route has 8 (it also bounds the routes of 4, which fly in that
+world too), a tighter one of 4 headings where all have 4.
 """
 
 from __future__ import annotations
@@ -261,8 +262,7 @@ def route_figures(route: ReportRoute, n_cells: int, lower_bound_m: int | None, s
     step = route.inspected_step
     inspected = int((step >= 0).sum())
     coverage = inspected / n_cells if n_cells else 0.0
-    four = route.headings == 4  # the bound is the 4-heading lattice's: no gap for a route with diagonal moves
-    gap = path / lower_bound_m - 1 if lower_bound_m and inspected == n_cells and four else None
+    gap = path / lower_bound_m - 1 if lower_bound_m and inspected == n_cells else None
     return {"name": route.name, "path_length_m": path, "steps": len(poses) - 1, "turns": turns,
             "flight_time_s": path / speed_m_s + turns * turn_s, "coverage": coverage, "inspected": inspected,
             "photos": int(len(np.unique(step[step >= 0]))), "collisions": int(route.collisions), "gap": gap}
@@ -295,8 +295,8 @@ def check_route(city: City, route: ReportRoute, n_cells: int) -> None:
 def report_data(city: City, routes: list[ReportRoute], *, grid: np.ndarray | None = None,
                 cells: FacadeCells | None = None, lower_bound: Any = None, speed_m_s: float = DEFAULT_SPEED_M_S,
                 turn_s: float = DEFAULT_TURN_S, title: str | None = None) -> tuple[dict[str, Any], list[dict]]:
-    """The page's JSON data block and the figures per route. `lower_bound`: a `planners.LowerBound`, its
-    total in metres, or None."""
+    """The page's JSON data block and the figures per route. `lower_bound`: a `planners.LowerBound` (of the
+    routes' headings: `compute_lower_bound`), its total in metres, or None."""
     grid = city.grid if grid is None else grid
     cells = city.cells if cells is None else cells
     if not routes:
@@ -388,7 +388,7 @@ def write_report(out_path: str | Path, city: City, routes: Iterable[ReportRoute]
     if isinstance(lower_bound, str):
         if lower_bound != "auto":
             raise ReportError(f"lower_bound must be 'auto', a LowerBound, metres or None, got {lower_bound!r}")
-        lower_bound = compute_lower_bound(city)
+        lower_bound = compute_lower_bound(city, max(r.headings for r in routes) if routes else 4)
     data, figures = report_data(city, routes, grid=grid, cells=cells, lower_bound=lower_bound, speed_m_s=speed_m_s,
                                 turn_s=turn_s, title=title)
     page = render_html(data).encode("utf-8")
@@ -411,11 +411,13 @@ def write_report(out_path: str | Path, city: City, routes: Iterable[ReportRoute]
     return ReportSummary(out, len(page), city.name, n_cells, data["lower_bound_m"], figures)
 
 
-def compute_lower_bound(city: City):
-    """`planners.lower_bound` of the city (the bound on any route that inspects every cell)."""
+def compute_lower_bound(city: City, headings: int = 4):
+    """`planners.lower_bound` of the city in the world of `headings` (the bound on any route of at most that
+    many headings that inspects every cell)."""
+    from .config import EnvConfig
     from .planners import PlanInput, lower_bound
 
-    return lower_bound(PlanInput.build(city, grid=city.grid))
+    return lower_bound(PlanInput.build(city, EnvConfig(headings=headings), grid=city.grid))
 
 
 def read_route_files(city: City, paths: Iterable[str | Path], headings=4) -> list[tuple[Path, np.ndarray]]:
@@ -473,13 +475,15 @@ def planned_rule(route_path: str | Path):
 
 
 def rule_name(cfg) -> str:
-    """One line naming an inspection rule (`EnvConfig`), for the page's notes and the tools' output."""
+    """One line naming an inspection rule (`EnvConfig`), for the page's notes and the tools' output (with the
+    headings where they are 8)."""
+    eight = f", {headings_of(cfg)} headings" if headings_of(cfg) != 4 else ""
     if cfg.inspection == "camera":
         c = cfg.camera
         gsd = f", GSD <= {c.required_gsd_mm:g} mm/px" if c.required_gsd_mm is not None else ""
         return (f"camera ({c.hfov_deg:g} deg, {c.width_px} x {c.height_px} px, {c.min_range_m:g}-{c.max_range_m:g} m, "
-                f"incidence <= {c.max_incidence_deg:g} deg{gsd})")
-    return f"paper (forward ray within {cfg.inspect_distance:g} m)"
+                f"incidence <= {c.max_incidence_deg:g} deg{gsd}{eight})")
+    return f"paper (forward ray within {cfg.inspect_distance:g} m{eight})"
 
 
 def replay_routes(city: City, loaded: list[tuple[Path, np.ndarray]], *, one_building: bool = False,

@@ -810,3 +810,4 @@ def test_export_cli_takes_the_headings(tmp_path):
     eight = tool("export_mission.py", *args, "--out", tmp_path / "eight.waypoints", "--headings", "8")
     assert eight.returncode == 0, eight.stderr
     assert "route safe" in eight.stdout and (tmp_path / "eight.waypoints").exists()
+    assert "by the paper (forward ray within 3 m, 8 headings) rule" in eight.stdout

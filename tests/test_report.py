@@ -338,12 +338,23 @@ def test_eight_heading_routes_decode_with_their_move_table():
         decoded.append(p)
     assert np.array_equal(np.array(decoded), poses)
     assert fig["path_length_m"] == pytest.approx(1 + 4 * np.sqrt(2) + 1) and fig["turns"] == 3
-    assert fig["gap"] is None  # the lower bound is the 4-heading lattice's
     with pytest.raises(ReportError, match=r"row 3 .* not one lattice move or one 90 degree turn"):
         encode_moves(poses, "diagonal")  # read as 4 headings: yaw index 1 -> 1 is no turn, (1, 1) no move
     four, _ = report_data(city, [ReportRoute("wall", wall_poses(), np.full(city.cells.n, -1))], lower_bound=None)
     assert four["routes"][0]["headings"] == 4 and "moves_table" not in four["routes"][0]
     assert four["moves_table"] == MOVES.tolist()
+
+
+def test_the_lower_bound_is_of_the_routes_headings(tmp_path):
+    from taichi_city.report import compute_lower_bound
+
+    city = city_from_dict(CITY)
+    four, eight = compute_lower_bound(city, 4), compute_lower_bound(city, 8)
+    assert 0 < eight.total_m <= four.total_m  # diagonal moves shorten the travel; an H = 4 route flies at 8 too
+    routes = [ReportRoute("wall", wall_poses(), np.full(city.cells.n, -1))]
+    assert write_report(tmp_path / "four.html", city, routes).lower_bound_m == int(four.total_m)
+    routes.append(ReportRoute("diagonal", diagonal_poses(), np.full(city.cells.n, -1), headings=8))
+    assert write_report(tmp_path / "both.html", city, routes).lower_bound_m == int(eight.total_m)
 
 
 @pytest.mark.browser

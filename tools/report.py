@@ -134,7 +134,8 @@ def run(args: Args) -> int:
         for route, name in zip(routes, args.name):
             route.name = name
         stage("lower bound")
-        bound = compute_lower_bound(city) if args.lower_bound and not camera_only else None
+        headings = max(headings_of(rule) for rule in rules)  # the 8-heading bound bounds routes of 4 as well
+        bound = compute_lower_bound(city, headings) if args.lower_bound and not camera_only else None
         stage("write")
         summary = write_report(out, city, routes, lower_bound=bound, speed_m_s=args.speed, turn_s=args.turn_seconds,
                                title=args.title)
