@@ -202,14 +202,7 @@ def view_table(city: City, cfg: EnvConfig | None = None):
     cfg = cfg or EnvConfig()
     if cfg.inspection == "camera":
         return CameraViews(city, cfg)
-    headings = headings_of(cfg)
-    if headings == 4:
-        return build_view_table(city.grid, city.cells, cfg.inspect_distance)
-    try:
-        return build_view_table(city.grid, city.cells, cfg.inspect_distance, headings=headings)
-    except TypeError:
-        raise MissionError("the planners' view table has no 8 headings here (planners.lattice.build_view_table "
-                           "without `headings`): use --inspection camera, or 4 headings") from None
+    return build_view_table(city.grid, city.cells, cfg.inspect_distance, headings_of(cfg))
 
 
 def cells_seen_by(table, poses: np.ndarray) -> set[int]:
