@@ -292,8 +292,12 @@ def test_plan_route_cli_at_8_headings_replays_in_the_env(tmp_path):
     path.write_text(json.dumps(city.to_json()))
     out = tmp_path / "plan"
     run = subprocess.run([sys.executable, str(ROOT / "tools" / "plan_route.py"), "--city", str(path), "--out", str(out),
-                          "--headings", "8", "--no-export"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+                          "--headings", "8", "--renderer", "none", "--report", str(out / "report.html")],
+                         capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert run.returncode == 0, run.stderr
+    assert (out / "report.html").stat().st_size > 0 and (out / "coverage.ply").exists()
+    yaws = np.loadtxt(out / "route.csv", delimiter=",", skiprows=1, usecols=4)
+    assert (yaws % 90 == 45).any()  # route.csv at 8 headings
     summary = json.loads((out / "summary.json").read_text())
     assert summary["headings"] == 8 and summary["coverage"] == 1.0
     assert summary["env_replay"]["coverage"] == 1.0 and summary["env_replay"]["collisions"] == 0

@@ -29,8 +29,9 @@ in one line. `--mission` writes the camera's photo points (a photo wherever the 
 
 Headings: `--headings 8` plans in the world of 8 yaws (45 degree turns, diagonal moves of sqrt(2) m without
 corner cutting, `EnvConfig.headings`): the sweep follows turned walls with diagonal legs, the bound is the
-8-heading one, and the env replay runs at 8 headings (route.csv yaws are multiples of 45 degrees). Not with
-`--inspection camera` or `--mission` (both plan for 4 headings).
+8-heading one, and the env replay, the coverage export, the report and `--mission` take the route at 8
+headings (route.csv yaws are multiples of 45 degrees). Not with `--inspection camera` (the camera sweep plans
+for 4 headings).
 
 Pilot options: `--standoff`, `--safety-radius` and `--min-altitude` plan a route that keeps its distance
 from the real footprints (`taichi_city.planners.plan`); `--mission FORMAT` then writes it as a mission
@@ -136,8 +137,6 @@ def check_args(args: PlanArgs) -> str | None:
     if args.inspection == "camera" and not args.env_replay and (args.export or args.report):
         return ("--no-env-replay: with --inspection camera the coverage export and the report come from the env "
                 "replay; add --no-export and leave out --report, or replay")
-    if args.mission and args.headings != 4:
-        return "--mission: mission files are written for routes of 4 headings; leave out --headings 8"
     if args.inspection == "camera" and args.headings != 4:
         return "--headings 8: the camera sweep plans with 4 headings; leave out --headings or use --inspection paper"
     if args.inspection == "camera" and args.standoff is not None:
@@ -391,7 +390,7 @@ def plan_export_report(args: PlanArgs, city, out: Path, written: list[str], stag
             export_coverage(out, city, inspected_step >= 0, plan.poses, cells=inp.cells, grid=inp.grid,
                             inspected_step=inspected_step, renderer=args.renderer,
                             extra={"planner": f"{planner_name(args)} + {args.order}", "one_building": False,
-                                   "inspection": args.inspection}, **camera)
+                                   "inspection": args.inspection}, headings=args.headings, **camera)
         except (ExportError, OSError) as e:
             print(f"plan_route: error: the export failed ({e}); wrote only {', '.join(written)} in {out}",
                   file=sys.stderr)
@@ -402,7 +401,7 @@ def plan_export_report(args: PlanArgs, city, out: Path, written: list[str], stag
 
         name = f"{planner_name(args)} + {args.order}"
         route = ReportRoute(name, plan.poses, inspected_step, summary.get("env_replay", {}).get("collisions", 0),
-                            {"planner": name})
+                            {"planner": name}, args.headings)
         try:
             write_report(args.report, city, [route], cells=inp.cells, grid=inp.grid, lower_bound=bound)
         except (ReportError, OSError) as e:
@@ -455,7 +454,8 @@ def print_and_mission(args: PlanArgs, city, out: Path, summary: dict, plan, boun
         print(f"plan_route: the route misses {missed:,} cells some reachable pose sees (coverage of the seeable "
               f"cells {summary['coverage_of_seeable']:.4f})", file=sys.stderr)
     if args.mission:
-        status = write_mission_files(args, city, plan, EnvConfig(inspect_distance=summary["inspect_distance_m"]), out)
+        cfg = EnvConfig(inspect_distance=summary["inspect_distance_m"], headings=args.headings)
+        status = write_mission_files(args, city, plan, cfg, out)
         if status:
             return status
     return 0 if missed == 0 else 1
