@@ -200,7 +200,7 @@ def remove_stale_temps(folder: str | Path) -> list[Path]:
 
 def load_checkpoint(path: str | Path, cfg: EnvConfig | None = None) -> dict:
     """Load a checkpoint with `weights_only=True` and check its structure; with `cfg`, refuse one whose
-    observation layout differs from `cfg`'s. Raises CheckpointError (one line) for any bad file."""
+    observation layout or heading count differs from `cfg`'s. Raises CheckpointError (one line) for any bad file."""
     p = Path(path)
     if p.is_dir():
         raise CheckpointError(f"checkpoint {path} is a folder, not a checkpoint file (give the .pt file in it)")
@@ -229,6 +229,10 @@ def load_checkpoint(path: str | Path, cfg: EnvConfig | None = None) -> dict:
             raise CheckpointError(f"checkpoint {path}: cannot read it ({_reason(e)})") from None
         raise CheckpointError(f"checkpoint {path} is not a PyTorch checkpoint ({size} bytes of something else)") from None
     check_structure(ckpt, path)
+    theirs = (ckpt["env_config"] or {}).get("headings", 4)  # checkpoints before headings flew 4
+    if cfg is not None and theirs != cfg.headings:
+        raise CheckpointError(f"refusing checkpoint {path}: it was trained with {theirs} headings and this run has "
+                              f"{cfg.headings} (the same observation layout means other moves); pass --headings {theirs}")
     if cfg is not None and ckpt["obs_layout"] != layout_of(cfg):
         raise CheckpointError(
             f"refusing checkpoint {path}: its observation layout {ckpt['obs_layout']} does not match this "

@@ -87,8 +87,8 @@ EVAL_RULES: tuple[Rule, ...] = (
     ("threads", lambda v: _int(v) and v >= 0, "must be 0 (torch's default) or more"),
 )
 
-EVAL_FROM_CHECKPOINT = ("obs_preset", "ray_azimuths_deg", "ray_elevations_deg")
-"""Options `--eval` takes from the checkpoint's env config (they fix the observation the policy reads)."""
+EVAL_FROM_CHECKPOINT = ("obs_preset", "ray_azimuths_deg", "ray_elevations_deg", "headings")
+"""Options `--eval` takes from the checkpoint's env config (they fix the observation the policy reads and its moves)."""
 
 
 def check_device(args: Any) -> None:
@@ -298,7 +298,8 @@ def _stages(args: Any, root: Path) -> list[Any]:
 
 def _env_config(args: Any) -> EnvConfig:
     return EnvConfig(steps_per_cell=args.steps_per_cell, ray_azimuths_deg=tuple(args.ray_azimuths_deg),
-                     ray_elevations_deg=tuple(args.ray_elevations_deg), obs_preset=args.obs_preset)
+                     ray_elevations_deg=tuple(args.ray_elevations_deg), obs_preset=args.obs_preset,
+                     headings=args.headings)
 
 
 def check_train_args(args: Any, root: str | Path = ".", world_size: int = 1) -> list[Any]:

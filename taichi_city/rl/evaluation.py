@@ -171,7 +171,7 @@ def fly(agent: Agent, env: InspectionEnv, stochastic: bool | torch.Tensor = Fals
     E, T, device = env.num_envs, env.max_steps, env.device
     n_actions = len(ACTIONS)
     poses = torch.zeros((T + 1, E, 4), dtype=torch.int32, device=device)
-    poses[0] = torch.from_numpy(env.pool.start[env.env_slots])
+    poses[0] = torch.from_numpy(env.start_poses)
     cells = torch.full((T, E), -1, dtype=torch.int32, device=device)
     final = torch.zeros((E, len(FINAL_STATS)), device=device)
     steps = torch.zeros(E, dtype=torch.long, device=device)
@@ -282,7 +282,7 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
     eps = []
     for e in range(episodes):
         route = out_dir / f"route_{e:02d}.csv"
-        write_route_csv(route, flights.route(e), city=city_obj)
+        write_route_csv(route, flights.route(e), city=city_obj, headings=cfg.headings)
         f = flights.final[e]
         eps.append({"episode": e, "success": bool(f[STAT["success"]]), "coverage": float(f[STAT["coverage"]]),
                     "path_length_m": float(f[STAT["path_length_m"]]), "steps": int(f[STAT["steps"]]),
@@ -300,13 +300,14 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
             step = flights.inspected_step(e, env.n_cells)
             folder = out_dir / f"coverage_{e:02d}"
             export_coverage(folder, city_obj, step >= 0, flights.route(e), cells=city_obj.cells, grid=city_obj.grid,
-                            inspected_step=step, renderer="auto" if export_pictures else "none", log=lambda *a: None)
+                            inspected_step=step, renderer="auto" if export_pictures else "none", log=lambda *a: None,
+                            headings=cfg.headings)
             eps[e]["export"] = folder.name
         from ..report import ReportRoute, write_report  # report.html: every flight on one page (taichi_city.report)
 
         write_report(out_dir / "report.html", city_obj, [
             ReportRoute(f"episode {e}", flights.route(e), flights.inspected_step(e, env.n_cells), eps[e]["collisions"],
-                        {"policy": policy, "success": eps[e]["success"]})
+                        {"policy": policy, "success": eps[e]["success"]}, headings=cfg.headings)
             for e in range(episodes)], title=f"PPO evaluation: {city_obj.name}")
 
     if mission:
@@ -316,7 +317,7 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
     summary = {
         "checkpoint": str(checkpoint), "city": str(city) if not isinstance(city, City) else city.name,
         "city_name": city_obj.name, "city_hash": city_obj.content_hash,
-        "policy": policy, "building_order": order, "max_steps": env.max_steps,
+        "policy": policy, "headings": cfg.headings, "building_order": order, "max_steps": env.max_steps,
         "n_cells": env.n_cells, "episodes": eps, "successes": len(ok),
         "mean_coverage": float(np.mean([ep["coverage"] for ep in eps])),
         "path_length_m": _path_summary(eps), "successful_path_length_m": _path_summary(ok),

@@ -264,7 +264,7 @@ def run_suite(checkpoint: str | Path, paths: Sequence[str | Path], out: str | Pa
             routes = out / "routes" / f"{i:02d}_{cities[i].name}"
             for n, e in enumerate(envs):
                 name = "greedy.csv" if n == 0 else "argmax.csv" if n == 1 else f"sampled_{n - 2:02d}.csv"
-                write_route_csv(routes / name, got.route(e), city=cities[i])
+                write_route_csv(routes / name, got.route(e), city=cities[i], headings=cfg.headings)
             plans = plan_city(cities[i], cfg, plan_cache)
             breaks = int(got.loop_breaks[envs[0]]) if got.loop_breaks is not None else 0
             row, detail = city_row(cities[i], files[i], got.final[envs], flights, cfg, fly_s / len(members), plans,
