@@ -38,12 +38,13 @@ from collections import deque
 
 import numpy as np
 
-from ..facades import DIRECTIONS, FacadeCells
 from ..city import EMPTY
+from ..facades import FacadeCells
 from .lattice import SQRT2, ViewTable, heading_vectors, shortest_path
 
 BFS_RADIUS = 8
-"""Lattice steps the in-plane search for the next slot explores before falling back to 3D travel."""
+"""Lattice steps (metres at 8 headings) the in-plane search for the next slot explores before falling back
+to 3D travel."""
 
 
 class RouteBuilder:
