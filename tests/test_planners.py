@@ -275,7 +275,7 @@ def tiny_city_file(tmp_path_factory):
     ("plan_route.py", ["--city", "{tmp}/missing.json"], "plan_route: error: "),
     ("evaluate.py", ["--flights", "0"], "at least 1"),
     ("evaluate.py", ["--checkpoint", "{tmp}/missing.pt"], "no such file"),
-    ("evaluate.py", ["--checkpoint", "{file}", "--flights", "1", "--time-limit", "0.1"], "PPO evaluation (rl_only)"),
+    ("evaluate.py", ["--checkpoint", "{file}", "--flights", "1", "--time-limit", "0.1"], "is not a PyTorch checkpoint"),
 ])
 def test_cli_refusals_are_one_line(tmp_path, tiny_city_file, script, args, message):
     (tmp_path / "file").write_text("not a checkpoint")

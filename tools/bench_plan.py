@@ -42,7 +42,7 @@ def bench(city, orders: tuple[str, ...], target_s: float) -> None:
         ok = "ok" if t["total_s"] < target_s else "SLOW"
         print(f"| {city.name} | {inp.cells.n_buildings:,} | {inp.cells.n:,} | {order} | {t['input_s']:.2f} | "
               f"{t['order_s']:.2f} | {t['route_s']:.2f} | {t['check_s']:.2f} | {t['total_s']:.2f} ({ok}, "
-              f"< {target_s:g} s) | {plan.path_length_m:,} | {plan.coverage:.4f} | {bound.total_m:,} "
+              f"< {target_s:g} s) | {plan.path_length_m:,.0f} | {plan.coverage:.4f} | {bound.total_m:,} "
               f"({t_bound:.2f} s) | {plan.path_length_m / bound.total_m - 1:+.1%} |", flush=True)
 
 

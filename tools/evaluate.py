@@ -34,6 +34,7 @@ import numpy as np
 import tyro
 
 from taichi_city.city import CityError, load_city
+from taichi_city.config import EnvConfig
 from taichi_city.planners import PlanInput, lower_bound, plan_route
 
 PAPER = {
@@ -119,13 +120,26 @@ def rl_report_routes(args: EvalArgs, city, label: str, flights: list[dict]) -> l
         env = InspectionEnv(city, 1, cfg, device=args.device)
         routes = []
         for f in flights:
-            poses = read_route_csv(f["route_file"], city=city)
+            poses = read_route_csv(f["route_file"], city=city, headings=cfg.headings)
             replay = replay_route(env, poses, source=str(f["route_file"]))
             routes.append(ReportRoute.from_replay(f"{label} flight {f['episode']}", poses, replay, env,
                                                   file=str(f["route_file"]), success=f["success"]))
     except (CheckpointError, EvaluationError, RouteError, ValueError) as e:
         raise EvalError(f"--report: the RL flights' routes could not be replayed: {e}") from None
     return routes
+
+
+def policy_headings(checkpoint: str | None) -> int:
+    """The checkpoint's heading count (4 without a checkpoint): the classical rows fly the same moves."""
+    if checkpoint is None:
+        return 4
+    from taichi_city.rl.checkpoint import CheckpointError
+    from taichi_city.rl.evaluation import EvaluationError, load_policy
+
+    try:
+        return load_policy(checkpoint, "cpu")[1].headings
+    except (CheckpointError, EvaluationError) as e:
+        raise EvalError(str(e)) from None
 
 
 def classical_flights(city, inp, method: str, flights: int, env, time_limit, label: str = "",
@@ -189,9 +203,10 @@ def run(args: EvalArgs) -> int:
 
         check_writable(args.report)  # before any flight: OSError with one line
     init_taichi(args.device)
-    inp = PlanInput.build(city)
+    cfg = EnvConfig(headings=policy_headings(args.checkpoint))  # the sweep in the policy's world of moves
+    inp = PlanInput.build(city, cfg)
     bound = lower_bound(inp)
-    env = InspectionEnv(city, 1, device=args.device)
+    env = InspectionEnv(city, 1, cfg, device=args.device)
     cols: dict[str, dict] = {}
     varies: dict[str, str] = {}
     sa_order = None
