@@ -11,7 +11,10 @@ From lattice poses (`routes`) to a mission:
 - Headings (`EnvConfig.headings`): with 8, yaws come in 45 degree steps and a route moves diagonally at odd
   yaws (sqrt(2) m a move); a run of one diagonal move becomes one straight leg like an axis run, turns on the
   spot are 45 degrees each, and there are no facing legs (the route's own diagonals and 45 degree yaws already
-  follow a wall turned by 45 degrees).
+  follow a wall turned by 45 degrees). A drone facing a diagonal moves only diagonally, so a route that flies
+  along an axis looking 45 degrees off it turns there and back at every step (move at the even yaw, turn to
+  the odd one, photograph, turn back): such a stretch becomes one straight leg flown facing the odd yaw, its
+  photos by distance trigger (a glance leg, paper rule only, re-expanded to the same lattice poses).
 - Photo points: every pose that sees a facade cell first (the env's rule with every cell in view
   counting: the forward ray's cell, or with `EnvConfig(inspection="camera")` every cell in the camera's
   view, replayed in the env by `CameraViews`) takes one photo facing that wall. A photo at a waypoint is IMAGE_START_CAPTURE; photos
@@ -49,7 +52,7 @@ import shapely
 from tqdm import tqdm
 
 from .city import EMPTY, City
-from .config import EnvConfig
+from .config import EnvConfig, heading_vectors
 from .geo import LocalFrame
 from .routes import headings_of, path_length_m, yaw_step_deg
 from .safety import Obstacles, SafetyLimits, SafetyReport, check_path
@@ -449,6 +452,41 @@ def _facing_legs(city: City, p: np.ndarray, table, obstacles: Obstacles, radius_
     return legs
 
 
+MIN_GLANCE_MOVES = 2
+"""A glance leg (8 headings, module docstring) replaces at least this many moves and their turns."""
+
+
+def _glance_legs(p: np.ndarray, photo: np.ndarray) -> dict[int, tuple[int, float]]:
+    """8 headings: start row -> (end row, local facing angle) of the glance legs of lattice poses `p` (no
+    repeated rows) with photo flags `photo`: from a pose at an odd yaw b, n >= `MIN_GLANCE_MOVES` times a turn
+    to the even yaw a next to b that lies along the move, one axis move at a (the same each time), a turn back
+    to b; a photo at every b row after a move and none at the a rows."""
+    vectors = heading_vectors(8)
+    legs: dict[int, tuple[int, float]] = {}
+    t, n = 0, len(p)
+    while t < n - 3:
+        b = int(p[t, 3])
+        e, a, move = t, None, None
+        while b % 2 and e + 3 < n:
+            r0, r1, r2, r3 = p[e], p[e + 1], p[e + 2], p[e + 3]
+            m = r2[:3] - r1[:3]
+            yaw_a = int(r1[3])
+            ok = (np.array_equal(r1[:3], r0[:3]) and yaw_a in ((b + 1) % 8, (b - 1) % 8) and r2[3] == yaw_a
+                  and r3[3] == b and np.array_equal(r3[:3], r2[:3]) and m[2] == 0 and np.abs(m).sum() == 1
+                  and abs(int(np.dot(m[:2], vectors[yaw_a]))) == 1 and (a is None or (yaw_a == a and
+                                                                                     np.array_equal(m, move)))
+                  and photo[e + 3] and not photo[e + 1] and not photo[e + 2])
+            if not ok:
+                break
+            a, move, e = yaw_a, m, e + 3
+        if e - t >= 3 * MIN_GLANCE_MOVES:
+            legs[t] = (e, 45.0 * b)
+            t = e
+        else:
+            t += 1
+    return legs
+
+
 @dataclass
 class _Stop:
     row: int
@@ -469,9 +507,10 @@ class _Stop:
 
 
 def _stops(poses: np.ndarray, photo: np.ndarray, facing: dict[int, tuple] | None = None,
-           headings: int = 4) -> list[_Stop]:
+           headings: int = 4, glance: set[int] = frozenset()) -> list[_Stop]:
     """The poses where the motion changes and the facing legs (see the module docstring), with photo and
-    trigger data. `facing` maps rows of the route without its repeated poses to (end row, angle); yaws are
+    trigger data. `facing` maps rows of the route without its repeated poses to (end row, angle); the rows in
+    `glance` start glance legs (8 headings: the angle is the odd yaw's, flown on the lattice's line); yaws are
     indices of `headings`."""
     step_deg = yaw_step_deg(headings)
     keep = np.r_[True, np.any(poses[1:] != poses[:-1], axis=1)]  # drop blocked moves / STAY
@@ -504,6 +543,8 @@ def _stops(poses: np.ndarray, photo: np.ndarray, facing: dict[int, tuple] | None
         if phi is None:  # a staircase at one yaw
             add(e, int(p[e, 3]), 0, False)
             diagonal.add(len(stops) - 1)
+        elif t0 in glance:  # moves along an axis facing the odd yaw beside it
+            add(e, int(p[e, 3]), 0, False, phi)
         else:
             ex = facing_leg_poses(tuple(p[t0]), (int(p[e, 0]), int(p[e, 1])), facing_pair(phi))
             add(e, int(ex[-1][3]), 0, False, phi)
@@ -603,9 +644,12 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
     obstacles = Obstacles(city)
     photo = photo_rows(city, poses, table=table)
     camera = isinstance(table, CameraViews)  # a camera leg off the lattice is not checked cell by cell: lattice legs
-    facing = _facing_legs(city, poses[np.r_[True, np.any(poses[1:] != poses[:-1], axis=1)]], table, obstacles,
+    keep = np.r_[True, np.any(poses[1:] != poses[:-1], axis=1)]
+    facing = _facing_legs(city, poses[keep], table, obstacles,
                           limits.safety_radius_m) if facing_legs and not camera and headings == 4 else {}
-    stops = _stops(poses, photo, facing, headings)
+    if facing_legs and not camera and headings == 8:
+        facing = _glance_legs(poses[keep], photo[keep])
+    stops = _stops(poses, photo, facing, headings, set(facing) if headings == 8 else set())
     groups = _groups(stops)
     home = tuple(float(c) for c in poses[0, :3] + 0.5)
     ground_z = float(poses[0, 2])  # the take-off voxel's floor: altitude 0
@@ -685,9 +729,10 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
             xyz, yaw, trig = last
             label = f"route step {g[0].row}"
             face = g[0].facing_deg
-            if face is not None:  # turn to the wall, fly along it
+            turn_to_face = abs((face - step_deg * yaw + 180.0) % 360.0 - 180.0) if face is not None else 0.0
+            if turn_to_face > 1e-9:  # turn to the wall, fly along it (a glance leg already faces its yaw)
                 items.append(Item(CONDITION_YAW, None, (compass(face), limits.yaw_rate_deg_s, 0, 0), label,
-                                  abs((face - step_deg * yaw + 180.0) % 360.0 - 180.0)))
+                                  turn_to_face))
                 settle(items)
             if trig:
                 items.append(Item(DO_SET_CAM_TRIGG_DIST, None, (trig, 0, 0, 0), label))  # param 3 = 0: no shot now
@@ -974,7 +1019,8 @@ def expand_items(items, frame: LocalFrame, start_pose: tuple[int, int, int, int]
     """Lattice poses `(T, 4)` (yaw indices of `headings`) of mission items `(command, local xyz or None,
     params 1-4)` flown from `start_pose` (the take-off), e.g. read back from any of the four files:
     - a positional item at the drone's altitude flies the straight line (`line_cells`; with 8 headings a
-      45 degree line as diagonal moves); one whose heading is off the lattice is a facing leg
+      45 degree line as diagonal moves, and a line along an axis at an odd yaw a glance leg, `_glance_poses`);
+      one whose heading is off the lattice is a facing leg
       (`facing_leg_poses`); others move one axis at a time (z, x, y when climbing; x, y, z otherwise; with
       8 headings diagonally first, and at a yaw of the other kind turned one step right and, after the
       horizontal part, back, as the env moves only along the heading's vectors);
@@ -1036,6 +1082,10 @@ def expand_items(items, frame: LocalFrame, start_pose: tuple[int, int, int, int]
                 sx, sy = (1 if target[0] > i else -1), (1 if target[1] > j else -1)  # a diagonal leg of the route
                 out += [(i + n * sx, j + n * sy, k, yaw) for n in range(1, abs(target[0] - i) + 1)]
                 i, j = target[:2]
+            elif (headings == 8 and command == NAV_WAYPOINT and target[2] == k and yaw % 2
+                  and (target[0] == i) != (target[1] == j)):  # a glance leg: along an axis facing the odd yaw
+                out += _glance_poses((i, j, k, yaw), target[:2])
+                i, j = target[:2]
             elif headings == 8:
                 go(target)
             elif command == NAV_WAYPOINT and not on_lattice(frame, params[3]) and target[2] == k:
@@ -1058,6 +1108,21 @@ def expand_items(items, frame: LocalFrame, start_pose: tuple[int, int, int, int]
             go((home[0], home[1], k))
             go(home)
     return np.array(out, dtype=np.int64)
+
+
+def _glance_poses(start: tuple[int, int, int, int], target: tuple[int, int]) -> list:
+    """8 headings: the lattice poses of a glance leg from `start` (at an odd yaw b) along an axis to `target`:
+    per move a turn to the even yaw next to b that lies along the leg, the move, a turn back to b."""
+    i, j, k, b = (int(v) for v in start)
+    m = np.sign([target[0] - i, target[1] - j]).astype(np.int64)
+    vectors = heading_vectors(8)
+    a = next(c for c in ((b + 1) % 8, (b - 1) % 8) if abs(int(np.dot(vectors[c], m))) == 1)
+    out = []
+    while (i, j) != tuple(target):
+        out.append((i, j, k, a))
+        i, j = i + int(m[0]), j + int(m[1])
+        out += [(i, j, k, a), (i, j, k, b)]
+    return out
 
 
 # ------------------------------------------------------------------------------------------ one call

@@ -811,3 +811,62 @@ def test_export_cli_takes_the_headings(tmp_path):
     assert eight.returncode == 0, eight.stderr
     assert "route safe" in eight.stdout and (tmp_path / "eight.waypoints").exists()
     assert "by the paper (forward ray within 3 m, 8 headings) rule" in eight.stdout
+
+
+class _GlanceCells:
+    """A view table in which only the poses at y = 0, z = 1 facing -45 degrees (yaw 7 of 8) see a cell each."""
+
+    def cells_seen(self, poses):
+        poses = np.asarray(poses)
+        return np.where((poses[:, 3] == 7) & (poses[:, 1] == 0) & (poses[:, 2] == 1), poses[:, 0], -1)
+
+
+def glance_poses() -> np.ndarray:
+    """8 headings: climb, then along +x looking 45 degrees right at every metre (turn to -45, photo, turn back
+    to 0, forward: a drone facing a diagonal moves only diagonally), then two plain moves."""
+    p = [(0, 0, 0, 0), (0, 0, 1, 0), (0, 0, 1, 7)]
+    for i in range(1, 6):
+        p += [(i - 1, 0, 1, 0), (i, 0, 1, 0), (i, 0, 1, 7)]
+    return np.array(p + [(5, 0, 1, 0), (6, 0, 1, 0), (7, 0, 1, 0)])
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_glance_legs_fly_along_the_axis_facing_the_diagonal(tmp_path, fmt):
+    c, poses, cfg = city_from_dict(OPEN), glance_poses(), EnvConfig(headings=8)
+    limits = SafetyLimits(min_altitude_m=0.0)
+    m = build_mission(c, poses, city_frame(c), limits, cfg, table=_GlanceCells())
+    lattice = build_mission(c, poses, city_frame(c), limits, cfg, table=_GlanceCells(), facing_legs=False)
+    items = m.files[0].items
+    legs = [it for it in items if it.command == NAV_WAYPOINT and it.label.startswith("route")]
+    assert [(it.xyz, it.params[3]) for it in legs] == [((5.5, 0.5, 1.5), 135.0), ((7.5, 0.5, 1.5), 90.0)]
+    assert [it.params[0] for it in items if it.command == DO_SET_CAM_TRIGG_DIST] == [1.0, 0.0]
+    turns = [(it.params[0], it.turn_deg) for it in items if it.command == CONDITION_YAW and it.label.startswith("r")]
+    assert turns == [(135.0, 45.0), (90.0, 45.0)]  # to the diagonal at the start, back at the end
+    assert (m.holds, m.waypoints, m.photo_points, m.images) == (2, 4, 6, 6)
+    assert (lattice.holds, lattice.waypoints, lattice.photo_points) == (6, 8, 6)  # a waypoint, turns, hold a photo
+    (path,) = write_mission(m, fmt, tmp_path / f"glance{SUFFIX[fmt]}")
+    back = read_back(fmt, [path], m.frame, m.ground_z)
+    expanded = expand_items(back, m.frame, tuple(poses[0]), headings=8)
+    assert np.array_equal(expanded[:len(poses)], poses)
+
+
+@pytest.mark.parametrize("fmt", ["plan", "litchi"])
+def test_planned_eight_heading_route_as_a_mission(tmp_path, fmt):
+    """The planners' 8-heading route of the town (a box, a tower turned 30 degrees, an L) is safe, its mission
+    as flown too, the files re-expand to the route's cells, and glance legs save holds and waypoints."""
+    from taichi_city.mission import cells_seen_by, view_table
+    from taichi_city.routes import start_pose
+
+    c, cfg = city_from_dict(TOWN), EnvConfig(headings=8)
+    poses = plan_route(c, "2opt", inp=PlanInput.build(c, cfg, safety_radius_m=1.0, min_altitude_m=1.0)).poses
+    assert (poses[:, 3] % 2).any()  # 45-degree yaws
+    done = export_route_mission(c, poses, tmp_path / f"town8{SUFFIX[fmt]}", fmt, city_frame(c), SafetyLimits(), cfg,
+                                max_waypoints=99)
+    assert done.route_report.ok and all(r.ok for r in done.file_reports)
+    table = view_table(c, cfg)
+    back = read_back(fmt, done.paths, city_frame(c), done.mission.ground_z)
+    assert cells_seen_by(table, expand_items(back, city_frame(c), start_pose(c, 8), headings=8)) == \
+        cells_seen_by(table, poses)
+    lattice = build_mission(c, poses, city_frame(c), SafetyLimits(), cfg, max_waypoints=99, facing_legs=False)
+    assert done.mission.holds < lattice.holds and done.mission.waypoints < lattice.waypoints
+    assert done.mission.photo_points == lattice.photo_points
