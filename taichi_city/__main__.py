@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from .city import City, CityError, load_city, read_json
-from .routes import RouteError, poses_to_actions, read_route
+from .routes import RouteError, path_length_m, poses_to_actions, read_route
 
 
 def describe_city(path: str) -> str:
@@ -20,22 +20,22 @@ def describe_city(path: str) -> str:
     return f"{city.name!r}, {len(city.buildings)} buildings, {city.cells.n} facade cells, field {x} x {y} x {z} m"
 
 
-def describe_route(path: str, city: City | None, force: bool) -> str:
+def describe_route(path: str, city: City | None, force: bool, headings: int = 4) -> str:
     if city is None:
         raise RouteError(f"{path}: a route is checked against a city: pass --city CITY.json")
-    route = read_route(path)
+    route = read_route(path, headings)
     note = route.check_city(city, path, force)
-    poses_to_actions(city, route.poses, source=path)
-    moves = int(abs(route.poses[1:, :3] - route.poses[:-1, :3]).sum())
-    steps = f"route of {len(route.poses) - 1} steps, {moves} m"
+    poses_to_actions(city, route.poses, source=path, headings=headings)
+    metres = path_length_m(route.poses)
+    steps = f"route of {len(route.poses) - 1} steps, {metres:,.{0 if metres.is_integer() else 1}f} m"
     if note:
         return f"{steps}, checked against {city.name!r}; warning: {note}"
     return f"{steps}, for {city.name!r}" + ("" if route.city_hash else " (checked: the file names no city)")
 
 
-def check(path: str, root: Path, city: City | None = None, force: bool = False) -> str:
+def check(path: str, root: Path, city: City | None = None, force: bool = False, headings: int = 4) -> str:
     if path.lower().endswith(".csv"):
-        return describe_route(path, city, force)
+        return describe_route(path, city, force, headings)
     data = read_json(path, "city or manifest")
     if isinstance(data, dict) and "stages" in data:
         from .rl.curriculum import describe_manifest, load_manifest  # the trainer's validator (imports torch)
@@ -53,6 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--root", default=".", help="folder that manifest city paths are relative to")
     p.add_argument("--city", help="the city JSON that route files are checked against")
     p.add_argument("--force", action="store_true", help="accept a route of another city with a warning")
+    p.add_argument("--headings", type=int, choices=(4, 8), default=4,
+                   help="headings of the routes' world (8: 45 degree yaws and diagonal moves)")
     args = parser.parse_args(argv)
     city = None
     if args.city:
@@ -64,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     bad = 0
     for path in args.files:
         try:
-            print(f"{path}: {check(path, Path(args.root), city, args.force)}")
+            print(f"{path}: {check(path, Path(args.root), city, args.force, args.headings)}")
             continue
         except (CityError, RouteError) as e:
             message = str(e)

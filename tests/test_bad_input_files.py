@@ -379,3 +379,22 @@ def test_generator_refuses_bad_parameters_before_any_work(tmp_path, args, messag
 if __name__ == "__main__":
     for p in write_cases(Path(sys.argv[1]), scale_cases()).values():
         print(p)
+
+
+def test_eight_heading_routes_are_checked_with_headings(tmp_path):
+    """A route with a 45-degree turn and a diagonal move: `check --headings 8` and `check_route.py --headings 8`
+    accept it (its length counts sqrt(2)); at the default 4 headings both refuse it in one line naming the row."""
+    route = tmp_path / "diagonal.csv"
+    route.write_text(route_text(["0,0.5,0.5,0.5,0", "1,0.5,0.5,0.5,45", "2,1.5,1.5,0.5,45", "3,1.5,1.5,0.5,0",
+                                 "4,2.5,1.5,0.5,0"]))
+    ok = run_cli("check", "--city", str(ONE), "--headings", "8", str(route))
+    assert ok.returncode == 0, ok.stderr
+    assert f"{route}: route of 4 steps, 2.4 m, for 'paper60_1_building'" in ok.stdout
+    four = run_cli("check", "--city", str(ONE), str(route))
+    assert four.returncode == 1 and "line 3" in error_lines(four)["diagonal"] and "--headings 8" in four.stderr
+    tool = [sys.executable, str(ROOT / "tools" / "check_route.py"), "--city", str(ONE), "--route", str(route)]
+    flown = subprocess.run(tool + ["--headings", "8"], capture_output=True, text=True, cwd=ROOT, timeout=TIME_LIMIT_S)
+    assert flown.returncode in (0, 1) and "Traceback" not in flown.stderr, flown.stderr
+    assert "paper60_1_building" in flown.stdout
+    refused = subprocess.run(tool, capture_output=True, text=True, cwd=ROOT, timeout=TIME_LIMIT_S)
+    assert refused.returncode == 2 and "check_route: error:" in refused.stderr and "--headings 8" in refused.stderr

@@ -5,7 +5,8 @@
 Measures every straight run of the route against the buildings' polygons (not the voxels) with the
 safety radius (drone radius + position error), checks that it stays in the field and between the
 minimum and maximum altitude above take-off, and prints the flight time at the cruise speed with a stop
-per photo point. Exit status 0 when safe, 1 when unsafe (each problem on one line, the step named, first
+per photo point (photo points under the rule and headings plan_route recorded beside the route, or as
+given). Exit status 0 when safe, 1 when unsafe (each problem on one line, the step named, first
 first), 2 on bad input (one line).
 """
 
@@ -14,13 +15,15 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import tyro
 
 from taichi_city.city import CityError, load_city
 from taichi_city.config import EnvConfig
 from taichi_city.mission import photo_rows, view_table
-from taichi_city.routes import RouteError, poses_to_actions, read_route_csv
+from taichi_city.report import planned_rule
+from taichi_city.routes import RouteError, headings_of, poses_to_actions, read_route_csv, with_headings
 from taichi_city.safety import LimitError, SafetyLimits, check_route
 
 
@@ -44,8 +47,12 @@ class Args:
     """Top speed of the aircraft, m/s."""
     photo_stop: float = SafetyLimits.photo_stop_s
     """Hover per photo point, s."""
-    inspect_distance: float = EnvConfig.inspect_distance
-    """Inspect distance the route was planned with, m (which poses are photo points)."""
+    inspect_distance: float | None = None
+    """Paper rule: inspect distance the route was planned with, m (which poses are photo points); default: the
+    rule plan_route recorded in the summary.json beside the route (its camera too), else the paper's 3 m."""
+    headings: Literal[4, 8] | None = None
+    """Headings of the route's world (8: 45 degree yaws and diagonal moves); default: the one recorded beside
+    the route, else 4."""
     max_problems: int = 20
     """Problems printed at most (all are counted)."""
     force: bool = False
@@ -56,11 +63,18 @@ def run(args: Args) -> int:
     city = load_city(args.city)
     limits = SafetyLimits(args.drone_radius, args.position_error, args.min_altitude, args.max_altitude,
                           args.speed, args.max_speed, args.photo_stop)
-    poses = read_route_csv(args.route, city, force=args.force)
-    poses_to_actions(city, poses, source=str(args.route))
-    table = view_table(city, EnvConfig(inspect_distance=args.inspect_distance))
-    photos = int(photo_rows(city, poses, table=table).sum())
-    report = check_route(city, poses, limits, photos)
+    recorded = planned_rule(args.route)
+    if args.inspect_distance is not None:
+        if not args.inspect_distance > 0:
+            raise ValueError(f"--inspect-distance {args.inspect_distance}: must be > 0")
+        rule = EnvConfig(inspect_distance=args.inspect_distance)
+    else:
+        rule = recorded or EnvConfig()
+    cfg = with_headings(rule, args.headings or headings_of(recorded))
+    poses = read_route_csv(args.route, city, force=args.force, headings=cfg.headings)
+    poses_to_actions(city, poses, source=str(args.route), headings=cfg.headings)
+    photos = int(photo_rows(city, poses, table=view_table(city, cfg)).sum())
+    report = check_route(city, poses, limits, photos, headings=cfg.headings)
     for problem in report.problems[:args.max_problems]:
         print(f"{args.route}: {problem}")
     if len(report.problems) > args.max_problems:
