@@ -10,7 +10,9 @@ reaches); `safety_radius_m` keeps every planned move that far from the city's re
 voxels whose centre is `sqrt(r^2 + 0.25)` from them may be flown (`safety.Obstacles.free_voxels`, the
 footprints inflated), which keeps every 1 m move between two such centres at least `r` from any wall,
 edge or corner (the nearest point of an edge or corner to a move is within 0.5 m, along the move, of
-one of its ends); `min_altitude_m` keeps the flight that high above the take-off point outside the
+one of its ends; a diagonal move of 8 headings is flown only when its two side voxels are allowed too, and a
+point outside the four discs of radius `sqrt(r^2 + 0.25)` around a unit square's corners is at least that far
+from its diagonal); `min_altitude_m` keeps the flight that high above the take-off point outside the
 take-off column. Defaults are the paper's.
 
 `EnvConfig.headings` 8 plans in the world of 8 yaws: view table, sweep, travel and bound at 8 headings
