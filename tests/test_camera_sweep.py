@@ -108,7 +108,7 @@ def test_bench_env_prints_the_camera_rows():
 
     r = subprocess.run([sys.executable, "tools/bench_env.py", "--city", "cities/curriculum/01_1_building.json",
                         "--envs", "4", "--seconds", "0.05", "--repeats", "1", "--profile-envs", "0", "--pool", "0",
-                        "--warmup-steps", "5", "--reference-envs", "2"], capture_output=True, text=True, cwd=ROOT,
+                        "--warmup-steps", "5", "--reference-envs", "2", "--no-headings"], capture_output=True, text=True, cwd=ROOT,
                        timeout=600)
     assert r.returncode == 0, r.stderr
     for kind in ("random", "route"):

@@ -17,8 +17,12 @@ def bench(*args: str) -> subprocess.CompletedProcess:
 
 def test_bench_env_prints_both_steps_and_the_profile():
     r = bench("--envs", "4", "--seconds", "0.05", "--repeats", "1", "--profile-envs", "4", "--warmup-steps", "5",
-              "--reference-envs", "2", "--workloads", "route", "--pool", "2", "--pool-envs", "4")
+              "--reference-envs", "2", "--workloads", "route", "--pool", "2", "--pool-envs", "4", "--no-camera",
+              "--headings-envs", "4")
     assert r.returncode == 0, r.stdout + r.stderr
+    eight = re.search(r"route \|\s+4 \|\s+([\d,]+) \|\s+([\d,]+) \|\s+([\d.]+)x\s*$", r.stdout.split("8 headings beside 4")[1], re.M)
+    assert "8-heading route: the 8-heading sweep's" in r.stdout
+    assert eight and all(float(g.replace(",", "")) > 0 for g in eight.groups()), r.stdout
     pooled = re.search(r"single city \|\s+([\d,]+) \|.*\n\s+pool of 2 \|\s+([\d,]+) \|", r.stdout)
     assert pooled and all(int(g.replace(",", "")) > 0 for g in pooled.groups()), r.stdout
     assert re.search(r"a city swap .*: [\d.]+ ms, no compilation", r.stdout), r.stdout

@@ -17,6 +17,8 @@ anywhere free in the field), interleaved with the single city at the same env co
 The camera rows (`--no-camera` skips them) time the camera model of inspection (`EnvConfig(inspection="camera")`, the
 default camera) beside the paper's rule, both the current step, interleaved window by window: `random` as
 above, `route` flying each rule's own classical route (the paper sweep, the camera sweep) with its order.
+The heading rows (`--no-headings` skips them) time `EnvConfig(headings=8)` beside 4 in the same way, each
+world flying its own sweep on `route`.
 """
 
 from __future__ import annotations
@@ -66,6 +68,10 @@ class Args:
     """time the camera model beside the paper rule (--no-camera: no camera rows)"""
     camera_envs: tuple[int, ...] | None = None
     """env counts of the camera rows (default: --envs)"""
+    headings: bool = True
+    """time 8 headings (`EnvConfig(headings=8)`) beside 4 (--no-headings: no such rows)"""
+    headings_envs: tuple[int, ...] = (256, 4096)
+    """env counts of the heading rows"""
 
 
 def memory_per_env_bytes(env) -> int:
@@ -223,6 +229,9 @@ def main(args: Args) -> int:
     if args.camera:
         camera_rows(args, city, cfg, route, order, sync, sps, window)
 
+    if args.headings:
+        heading_rows(args, city, cfg, route, order, sps, window)
+
     if args.profile_envs:
         n = args.profile_envs
         print(f"\nprofile at {n} envs (ms per step; a part's cost = the step's time minus the time with that "
@@ -278,6 +287,35 @@ def camera_rows(args: Args, city: City, cfg: EnvConfig, route, order, sync, sps,
                 best_cam = max(best_cam, sps(cam, w_cam, n_steps))
             print(f"{kind:>8} | {n:>6} | {best_paper:>13,.0f} | {best_cam:>14,.0f} | {best_cam / best_paper:>4.2f}x | "
                   f"{memory_per_env_bytes(cam) / 1024:>14.1f} KB")
+
+
+def heading_rows(args: Args, city: City, cfg: EnvConfig, route, order, sps, window) -> None:
+    """8 headings beside 4 (the paper rule) at each of `args.headings_envs`, interleaved in the same windows;
+    the `route` workload flies each world's own classical sweep."""
+    from dataclasses import replace
+
+    from taichi_city.planners import PlanInput, plan_route
+    from taichi_city.routes import poses_to_actions
+
+    h8 = replace(cfg, headings=8)
+    route8 = order8 = None
+    if "route" in args.workloads:
+        plan = plan_route(city, "2opt", inp=PlanInput.build(city, h8))
+        route8, order8 = poses_to_actions(city, plan.poses, headings=8), plan.order
+        print(f"\n8-heading route: the 8-heading sweep's {plan.steps:,} steps ({plan.path_length_m:,.0f} m)")
+    print(f"\n8 headings beside 4, interleaved, best of {args.repeats}:")
+    print(f"{'workload':>8} | {'envs':>6} | {'4 headings steps/s':>18} | {'8 headings steps/s':>18} | {'ratio':>5}")
+    for kind in args.workloads:
+        for n in args.headings_envs:
+            four = make_env(city, n, cfg, args.device, order if kind == "route" else None)
+            eight = make_env(city, n, h8, args.device, order8 if kind == "route" else None)
+            w4, w8 = Workload(kind, four, route, args.warmup_steps), Workload(kind, eight, route8, args.warmup_steps)
+            n_steps = window(four, w4, [(eight, w8)])
+            best4 = best8 = 0.0
+            for _ in range(args.repeats):
+                best4 = max(best4, sps(four, w4, n_steps))
+                best8 = max(best8, sps(eight, w8, n_steps))
+            print(f"{kind:>8} | {n:>6} | {best4:>18,.0f} | {best8:>18,.0f} | {best8 / best4:>4.2f}x")
 
 
 def pooled_rows(args: Args, city: City, cfg: EnvConfig, sync, sps, window) -> None:
