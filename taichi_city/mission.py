@@ -1206,9 +1206,13 @@ def export_route_mission(city: City, poses: np.ndarray, out: str | Path, fmt: st
     expanded = expand_items([(it.command, it.xyz, it.params) for f in mission.files for it in f.items], frame,
                             tuple(int(v) for v in poses[0]), headings)
     seen_route, seen_mission = cells_seen_by(table, poses), cells_seen_by(table, expanded)
-    if seen_route != seen_mission:
-        raise MissionError(f"the mission re-expanded on the lattice sees {len(seen_mission):,} cells, the route "
-                           f"{len(seen_route):,}: a bug, please report it with the route")
+    if seen_route - seen_mission:
+        raise MissionError(f"the mission re-expanded on the lattice misses {len(seen_route - seen_mission):,} of the "
+                           f"{len(seen_route):,} cells the route sees: a bug, please report it with the route")
+    if seen_mission - seen_route:  # an incomplete route: the climbs and transits the files add pass unseen walls
+        notes.append(f"the legs the mission adds (climbs, transits) pass {len(seen_mission - seen_route):,} cells the "
+                     "route did not inspect; they are not photographed (the route covers "
+                     f"{len(seen_route):,} of {city.cells.n:,} cells)")
     paths = write_mission(mission, fmt, out, firmware, gimbal_pitch_deg)
     return MissionExport(mission, paths, route_report, reports, notes, fmt)
 

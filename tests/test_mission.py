@@ -870,3 +870,18 @@ def test_planned_eight_heading_route_as_a_mission(tmp_path, fmt):
     lattice = build_mission(c, poses, city_frame(c), SafetyLimits(), cfg, max_waypoints=99, facing_legs=False)
     assert done.mission.holds < lattice.holds and done.mission.waypoints < lattice.waypoints
     assert done.mission.photo_points == lattice.photo_points
+
+
+def test_an_incomplete_route_exports_with_a_note_on_the_cells_its_added_legs_pass(tmp_path):
+    """A route cut off low, facing a wall (an incomplete flight): the climb the file adds at its end passes cells
+    the route never saw; the mission is written with a note (it was refused as a bug before)."""
+    from taichi_city.mission import cells_seen_by, view_table
+
+    c = load_city(ROOT / "cities" / "curriculum" / "01_1_building.json")  # one box, x 26-36, y 17-27, 8 m
+    poses = [(0, 0, 0, 0), (0, 0, 1, 0)] + [(0, j, 1, 0) for j in range(1, 28)] + [(i, 27, 1, 0) for i in range(1, 31)]
+    poses = np.array(poses + [(30, 27, 1, 3)])  # the last: turned to face the box's +y wall, 0.5 m from it
+    table = view_table(c, EnvConfig())
+    assert 0 < len(cells_seen_by(table, poses)) < c.cells.n
+    done = export_route_mission(c, poses, tmp_path / "cut.plan", "plan", city_frame(c, (139.7, 35.68)), SafetyLimits(),
+                                EnvConfig(), max_waypoints=99, force=True)  # 0.5 m from the wall: unsafe, written
+    assert any("the legs the mission adds (climbs, transits) pass" in n for n in done.notes), done.notes
