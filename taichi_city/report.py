@@ -18,8 +18,9 @@ calls whatever the city:
 `ReportRoute.from_step_cells` for a live rollout's cell per step). `replay_route_files` replays route CSVs in
 one env (`read_route_files` checks them without Taichi first, as `tools/report.py` does).
 A route of the 8-heading world (`ReportRoute.headings`, from the replaying env's `EnvConfig`) has 45 degree
-yaws and diagonal moves of sqrt(2) m; its moves are coded with `moves_table(8)`. The lower bound is of the
-routes' headings: the 8-heading one where any route has 8 (it also bounds the routes of 4, which fly in that
+yaws and diagonal moves of sqrt(2) m; its moves are coded with `moves_table(8)`. Each route's gap is to the
+lower bound of its own rule (headings, inspect distance); the page shows the smallest of them, which bounds
+every route on it (the 8-heading one where any route has 8: it also bounds the routes of 4, which fly in that
 world too), a tighter one of 4 headings where all have 4.
 """
 
@@ -94,6 +95,8 @@ class ReportRoute:
     """Shown under the route's name: e.g. source file, planner, seed, episode, success."""
     headings: int = 4
     """H of the route's world (`EnvConfig.headings`): its yaw indices are of 360 / H degrees."""
+    lower_bound_m: float | None = None
+    """The lower bound of this route's own rule (headings, inspect distance) for its gap; None: the page's."""
 
     @classmethod
     def from_replay(cls, name: str, poses: np.ndarray, replay, env=None, headings: int | None = None,
@@ -262,7 +265,8 @@ def route_figures(route: ReportRoute, n_cells: int, lower_bound_m: int | None, s
     step = route.inspected_step
     inspected = int((step >= 0).sum())
     coverage = inspected / n_cells if n_cells else 0.0
-    gap = path / lower_bound_m - 1 if lower_bound_m and inspected == n_cells else None
+    bound = route.lower_bound_m if route.lower_bound_m is not None else lower_bound_m
+    gap = path / bound - 1 if bound and inspected == n_cells else None
     return {"name": route.name, "path_length_m": path, "steps": len(poses) - 1, "turns": turns,
             "flight_time_s": path / speed_m_s + turns * turn_s, "coverage": coverage, "inspected": inspected,
             "photos": int(len(np.unique(step[step >= 0]))), "collisions": int(route.collisions), "gap": gap}
@@ -388,7 +392,7 @@ def write_report(out_path: str | Path, city: City, routes: Iterable[ReportRoute]
     if isinstance(lower_bound, str):
         if lower_bound != "auto":
             raise ReportError(f"lower_bound must be 'auto', a LowerBound, metres or None, got {lower_bound!r}")
-        lower_bound = compute_lower_bound(city, max(r.headings for r in routes) if routes else 4)
+        lower_bound = bound_routes(city, routes)
     data, figures = report_data(city, routes, grid=grid, cells=cells, lower_bound=lower_bound, speed_m_s=speed_m_s,
                                 turn_s=turn_s, title=title)
     page = render_html(data).encode("utf-8")
@@ -411,13 +415,31 @@ def write_report(out_path: str | Path, city: City, routes: Iterable[ReportRoute]
     return ReportSummary(out, len(page), city.name, n_cells, data["lower_bound_m"], figures)
 
 
-def compute_lower_bound(city: City, headings: int = 4):
-    """`planners.lower_bound` of the city in the world of `headings` (the bound on any route of at most that
-    many headings that inspects every cell)."""
+def compute_lower_bound(city: City, headings: int = 4, inspect_distance: float | None = None):
+    """`planners.lower_bound` of the city in the world of `headings` under the paper rule with
+    `inspect_distance` (default 3 m): the bound on any route of at most that many headings that inspects every
+    cell under that rule."""
     from .config import EnvConfig
     from .planners import PlanInput, lower_bound
 
-    return lower_bound(PlanInput.build(city, EnvConfig(headings=headings), grid=city.grid))
+    cfg = EnvConfig(headings=headings, inspect_distance=inspect_distance or EnvConfig.inspect_distance)
+    return lower_bound(PlanInput.build(city, cfg, grid=city.grid))
+
+
+def bound_routes(city: City, routes: list[ReportRoute], rules: list[Any] | None = None):
+    """Set each route's own `lower_bound_m` (one bound per distinct rule: headings and, per `rules`, the paper
+    rule's inspect distance; camera routes get none) and return the page's: the smallest, which bounds every
+    route on the page (a route of 4 headings is one of 8 too). None when no route has a paper-rule bound."""
+    rules = rules or [None] * len(routes)
+    bounds: dict[tuple[int, float], Any] = {}
+    for route, rule in zip(routes, rules):
+        if rule is not None and rule.inspection == "camera":
+            continue
+        key = (route.headings, rule.inspect_distance if rule is not None else 3.0)
+        if key not in bounds:
+            bounds[key] = compute_lower_bound(city, *key)
+        route.lower_bound_m = float(bounds[key].total_m)
+    return min(bounds.values(), key=lambda b: b.total_m) if bounds else None
 
 
 def read_route_files(city: City, paths: Iterable[str | Path], headings=4) -> list[tuple[Path, np.ndarray]]:

@@ -355,6 +355,14 @@ def test_the_lower_bound_is_of_the_routes_headings(tmp_path):
     assert write_report(tmp_path / "four.html", city, routes).lower_bound_m == int(four.total_m)
     routes.append(ReportRoute("diagonal", diagonal_poses(), np.full(city.cells.n, -1), headings=8))
     assert write_report(tmp_path / "both.html", city, routes).lower_bound_m == int(eight.total_m)
+    # each route's gap is to its own world's bound, whichever routes share the page
+    assert routes[0].lower_bound_m == four.total_m and routes[1].lower_bound_m == eight.total_m
+    from taichi_city.report import route_figures
+    from taichi_city.routes import path_length_m
+
+    done = ReportRoute("wall", wall_poses(), np.ones(city.cells.n, dtype=np.int64), lower_bound_m=four.total_m)
+    fig = route_figures(done, city.cells.n, int(eight.total_m), 5.0, 0.0)
+    assert fig["gap"] == pytest.approx(path_length_m(done.poses) / four.total_m - 1)
 
 
 @pytest.mark.browser

@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from taichi_city.city import CityError, load_city
 from taichi_city.config import INSPECTIONS, CameraConfig, EnvConfig
-from taichi_city.report import (DEFAULT_SPEED_M_S, DEFAULT_TURN_S, ReportError, check_writable, compute_lower_bound,
+from taichi_city.report import (DEFAULT_SPEED_M_S, DEFAULT_TURN_S, ReportError, bound_routes, check_writable,
                                 missing_browser, planned_rule, read_route_files, replay_routes, rule_name, screenshot,
                                 write_report)
 from taichi_city.routes import RouteError, headings_of, with_headings
@@ -134,8 +134,8 @@ def run(args: Args) -> int:
         for route, name in zip(routes, args.name):
             route.name = name
         stage("lower bound")
-        headings = max(headings_of(rule) for rule in rules)  # the 8-heading bound bounds routes of 4 as well
-        bound = compute_lower_bound(city, headings) if args.lower_bound and not camera_only else None
+        # each route's gap to its own rule's bound; the page's bound is the smallest (it bounds them all)
+        bound = bound_routes(city, routes, rules) if args.lower_bound and not camera_only else None
         stage("write")
         summary = write_report(out, city, routes, lower_bound=bound, speed_m_s=args.speed, turn_s=args.turn_seconds,
                                title=args.title)
