@@ -20,9 +20,14 @@ def describe_city(path: str) -> str:
     return f"{city.name!r}, {len(city.buildings)} buildings, {city.cells.n} facade cells, field {x} x {y} x {z} m"
 
 
-def describe_route(path: str, city: City | None, force: bool, headings: int = 4) -> str:
+def describe_route(path: str, city: City | None, force: bool, headings: int | None = None) -> str:
     if city is None:
         raise RouteError(f"{path}: a route is checked against a city: pass --city CITY.json")
+    if headings is None:  # the headings plan_route recorded beside the route, else 4
+        from .report import planned_rule
+        from .routes import headings_of
+
+        headings = headings_of(planned_rule(path))
     route = read_route(path, headings)
     note = route.check_city(city, path, force)
     poses_to_actions(city, route.poses, source=path, headings=headings)
@@ -33,7 +38,7 @@ def describe_route(path: str, city: City | None, force: bool, headings: int = 4)
     return f"{steps}, for {city.name!r}" + ("" if route.city_hash else " (checked: the file names no city)")
 
 
-def check(path: str, root: Path, city: City | None = None, force: bool = False, headings: int = 4) -> str:
+def check(path: str, root: Path, city: City | None = None, force: bool = False, headings: int | None = None) -> str:
     if path.lower().endswith(".csv"):
         return describe_route(path, city, force, headings)
     data = read_json(path, "city or manifest")
@@ -53,8 +58,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--root", default=".", help="folder that manifest city paths are relative to")
     p.add_argument("--city", help="the city JSON that route files are checked against")
     p.add_argument("--force", action="store_true", help="accept a route of another city with a warning")
-    p.add_argument("--headings", type=int, choices=(4, 8), default=4,
-                   help="headings of the routes' world (8: 45 degree yaws and diagonal moves)")
+    p.add_argument("--headings", type=int, choices=(4, 8), default=None,
+                   help="headings of the routes' world (8: 45 degree yaws and diagonal moves); default: the one "
+                   "plan_route recorded in the summary.json beside each route, else 4")
     args = parser.parse_args(argv)
     city = None
     if args.city:

@@ -315,8 +315,10 @@ def poses_to_actions(city: City, poses: np.ndarray, grid: np.ndarray | None = No
                 continue
             raise RouteError(f"{source}: line {line}: from {fmt(prev)} to {fmt(poses[t])} is not a move along the "
                              f"heading's forward or left vector (yaw {int(prev[3]) * yaw_step_deg(headings):g} deg)")
+        four = (headings == 8 and (prev[:3] == poses[t][:3]).all() and (int(poses[t][3]) - int(prev[3])) % 8 in (2, 6))
+        hint = "; a 90 degree turn in one row is a route of 4 headings: read it with headings=4 (--headings 4)" if four else ""
         raise RouteError(f"{source}: line {line}: from {fmt(prev)} to {fmt(poses[t])} is not one lattice move or "
-                         f"one {yaw_step_deg(headings):g} degree turn")
+                         f"one {yaw_step_deg(headings):g} degree turn{hint}")
     return actions
 
 

@@ -4,9 +4,10 @@
 
 Measures every straight run of the route against the buildings' polygons (not the voxels) with the
 safety radius (drone radius + position error), checks that it stays in the field and between the
-minimum and maximum altitude above take-off, and prints the flight time at the cruise speed with a stop
-per photo point (photo points under the rule and headings plan_route recorded beside the route, or as
-given). Exit status 0 when safe, 1 when unsafe (each problem on one line, the step named, first
+minimum and maximum altitude above take-off, and prints the flight time of the route flown pose by pose:
+path at the cruise speed, a stop per photo point (under the rule and headings plan_route recorded beside the
+route, or as given) and every turn at `--yaw-rate` (a mission file merges legs and distance-triggered photos, so
+`export_mission.py` prints a shorter time for the same route). Exit status 0 when safe, 1 when unsafe (each problem on one line, the step named, first
 first), 2 on bad input (one line).
 """
 
@@ -47,6 +48,8 @@ class Args:
     """Top speed of the aircraft, m/s."""
     photo_stop: float = SafetyLimits.photo_stop_s
     """Hover per photo point, s."""
+    yaw_rate: float = SafetyLimits.yaw_rate_deg_s
+    """Turn rate on the spot, degrees per second (each turn is 360 / headings degrees)."""
     inspect_distance: float | None = None
     """Paper rule: inspect distance the route was planned with, m (which poses are photo points); default: the
     rule plan_route recorded in the summary.json beside the route (its camera too), else the paper's 3 m."""
@@ -62,7 +65,7 @@ class Args:
 def run(args: Args) -> int:
     city = load_city(args.city)
     limits = SafetyLimits(args.drone_radius, args.position_error, args.min_altitude, args.max_altitude,
-                          args.speed, args.max_speed, args.photo_stop)
+                          args.speed, args.max_speed, args.photo_stop, args.yaw_rate)
     recorded = planned_rule(args.route)
     if args.inspect_distance is not None:
         if not args.inspect_distance > 0:

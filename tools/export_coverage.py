@@ -69,8 +69,9 @@ class Args:
     """Inspection rule of the replay: the paper's forward ray, or the camera of --camera.*."""
     camera: CameraArgs = CameraArgs()
     """The camera of --inspection camera."""
-    headings: Literal[4, 8] = 4
-    """Headings of the route's world: 4, or 8 (45 degree yaws and diagonal moves)."""
+    headings: Literal[4, 8] | None = None
+    """Headings of the route's world: 4, or 8 (45 degree yaws and diagonal moves); default: the one plan_route
+    recorded in the summary.json beside --route, else 4."""
 
 
 def demo_route(city: City, grid: np.ndarray, n_buildings: int, headings: int = 4) -> np.ndarray:
@@ -138,6 +139,11 @@ def run(args: Args) -> int:
 
     init_taichi(args.device)
     route = args.route
+    if args.headings is None:
+        from taichi_city.report import planned_rule
+        from taichi_city.routes import headings_of
+
+        args.headings = headings_of(planned_rule(route)) if route is not None else 4
     if route is None:
         route = args.out / "route.csv"
         demo = demo_route(city, city.voxelize(), args.demo_route, args.headings)
@@ -148,7 +154,8 @@ def run(args: Args) -> int:
     summary = export_coverage(
         args.out, city, replay.inspected, poses, cells=env.cells, inspected_step=replay.inspected_step,
         image_size=args.size, points_per_m=args.points_per_m, renderer=args.renderer, headings=args.headings,
-        extra={"route": str(route), "one_building": args.one_building, "inspection": args.inspection}, **quality,
+        extra={"route": str(route), "one_building": args.one_building, "inspection": args.inspection,
+               "headings": args.headings}, **quality,
     )
     print(summary.text())
     return 0
