@@ -228,7 +228,7 @@ def run(args: EvalArgs) -> int:
         if args.report:
             report_routes = [r for label, flights in rl.items() for r in rl_report_routes(args, city, label, flights)
                              ] + report_routes
-    write_table(out, city.name, cols, varies, bound.total_m, args.flights)
+    write_table(out, city.name, cols, varies, bound.total_m, args.flights, cfg.headings)
     if args.report:
         from taichi_city.report import ReportError, write_report
 
@@ -246,7 +246,8 @@ def ratio(a: float, b: float) -> float | None:
     return a / b if b else None
 
 
-def write_table(out: Path, city_name: str, cols: dict[str, dict], varies: dict[str, str], bound: int, flights: int):
+def write_table(out: Path, city_name: str, cols: dict[str, dict], varies: dict[str, str], bound: int, flights: int,
+                headings: int = 4):
     ref_name = "RL only (A)" if "RL only (A)" in cols else "Sweep + NN"
     ref = cols[ref_name]
     names = list(cols)
@@ -266,7 +267,8 @@ def write_table(out: Path, city_name: str, cols: dict[str, dict], varies: dict[s
         ("Success", [c["success"] for c in cols.values()], [None] * len(PAPER)),
         ("Flights (n)", [c["n"] for c in cols.values()], [PAPER_FLIGHTS] * len(PAPER)),
         ("Lower bound (m)", [bound] * len(cols), [None] * len(PAPER)),
-        ("Average / lower bound - 1", [c["average"] / bound - 1 for c in cols.values()], [None] * len(PAPER)),
+        ("Average / lower bound - 1", [c["average"] / bound - 1 if c["coverage"] == 1.0 else None  # complete only
+                                       for c in cols.values()], [None] * len(PAPER)),
     ]
 
     def fmt(v, row):
@@ -287,7 +289,10 @@ def write_table(out: Path, city_name: str, cols: dict[str, dict], varies: dict[s
           f"{flights} flights requested per column; what varies between flights: " +
           "; ".join(f"{k}: {v}" for k, v in varies.items()) + ". Paper columns: Shibata & Yamada, Figure 12, "
           f"their own 60-building city (for reference, not the same city unless this is paper60); their ratios "
-          f"divide by their {PAPER_REF} column; '-': not measured or not stated.", "",
+          f"divide by their {PAPER_REF} column; '-': not measured or not stated (the gap to the lower bound: only "
+          f"for columns whose flights all inspect every cell). Our columns fly the world of {headings} headings"
+          + (" (45 degree turns, diagonal moves of sqrt(2) m; the paper's has 4)." if headings == 8 else
+             " (the paper's)."), "",
           "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     with (out / "figure12.csv").open("w", newline="") as f:
         w = csv.writer(f)
