@@ -627,6 +627,16 @@ def test_ppo_evaluation_writes_missions_or_says_why(tmp_path):
     assert "<LineString>" in path.read_text() or "LineString" in path.read_text()
 
 
+def test_ppo_evaluation_refuses_a_city_without_origin_before_flying(tmp_path, monkeypatch):
+    from taichi_city.rl import evaluation
+
+    root = Path(__file__).resolve().parents[1]
+    monkeypatch.setattr(evaluation, "fly", lambda *a, **k: pytest.fail("flew before checking the origin"))
+    with pytest.raises(evaluation.EvaluationError, match="has no origin_lonlat"):
+        evaluation.evaluate(root / "checkpoints/ppo_body_one_building.pt", root / "cities/curriculum/01_1_building.json",
+                            episodes=1, out=tmp_path, export=False, progress=False, mission="plan", log=lambda *a: None)
+
+
 def test_evaluation_missions_take_the_limits_and_note_write_errors(town, tmp_path):
     """write_missions (the PPO evaluation's --mission) checks with the limits it is given, and a file it cannot
     write is a one-line note, not a traceback; bad limits name the PPO option."""

@@ -267,6 +267,14 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
     limits = mission_limits(mission_safety_radius_m, mission_min_altitude_m) if mission else None  # before flying
     agent, cfg = load_policy(checkpoint, device, steps_per_cell)
     city_obj = city if isinstance(city, City) else load_city(city)
+    if mission:  # the geo-reference before flying: a city without one is refused at once
+        from ..geo import GeoError
+        from ..mission import MissionError, city_frame
+
+        try:
+            city_frame(city_obj, origin_lonlat)
+        except (GeoError, MissionError) as e:
+            raise EvaluationError(str(e)) from None
     order = building_order if isinstance(building_order, list) or building_order is None else load_building_order(building_order)
     try:
         env = InspectionEnv(city_obj, episodes, cfg=cfg, device=device, building_order=order)
