@@ -78,7 +78,7 @@ def test_table_matches_an_independent_replay_and_the_planners(suite):
         city = load_city(row["file"])
         assert int(row["cells"]) == city.cells.n and int(row["buildings"]) == len(city.buildings)
         inp = PlanInput.build(city)
-        assert int(row["sweep_path_m"]) == plan_route(city, "2opt", inp=inp).path_length_m
+        assert float(row["sweep_path_m"]) == plan_route(city, "2opt", inp=inp).path_length_m
         assert int(row["lower_bound_m"]) == lower_bound(inp).total_m
         routes = out / d["routes"]
         assert sorted(p.name for p in routes.iterdir()) == ["argmax.csv", "greedy.csv", "sampled_00.csv", "sampled_01.csv"]
@@ -97,9 +97,9 @@ def test_table_matches_an_independent_replay_and_the_planners(suite):
         if full:
             mean = float(row["sampled_full_mean_path_m"])
             assert mean == pytest.approx(np.mean(full))
-            assert float(row["sampled_over_sweep"]) == pytest.approx(mean / int(row["sweep_path_m"]))
+            assert float(row["sampled_over_sweep"]) == pytest.approx(mean / float(row["sweep_path_m"]))
         assert (row["passed"] == "True") == judge(float(row["greedy_coverage"]), len(full), 2,
-                                                  np.mean(full) if full else None, int(row["sweep_path_m"]))
+                                                  np.mean(full) if full else None, float(row["sweep_path_m"]))
     assert not any(d["plan_cached"] for d in detail["cities"]) and len(list((out / "plans").glob("*.json"))) == 2
     # the one-building checkpoint flies its own city greedy to 100% (tests/test_ppo.py pins it too)
     assert float(rows[0]["greedy_coverage"]) == 1.0
