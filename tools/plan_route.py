@@ -397,16 +397,22 @@ def plan_export_report(args: PlanArgs, city, out: Path, written: list[str], stag
             return 2
     if args.report:
         stage("report")
-        from taichi_city.report import ReportError, ReportRoute, write_report
+        from taichi_city.report import ReportError, ReportRoute, rule_name, write_report
 
         name = f"{planner_name(args)} + {args.order}"
+        if args.inspection == "camera":
+            rule = EnvConfig(inspection="camera", camera=CameraConfig(**dataclasses.asdict(args.camera)))
+        else:
+            rule = EnvConfig(inspect_distance=summary.get("inspect_distance_m", EnvConfig.inspect_distance),
+                             headings=args.headings)
         route = ReportRoute(name, plan.poses, inspected_step, summary.get("env_replay", {}).get("collisions", 0),
-                            {"planner": name}, args.headings)
+                            {"planner": name, "inspection": rule_name(rule)}, args.headings)
         try:
-            write_report(args.report, city, [route], cells=inp.cells, grid=inp.grid, lower_bound=bound)
+            done = write_report(args.report, city, [route], cells=inp.cells, grid=inp.grid, lower_bound=bound)
         except (ReportError, OSError) as e:
             print(f"plan_route: error: the report failed ({e}); the plan's files are in {out}", file=sys.stderr)
             return 2
+        print(f"wrote {done.path} ({done.bytes / 1e6:.2f} MB)")
     return summary, plan, bound, inp, inspected_step
 
 
