@@ -368,27 +368,37 @@ WAVEFRONT_MARGIN = 8
 """Voxels around the bounding box of a blocked trip that the first wavefront search may use."""
 
 
-def _wavefront_path(free: np.ndarray, a, b):
+def _windowed_path(free: np.ndarray, a, b, lower: float, search):
+    """The shortest path from `a` to `b` (a excluded) searched in a window around them that grows until no path
+    leaving it can be shorter: one that leaves it `m + 1` voxels out along an axis is at least `lower + 2 (m + 1)`
+    long (`lower` bounds the a-b distance along every axis). `search(sub, la, lb)` gives (length, path in `sub`)
+    or None. None when no path exists."""
     shape = np.array(free.shape)
     lo0, hi0 = np.minimum(a, b), np.maximum(a, b)
     margin = WAVEFRONT_MARGIN
-    manhattan = int((hi0 - lo0).sum())
     while True:
         lo = np.maximum(lo0 - margin, 0)
         hi = np.minimum(hi0 + margin + 1, shape)
         whole = (lo == 0).all() and (hi == shape).all()
         sub = free[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
-        la, lb = tuple(np.array(a) - lo), tuple(np.array(b) - lo)
-        dist = _wavefront(sub, la, lb)
-        if dist is not None:
-            length = int(dist[lb])
-            if whole or length <= manhattan + 2 * (margin + 1):
-                return [tuple(int(c) for c in np.array(v) + lo) for v in _backtrack(dist, la, lb)]
-            margin = -(-(length - manhattan) // 2) - 1  # paths leaving the new box are >= length
+        found = search(sub, tuple(np.array(a) - lo), tuple(np.array(b) - lo))
+        if found is not None:
+            length, path = found
+            if whole or length <= lower + 2 * (margin + 1) + 1e-9:
+                return [tuple(int(c) for c in np.array(v) + lo) for v in path]
+            margin = int(np.ceil((length - lower) / 2)) - 1  # paths leaving the new box are >= length
             continue
         if whole:
             return None
         margin *= 2
+
+
+def _wavefront_path(free: np.ndarray, a, b):
+    def search(sub, la, lb):
+        dist = _wavefront(sub, la, lb)
+        return None if dist is None else (int(dist[lb]), _backtrack(dist, la, lb))
+
+    return _windowed_path(free, a, b, int(np.abs(np.subtract(a, b)).sum()), search)
 
 
 def _wavefront(sub: np.ndarray, a, b) -> np.ndarray | None:
@@ -506,15 +516,7 @@ def _dijkstra_path(free: np.ndarray, a, b):
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import dijkstra
 
-    shape = np.array(free.shape)
-    lo0, hi0 = np.minimum(a, b), np.maximum(a, b)
-    margin = WAVEFRONT_MARGIN
-    least = int((hi0 - lo0).min())
-    while True:
-        lo = np.maximum(lo0 - margin, 0)
-        hi = np.minimum(hi0 + margin + 1, shape)
-        whole = (lo == 0).all() and (hi == shape).all()
-        sub = free[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+    def search(sub, la, lb):
         idx = np.arange(sub.size).reshape(sub.shape)
         rows, cols, weights = [], [], []
         for (dx, dy, dz), w in (((1, 0, 0), 1.0), ((0, 1, 0), 1.0), ((0, 0, 1), 1.0),
@@ -531,19 +533,14 @@ def _dijkstra_path(free: np.ndarray, a, b):
             weights.append(np.full(int(ok.sum()), w))
         graph = coo_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))),
                            shape=(sub.size, sub.size)).tocsr()
-        ia = int(idx[tuple(np.array(a) - lo)])
-        ib = int(idx[tuple(np.array(b) - lo)])
+        ia, ib = int(idx[la]), int(idx[lb])
         dist, pred = dijkstra(graph, directed=False, indices=ia, return_predecessors=True)
-        if np.isfinite(dist[ib]):
-            length = float(dist[ib])
-            if whole or length <= least + 2 * (margin + 1) + 1e-9:
-                out, v = [], ib
-                while v != ia:
-                    out.append(tuple(int(c) for c in np.array(np.unravel_index(v, sub.shape)) + lo))
-                    v = int(pred[v])
-                return out[::-1]
-            margin = int(np.ceil((length - least) / 2)) - 1  # paths leaving the new box are >= length
-            continue
-        if whole:
+        if not np.isfinite(dist[ib]):
             return None
-        margin *= 2
+        out, v = [], ib
+        while v != ia:
+            out.append(tuple(int(c) for c in np.unravel_index(v, sub.shape)))
+            v = int(pred[v])
+        return float(dist[ib]), out[::-1]
+
+    return _windowed_path(free, a, b, int(np.abs(np.subtract(a, b)).min()), search)
