@@ -145,15 +145,7 @@ def build_view_table(grid: np.ndarray, cells: FacadeCells, inspect_distance: flo
         i, j, k = vox.T
         face_cell = cells.slot_cell[cells.column_base[i, j, d] + k]
         dx, dy = DIRECTIONS[d]
-        ok = np.ones(len(vox), dtype=bool)
-        for n in range(1, n_max + 1):
-            pi, pj = i + n * dx, j + n * dy
-            inside = (pi >= 0) & (pi < shape[0]) & (pj >= 0) & (pj < shape[1])
-            ok &= inside
-            ok[ok] &= free[pi[ok], pj[ok], k[ok]]
-            if not ok.any():
-                break
-            lin = (pi[ok] * shape[1] + pj[ok]) * shape[2] + k[ok]
+        for n, ok, lin in _free_runs(i, j, k, dx, dy, n_max, free, np.ones(len(vox), dtype=bool)):
             keys.append(lin * headings + ((d + 2) % 4) * per_axis)
             found.append(face_cell[ok])
             offs.append(np.full(int(ok.sum()), n, dtype=np.int8))
@@ -164,6 +156,19 @@ def build_view_table(grid: np.ndarray, cells: FacadeCells, inspect_distance: flo
     standoff = np.concatenate(offs) if offs else np.zeros(0, np.int8)
     order = np.argsort(key, kind="stable")
     return ViewTable(key[order], cell[order], standoff[order], shape, headings)
+
+
+def _free_runs(i, j, k, dx: int, dy: int, n_max: int, free: np.ndarray, ok: np.ndarray):
+    """For n = 1 .. n_max: (n, mask, linear voxel index) of the faces at voxels `(i, j, k)` (where `ok`) whose
+    first n voxels along `(dx, dy)` are all free and in the field: the poses `n` steps out that face them."""
+    shape = free.shape
+    for n in range(1, n_max + 1):
+        pi, pj = i + n * dx, j + n * dy
+        ok &= (pi >= 0) & (pi < shape[0]) & (pj >= 0) & (pj < shape[1])
+        ok[ok] &= free[pi[ok], pj[ok], k[ok]]
+        if not ok.any():
+            return
+        yield n, ok, (pi[ok] * shape[1] + pj[ok]) * shape[2] + k[ok]
 
 
 def _diagonal_views(grid, free, cells: FacadeCells, faces: list[np.ndarray], inspect_distance: float,
@@ -187,15 +192,7 @@ def _diagonal_views(grid, free, cells: FacadeCells, faces: list[np.ndarray], ins
             continue
         i, j, k = vox.T
         face_cell = cells.slot_cell[cells.column_base[i, j, d] + k]
-        ok = face_cell >= 0
-        for n in range(1, n_max + 1):
-            pi, pj = i - n * sx, j - n * sy
-            inside = (pi >= 0) & (pi < shape[0]) & (pj >= 0) & (pj < shape[1])
-            ok &= inside
-            ok[ok] &= free[pi[ok], pj[ok], k[ok]]
-            if not ok.any():
-                break
-            lin = (pi[ok] * shape[1] + pj[ok]) * shape[2] + k[ok]
+        for n, ok, lin in _free_runs(i, j, k, -sx, -sy, n_max, free, face_cell >= 0):
             keys.append(lin * 8 + yaw)
             found.append(face_cell[ok])
             offs.append(np.full(int(ok.sum()), n, dtype=np.int8))
