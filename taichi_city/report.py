@@ -62,8 +62,8 @@ from .routes import headings_of, path_length_m, start_pose, turn_count
 DEFAULT_SPEED_M_S = 3.0
 """Cruise speed for the flight time, m/s: a slow inspection pace (every step of a route is 1 m)."""
 DEFAULT_TURN_S = 0.0
-"""Seconds added per turn (90 degrees, or 45 with 8 headings) in the flight time (0: turns are free, as in the
-path length)."""
+"""Seconds added per 90 degrees of turning in the flight time (a 45-degree turn of 8 headings counts half; 0: turns
+are free, as in the path length)."""
 DIRECTION_SHADE = (1.0, 0.86, 0.93, 0.79)
 """Brightness of walls facing +x, +y, -x, -y, so the sides of a building read apart (no lighting)."""
 ROUTE_RGB = ((31, 119, 180), (255, 127, 14), (148, 103, 189), (140, 86, 75), (227, 119, 194), (127, 127, 127),
@@ -268,7 +268,9 @@ def route_figures(route: ReportRoute, n_cells: int, lower_bound_m: int | None, s
     bound = route.lower_bound_m if route.lower_bound_m is not None else lower_bound_m
     gap = path / bound - 1 if bound and inspected == n_cells else None
     return {"name": route.name, "path_length_m": path, "steps": len(poses) - 1, "turns": turns,
-            "flight_time_s": path / speed_m_s + turns * turn_s, "coverage": coverage, "inspected": inspected,
+            "turned_quarters": turns * 4 / route.headings,  # turning in units of 90 degrees (turn_s each)
+            "flight_time_s": path / speed_m_s + turns * 4 / route.headings * turn_s, "coverage": coverage,
+            "inspected": inspected,
             "photos": int(len(np.unique(step[step >= 0]))), "collisions": int(route.collisions), "gap": gap}
 
 

@@ -363,6 +363,12 @@ def test_the_lower_bound_is_of_the_routes_headings(tmp_path):
     done = ReportRoute("wall", wall_poses(), np.ones(city.cells.n, dtype=np.int64), lower_bound_m=four.total_m)
     fig = route_figures(done, city.cells.n, int(eight.total_m), 5.0, 0.0)
     assert fig["gap"] == pytest.approx(path_length_m(done.poses) / four.total_m - 1)
+    # turning time per 90 degrees: an 8-heading route's 45-degree turns count half
+    from taichi_city.routes import turn_count
+
+    diag = ReportRoute("diagonal", diagonal_poses(), np.full(city.cells.n, -1), headings=8)
+    fig8 = route_figures(diag, city.cells.n, None, 1.0, 2.0)
+    assert fig8["flight_time_s"] == pytest.approx(path_length_m(diag.poses) + turn_count(diag.poses, 8) * 2.0 / 2)
 
 
 @pytest.mark.browser

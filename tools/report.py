@@ -53,7 +53,7 @@ class Args:
     speed: float = DEFAULT_SPEED_M_S
     """Cruise speed for the flight time, m/s (the page can change it)."""
     turn_seconds: float = DEFAULT_TURN_S
-    """Seconds added per turn (90 degrees, or 45 with 8 headings) in the flight time."""
+    """Seconds added per 90 degrees of turning in the flight time (a 45-degree turn of 8 headings counts half)."""
     lower_bound: bool = True
     """Compute the lower bound on the path (taichi_city.planners.lower_bound) and the gap to it."""
     one_building: bool = False
