@@ -432,12 +432,14 @@ def bound_routes(city: City, routes: list[ReportRoute], rules: list[Any] | None 
     """Set each route's own `lower_bound_m` (one bound per distinct rule: headings and, per `rules`, the paper
     rule's inspect distance; camera routes get none) and return the page's: the smallest, which bounds every
     route on the page (a route of 4 headings is one of 8 too). None when no route has a paper-rule bound."""
+    from .config import EnvConfig
+
     rules = rules or [None] * len(routes)
     bounds: dict[tuple[int, float], Any] = {}
     for route, rule in zip(routes, rules):
         if rule is not None and rule.inspection == "camera":
             continue
-        key = (route.headings, rule.inspect_distance if rule is not None else 3.0)
+        key = (route.headings, (rule or EnvConfig()).inspect_distance)
         if key not in bounds:
             bounds[key] = compute_lower_bound(city, *key)
         route.lower_bound_m = float(bounds[key].total_m)
