@@ -111,8 +111,8 @@ class PlanArgs:
     """mission file (default: OUT/mission.<format suffix>)"""
     origin: tuple[float, float] | None = None
     """LON LAT: WGS84 origin of the field corner for --mission (default: the city's origin_lonlat)"""
-    rotation: float = 0.0
-    """degrees the field's x axis is turned counter-clockwise from east, for --mission"""
+    rotation: float | None = None
+    """degrees the field's x axis is turned counter-clockwise from east, for --mission (default: the city's rotation_deg, else 0)"""
     inspection: Inspection = "paper"
     """inspection rule: the paper's (forward ray within 3 m) or the camera's (--camera.*: the camera sweep)"""
     camera: CameraArgs = CameraArgs()
