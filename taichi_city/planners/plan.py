@@ -21,6 +21,7 @@ take-off column. Defaults are the paper's.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -31,9 +32,13 @@ from ..city import EMPTY, City
 from ..config import EnvConfig
 from ..facades import FacadeCells, build_facade_cells
 from ..routes import headings_of, turn_count
-from .lattice import ViewTable, build_view_table, route_length_m, simulate_inspection
+from .columns import sweep_columns
+from .lattice import SQRT2, ViewTable, build_view_table, route_length_m, simulate_inspection
 from .order import building_distances, path_cost, solve_order
 from .sweep import BuildingSlots, RouteBuilder, choose_entries, sweep_building
+
+SWEEPS = ("loops", "columns", "best")
+"""Facade sweep of each building: loops (`sweep`), columns (`columns`), or per building the shorter of the two."""
 
 
 @dataclass(frozen=True)
@@ -53,10 +58,17 @@ class PlanInput:
     """Voxels from the wall to the sweep's slots (1 = adjacent, 0.5 m from the face)."""
     headings: int = 4
     """`EnvConfig.headings`: the yaws of the view table and the route (8: diagonal moves too)."""
+    sweep: str = "loops"
+    """One of `SWEEPS`: loops, columns, or per building the shorter of the two from the drone's pose."""
+
+    def __post_init__(self) -> None:
+        if self.sweep not in SWEEPS:
+            raise ValueError(f"sweep must be one of {SWEEPS}, got {self.sweep!r}")
 
     @classmethod
     def build(cls, city: City, cfg: EnvConfig | None = None, grid: np.ndarray | None = None,
-              standoff_m: float | None = None, safety_radius_m: float = 0.0, min_altitude_m: float = 0.0) -> PlanInput:
+              standoff_m: float | None = None, safety_radius_m: float = 0.0, min_altitude_m: float = 0.0,
+              sweep: str = "loops") -> PlanInput:
         """Grid, cells, the env's view table and the order distances of `city`, with the pilot options
         of the module docstring (a `ValueError` naming the option when the inspect distance is too short)."""
         t0 = time.perf_counter()
@@ -84,7 +96,7 @@ class PlanInput:
             allowed[:, :, low] = False
             allowed[i, j] |= climb
             allowed[i, j, k] = True  # the take-off point itself
-        return cls(city, grid, cells, table, distances, time.perf_counter() - t0, allowed, standoff, headings)
+        return cls(city, grid, cells, table, distances, time.perf_counter() - t0, allowed, standoff, headings, sweep)
 
     @property
     def start_pose(self) -> tuple[int, int, int, int]:
@@ -136,10 +148,13 @@ class Plan(RouteFigures):
 
 
 def plan_route(city: City, order: str = "2opt", seed: int = 0, time_limit_s: float | None = None,
-               inp: PlanInput | None = None) -> Plan:
-    """Plan a full inspection route of `city` with building order `order` (see `order.ORDERS`)."""
+               inp: PlanInput | None = None, sweep: str | None = None) -> Plan:
+    """Plan a full inspection route of `city` with building order `order` (see `order.ORDERS`) and facade
+    sweep `sweep` (see `SWEEPS`; None: `inp.sweep`)."""
     t0 = time.perf_counter()
     inp = inp or PlanInput.build(city)
+    if sweep is not None and sweep != inp.sweep:
+        inp = dataclasses.replace(inp, sweep=sweep)
     t_input = inp.seconds  # counted even when `inp` was built before this call
     cells = inp.cells
     # Buildings with no cell (walled in by neighbours) go last: the env skips them only after the first.
@@ -185,15 +200,53 @@ def standoff_voxels(standoff_m: float) -> int:
 
 
 def fly_order(inp: PlanInput, ids: list[int], slots: BuildingSlots | None = None) -> RouteBuilder:
-    """Travel to and sweep each building of `ids` in turn, from the start pose."""
+    """Travel to and sweep each building of `ids` in turn, from the start pose, with `inp.sweep`.
+
+    "best" flies both sweeps of each building from the drone's pose and keeps the one whose length plus
+    the straight-line distance on to the next building's entry (`next_entry_m`) is shorter, loops on a tie."""
     free = inp.grid == EMPTY if inp.allowed is None else inp.allowed
     slots = slots or BuildingSlots(inp.table, inp.cells, inp.allowed, inp.sweep_standoff, inp.grid)
     rb = RouteBuilder(free, inp.start_pose, inp.headings)
     entries = choose_entries(slots, ids, inp.start_pose[:2])
-    for b, entry in zip(ids, entries):
-        n = int(inp.cells.count[b])
-        if n == 0:
-            continue
-        rb.watch_building(slots.watch(b), n)
-        sweep_building(rb, slots, b, entry)
+    todo = [(b, entry) for b, entry in zip(ids, entries) if inp.cells.count[b] > 0]
+    for n, (b, entry) in enumerate(todo):
+        rb.watch_building(slots.watch(b), int(inp.cells.count[b]))
+        if inp.sweep == "loops":
+            sweep_building(rb, slots, b, entry)
+        elif inp.sweep == "columns":
+            sweep_columns(rb, slots, b, entry)
+        else:
+            ahead = todo[n + 1] if n + 1 < len(todo) else None
+            _sweep_best(rb, slots, b, entry, ahead)
     return rb
+
+
+def _sweep_best(rb: RouteBuilder, slots: BuildingSlots, b: int, entry, ahead) -> None:
+    """Both sweeps of `b` from the drone's pose; keep the shorter (`fly_order`)."""
+    before = rb.poses[-1]
+    mark = rb.mark()
+    sweep_building(rb, slots, b, entry)
+    loops = rb.since(mark)
+    rb.rewind(mark)
+    sweep_columns(rb, slots, b, entry)
+    columns = rb.since(mark)
+    cost = [branch.length_m(before) + next_entry_m(slots, branch.pose, ahead) for branch in (loops, columns)]
+    if not cost[1] < cost[0] - 1e-9:
+        rb.replay(loops)
+
+
+def next_entry_m(slots: BuildingSlots, pose, ahead) -> float:
+    """Metres from `pose` to the next building `ahead = (b, entry column)` without obstacles: to its entry
+    column (octile at 8 headings, else Manhattan) and to the nearer of its lowest and highest slot layers."""
+    if ahead is None:
+        return 0.0
+    b, entry = ahead
+    pos, _, _ = slots.slots(b)
+    if len(pos) == 0:
+        return 0.0
+    if entry is None:
+        entry = pos[0, :2]
+    dx, dy = abs(int(pose[0]) - int(entry[0])), abs(int(pose[1]) - int(entry[1]))
+    plane = SQRT2 * min(dx, dy) + abs(dx - dy) if slots.headings == 8 else dx + dy
+    z = int(pose[2])
+    return plane + min(abs(z - int(pos[:, 2].min())), abs(z - int(pos[:, 2].max())))

@@ -35,11 +35,13 @@ from __future__ import annotations
 
 import heapq
 from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..city import EMPTY
 from ..facades import FacadeCells
+from ..routes import path_length_m
 from .lattice import SQRT2, ViewTable, heading_vectors, shortest_path
 
 BFS_RADIUS = 8
@@ -114,6 +116,53 @@ class RouteBuilder:
 
     def array(self) -> np.ndarray:
         return np.array(self.poses, dtype=np.int64)
+
+    # --------------------------------------------------------------------------------- branches
+
+    def mark(self) -> Branch:
+        """The builder's state now (a cheap clone: the poses so far are shared, not copied)."""
+        return Branch(len(self.poses), [], (self.x, self.y, self.z, self.yaw), self.seen.copy(), self.unseen,
+                      len(self.unreachable), [])
+
+    def since(self, mark: Branch) -> Branch:
+        """What was built after `mark`: the new poses and the state they end in (`replay` puts them back)."""
+        return Branch(mark.n_poses, self.poses[mark.n_poses:], (self.x, self.y, self.z, self.yaw), self.seen.copy(),
+                      self.unseen, mark.n_unreachable, self.unreachable[mark.n_unreachable:])
+
+    def rewind(self, mark: Branch) -> None:
+        """Back to the state of `mark`, dropping what was built since."""
+        del self.poses[mark.n_poses:]
+        del self.unreachable[mark.n_unreachable:]
+        self.x, self.y, self.z, self.yaw = mark.pose
+        self.seen, self.unseen = mark.seen.copy(), mark.unseen
+
+    def replay(self, branch: Branch) -> None:
+        """Rewind to where `branch` started, then append it (its poses and end state)."""
+        self.rewind(branch)
+        self.poses.extend(branch.poses)
+        self.unreachable.extend(branch.unreachable)
+        self.x, self.y, self.z, self.yaw = branch.pose
+        self.seen, self.unseen = branch.seen.copy(), branch.unseen
+
+
+@dataclass
+class Branch:
+    """A `RouteBuilder` state (`mark`) or a stretch of route with its end state (`since`)."""
+
+    n_poses: int
+    """poses before the branch"""
+    poses: list[tuple[int, int, int, int]]
+    pose: tuple[int, int, int, int]
+    seen: np.ndarray
+    unseen: int
+    n_unreachable: int
+    unreachable: list[int]
+
+    def length_m(self, before: tuple[int, int, int, int]) -> float:
+        """Metres flown from pose `before` through the branch's poses."""
+        if not self.poses:
+            return 0.0
+        return path_length_m(np.array([before] + self.poses, dtype=np.int64))
 
 
 class BuildingSlots:

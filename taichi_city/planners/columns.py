@@ -1,0 +1,127 @@
+"""Column sweep of one building: climb or descend beside the wall, then move along it, instead of loops.
+
+A column is the stack of slots (`BuildingSlots`) at one voxel column `(x, y)`; flying it through one layer
+of each row band sees every cell that column sees, turning at each layer to the yaws that see a cell still
+to inspect. Where one column sees several cells per band this beats the loops: at 8 headings beside an
+aligned wall a column sees 3 cells per band (ahead and both diagonals), so a column every 3 m costs
+`2R - 3` vertical and 3 horizontal moves per 3 m of an `R`-row wall where loops fly `3R`; at 4 headings a
+column in the notch of a turned wall's staircase sees its x face and its y face. Beside an aligned wall
+at 4 headings a column sees one cell per band and loops are shorter (`plan` keeps the shorter of the two
+per building).
+
+Which columns: the building's columns are put in ring order (a walk over the 8-neighbouring columns, straight
+on first, then the smallest turn; a jump to the nearest column left when none is adjacent), and walked in
+that order with the interval-stabbing rule: a column is flown when it is the last one of the order that
+sees some cell still to inspect, so every cell is seen and few columns are flown (the fewest, when each
+cell's columns are consecutive in the order). A flown column goes from the end nearest to the drone
+through the layers `[A, B]`, `A` the lowest top layer and `B` the highest bottom layer of its unseen cells
+there (every cell has a layer in that span, and no shorter span has one of each), so columns alternate up
+and down (boustrophedon). Moves are `RouteBuilder.travel` (shortest legal lattice paths, no corner
+cutting), and every pose is recorded, so cells seen on the way are skipped. Cells still unseen at the
+end (no column reached them) are left to the loop sweep (`sweep.sweep_building`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .sweep import BuildingSlots, RouteBuilder, sweep_building
+
+NEIGHBOURS_8 = ((1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1))
+"""The 8 horizontal neighbours in heading order (index = 8-heading yaw)."""
+
+
+def sweep_columns(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tuple[int, int] | None = None) -> None:
+    """Fly from the drone's pose until every cell of building `b` is seen, by columns (module docstring).
+
+    Same contract as `sweep.sweep_building`: the caller has called `rb.watch_building` for `b`; `entry_xy`
+    is the column to start the ring order at (None: the column nearest to the drone)."""
+    pos, yaw, local = slots.slots(b)
+    if rb.unseen == 0 or len(pos) == 0:
+        return
+    xy, column = np.unique(pos[:, :2], axis=0, return_inverse=True)
+    column = column.reshape(-1)
+    start = entry_xy if entry_xy is not None else (rb.x, rb.y)
+    ring = ring_order(xy, start)
+    rank = np.empty(len(xy), dtype=np.int64)
+    rank[ring] = np.arange(len(ring))
+    slot_rank = rank[column]
+    last = np.full(int(local.max()) + 1, -1, dtype=np.int64)
+    np.maximum.at(last, local, slot_rank)  # the last column of the order that sees each cell
+    by_column = np.argsort(slot_rank, kind="stable")
+    bounds = np.searchsorted(slot_rank[by_column], np.arange(len(ring) + 1))
+    for r in range(len(ring)):
+        if rb.unseen == 0:
+            return
+        mine = by_column[bounds[r]:bounds[r + 1]]
+        if not any(last[c] == r and not rb.seen[c] for c in local[mine].tolist()):
+            continue
+        todo = mine[~rb.seen[local[mine]]]
+        _fly_column(rb, tuple(int(v) for v in xy[ring[r]]), pos[todo, 2], yaw[todo], local[todo])
+    if rb.unseen:
+        sweep_building(rb, slots, b)
+
+
+def ring_order(xy: np.ndarray, start: tuple[int, int]) -> np.ndarray:
+    """Indices of the columns `xy` `(n, 2)` in the order a walk around the building meets them: from the
+    column nearest to `start`, step to an unvisited 8-neighbour keeping the direction (else the smallest
+    turn, left first), else jump to the nearest unvisited column (octile distance)."""
+    index = {(int(x), int(y)): i for i, (x, y) in enumerate(xy.tolist())}
+    d = np.abs(xy - np.asarray(start))
+    dist = np.minimum(d[:, 0], d[:, 1]) * 0.41421356 + np.maximum(d[:, 0], d[:, 1])
+    here = int(np.argmin(dist))
+    visited = np.zeros(len(xy), dtype=bool)
+    order = []
+    turns = [0, 1, -1, 2, -2, 3, -3, 4]
+    direction = None
+    while True:
+        visited[here] = True
+        order.append(here)
+        if len(order) == len(xy):
+            break
+        x, y = (int(v) for v in xy[here])
+        nxt = None
+        candidates = range(8) if direction is None else [(direction + t) % 8 for t in turns]
+        for h in candidates:
+            ux, uy = NEIGHBOURS_8[h]
+            j = index.get((x + ux, y + uy))
+            if j is not None and not visited[j]:
+                nxt, direction = j, h
+                break
+        if nxt is None:
+            left = np.flatnonzero(~visited)
+            d = np.abs(xy[left] - xy[here])
+            dist = np.minimum(d[:, 0], d[:, 1]) * 0.41421356 + np.maximum(d[:, 0], d[:, 1])
+            nxt = int(left[np.argmin(dist)])
+            direction = None
+        here = nxt
+    return np.array(order, dtype=np.int64)
+
+
+def _fly_column(rb: RouteBuilder, xy: tuple[int, int], z: np.ndarray, yaw: np.ndarray, local: np.ndarray) -> None:
+    """Fly the column `xy` through the layers `[A, B]` of the module docstring, from the end nearer to the
+    drone, turning at each layer to every yaw that sees a cell still unseen (the nearest turn first)."""
+    cells, inverse = np.unique(local, return_inverse=True)
+    top = np.full(len(cells), -1, dtype=np.int64)
+    bottom = np.full(len(cells), np.iinfo(np.int64).max)
+    np.maximum.at(top, inverse, z)
+    np.minimum.at(bottom, inverse, z)
+    low, high = int(top.min()), int(bottom.max())
+    if low > high:  # one layer sees them all: the one nearest to the drone
+        low = high = min(max(rb.z, high), low)
+    layers = range(low, high + 1) if abs(rb.z - low) <= abs(rb.z - high) else range(high, low - 1, -1)
+    h = rb.headings
+    for k in layers:
+        at = z == k
+        if not at.any():
+            continue
+        todo = sorted({int(w) for w, c in zip(yaw[at].tolist(), local[at].tolist()) if not rb.seen[c]},
+                      key=lambda w: min((w - rb.yaw) % h, (rb.yaw - w) % h))
+        if not todo:
+            continue
+        if (rb.x, rb.y, rb.z) != (xy[0], xy[1], k) and not rb.travel((xy[0], xy[1], k)):
+            continue
+        for w in todo:
+            if not rb.seen[local[at][yaw[at] == w]].all():
+                rb.face(w)
+
