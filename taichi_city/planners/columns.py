@@ -10,56 +10,80 @@ at 4 headings a column sees one cell per band and loops are shorter (`plan` keep
 per building).
 
 Which columns: the building's columns are put in ring order (a walk over the 8-neighbouring columns, straight
-on first, then the smallest turn; a jump to the nearest column left when none is adjacent), and walked in
-that order with the interval-stabbing rule: a column is flown when it is the last one of the order that
-sees some cell still to inspect, so every cell is seen and few columns are flown (the fewest, when each
-cell's columns are consecutive in the order). A flown column goes from the end nearest to the drone
-through the layers `[A, B]`, `A` the lowest top layer and `B` the highest bottom layer of its unseen cells
-there (every cell has a layer in that span, and no shorter span has one of each), so columns alternate up
-and down (boustrophedon). Moves are `RouteBuilder.travel` (shortest legal lattice paths, no corner
-cutting), and every pose is recorded, so cells seen on the way are skipped. Cells still unseen at the
-end (no column reached them) are left to the loop sweep (`sweep.sweep_building`).
+on first, then the smallest turn; a jump to the nearest column left when none is adjacent) and walked in
+that order. When the walk reaches the last column of the order that sees some unseen cell (its deadline,
+as in interval stabbing, which flies the fewest columns when each cell's columns are consecutive in the
+order), the drone flies, of the columns that see that cell, the one that sees the most unseen cells
+(nearest in the order on a tie). A flown column goes from the end nearest to the drone through the layers
+`[A, B]`, `A` the lowest top layer and `B` the highest bottom layer of its unseen cells there (every cell
+has a layer in that span, and no shorter span has one of each), so columns alternate up and down
+(boustrophedon). Moves are `RouteBuilder.travel` (shortest legal lattice paths, no corner cutting), and
+every pose is recorded, so cells seen on the way are skipped. Cells still unseen at the end (no column
+reached them) are left to the loop sweep (`sweep.sweep_building`).
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from ..routes import path_length_m
 from .sweep import BuildingSlots, RouteBuilder, sweep_building
 
 NEIGHBOURS_8 = ((1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1))
 """The 8 horizontal neighbours in heading order (index = 8-heading yaw)."""
 
 
-def sweep_columns(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tuple[int, int] | None = None) -> None:
+def sweep_columns(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tuple[int, int] | None = None,
+                  budget_m: float = math.inf) -> bool:
     """Fly from the drone's pose until every cell of building `b` is seen, by columns (module docstring).
 
     Same contract as `sweep.sweep_building`: the caller has called `rb.watch_building` for `b`; `entry_xy`
-    is the column to start the ring order at (None: the column nearest to the drone)."""
+    is the column to start the ring order at (None: the column nearest to the drone). Stops, returning
+    False with cells left, once the sweep has flown more than `budget_m` metres (a shorter one is known)."""
     pos, yaw, local = slots.slots(b)
     if rb.unseen == 0 or len(pos) == 0:
-        return
+        return True
     xy, column = np.unique(pos[:, :2], axis=0, return_inverse=True)
     column = column.reshape(-1)
-    start = entry_xy if entry_xy is not None else (rb.x, rb.y)
-    ring = ring_order(xy, start)
+    ring = ring_order(xy, entry_xy if entry_xy is not None else (rb.x, rb.y))
     rank = np.empty(len(xy), dtype=np.int64)
     rank[ring] = np.arange(len(ring))
     slot_rank = rank[column]
     last = np.full(int(local.max()) + 1, -1, dtype=np.int64)
-    np.maximum.at(last, local, slot_rank)  # the last column of the order that sees each cell
+    np.maximum.at(last, local, slot_rank)  # the deadline of each cell
     by_column = np.argsort(slot_rank, kind="stable")
     bounds = np.searchsorted(slot_rank[by_column], np.arange(len(ring) + 1))
+    by_cell = np.argsort(local, kind="stable")
+    cell_bounds = np.searchsorted(local[by_cell], np.arange(len(last) + 1))
+
+    def unseen_at(q: int) -> np.ndarray:
+        theirs = by_column[bounds[q]:bounds[q + 1]]
+        return theirs[~rb.seen[local[theirs]]]
+
+    flown, counted = 0.0, len(rb.poses) - 1
     for r in range(len(ring)):
+        while rb.unseen:
+            due = [c for c in local[unseen_at(r)].tolist() if last[c] == r]
+            if not due:
+                break
+            sighted = np.unique(slot_rank[by_cell[cell_bounds[due[0]]:cell_bounds[due[0] + 1]]]).tolist()
+            best = max(sighted, key=lambda q: (len(np.unique(local[unseen_at(q)])), -abs(r - q)))
+            todo = unseen_at(best)
+            before = rb.unseen
+            _fly_column(rb, tuple(int(v) for v in xy[ring[best]]), pos[todo, 2], yaw[todo], local[todo])
+            flown += path_length_m(np.array(rb.poses[counted:], dtype=np.int64))
+            counted = len(rb.poses) - 1
+            if flown > budget_m:
+                return False
+            if rb.unseen == before:  # nothing reachable there: left to the loops
+                break
         if rb.unseen == 0:
-            return
-        mine = by_column[bounds[r]:bounds[r + 1]]
-        if not any(last[c] == r and not rb.seen[c] for c in local[mine].tolist()):
-            continue
-        todo = mine[~rb.seen[local[mine]]]
-        _fly_column(rb, tuple(int(v) for v in xy[ring[r]]), pos[todo, 2], yaw[todo], local[todo])
+            return True
     if rb.unseen:
         sweep_building(rb, slots, b)
+    return True
 
 
 def ring_order(xy: np.ndarray, start: tuple[int, int]) -> np.ndarray:

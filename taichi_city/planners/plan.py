@@ -227,11 +227,13 @@ def _sweep_best(rb: RouteBuilder, slots: BuildingSlots, b: int, entry, ahead) ->
     mark = rb.mark()
     sweep_building(rb, slots, b, entry)
     loops = rb.since(mark)
+    loops_m = loops.length_m(before) + next_entry_m(slots, loops.pose, ahead)
     rb.rewind(mark)
-    sweep_columns(rb, slots, b, entry)
+    if not sweep_columns(rb, slots, b, entry, budget_m=loops_m):  # already longer than the loops
+        rb.replay(loops)
+        return
     columns = rb.since(mark)
-    cost = [branch.length_m(before) + next_entry_m(slots, branch.pose, ahead) for branch in (loops, columns)]
-    if not cost[1] < cost[0] - 1e-9:
+    if not columns.length_m(before) + next_entry_m(slots, columns.pose, ahead) < loops_m - 1e-9:
         rb.replay(loops)
 
 
