@@ -87,7 +87,7 @@ MAX_COLUMNS = MAX_VOXELS // (2 * EDGE_MARGIN_M + 1)
 """Most voxel columns of any field (its smallest height is 3 m): a footprint spanning more fits in none."""
 
 TOP_KEYS = {"name", "size", "cell", "start", "buildings"}
-OPTIONAL_TOP_KEYS = {"start_yaw_deg", "origin_lonlat", "description"}
+OPTIONAL_TOP_KEYS = {"start_yaw_deg", "origin_lonlat", "rotation_deg", "description"}
 BOX_KEYS = {"min", "max"}
 FOOTPRINT_KEYS = {"footprint"}
 OPTIONAL_FOOTPRINT_KEYS = {"holes", "height", "bottom", "clipped"}
@@ -463,6 +463,12 @@ def city_from_dict(data: Any, source: str = "<city>") -> City:
             check_lonlat(*v.number_vector("origin_lonlat", data["origin_lonlat"], 2))
         except GeoError as e:
             v.fail("origin_lonlat", f"{e} (longitude, latitude of the field corner (0, 0))")
+    if "rotation_deg" in data:  # the field's x axis, degrees counter-clockwise from east (geo.LocalFrame)
+        (rotation,) = v.number_vector("rotation_deg", [data["rotation_deg"]], 1)
+        if not -360.0 <= rotation <= 360.0:
+            v.fail("rotation_deg", f"must be between -360 and 360 degrees, got {show(data['rotation_deg'])}")
+        if "origin_lonlat" not in data:
+            v.fail("rotation_deg", "needs origin_lonlat (it turns the geo-referenced frame)")
     extra = {k: data[k] for k in OPTIONAL_TOP_KEYS - {"start_yaw_deg"} if k in data}
     city = City(name, size, cell, start, int(yaw) % 360, tuple(buildings), extra)
     owner = table.owner_of(city.start_voxel)

@@ -14,10 +14,14 @@ The rules, in the order they are applied (the README lists them with the figures
    bottom is `min_height`, else `building:min_level` x `LEVEL_HEIGHT_M`, else 0. A value that is zero,
    negative or not a number counts as missing (with a note). Both are rounded to whole metres; a part
    thinner than 1 m is kept 1 m thick, one with a bottom but no top is one storey thick.
-4. Coordinates become local metres, x east and y north, in the `LocalFrame` (transverse Mercator, pyproj)
-   about the field's (0, 0) corner `origin_lonlat` (the field is sized about the footprints' mean vertex,
-   its longitude a circular mean, so a city across the antimeridian is one field); vertices under 1 cm apart are merged and every vertex
-   is snapped to the centimetre (shapely `remove_repeated_points`, `set_precision`).
+4. Coordinates become local metres in the `LocalFrame` (transverse Mercator, pyproj) about the field's
+   (0, 0) corner `origin_lonlat` (the field is sized about the footprints' mean vertex, its longitude a
+   circular mean, so a city across the antimeridian is one field), turned by `rotation_deg` so that the
+   grid's axes follow the walls: by default (`align="auto"`) the dominant wall direction, the peak of the
+   walls' directions modulo 90 degrees weighted by facade area (`dominant_wall_angle`); `align="none"` keeps
+   x east and y north. A wall along the grid is one flat row of voxel faces that 4 headings fly straight;
+   a turned one is a staircase. Vertices under 1 cm apart are merged and every vertex is snapped to the
+   centimetre (shapely `remove_repeated_points`, `set_precision`).
 5. `size` clips the footprints to a field of that size centred on `start` (or on the footprints);
    `max_height` cuts every building at that altitude, and the ceiling of `size` cuts those that would come
    closer than 1 m to it. A cut building is marked `"clipped"` and stands to the field's ceiling (city.py's
@@ -69,6 +73,10 @@ MAX_FILE_BYTES = 256 * 2**20
 MAX_RING_POINTS = 5_000
 """Rings with more vertices are simplified, with a note: building outlines have a few hundred at most, and the
 city format refuses buildings of over `city.MAX_POINTS_PER_BUILDING` points."""
+ALIGN_BIN_DEG = 0.25
+"""Bin of the wall-direction histogram of `dominant_wall_angle`, degrees."""
+ALIGN_WINDOW_DEG = 1.5
+"""Half-width of the triangular window that smooths that histogram, and of the peak's refinement, degrees."""
 PART_SHARE = 0.5
 FOOT_M = 0.3048
 """One international foot, metres: OSM allows `height` in feet ("40 ft", "40'", "12'6\"")."""
@@ -197,15 +205,19 @@ def city_from_geojson(
     size: tuple[int, int, int] | None = None,
     start: tuple[float, ...] | None = None,
     max_height: int | None = None,
+    align: str | float = "auto",
 ) -> tuple[dict[str, Any], list[Note]]:
     """The city dict of a FeatureCollection (validated by `city_from_dict`) and the notes of the import.
 
     `size` (x, y, z metres) fixes the field, centred on `start` if given, else on the footprints, and clips what
     crosses its edge;
     `start` is the drone's start as (lon, lat) or (lon, lat, altitude metres), default the field's corner;
-    `max_height` cuts buildings at that altitude (and sets the ceiling with `headroom` unless `size` does).
+    `max_height` cuts buildings at that altitude (and sets the ceiling with `headroom` unless `size` does);
+    `align`: "auto" turns the grid to the dominant wall direction, "none" keeps x east, a number of degrees
+    turns the field's x axis that far counter-clockwise from east (the city's `rotation_deg`).
     """
     rep = _Report(source, strict)
+    rotation = _align_option(align, rep)
     if margin < 1 or headroom < 1 or default_height < 1:
         rep.fail("margin, headroom and default height must be at least 1 m")
     if max_height is not None and max_height < 1:
@@ -239,8 +251,14 @@ def city_from_geojson(
 
     # Project about the footprints' centre to size the field; then re-project about the field's corner.
     lonlat = np.concatenate([np.asarray(p.exterior.coords)[:-1] for s in solids for p in shapely.get_parts(s.geom)])
-    centre = LocalFrame((_mean_longitude(lonlat[:, 0]), float(lonlat[:, 1].mean())))  # mean outer-ring vertex
+    centre_lonlat = (_mean_longitude(lonlat[:, 0]), float(lonlat[:, 1].mean()))  # mean outer-ring vertex
+    centre = LocalFrame(centre_lonlat)
     plans = [_to_local(s.geom, centre) for s in solids]
+    if rotation is None:
+        rotation = dominant_wall_angle(plans, [s.top - s.bottom for s in solids])
+    if rotation:
+        centre = LocalFrame(centre_lonlat, rotation)
+        plans = [_to_local(s.geom, centre) for s in solids]
     lo = np.min([shapely.bounds(p)[:2] for p in plans], axis=0)
     hi = np.max([shapely.bounds(p)[2:] for p in plans], axis=0)
     tallest = max(s.top for s in solids)
@@ -260,7 +278,7 @@ def city_from_geojson(
     _check_budget(field_xy, height_z, solids, plans, size is not None, rep)
     lon0, lat0 = centre.to_lonlat(corner[0], corner[1])
     origin = (round(float(lon0), 9), round(float(lat0), 9))
-    frame = LocalFrame(origin)
+    frame = LocalFrame(origin, rotation)
     for s in solids:
         try:
             s.geom = _clean(_to_local(s.geom, frame), s, rep)
@@ -302,8 +320,11 @@ def city_from_geojson(
         "start": _start_voxel(start, frame, city_size, rep),
         "start_yaw_deg": 0,
         "origin_lonlat": list(origin),
+        **({"rotation_deg": rotation} if rotation else {}),
         "description": f"{len(buildings)} footprint{'s' if len(buildings) != 1 else ''} imported from {Path(source).name} (tools/city_gen.py "
-                       f"--from-geojson); local metres about origin_lonlat, x east, y north",
+                       f"--from-geojson); local metres about origin_lonlat, "
+                       + (f"x {rotation:g} degrees counter-clockwise from east (along the walls)" if rotation
+                          else "x east, y north"),
         "buildings": buildings,
     }
     try:
@@ -314,6 +335,53 @@ def city_from_geojson(
         where = f" ({owners[building].label})" if building is not None else ""
         raise GeoJSONError(f"{e}{where}") from None
     return city, rep.notes
+
+
+def dominant_wall_angle(plans: list[Any], heights: list[float]) -> float:
+    """The direction (degrees in (-45, 45]) that most facade area runs along, modulo 90 degrees: the peak of
+    the outer rings' edge directions weighted by edge length x building height, in `ALIGN_BIN_DEG` bins
+    smoothed by a triangular window of `ALIGN_WINDOW_DEG`, refined to the weighted mean within that window and
+    rounded to 0.1 degree.
+    A peak, not a mean: a district of one street grid with a few turned buildings follows the grid."""
+    angles, weights = [], []
+    for geom, h in zip(plans, heights):
+        for poly in shapely.get_parts(geom):
+            xy = np.asarray(poly.exterior.coords)
+            d = np.diff(xy, axis=0)
+            angles.append(np.degrees(np.arctan2(d[:, 1], d[:, 0])) % 90.0)
+            weights.append(np.hypot(d[:, 0], d[:, 1]) * max(float(h), 1.0))
+    if not angles:
+        return 0.0
+    a, w = np.concatenate(angles), np.concatenate(weights)
+    n_bins = int(round(90.0 / ALIGN_BIN_DEG))
+    hist = np.bincount((a / ALIGN_BIN_DEG).astype(np.int64) % n_bins, weights=w, minlength=n_bins)
+    half = int(round(ALIGN_WINDOW_DEG / ALIGN_BIN_DEG))
+    window = 1.0 - np.abs(np.arange(-half, half + 1)) / (half + 1)
+    smooth = sum(window[k + half] * np.roll(hist, -k) for k in range(-half, half + 1))
+    peak = (np.argmax(smooth) + 0.5) * ALIGN_BIN_DEG
+    offset = (a - peak + 45.0) % 90.0 - 45.0  # signed distance to the peak, modulo 90
+    near = np.abs(offset) <= ALIGN_WINDOW_DEG
+    angle = peak + float(np.average(offset[near], weights=w[near]))
+    angle = (angle + 45.0) % 90.0 - 45.0
+    return round(angle, 1) + 0.0  # to 0.1 degree (9 cm over 50 m of wall); + 0.0: no -0.0
+
+
+def _align_option(align: str | float, rep: "_Report") -> float | None:
+    """The rotation asked for: None for "auto", 0 for "none", else a finite number of degrees."""
+    if isinstance(align, str):
+        word = align.strip().lower()
+        if word == "auto":
+            return None
+        if word == "none":
+            return 0.0
+        try:
+            align = float(word)
+        except ValueError:
+            rep.fail(f"--align must be auto, none or a number of degrees, got {align!r}")
+    if isinstance(align, bool) or not isinstance(align, (int, float)) or not math.isfinite(align) \
+            or not -360.0 <= align <= 360.0:
+        rep.fail(f"--align must be auto, none or a number of degrees from -360 to 360, got {align!r}")
+    return float(align)
 
 
 GEOMETRY_TYPES = frozenset({"Point", "MultiPoint", "LineString", "MultiLineString", "Polygon", "MultiPolygon",
@@ -636,7 +704,7 @@ def _replace_outlines_by_parts(solids: list[_Solid], rep: _Report) -> list[_Soli
             out.append(s)
             continue
         covered = shapely.union_all([parts[j].geom for j in by_outline[k]])
-        rest = _polygonal(shapely.difference(s.geom, covered))
+        rest = _polygonal(shapely.difference(s.geom, covered, grid_size=10.0**-NEW_DECIMALS))
         pieces = [p for p in shapely.get_parts(rest) if p.area >= SLIVER_M2]
         kept = sum(p.area for p in pieces)
         what = (f"the {kept:,.0f} m2 no part covers stays at {s.top} m" if pieces
@@ -683,7 +751,7 @@ def _resolve_overlaps(solids: list[_Solid], rep: _Report) -> list[_Solid]:
                 rep.note("stacked", s.label, f"stands under {p.label}: its top is lowered to that bottom, "
                          f"{p.bottom} m")
                 continue
-            s.geom = _polygonal(shapely.difference(s.geom, p.geom))
+            s.geom = _polygonal(shapely.difference(s.geom, p.geom, grid_size=10.0**-NEW_DECIMALS))
             if s.geom.area < SLIVER_M2:
                 rep.note("merged", s.label, f"merged into {p.label} ({p.top} m), which covers it and is at least "
                          f"as tall")

@@ -1128,9 +1128,13 @@ def _glance_poses(start: tuple[int, int, int, int], target: tuple[int, int]) -> 
 # ------------------------------------------------------------------------------------------ one call
 
 
-def city_frame(city: City, origin_lonlat: tuple[float, float] | None = None, rotation_deg: float = 0.0) -> LocalFrame:
-    """The city's geo-reference: `origin_lonlat` if given, else the city file's; `MissionError` when it has
-    none, `geo.GeoError` for an origin outside WGS84."""
+def city_frame(city: City, origin_lonlat: tuple[float, float] | None = None,
+               rotation_deg: float | None = None) -> LocalFrame:
+    """The city's geo-reference: `origin_lonlat` if given, else the city file's; `rotation_deg` (the field's x
+    axis, degrees counter-clockwise from east) if given, else the city file's (an import aligned with its
+    walls), else 0. `MissionError` when it has no origin, `geo.GeoError` for an origin outside WGS84."""
+    if rotation_deg is None:
+        rotation_deg = float(city.extra.get("rotation_deg", 0.0))
     origin = origin_lonlat if origin_lonlat is not None else city.extra.get("origin_lonlat")
     if origin is None:
         raise MissionError(f"city {city.name!r} has no origin_lonlat (a generated city): give --origin LON LAT, "

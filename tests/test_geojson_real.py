@@ -101,7 +101,9 @@ def test_extract_imports_in_one_run_to_the_bundled_city(imported, name):
         if a < b:
             ba, bb = city["buildings"][a], city["buildings"][b]
             if ba.get("bottom", 0) < bb["height"] and bb.get("bottom", 0) < ba["height"]:
-                assert geoms[a].intersection(geoms[b]).area < 1e-6
+                # up to rounding: vertices are written to 1e-6 m, so a T-junction along a 100 m wall may overlap by
+                # 100 x 1e-6 m (in a turned frame such junctions are not on round coordinates)
+                assert geoms[a].intersection(geoms[b]).area < 1e-4
 
 
 def test_readme_table_lists_each_extract_with_its_notes(imported):
@@ -413,3 +415,97 @@ def test_a_lone_feature_or_geometry_is_a_collection_of_one(tmp_path):
     assert r.returncode == 0 and "(1 building, field" in r.stdout and "; 1 feature, notes" in r.stdout, r.stderr
     with pytest.raises(GeoJSONError, match="top level must be a GeoJSON FeatureCollection, Feature or geometry"):
         city_from_geojson({"type": "Topology"}, "t", "t.geojson")
+
+
+# ------------------------------------------------------------------------------------------ grid along the walls
+
+
+def turned_rect(cx: float, cy: float, w: float, d: float, angle_deg: float) -> list[list[float]]:
+    """A closed lon/lat ring of a w x d metre rectangle centred cx, cy metres from LON0, LAT0, turned by angle."""
+    a = np.radians(angle_deg)
+    corners = np.array([(-w / 2, -d / 2), (w / 2, -d / 2), (w / 2, d / 2), (-w / 2, d / 2), (-w / 2, -d / 2)])
+    xy = corners @ np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]]) + (cx, cy)
+    return [[LON0 + px / M_PER_DEG_LON, LAT0 + py / M_PER_DEG_LAT] for px, py in xy]
+
+
+def edge_angles_mod_90(city: dict) -> np.ndarray:
+    out = []
+    for b in city["buildings"]:
+        ring = np.array(b["footprint"] + b["footprint"][:1])
+        d = np.diff(ring, axis=0)
+        out.append(np.degrees(np.arctan2(d[:, 1], d[:, 0])) % 90.0)
+    a = np.concatenate(out)
+    return np.minimum(a, 90.0 - a)  # distance to the grid's axes
+
+
+def street_grid(angle: float, odd_angle: float) -> dict:
+    """Six 20 x 12 m blocks of one street grid turned by `angle`, and one small house turned by `odd_angle`."""
+    a = np.radians(angle)
+    blocks = [feature(turned_rect(40 * i * np.cos(a) - 30 * j * np.sin(a), 40 * i * np.sin(a) + 30 * j * np.cos(a),
+                                  20, 12, angle), f"b{i}{j}", height=9) for i in range(3) for j in range(2)]
+    return fc(*blocks, feature(turned_rect(150, 150, 8, 8, odd_angle), "odd", height=6))
+
+
+def test_the_grid_follows_the_dominant_wall_direction():
+    city, notes = city_from_geojson(street_grid(23.0, 61.0), "grid", "grid.geojson")
+    assert city["rotation_deg"] == pytest.approx(23.0, abs=0.1)
+    angles = edge_angles_mod_90({"buildings": city["buildings"][:6]})
+    assert angles.max() < 0.15, angles  # the blocks' walls are on the grid (to the 0.1 degree turn)
+    assert edge_angles_mod_90({"buildings": city["buildings"][6:]}).min() > 30  # the odd house keeps its angle
+    # Kept: "none" is x east; a number is that turn; the walls are then 23 degrees off the grid.
+    east, _ = city_from_geojson(street_grid(23.0, 61.0), "grid", "grid.geojson", align="none")
+    assert "rotation_deg" not in east and edge_angles_mod_90(east).min() > 20
+    fixed, _ = city_from_geojson(street_grid(23.0, 61.0), "grid", "grid.geojson", align=-67.0)
+    assert fixed["rotation_deg"] == -67.0 and edge_angles_mod_90({"buildings": fixed["buildings"][:6]}).max() < 0.15
+
+
+def test_an_aligned_grid_keeps_area_and_places_buildings_where_they_are():
+    """The turn changes no area and the mission frame (city_frame, reading rotation_deg) maps each footprint
+    back onto its lon/lat within a centimetre."""
+    from taichi_city.mission import city_frame
+
+    data = street_grid(-35.0, 10.0)
+    city, _ = city_from_geojson(data, "grid", "grid.geojson")
+    assert city["rotation_deg"] == pytest.approx(-35.0, abs=0.1)
+    frame = city_frame(city_from_dict(city))
+    assert frame.rotation_deg == city["rotation_deg"]
+    geod = Geod(ellps="WGS84")
+    for b, f in zip(city["buildings"], data["features"]):
+        ring = np.array(f["geometry"]["coordinates"][0])
+        area, _ = geod.polygon_area_perimeter(ring[:, 0], ring[:, 1])
+        assert Polygon(b["footprint"]).area == pytest.approx(abs(area), rel=1e-3)
+        lon, lat = frame.to_lonlat(*np.array(b["footprint"]).T)
+        for x, y in zip(lon, lat):  # every written corner is within 1 cm of a corner of the feature
+            assert geod.inv(np.full(len(ring), x), np.full(len(ring), y), ring[:, 0], ring[:, 1])[2].min() < 0.01
+
+
+@pytest.mark.parametrize("align, words", [("sideways", "--align must be auto, none or a number"),
+                                          ("nan", "--align must be auto, none or a number"),
+                                          ("400", "from -360 to 360")])
+def test_a_bad_align_is_one_line(align, words):
+    with pytest.raises(GeoJSONError, match=words):
+        city_from_geojson(street_grid(10.0, 40.0), "g", "g.geojson", align=align)
+
+
+def test_rotation_deg_in_a_city_file_is_checked():
+    from taichi_city.city import CityError
+
+    city, _ = city_from_geojson(street_grid(10.0, 40.0), "g", "g.geojson")
+    for bad, words in ((float("inf"), "finite"), ("ten", "must hold numbers"), (720, "between -360 and 360")):
+        with pytest.raises(CityError, match=words):
+            city_from_dict({**city, "rotation_deg": bad})
+    no_origin = {k: v for k, v in city.items() if k != "origin_lonlat"}
+    with pytest.raises(CityError, match="needs origin_lonlat"):
+        city_from_dict(no_origin)
+
+
+def test_cli_align(tmp_path):
+    src = tmp_path / "grid.geojson"
+    src.write_text(json.dumps(street_grid(23.0, 61.0)))
+    r = run_tool("--from-geojson", str(src), "-o", str(tmp_path / "a.json"))
+    assert r.returncode == 0, r.stderr
+    assert "grid turned 23 degrees from east along the walls" in r.stdout
+    assert load_city(tmp_path / "a.json").extra["rotation_deg"] == pytest.approx(23.0, abs=0.1)
+    r = run_tool("--from-geojson", str(src), "-o", str(tmp_path / "b.json"), "--align", "none")
+    assert r.returncode == 0 and "grid x east" in r.stdout
+    one_line_error(run_tool("-o", str(tmp_path / "c.json"), "--align", "none"), "--align applies to --from-geojson")

@@ -137,6 +137,10 @@ class Args:
     refused)"""
     strict: bool = False
     """refuse a GeoJSON file at its first problem instead of importing what can be imported"""
+    align: Annotated[str, tyro.conf.arg(metavar="auto|none|DEG")] = "auto"
+    """turn the grid of an import: auto = along the dominant wall direction (walls on the grid are flat rows of
+    voxel faces, flown straight), none = x east and y north, or DEG counter-clockwise from east; kept in the
+    city as rotation_deg for mission files"""
 
     # curriculum
     stage_dir: Annotated[Optional[Path], tyro.conf.arg(metavar="DIR", help_behavior_hint="")] = None
@@ -165,6 +169,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
             raise ArgError(f"--start takes {form}, got {len(args.start)} values")
     if args.max_height is not None and args.from_geojson is None:
         raise ArgError("--max-height applies to --from-geojson only")
+    if args.align != "auto" and args.from_geojson is None:
+        raise ArgError("--align applies to --from-geojson only")
     return args
 
 
@@ -247,7 +253,7 @@ def run(args: Args) -> None:
             data, notes = city_from_geojson(
                 geojson, name, str(args.from_geojson), margin=args.margin, headroom=args.headroom,
                 default_height=args.default_height, cell=args.cell, strict=args.strict, size=args.size,
-                start=args.start, max_height=args.max_height)
+                start=args.start, max_height=args.max_height, align=args.align)
         except GeoJSONError as e:
             for note in e.notes:
                 print(f"note: {note}", file=sys.stderr)
@@ -256,7 +262,10 @@ def run(args: Args) -> None:
             print(f"note: {note}", file=sys.stderr)
         counts = ", ".join(f"{kind} {n}" for kind, n in summarize(notes).items()) or "no notes"
         n_features = len(as_feature_collection(geojson)["features"])
-        summary = f"; {plural(n_features, 'feature')}, notes: {counts}"
+        turned = data.get("rotation_deg", 0.0)
+        summary = (f"; {plural(n_features, 'feature')}, notes: {counts}; grid "
+                   + (f"turned {turned:g} degrees from east along the walls (--align none keeps x east)" if turned
+                      else "x east"))
     else:
         params = LayoutParams(
             n_buildings=args.buildings, size=args.size or DEFAULTS.size, seed=args.seed, style=args.style,

@@ -56,8 +56,8 @@ class Args:
     """File to write (numbered beside it when the mission needs several files)."""
     origin: tuple[float, float] | None = None
     """Longitude and latitude (WGS84 degrees) of the field corner (0, 0); default: the city's origin_lonlat."""
-    rotation: float = 0.0
-    """Degrees the field's x axis is turned counter-clockwise from east."""
+    rotation: float | None = None
+    """Degrees the field's x axis is turned counter-clockwise from east; default: the city's rotation_deg, else 0."""
     drone_radius: float = SafetyLimits.drone_radius_m
     """Drone radius including propellers, m."""
     position_error: float = SafetyLimits.position_error_m
