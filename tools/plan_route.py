@@ -33,6 +33,11 @@ corner cutting, `EnvConfig.headings`): the sweep follows turned walls with diago
 headings (route.csv yaws are multiples of 45 degrees). Not with `--inspection camera` (the camera sweep plans
 for 4 headings).
 
+Sweep: `--sweep loops` (the default) flies one loop per row of cells around each building; `--sweep columns`
+climbs or descends beside the wall and moves along it between columns (`taichi_city.planners.columns`);
+`--sweep best` takes, per building, whichever of the two is shorter from where the drone is (summary.json
+names the sweep). Not with `--inspection camera`.
+
 Pilot options: `--standoff`, `--safety-radius` and `--min-altitude` plan a route that keeps its distance
 from the real footprints (`taichi_city.planners.plan`); `--mission FORMAT` then writes it as a mission
 file (`tools/export_mission.py`), refused with exit status 1 when it fails the safety check.
@@ -58,7 +63,7 @@ from taichi_city.export import RENDERERS, ExportError
 from taichi_city.geo import GeoError
 from taichi_city.mission import FORMATS, MissionError
 from taichi_city.planners import ORDERS, PlanInput, lower_bound, plan_route
-from taichi_city.planners.plan import standoff_voxels
+from taichi_city.planners.plan import SWEEPS, standoff_voxels
 from taichi_city.routes import RouteError, write_route_csv
 from taichi_city.runtime import DEVICES
 from taichi_city.safety import LimitError, SafetyError
@@ -68,6 +73,7 @@ Renderer = Literal[RENDERERS]  # type: ignore[valid-type]
 MissionFormat = Literal[FORMATS]  # type: ignore[valid-type]
 Device = Literal[DEVICES]  # type: ignore[valid-type]
 Inspection = Literal[INSPECTIONS]  # type: ignore[valid-type]
+Sweep = Literal[SWEEPS]  # type: ignore[valid-type]
 
 
 class CameraArgs(CameraConfig):
@@ -123,6 +129,8 @@ class PlanArgs:
     """m/s, for the flight time in summary.json (moves only)"""
     headings: Literal[4, 8] = 4
     """yaws of the world (EnvConfig.headings): 4 (90 degree turns, the paper's), 8 (45 degrees, diagonal moves)"""
+    sweep: Sweep = "loops"
+    """facade sweep of each building (--inspection paper): loops, columns, or per building the shorter from the drone's pose"""
 
 
 def check_args(args: PlanArgs) -> str | None:
@@ -139,6 +147,8 @@ def check_args(args: PlanArgs) -> str | None:
                 "replay; add --no-export and leave out --report, or replay")
     if args.inspection == "camera" and args.headings != 4:
         return "--headings 8: the camera sweep plans with 4 headings; leave out --headings or use --inspection paper"
+    if args.inspection == "camera" and args.sweep != "loops":
+        return f"--sweep {args.sweep}: not with --inspection camera (the camera sweep flies its own loops)"
     if args.inspection == "camera" and args.standoff is not None:
         return "--standoff: not with --inspection camera (the camera sweep's standoff comes from the GSD target)"
     for flag, value in (("--time-limit", args.time_limit), ("--standoff", args.standoff)):
@@ -172,7 +182,7 @@ def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str], stage=l
     if args.standoff is not None:
         cfg = dataclasses.replace(cfg, inspect_distance=max(cfg.inspect_distance, standoff_voxels(args.standoff) - 0.5))
     inp = PlanInput.build(city, cfg, standoff_m=args.standoff, safety_radius_m=args.safety_radius,
-                          min_altitude_m=args.min_altitude)
+                          min_altitude_m=args.min_altitude, sweep=args.sweep)
     stage(f"order ({args.order}) and sweep")
     plan = plan_route(city, args.order, seed=args.seed, time_limit_s=args.time_limit, inp=inp)
     stage("lower bound")
@@ -186,6 +196,7 @@ def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str], stage=l
         "inspection": "paper",
         "headings": args.headings,
         "order_method": args.order,
+        "sweep": args.sweep,
         "seed": args.seed,
         "buildings": inp.cells.n_buildings,
         "cells": inp.cells.n,
@@ -439,7 +450,7 @@ def print_and_mission(args: PlanArgs, city, out: Path, summary: dict, plan, boun
                 return status
         return 0 if summary.get("env_replay", {}).get("coverage_of_seeable", plan.coverage) == 1.0 else 1
     rule = "env replay" if replayed else "numpy replay"
-    print(f"{city.name}: sweep + {args.order} ({args.headings} headings): {plan.path_length_m:,.1f} m, "
+    print(f"{city.name}: sweep ({args.sweep}) + {args.order} ({args.headings} headings): {plan.path_length_m:,.1f} m, "
           f"{plan.turns:,} turns, {plan.steps:,} steps, "
           f"coverage {env_cov:.4f} ({rule}, one building at a time in order), cells seen "
           f"{summary['coverage_cells_seen']:.4f} (every cell in view, as export_coverage and report count), lower "
