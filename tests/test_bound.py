@@ -1,0 +1,126 @@
+"""The lower bound's four parts (planners/bound.py) against brute-force optima on tiny turned and
+multi-row cities at 4 and 8 headings, its window ratios against an exact enumeration of windows, and a
+turned square where the new window bound beats the position count."""
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from taichi_city.city import city_from_dict
+from taichi_city.planners import PlanInput, lower_bound, plan_route
+from taichi_city.planners import bound
+from taichi_city.planners.lattice import SQRT2, reachable_free
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "tools"))
+from bench_walls import turned_square  # noqa: E402
+from test_planners_headings import box, brute_force_optimum, config, diamond, tiny  # noqa: E402
+
+PARTS = ("position_bound_m", "move_bound_m", "window_bound_m", "window_transfer_bound_m")
+
+CASES = {
+    "pillar, 2 rows, start above": lambda: tiny((3, 3, 5), [box((1, 1, 0), (2, 2, 4))], cell=(1, 2),
+                                                start=(0.5, 0.5, 4.5)),
+    "pillar, 2 rows, start in view": lambda: tiny((3, 3, 5), [box((1, 1, 0), (2, 2, 4))], cell=(1, 2),
+                                                  start=(1.5, 0.5, 1.5)),
+    "diamond, 2 rows": lambda: city_from_dict({"name": "d", "size": [7, 7, 5], "cell": [2, 2], "start": [0.5, 0.5, 0.5],
+                                               "buildings": [diamond(3.5, 3.5, 2, 4)]}),
+    "diamond, 1 row": lambda: city_from_dict({"name": "d", "size": [7, 7, 3], "cell": [1, 2], "start": [0.5, 0.5, 0.5],
+                                              "buildings": [diamond(3.5, 3.5, 2, 2)]}),
+    "staircase pair, 1 m rows": lambda: tiny((6, 6, 3), [{"boxes": [box((2, 2, 0), (3, 3, 1)), box((3, 3, 0), (4, 4, 1))]}],
+                                             cell=(2, 1), start=(0.5, 0.5, 1.5)),
+}
+
+
+@pytest.mark.parametrize("headings", [4, 8])
+@pytest.mark.parametrize("name", list(CASES))
+def test_every_part_below_brute_force_optimum(name, headings):
+    city = CASES[name]()
+    inp = PlanInput.build(city, config(headings))
+    assert inp.cells.n <= 14
+    b = lower_bound(inp)
+    best = brute_force_optimum(city, headings)
+    for part in PARTS:
+        assert getattr(b, part) <= best + 1e-9, (part, b, best)
+    assert b.total_m == math.floor(max(getattr(b, p) for p in PARTS) + 1e-9) <= best + 1e-9
+    assert isinstance(b.total_m, int) and b.total_m > 0
+
+
+def exact_window_ratio(inp, moves: range) -> np.ndarray:
+    """Per cell, the largest |New(w)| / length(w) over every window of `moves` moves (any start) that shows
+    it newly, by enumeration (what `_Positions.window_ratio` must bound from above)."""
+    grid, table = inp.grid, inp.table
+    reach = reachable_free(grid, inp.city.start_voxel)
+    pos = bound._Positions(table, reach, inp.city.cell[1])
+    vecs = [(1, 0, 0), (0, 1, 0), (-1, 0, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]
+    if inp.headings == 8:
+        vecs += [(1, 1, 0), (-1, 1, 0), (-1, -1, 0), (1, -1, 0)]
+
+    def free(v):
+        return all(0 <= v[a] < grid.shape[a] for a in range(3)) and bool(reach[v])
+
+    nu = np.zeros(inp.cells.n)
+    for start in map(tuple, np.argwhere(reach)):
+        base = set(pos._cells_at(start))
+        frontier = [(start, frozenset(), 0.0)]
+        for j in range(1, max(moves) + 1):
+            grown = []
+            for p, new, length in frontier:
+                for d in vecs:
+                    q = (p[0] + d[0], p[1] + d[1], p[2] + d[2])
+                    if not free(q) or (d[0] and d[1] and not (free((q[0], p[1], p[2])) and free((p[0], q[1], p[2])))):
+                        continue
+                    grown.append((q, new | (set(pos._cells_at(q)) - base), length + (SQRT2 if d[0] and d[1] else 1.0)))
+            frontier = grown
+            if j in moves:
+                for _, new, length in frontier:
+                    for e in new:
+                        nu[e] = max(nu[e], len(new) / length)
+    return nu
+
+
+@pytest.mark.parametrize("headings", [4, 8])
+@pytest.mark.parametrize("name", ["pillar, 2 rows, start above", "diamond, 2 rows"])
+def test_window_ratio_bounds_every_window(name, headings):
+    inp = PlanInput.build(CASES[name](), config(headings))
+    pos = bound._Positions(inp.table, reachable_free(inp.grid, inp.city.start_voxel), inp.city.cell[1])
+    k = bound.WINDOW_MOVES
+    assert (pos.window_ratio(k, entry=False, cells_n=inp.cells.n) >= exact_window_ratio(inp, range(k, 2 * k)) - 1e-9).all()
+    assert (pos.move_ratio(inp.cells.n) >= exact_window_ratio(inp, range(1, 2)) - 1e-9).all()
+
+
+def test_patterns_name_returns_and_crossings():
+    coef, length = bound._patterns(2, 2, False, False)
+    kinds = {tuple(bound._GAINS[i] for i in np.flatnonzero(c) for _ in range(int(c[i]))) for c in coef}
+    assert ("cross", "return0") in kinds  # up into the next band and straight back: the start's band again
+    assert ("intra", "cross") in kinds and ("axis", "cross") in kinds
+    assert ("cross", "cross") not in kinds  # bands of 2 layers: two crossings need a move between
+    assert set(length) == {2.0}
+
+
+def old_position_bound(inp) -> int:
+    """The bound before distinct cells and windows: entries per position, `ceil(sum 1 / m) - s + W`."""
+    h = inp.table.headings
+    reach = reachable_free(inp.grid, inp.city.start_voxel).ravel()
+    lin = inp.table.key // h
+    keep = reach[lin]
+    lin, cell = lin[keep], inp.table.cell[keep]
+    uniq, inverse, counts = np.unique(lin, return_inverse=True, return_counts=True)
+    m = np.zeros(inp.cells.n, dtype=np.int64)
+    np.maximum.at(m, cell, counts[inverse.reshape(-1)])
+    s = inp.city.start_voxel
+    start_lin = (s[0] * inp.grid.shape[1] + s[1]) * inp.grid.shape[2] + s[2]
+    return math.ceil(np.sum(1.0 / m[m > 0]) - 1e-9) - int(np.isin(start_lin, uniq)) + lower_bound(inp).transfer_term
+
+
+def test_window_bound_beats_the_position_count_on_a_turned_square():
+    city = turned_square(45.0)
+    inp = PlanInput.build(city, config(8))
+    b = lower_bound(inp)
+    assert b.total_m > b.position_bound_m and b.total_m > old_position_bound(inp)
+    assert b.total_m == math.floor(b.window_transfer_bound_m)
+    assert b.total_m <= plan_route(city, "nn", inp=inp).path_length_m
