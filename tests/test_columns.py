@@ -12,7 +12,7 @@ import pytest
 from taichi_city.city import EMPTY, city_from_dict
 from taichi_city.config import EnvConfig
 from taichi_city.planners import PlanInput, plan_route
-from taichi_city.planners.columns import ring_order, sweep_columns
+from taichi_city.planners.columns import column_estimate_m, ring_order, sweep_columns
 from taichi_city.planners.lattice import first_bad_step
 from taichi_city.planners.sweep import BuildingSlots, RouteBuilder, sweep_building
 
@@ -100,6 +100,19 @@ def test_columns_at_4_headings_lose_on_aligned_walls(plans):
     _, by_sweep = plans["tall box", 4]
     assert by_sweep["columns"].path_length_m > by_sweep["loops"].path_length_m
     np.testing.assert_array_equal(by_sweep["best"].poses, by_sweep["loops"].poses)
+
+
+@pytest.mark.parametrize("headings", [4, 8])
+@pytest.mark.parametrize("name", ["turned square", "tall box", "L shape"])
+def test_column_estimate_is_below_the_column_sweep(plans, name, headings):
+    """`column_estimate_m` (what best uses to skip the columns) does not exceed the column sweep it stands for,
+    and beside the aligned walls at 4 headings it exceeds the loops (so best does not fly the columns there)."""
+    inp, by_sweep = plans[name, headings]
+    slots = BuildingSlots(inp.table, inp.cells, None, 1, inp.grid)
+    estimate = column_estimate_m(slots, 0)
+    assert 0 < estimate <= by_sweep["columns"].path_length_m
+    if name == "tall box" and headings == 4:
+        assert estimate > by_sweep["loops"].path_length_m
 
 
 def test_route_builder_branches_rewind_and_replay():

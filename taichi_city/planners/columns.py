@@ -86,6 +86,31 @@ def sweep_columns(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tupl
     return True
 
 
+def column_estimate_m(slots: BuildingSlots, b: int) -> float:
+    """A quick estimate of the column sweep of `b` (metres), to skip it where the loops are clearly shorter.
+
+    A column of `R` row bands costs about `2R - 3` moves up or down and one along; a cell whose best column
+    (most cells of its band) sees `k` cells of each of its `R` bands takes `1 / (k R)` of that column. Summed
+    over the cells: beside aligned walls at 4 headings (`k` = 1) about `2R - 2` per cell of a row, where a
+    loop flies about one."""
+    pos, _, local = slots.slots(b)
+    if len(pos) == 0:
+        return 0.0
+    row = slots.cells.row[slots.cells.first[b] + local].astype(np.int64)
+    xy = pos[:, 0].astype(np.int64) * (1 << 20) + pos[:, 1]
+    col, cell_band, cell = np.unique(np.stack([xy, row, local]), axis=1)  # (column, band, cell), once each
+    _, pair, per_band = np.unique(np.stack([col, cell_band]), axis=1, return_inverse=True, return_counts=True)
+    k = per_band[pair.reshape(-1)]
+    _, col_index = np.unique(col, return_inverse=True)
+    col_index = col_index.reshape(-1)
+    first_of_pair = np.unique(pair.reshape(-1), return_index=True)[1]
+    bands = np.bincount(col_index[first_of_pair], minlength=col_index.max() + 1)[col_index]  # R of the column
+    share = (np.maximum(0, 2 * bands - 3) + 1) / (k * bands)  # of this column, per cell it sees
+    best = np.full(int(cell.max()) + 1, np.inf)
+    np.minimum.at(best, cell, share)
+    return float(best[np.isfinite(best)].sum())
+
+
 def ring_order(xy: np.ndarray, start: tuple[int, int]) -> np.ndarray:
     """Indices of the columns `xy` `(n, 2)` in the order a walk around the building meets them: from the
     column nearest to `start`, step to an unvisited 8-neighbour keeping the direction (else the smallest
@@ -143,9 +168,22 @@ def _fly_column(rb: RouteBuilder, xy: tuple[int, int], z: np.ndarray, yaw: np.nd
                       key=lambda w: min((w - rb.yaw) % h, (rb.yaw - w) % h))
         if not todo:
             continue
-        if (rb.x, rb.y, rb.z) != (xy[0], xy[1], k) and not rb.travel((xy[0], xy[1], k)):
+        if (rb.x, rb.y) == xy and _climb(rb, k):
+            pass
+        elif (rb.x, rb.y, rb.z) != (xy[0], xy[1], k) and not rb.travel((xy[0], xy[1], k)):
             continue
         for w in todo:
             if not rb.seen[local[at][yaw[at] == w]].all():
                 rb.face(w)
 
+
+def _climb(rb: RouteBuilder, k: int) -> bool:
+    """Climb or descend in the drone's column to layer `k` when every voxel on the way may be flown (a
+    shortest path, found without a search); False, having moved nowhere, otherwise."""
+    lo, hi = min(rb.z, k), max(rb.z, k)
+    if not rb.free[rb.x, rb.y, lo:hi + 1].all():
+        return False
+    step = 1 if k > rb.z else -1
+    for z in range(rb.z + step, k + step, step):
+        rb.step_to((rb.x, rb.y, z))
+    return True

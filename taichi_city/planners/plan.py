@@ -32,7 +32,7 @@ from ..city import EMPTY, City
 from ..config import EnvConfig
 from ..facades import FacadeCells, build_facade_cells
 from ..routes import headings_of, turn_count
-from .columns import sweep_columns
+from .columns import column_estimate_m, sweep_columns
 from .lattice import SQRT2, ViewTable, build_view_table, route_length_m, simulate_inspection
 from .order import building_distances, path_cost, solve_order
 from .sweep import BuildingSlots, RouteBuilder, choose_entries, sweep_building
@@ -229,6 +229,9 @@ def _sweep_best(rb: RouteBuilder, slots: BuildingSlots, b: int, entry, ahead) ->
     loops = rb.since(mark)
     loops_m = loops.length_m(before) + next_entry_m(slots, loops.pose, ahead)
     rb.rewind(mark)
+    if column_estimate_m(slots, b) > loops_m:  # the loops are clearly shorter: no need to fly the columns
+        rb.replay(loops)
+        return
     if not sweep_columns(rb, slots, b, entry, budget_m=loops_m):  # already longer than the loops
         rb.replay(loops)
         return
