@@ -29,6 +29,7 @@ import math
 import numpy as np
 
 from ..routes import path_length_m
+from .lattice import SQRT2
 from .sweep import BuildingSlots, RouteBuilder, sweep_building
 
 NEIGHBOURS_8 = ((1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1))
@@ -117,7 +118,7 @@ def ring_order(xy: np.ndarray, start: tuple[int, int]) -> np.ndarray:
     turn, left first), else jump to the nearest unvisited column (octile distance)."""
     index = {(int(x), int(y)): i for i, (x, y) in enumerate(xy.tolist())}
     d = np.abs(xy - np.asarray(start))
-    dist = np.minimum(d[:, 0], d[:, 1]) * 0.41421356 + np.maximum(d[:, 0], d[:, 1])
+    dist = np.minimum(d[:, 0], d[:, 1]) * (SQRT2 - 1) + np.maximum(d[:, 0], d[:, 1])
     here = int(np.argmin(dist))
     visited = np.zeros(len(xy), dtype=bool)
     order = []
@@ -140,7 +141,7 @@ def ring_order(xy: np.ndarray, start: tuple[int, int]) -> np.ndarray:
         if nxt is None:
             left = np.flatnonzero(~visited)
             d = np.abs(xy[left] - xy[here])
-            dist = np.minimum(d[:, 0], d[:, 1]) * 0.41421356 + np.maximum(d[:, 0], d[:, 1])
+            dist = np.minimum(d[:, 0], d[:, 1]) * (SQRT2 - 1) + np.maximum(d[:, 0], d[:, 1])
             nxt = int(left[np.argmin(dist)])
             direction = None
         here = nxt
@@ -168,9 +169,8 @@ def _fly_column(rb: RouteBuilder, xy: tuple[int, int], z: np.ndarray, yaw: np.nd
                       key=lambda w: min((w - rb.yaw) % h, (rb.yaw - w) % h))
         if not todo:
             continue
-        if (rb.x, rb.y) == xy and _climb(rb, k):
-            pass
-        elif (rb.x, rb.y, rb.z) != (xy[0], xy[1], k) and not rb.travel((xy[0], xy[1], k)):
+        climbed = (rb.x, rb.y) == xy and _climb(rb, k)
+        if not climbed and (rb.x, rb.y, rb.z) != (xy[0], xy[1], k) and not rb.travel((xy[0], xy[1], k)):
             continue
         for w in todo:
             if not rb.seen[local[at][yaw[at] == w]].all():

@@ -15,6 +15,11 @@ point outside the four discs of radius `sqrt(r^2 + 0.25)` around a unit square's
 from its diagonal); `min_altitude_m` keeps the flight that high above the take-off point outside the
 take-off column. Defaults are the paper's.
 
+Sweeps (`PlanInput.sweep`, `SWEEPS`): "loops" (the default, one loop per row of cells, `sweep`), "columns"
+(climb or descend beside the wall and move along it, `columns`), or "best": per building both, from the
+drone's pose, keeping the shorter (with the straight-line distance on to the next building), so no
+building's sweep is longer than its loops from there.
+
 `EnvConfig.headings` 8 plans in the world of 8 yaws: view table, sweep, travel and bound at 8 headings
 (diagonal moves of sqrt(2) m); `path_length_m` is a float either way.
 """
