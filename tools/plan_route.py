@@ -62,8 +62,8 @@ from taichi_city.config import INSPECTIONS, CameraConfig, EnvConfig
 from taichi_city.export import RENDERERS, ExportError
 from taichi_city.geo import GeoError
 from taichi_city.mission import FORMATS, MissionError
-from taichi_city.planners import ORDERS, PlanInput, lower_bound, plan_route
-from taichi_city.planners.plan import SWEEPS, standoff_voxels
+from taichi_city.planners import ORDERS, SWEEPS, PlanInput, lower_bound, plan_route
+from taichi_city.planners.plan import standoff_voxels
 from taichi_city.routes import RouteError, write_route_csv
 from taichi_city.runtime import DEVICES
 from taichi_city.safety import LimitError, SafetyError
