@@ -242,6 +242,7 @@ class _Positions:
         nx, ny, nz = self.shape
         self.xyz = np.stack([self.lin // (ny * nz), (self.lin // nz) % ny, self.lin % nz], axis=1)
         self._gain = None
+        self._dilated: dict[int, np.ndarray] = {}
 
     def index(self, lin: np.ndarray) -> np.ndarray:
         """Index of each linear voxel among the view positions, -1 for a voxel that is none."""
@@ -329,10 +330,12 @@ class _Positions:
 
     def dilated_gain(self, radius: int) -> np.ndarray:
         """`gain`, each kind maximised over the view positions within `radius` lattice moves (ignoring
-        buildings: a superset of where a walk can be)."""
+        buildings: a superset of where a walk can be). Grown one move at a time and kept per radius."""
         g = self.gain
         if radius == 0 or not len(g):
             return g
+        if radius in self._dilated:
+            return self._dilated[radius]
         lo = np.maximum(self.xyz.min(axis=0) - radius, 0)
         hi = np.minimum(self.xyz.max(axis=0) + radius + 1, self.shape)
         box = np.zeros((len(_GAINS), *(hi - lo)), dtype=np.uint8)
@@ -341,14 +344,15 @@ class _Positions:
         steps = [(1, 0, 0), (0, 1, 0), (0, 0, 1)]
         if self.headings == 8:
             steps += [(1, 1, 0), (1, -1, 0)]
-        for _ in range(radius):
+        for r in range(1, radius + 1):
             grown = box.copy()
             for step in steps:
                 for sign in (1, -1):
                     dst, src = _slices(tuple(sign * s for s in step), box.shape[1:])
                     np.maximum(grown[(slice(None), *dst)], box[(slice(None), *src)], out=grown[(slice(None), *dst)])
             box = grown
-        return box[:, local[:, 0], local[:, 1], local[:, 2]].T.astype(np.int64)
+            self._dilated.setdefault(r, box[:, local[:, 0], local[:, 1], local[:, 2]].T.astype(np.int64))
+        return self._dilated[radius]
 
     def window_ratio(self, k: int, entry: bool, cells_n: int) -> np.ndarray:
         """Per cell, an upper bound on |New(w)| / length(w) over the windows w that show it newly:
