@@ -137,8 +137,9 @@ class RouteBuilder:
         self.seen, self.unseen = mark.seen.copy(), mark.unseen
 
     def replay(self, branch: Branch) -> None:
-        """Rewind to where `branch` started, then append it (its poses and end state)."""
-        self.rewind(branch)
+        """Drop what was built after `branch` started, then append it (its poses and end state)."""
+        del self.poses[branch.n_poses:]
+        del self.unreachable[branch.n_unreachable:]
         self.poses.extend(branch.poses)
         self.unreachable.extend(branch.unreachable)
         self.x, self.y, self.z, self.yaw = branch.pose
