@@ -109,7 +109,7 @@ def test_column_estimate_is_below_the_column_sweep(plans, name, headings):
     and beside the aligned walls at 4 headings it exceeds the loops (so best does not fly the columns there)."""
     inp, by_sweep = plans[name, headings]
     slots = BuildingSlots(inp.table, inp.cells, None, 1, inp.grid)
-    estimate = column_estimate_m(slots, 0)
+    estimate = column_estimate_m(slots, 0, inp.start_pose)
     assert 0 < estimate <= by_sweep["columns"].path_length_m
     if name == "tall box" and headings == 4:
         assert estimate > by_sweep["loops"].path_length_m

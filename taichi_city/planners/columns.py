@@ -87,8 +87,9 @@ def sweep_columns(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tupl
     return True
 
 
-def column_estimate_m(slots: BuildingSlots, b: int) -> float:
-    """A quick estimate of the column sweep of `b` (metres), to skip it where the loops are clearly shorter.
+def column_estimate_m(slots: BuildingSlots, b: int, pose: tuple[int, ...] | None = None) -> float:
+    """A quick estimate of the column sweep of `b` (metres), to skip it where the loops are clearly shorter;
+    from `pose`, plus the way to the nearest slot (octile at 8 headings, else Manhattan, without obstacles).
 
     A column of `R` row bands costs about `2R - 3` moves up or down and one along; a cell whose best column
     (most cells of its band) sees `k` cells of each of its `R` bands takes `1 / (k R)` of that column. Summed
@@ -109,7 +110,12 @@ def column_estimate_m(slots: BuildingSlots, b: int) -> float:
     share = (np.maximum(0, 2 * bands - 3) + 1) / (k * bands)  # of this column, per cell it sees
     best = np.full(int(cell.max()) + 1, np.inf)
     np.minimum.at(best, cell, share)
-    return float(best[np.isfinite(best)].sum())
+    way_in = 0.0
+    if pose is not None:
+        dx, dy = np.abs(pos[:, 0] - pose[0]), np.abs(pos[:, 1] - pose[1])
+        plane = SQRT2 * np.minimum(dx, dy) + np.abs(dx - dy) if slots.headings == 8 else dx + dy
+        way_in = float((plane + np.abs(pos[:, 2] - pose[2])).min())
+    return float(best[np.isfinite(best)].sum()) + way_in
 
 
 def ring_order(xy: np.ndarray, start: tuple[int, int]) -> np.ndarray:

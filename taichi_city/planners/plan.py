@@ -234,7 +234,7 @@ def _sweep_best(rb: RouteBuilder, slots: BuildingSlots, b: int, entry, ahead) ->
     loops = rb.since(mark)
     loops_m = loops.length_m(before) + next_entry_m(slots, loops.pose, ahead)
     rb.rewind(mark)
-    if column_estimate_m(slots, b) > loops_m:  # the loops are clearly shorter: no need to fly the columns
+    if column_estimate_m(slots, b, before) > loops_m:  # the loops are clearly shorter: no need to fly the columns
         rb.replay(loops)
         return
     if not sweep_columns(rb, slots, b, entry, budget_m=loops_m):  # already longer than the loops
