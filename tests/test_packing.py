@@ -46,3 +46,81 @@ def test_packing_is_above_the_position_count_at_8_headings():
     w, n = packing_weight(inp)
     assert n == city.cells.n
     assert w > 1.05 * lower_bound(inp).view_term
+
+
+def brute_force_one_building(city, headings: int) -> float:
+    """Exact shortest route under the env's one-building rule, over every building order: Dijkstra over
+    (pose, inspected set), a seen cell counting only while its building is the first unfinished one of the
+    order (the start pose's own view counted the same way)."""
+    import heapq
+    import itertools
+
+    import numpy as np
+
+    from taichi_city.city import EMPTY
+    from taichi_city.planners import lattice
+    from taichi_city.planners.lattice import heading_vectors
+
+    inp = PlanInput.build(city, config(headings))
+    table, grid = inp.table, inp.grid
+    free = grid == EMPTY
+    vec = heading_vectors(headings)
+    cell_of = {tuple(p): c for p, c in zip(np.column_stack([table.positions(), table.yaw]).tolist(),
+                                           table.cell.tolist())}
+    reach = lattice.reachable_free(grid, inp.city.start_voxel)
+    targets = {c for p, c in cell_of.items() if reach[p[:3]]}
+    building = inp.cells.building
+    best = math.inf
+    for order in itertools.permutations(sorted({int(building[c]) for c in targets})):
+        need = [sum(1 << c for c in targets if building[c] == b) for b in order]
+
+        def seen(pose, mask):
+            c = cell_of.get(pose)
+            if c is None:
+                return mask
+            current = next(b for b, m in zip(order, need) if mask & m != m)
+            return mask | (1 << c) if building[c] == current else mask
+
+        full = sum(need)
+        start = (inp.start_pose, seen(inp.start_pose, 0))
+        dist, heap = {start: 0.0}, [(0.0, start)]
+        while heap:
+            d, (pose, mask) = heapq.heappop(heap)
+            if d > dist[(pose, mask)] + 1e-12 or d >= best:
+                continue
+            if mask == full:
+                best = d
+                break
+            x, y, z, w = pose
+            nexts = [((x, y, z, (w + t) % headings), 0.0) for t in (1, -1)]
+            fwd, left = vec[w], vec[(w + headings // 4) % headings]
+            for dx, dy, dz in [(*fwd, 0), (*-fwd, 0), (*left, 0), (*-left, 0), (0, 0, 1), (0, 0, -1)]:
+                q = (x + int(dx), y + int(dy), z + dz)
+                if not all(0 <= q[i] < grid.shape[i] for i in range(3)) or not free[q]:
+                    continue
+                if dx and dy and not (free[x + dx, y, z] and free[x, y + dy, z]):
+                    continue
+                nexts.append(((*q, w), math.sqrt(2) if dx and dy else 1.0))
+            for p, cost in nexts:
+                state = (p, seen(p, mask))
+                if d + cost < dist.get(state, math.inf) - 1e-12:
+                    dist[state] = d + cost
+                    heapq.heappush(heap, (d + cost, state))
+    return best
+
+
+TWO_BUILDING = {"two apart": CITIES["two apart"],
+    "2 m street": lambda: tiny((7, 5, 3), [box((1, 2, 0), (2, 3, 1)), box((4, 2, 0), (5, 3, 1))], cell=(1, 1)),
+    "street, 2 layers": lambda: tiny((7, 4, 4), [box((1, 1, 0), (2, 3, 2)), box((4, 1, 0), (5, 2, 2))], cell=(1, 2))}
+
+
+@pytest.mark.parametrize("headings", [4, 8])
+@pytest.mark.parametrize("name", list(TWO_BUILDING))
+def test_one_building_packing_below_the_one_building_optimum(name, headings):
+    city = TWO_BUILDING[name]()
+    assert city.cells.n <= 14 and len(city.buildings) == 2
+    inp = PlanInput.build(city, config(headings))
+    w, _ = packing_weight(inp, one_building=True)
+    bound = (math.ceil(w - 1e-6) if headings == 4 else w) + lower_bound(inp).transfer_term
+    assert bound <= brute_force_one_building(city, headings) + 1e-9
+    assert packing_weight(inp, one_building=False)[0] <= brute_force_optimum(city, headings) + 1e-9

@@ -23,7 +23,16 @@ a wall at 8 headings, at the steps of a wall a few degrees off the grid. Where o
 cells (a climb into a new row beside a wall at 8 headings reveals the three cells a position sees), those
 cells share that move's length.
 
-The weights are a feasible point found by a few rounds of ascent, not the optimum of the packing (any
+With the env's one-building rule (only the current building's cells count; the next one becomes current
+once it is finished) the constraint holds per move and building: at a move on which no building is finished,
+the cells first inspected are the current building's cells of `S(q) \\ S(p)` (those of `S(p)` were inspected
+at `p`, the same building being current). A building is finished at most once, so beyond those constraints
+at most `buildings - 1` positions inspect the cells of further buildings as well; each such position adds at
+most its view's weight beyond its lightest building's (`_transition_allowance`), which is taken off. Across
+a street a position sees both facades, but only one of them counts at a time: the rule's bound is higher.
+
+The weights are the packing's optimum by linear programming (HiGHS), shrunk by the largest constraint
+violation the solver leaves (so they are exactly feasible); where the solver fails, a feasible point found by a few rounds of ascent, not the optimum of the packing (any
 feasible point gives a valid bound): from `w(e) = min over the moves revealing e of length / |revealed|`,
 each round every move's slack is split evenly among its cells that can still grow, and each cell grows by
 its smallest share (so no move's constraint is broken) up to its cap (the shortest move revealing it).
@@ -40,9 +49,11 @@ ROUNDS = 12
 """Rounds of ascent; the sum barely moves after ten on the bundled cities."""
 
 
-def packing_weight(inp) -> tuple[float, int]:
+def packing_weight(inp, one_building: bool = False) -> tuple[float, int]:
     """`(sum of w over the cells not seen from the start, cells the packing weighs)` for a `PlanInput`
-    (module docstring). Cells no reachable pose sees weigh nothing."""
+    (module docstring). Cells no reachable pose sees weigh nothing. `one_building`: the env's rule that only
+    the current building's cells count, with its allowance for the moves where a building is finished
+    (`one_building_bound`) already taken off."""
     grid, table, cells = inp.grid, inp.table, inp.cells
     h = table.headings
     nx, ny, nz = grid.shape
@@ -82,6 +93,8 @@ def packing_weight(inp) -> tuple[float, int]:
         lengths.append(np.full(new.shape[0], length))
     news = sparse.vstack(rows).tocsr()
     length = np.concatenate(lengths)
+    if one_building:  # a move's constraint per building: only the current building's cells count
+        news, length = _split_by_building(news, length, cells.building)
     size = np.diff(news.indptr)
     keep_rows = size > 0
     news, length, size = news[keep_rows], length[keep_rows], size[keep_rows]
@@ -94,7 +107,38 @@ def packing_weight(inp) -> tuple[float, int]:
     at = np.searchsorted(pos_lin, start_lin)
     if at < len(pos_lin) and pos_lin[at] == start_lin:
         w[seen[at].indices] = 0.0
-    return float(w.sum()), int(covered.sum())
+    total = float(w.sum())
+    if one_building:
+        n_buildings = int(np.unique(cells.building[covered]).size)
+        total = max(total - max(n_buildings - 1, 0) * _transition_allowance(seen, w, cells.building), 0.0)
+    return total, int(covered.sum())
+
+
+def _transition_allowance(seen: sparse.csr_matrix, w: np.ndarray, building: np.ndarray) -> float:
+    """The most weight that counts at one position beyond its move's constraint when a building is finished
+    there: the cells of the other buildings it shows (the finished one at least the lightest of them); 0
+    where a position shows one building only."""
+    coo = seen.tocoo()
+    n_b = int(building.max()) + 1
+    key = coo.row.astype(np.int64) * n_b + building[coo.col]
+    uniq, inv = np.unique(key, return_inverse=True)
+    part = np.bincount(inv.reshape(-1), weights=w[coo.col])  # weight per (position, building)
+    pos = uniq // n_b
+    total = np.bincount(pos, weights=part, minlength=seen.shape[0])
+    lightest = np.full(seen.shape[0], np.inf)
+    np.minimum.at(lightest, pos, part)
+    several = np.bincount(pos, minlength=seen.shape[0]) > 1
+    return float((total - lightest)[several].max(initial=0.0))
+
+
+def _split_by_building(news: sparse.csr_matrix, length: np.ndarray, building: np.ndarray):
+    """One row per (move, building) of the move's revealed cells, with the move's length."""
+    coo = news.tocoo()
+    n_b = int(building.max()) + 1 if len(building) else 1
+    key = coo.row.astype(np.int64) * n_b + building[coo.col]
+    uniq, row = np.unique(key, return_inverse=True)
+    out = sparse.csr_matrix((coo.data, (row.reshape(-1), coo.col)), shape=(len(uniq), news.shape[1]))
+    return out, length[uniq // n_b]
 
 
 def _scatter_rows(m: sparse.csr_matrix, rows: np.ndarray, n_rows: int, n_cols: int) -> sparse.csr_matrix:
