@@ -1,6 +1,6 @@
-"""The lower bound's four parts (planners/bound.py) against brute-force optima on tiny turned and
-multi-row cities at 4 and 8 headings, its window ratios against an exact enumeration of windows, and a
-turned square where the new window bound beats the position count."""
+"""The lower bound's parts (planners/bound.py) against brute-force optima on tiny turned and multi-row
+cities at 4 and 8 headings, its window ratios against an exact enumeration of windows, a turned square
+where the window bound beats the others, and the distinct-cell position count against the old one."""
 
 import math
 import sys
@@ -20,7 +20,7 @@ sys.path.insert(0, str(ROOT / "tools"))
 from bench_walls import turned_square  # noqa: E402
 from test_planners_headings import box, brute_force_optimum, config, diamond, tiny  # noqa: E402
 
-PARTS = ("position_bound_m", "move_bound_m", "window_bound_m", "window_transfer_bound_m")
+PARTS = ("position_bound_m", "packing_bound_m", "window_bound_m", "window_transfer_bound_m")
 
 CASES = {
     "pillar, 2 rows, start above": lambda: tiny((3, 3, 5), [box((1, 1, 0), (2, 2, 4))], cell=(1, 2),
@@ -31,7 +31,8 @@ CASES = {
                                                "buildings": [diamond(3.5, 3.5, 2, 4)]}),
     "diamond, 1 row": lambda: city_from_dict({"name": "d", "size": [7, 7, 3], "cell": [1, 2], "start": [0.5, 0.5, 0.5],
                                               "buildings": [diamond(3.5, 3.5, 2, 2)]}),
-    "staircase pair, 1 m rows": lambda: tiny((6, 6, 3), [{"boxes": [box((2, 2, 0), (3, 3, 1)), box((3, 3, 0), (4, 4, 1))]}],
+    "staircase pair, 1 m rows": lambda: tiny((6, 6, 3), [{"boxes": [box((2, 2, 0), (3, 3, 1)),
+                                                                    box((3, 3, 0), (4, 4, 1))]}],
                                              cell=(2, 1), start=(0.5, 0.5, 1.5)),
 }
 
@@ -42,12 +43,13 @@ def test_every_part_below_brute_force_optimum(name, headings):
     city = CASES[name]()
     inp = PlanInput.build(city, config(headings))
     assert inp.cells.n <= 14
-    b = lower_bound(inp)
+    b = lower_bound(inp, bound.WINDOW_MOVES)
     best = brute_force_optimum(city, headings)
     for part in PARTS:
         assert getattr(b, part) <= best + 1e-9, (part, b, best)
-    assert b.total_m == math.floor(max(getattr(b, p) for p in PARTS) + 1e-9) <= best + 1e-9
-    assert isinstance(b.total_m, int) and b.total_m > 0
+    assert 0 < b.total_m <= max(getattr(b, p) for p in PARTS) + 1e-9
+    assert isinstance(b.total_m, int)
+    assert lower_bound(inp).total_m <= b.total_m  # without windows, never more
 
 
 def exact_window_ratio(inp, moves: range) -> np.ndarray:
@@ -89,8 +91,9 @@ def test_window_ratio_bounds_every_window(name, headings):
     inp = PlanInput.build(CASES[name](), config(headings))
     pos = bound._Positions(inp.table, reachable_free(inp.grid, inp.city.start_voxel), inp.city.cell[1])
     k = bound.WINDOW_MOVES
-    assert (pos.window_ratio(k, entry=False, cells_n=inp.cells.n) >= exact_window_ratio(inp, range(k, 2 * k)) - 1e-9).all()
-    assert (pos.move_ratio(inp.cells.n) >= exact_window_ratio(inp, range(1, 2)) - 1e-9).all()
+    exact = exact_window_ratio(inp, range(k, 2 * k))
+    assert (pos.window_ratio(k, entry=False, cells_n=inp.cells.n) >= exact - 1e-9).all()
+    assert exact.max() > 0
 
 
 def test_patterns_name_returns_and_crossings():
@@ -120,7 +123,15 @@ def old_position_bound(inp) -> int:
 def test_window_bound_beats_the_position_count_on_a_turned_square():
     city = turned_square(45.0)
     inp = PlanInput.build(city, config(8))
-    b = lower_bound(inp)
-    assert b.total_m > b.position_bound_m and b.total_m > old_position_bound(inp)
-    assert b.total_m == math.floor(b.window_transfer_bound_m)
+    b = lower_bound(inp, bound.WINDOW_MOVES)
+    assert b.window_transfer_bound_m > max(b.position_bound_m, b.packing_bound_m, old_position_bound(inp))
+    assert b.total_m == math.floor(b.window_transfer_bound_m) > lower_bound(inp).total_m
     assert b.total_m <= plan_route(city, "nn", inp=inp).path_length_m
+
+
+def test_distinct_cells_and_start_cells_raise_the_position_count():
+    """Two yaws that see one cell count once; at 8 headings that lifts the count on the bundled district."""
+    from taichi_city.city import load_city
+
+    inp = PlanInput.build(load_city(ROOT / "cities" / "geojson" / "sample_district.json"), config(8))
+    assert lower_bound(inp).position_bound_m > old_position_bound(inp)

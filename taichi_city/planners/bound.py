@@ -14,7 +14,7 @@ and 8). `S_0 = cells(p_0)` is seen at the start; every bound below sums over the
 `E` ("the cells"). `F_t = cells(p_t) - (cells(p_0) | ... | cells(p_{t-1}))` are the cells first seen at
 step `t >= 1`; they partition `E` for a walk that inspects every cell.
 
-Parts and transfer moves (used by three of the four bounds). Project the view positions onto the ground
+Parts and transfer moves (used by bounds 1, 2 and 3b). Project the view positions onto the ground
 plane; take the connected components of the projected columns (4-connected at H = 4, 8-connected at
 H = 8), then merge any two components that hold view positions of one cell (union-find). The results are
 the *parts*: each view position belongs to the part of its column, and every cell has all its view
@@ -45,16 +45,19 @@ most `c(p)` cells, so `|S| >= sum_{p in S} |q^-1(p)| / c(p) = sum_e 1 / c(q(e)) 
 `|S|` is an integer, and each position of `S` is first reached by a move of (V).
 (`view_term` is the first term, `position_bound_m` the sum.)
 
-2. Per move. For a legal move `p -> q` let `n(p -> q) = |cells(q) - cells(p)|` and for a cell `e`,
-`nu_1(e) = max n(p -> q) / length(p -> q)` over the legal moves with `e in cells(q) - cells(p)`.
-Theorem: `L >= X_1 + W`, `X_1 = sum_{e in E} 1 / nu_1(e)` (at H = 4 rounded up: every move is 1 m).
-Proof. `F_t` is inside `cells(p_t) - cells(p_{t-1})` (`p_{t-1}` was visited before `t`), so every
-`e in F_t` has `nu_1(e) >= n_t / len_t >= |F_t| / len_t` and `sum_{e in F_t} 1 / nu_1(e) <= len_t`.
-Summed over the steps with `F_t` non-empty, which end at view positions: those moves cost at least
-`X_1`; the transfer moves end at voxels that see nothing, so they are other moves, of at least `W`
-metres (Lemma T). (`move_bound_m`.)
+2. Packing over single moves. Let `w >= 0` be weights on the cells such that for every legal move
+`p -> q`, the cells of `D(p -> q) = cells(q) - cells(p)` weigh at most the move's length. Theorem:
+`L >= X_1 + W`, `X_1 = sum_{e in E} w(e)` (at H = 4 rounded up: every move is 1 m).
+Proof. `F_t` is inside `D(p_{t-1} -> p_t)` (`p_{t-1}` was visited before `t`), so the cells first seen at
+step `t` weigh at most `len_t`. Summed over the steps with `F_t` non-empty, which end at view
+positions, those moves cost at least `X_1`; the transfer moves end at voxels that see nothing, so they
+are other moves, of at least `W` metres (Lemma T). The weights are `planners.packing`'s (an LP over the
+moves, solved by HiGHS, or its feasible ascent). `w(e) = 1 / m(e)` and `w(e) = 1 / nu_1(e)`, `nu_1(e)` the
+largest `|D| / length` over the moves with `e in D`, are feasible, so the packing is never below them.
+(`packing_bound_m`.)
 
-3. Windows (`k = WINDOW_MOVES`). A *window* is a stretch `p_u, ..., p_{u+j}` of a walk, `j >= 1` moves;
+3. Windows (`k = window_moves`; off by default: on the bundled cities it never beats 2, on the 45 degree
+square at H = 8 it does). A *window* is a stretch `p_u, ..., p_{u+j}` of a walk, `j >= 1` moves;
 `New(w) = (cells(p_{u+1}) | ... | cells(p_{u+j})) - cells(p_u)`; its ratio is `|New(w)| / length(w)`.
 Lemma P. Every integer `n >= k` is a sum of integers in `k .. 2k - 1` (take `k` while at least `2k`
 remain). Lemma R. Let `omega(e)` be any number with `omega(e) >= ratio(w)` for every window `w` of a
@@ -78,8 +81,8 @@ index `s >= 0` of the window with `p_s` in the row band of `p_t` (band: layer //
 of `facades`), none when there is none. A cell of `New(w)` first seen in the window at `t` is not a cell
 of `p_s` for any earlier `s`, so `|New(w)| <= sum_t |cells(p_t) - cells(p_pred(t))|` (`cells(p_t)` when
 no pred). The move `t` is of one kind, each with a per-position maximum `gain[q]` over all moves into
-`q = p_t` of that kind: horizontal along an axis or a diagonal (`pred = t - 1`: `n(p_{t-1} -> q)`;
-legal moves only), vertical inside a band (`n`), vertical into another band with no pred (`c(q)`), or
+`q = p_t` of that kind: horizontal along an axis or a diagonal (`pred = t - 1`: `|D(p_{t-1} -> q)|`;
+legal moves only), vertical inside a band (`|D|`), vertical into another band with no pred (`c(q)`), or
 with a pred reached by 0 or 1 horizontal moves since (then `p_pred` is a free voxel of `q`'s band in
 `q`'s column or a planar neighbour: `max |cells(q) - cells(p)|` over those), more horizontal moves
 (`c(q)`). For a window of `j` moves, every `p_t` lies within `j - 1` lattice moves of the position
@@ -92,8 +95,8 @@ are enumerated exactly (`start_walk_ratio`); a window of 3b that starts at a vox
 a first move of gain `c(p_1)` and length at least 1 (kind `entry`, nonzero only where `p_1` has such a
 neighbour).
 
-`total_m` is the best of the four, in whole metres: at H = 4 all are integers; at H = 8 the lengths of
-2 and 3 are real and the best is rounded down (a lower bound stays one).
+`total_m` is the best of those computed, in whole metres: at H = 4 all are integers; at H = 8 the
+lengths of 2 and 3 are real and the best is rounded down (a lower bound stays one).
 
 The MST is computed exactly with Mehlhorn's construction: a multi-source distance transform of the
 plane (taxicab at H = 4, chessboard at H = 8: the graph distance of the 4- or 8-neighbour grid) from the
@@ -103,14 +106,14 @@ complete graph of part distances (Mehlhorn 1988, "A faster approximation algorit
 problem in graphs").
 
 Where it is loose. Every bound here is local: it caps how many new cells a move or a short window can
-show, and real windows show many: at H = 8 beside an aligned wall, a voxel 2 out sees the cells 2 to
-each side and ahead (`x - 2, x, x + 2`), so a step along the wall shows 3 cells its neighbour did not
-see, and a band crossing shows 3 (a real window of 3 moves shows 9 cells new to its start); climbing
-through bands of 2 layers really shows 1.5 cells per metre. At H = 4 on a 45 degree staircase a
-position sees 2 faces and a zigzag between two bands really shows 4 faces per 3 m. What the bound
-cannot see is that such windows leave work for later (revisits, climbs between rows, corners), nor the
-moves within a part between its walls (only `W` counts moves between parts), nor the one-building
-rule.
+show (the packing shares a move's length among its cells), and real windows show many: at H = 8 beside
+an aligned wall, a voxel 2 out sees the cells 2 to each side and ahead (`x - 2, x, x + 2`), so a step
+along the wall shows 3 cells its neighbour did not see, and a band crossing shows 3 (a real window of 3
+moves shows 9 cells new to its start); climbing through bands of 2 layers really shows 1.5 cells per
+metre. At H = 4 on a 45 degree staircase a position sees 2 faces and a zigzag between two bands really
+shows 4 faces per 3 m. What the bound cannot see is that such windows leave work for later (revisits,
+climbs between rows, corners), nor the moves within a part between its walls (only `W` counts moves
+between parts), nor the one-building rule.
 """
 
 from __future__ import annotations
@@ -128,7 +131,7 @@ from scipy.sparse.csgraph import minimum_spanning_tree
 from .lattice import SQRT2, reachable_free
 
 WINDOW_MOVES = 2
-"""`k` of the window bound: windows of `k .. 2k - 1` moves (module docstring)."""
+"""`k` of the window bounds when asked for: windows of `k .. 2k - 1` moves (module docstring)."""
 
 _GAINS = ("axis", "diagonal", "intra", "cross", "return0", "return1", "entry")
 """Gain kinds of a window's move (module docstring, "Window bound"); the columns of `_Positions.gain`."""
@@ -141,7 +144,7 @@ class LowerBound:
     total_m: int
     """The best of the bounds below, in whole metres (rounded down at 8 headings, where it is a length)."""
     view_term: int
-    """`V - s`: moves that must reach a new view position."""
+    """`ceil(sum 1 / m)` over the cells not seen at the start: moves that must reach a new view position."""
     transfer_term: int
     """`W`: moves between parts of view positions (MST)."""
     parts: int
@@ -150,21 +153,26 @@ class LowerBound:
     """Cells with no view position reachable from the start; the bound covers the others."""
     seconds: float
     position_bound_m: float = 0.0
-    """`V - s + W` (the theorem of the position count)."""
-    move_bound_m: float = 0.0
-    """`X_1 + W` (the per-move bound)."""
+    """`view_term + W` (bound 1, the position count)."""
+    packing_bound_m: float = 0.0
+    """`X_1 + W` (the packing over single moves)."""
     window_bound_m: float = 0.0
-    """`X_k` (the window bound over the whole walk)."""
+    """`X_k` (the window bound over the whole walk; 0 when not computed)."""
     window_transfer_bound_m: float = 0.0
-    """`X'_k + W` (the window bound beside the transfer moves)."""
-    window_moves: int = WINDOW_MOVES
+    """`X'_k + W` (the window bound beside the transfer moves; 0 when not computed)."""
+    window_moves: int = 0
+    """`k` of the window bounds, 0: not computed."""
 
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
-def lower_bound(inp, window_moves: int = WINDOW_MOVES) -> LowerBound:
-    """The bound for a `PlanInput` (city, grid, cells, view table): the best of the module docstring's four."""
+def lower_bound(inp, window_moves: int = 0) -> LowerBound:
+    """The bound for a `PlanInput` (city, grid, cells, view table): the best of the module docstring's
+    bounds 1 and 2, and of 3 with windows of `window_moves .. 2 window_moves - 1` moves when that is not 0
+    (`WINDOW_MOVES` is the tested choice; it costs 10 to 20 times bound 1's time)."""
+    from .packing import packing_weight
+
     t0 = time.perf_counter()
     grid, table, cells = inp.grid, inp.table, inp.cells
     h = table.headings
@@ -183,27 +191,23 @@ def lower_bound(inp, window_moves: int = WINDOW_MOVES) -> LowerBound:
     np.maximum.at(m, pos.entry_cell, pos.count[pos.entry_position])
     covered = m > 0
     todo = covered & ~seen_at_start
-    view_count = _ceil(np.sum(1.0 / m[todo]))
+    view_term = _ceil(np.sum(1.0 / m[todo]))
     transfer, n_parts = _transfer(grid, table, pos, cells.n, start)
-    view_term = view_count  # moves to the view positions other than the start that see the other cells
-
-    nu1 = pos.move_ratio(cells.n)
-    nuk = np.maximum(pos.window_ratio(window_moves, entry=False, cells_n=cells.n),
-                     pos.start_walk_ratio(start_lin, window_moves - 1, cells.n))
-    nuk_entry = np.maximum(nuk, pos.window_ratio(window_moves, entry=True, cells_n=cells.n))
-    x1, xk, xk_entry = (float(np.sum(1.0 / nu[todo])) for nu in (nu1, nuk, nuk_entry))
-    if h == 4:  # every move is 1 m: the moves counted are whole numbers
-        x1, xk, xk_entry = _ceil(x1), _ceil(xk), _ceil(xk_entry)
-    bounds = {
-        "position_bound_m": float(view_term + transfer),
-        "move_bound_m": x1 + transfer,
-        "window_bound_m": float(xk),
-        "window_transfer_bound_m": xk_entry + transfer,
-    }
-    best = max(bounds.values())
-    total = int(math.floor(best + 1e-9))
+    packed, _ = packing_weight(inp)
+    bounds = {"position_bound_m": float(view_term + transfer),
+              "packing_bound_m": (_ceil(packed) if h == 4 else packed) + transfer}
+    if window_moves > 0:
+        nuk = np.maximum(pos.window_ratio(window_moves, entry=False, cells_n=cells.n),
+                         pos.start_walk_ratio(start_lin, window_moves - 1, cells.n))
+        nuk_entry = np.maximum(nuk, pos.window_ratio(window_moves, entry=True, cells_n=cells.n))
+        xk, xk_entry = (float(np.sum(1.0 / nu[todo])) for nu in (nuk, nuk_entry))
+        if h == 4:  # every move is 1 m: the moves counted are whole numbers
+            xk, xk_entry = _ceil(xk), _ceil(xk_entry)
+        bounds.update(window_bound_m=float(xk), window_transfer_bound_m=xk_entry + transfer)
+    exact = {"position_bound_m"} if h == 8 else set(bounds)  # whole numbers of moves
+    best = max(int(v) if k in exact else math.floor(v - 1e-9) for k, v in bounds.items())
     return LowerBound(
-        total_m=total,
+        total_m=int(best),
         view_term=view_term,
         transfer_term=transfer,
         parts=n_parts,
@@ -282,16 +286,6 @@ class _Positions:
         for dz in (1, -1):
             free, other = self._shifted((0, 0, -dz))
             yield (0, 0, dz), 1.0, free, other
-
-    def move_ratio(self, cells_n: int) -> np.ndarray:
-        """`nu_1(e)`: max over legal moves p -> q that show e newly of |cells(q) - cells(p)| / length."""
-        nu = np.zeros(cells_n)
-        for _, length, free, other in self.moves():
-            new = self._new(other) & free[:, None]
-            ratio = new.sum(axis=1) / length
-            rows, cols = np.nonzero(new)
-            np.maximum.at(nu, self.cells[rows, cols], ratio[rows])
-        return nu
 
     @property
     def gain(self) -> np.ndarray:
