@@ -30,7 +30,7 @@ import numpy as np
 
 from ..routes import path_length_m
 from .lattice import SQRT2
-from .sweep import BuildingSlots, RouteBuilder, sweep_building
+from .sweep import BuildingSlots, RouteBuilder, _bfs_plane, sweep_building
 
 NEIGHBOURS_8 = ((1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1))
 """The 8 horizontal neighbours in heading order (index = 8-heading yaw)."""
@@ -175,8 +175,8 @@ def _fly_column(rb: RouteBuilder, xy: tuple[int, int], z: np.ndarray, yaw: np.nd
                       key=lambda w: min((w - rb.yaw) % h, (rb.yaw - w) % h))
         if not todo:
             continue
-        climbed = (rb.x, rb.y) == xy and _climb(rb, k)
-        if not climbed and (rb.x, rb.y, rb.z) != (xy[0], xy[1], k) and not rb.travel((xy[0], xy[1], k)):
+        moved = _climb(rb, k) if (rb.x, rb.y) == xy else rb.z == k and _along(rb, xy)
+        if not moved and (rb.x, rb.y, rb.z) != (xy[0], xy[1], k) and not rb.travel((xy[0], xy[1], k)):
             continue
         for w in todo:
             if not rb.seen[local[at][yaw[at] == w]].all():
@@ -192,4 +192,15 @@ def _climb(rb: RouteBuilder, k: int) -> bool:
     step = 1 if k > rb.z else -1
     for z in range(rb.z + step, k + step, step):
         rb.step_to((rb.x, rb.y, z))
+    return True
+
+
+def _along(rb: RouteBuilder, xy: tuple[int, int]) -> bool:
+    """Fly in the drone's layer to the column `xy` by the in-plane search of the loops (`sweep._bfs_plane`,
+    a few metres around a corner), quicker than the 3D search `travel` falls back on; False, having moved
+    nowhere, when it is not within that radius."""
+    path = _bfs_plane(rb.free, (rb.x, rb.y, rb.z), rb.z, lambda p: p == xy, rb.headings)
+    if not path:
+        return False
+    rb.follow(path)
     return True
