@@ -195,7 +195,7 @@ def lower_bound(inp, window_moves: int = 0) -> LowerBound:
     transfer, n_parts = _transfer(grid, table, pos, cells.n, start)
     packed, _ = packing_weight(inp)
     bounds = {"position_bound_m": float(view_term + transfer),
-              "packing_bound_m": (_ceil(packed) if h == 4 else packed) + transfer}
+              "packing_bound_m": float((_ceil(packed) if h == 4 else packed) + transfer)}
     if window_moves > 0:
         nuk = np.maximum(pos.window_ratio(window_moves, entry=False, cells_n=cells.n),
                          pos.start_walk_ratio(start_lin, window_moves - 1, cells.n))
@@ -203,7 +203,7 @@ def lower_bound(inp, window_moves: int = 0) -> LowerBound:
         xk, xk_entry = (float(np.sum(1.0 / nu[todo])) for nu in (nuk, nuk_entry))
         if h == 4:  # every move is 1 m: the moves counted are whole numbers
             xk, xk_entry = _ceil(xk), _ceil(xk_entry)
-        bounds.update(window_bound_m=float(xk), window_transfer_bound_m=xk_entry + transfer)
+        bounds.update(window_bound_m=float(xk), window_transfer_bound_m=float(xk_entry + transfer))
     exact = {"position_bound_m"} if h == 8 else set(bounds)  # whole numbers of moves
     best = max(int(v) if k in exact else math.floor(v - 1e-9) for k, v in bounds.items())
     return LowerBound(
