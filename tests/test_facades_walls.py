@@ -230,8 +230,8 @@ def test_bench_walls_tool_smoke():
     out = subprocess.run([sys.executable, str(ROOT / "tools" / "bench_walls.py"), "--angles", "0", "45", "--cities"],
                          capture_output=True, text=True, timeout=120, check=True).stdout
     rows = [[c.strip() for c in line.split("|")] for line in out.splitlines() if line.startswith("| square_45deg")]
-    assert [(r[2], r[3], r[4]) for r in rows] == [("voxel", "4", "608"), ("wall", "4", "448"),
-                                                  ("voxel", "8", "608"), ("wall", "8", "448")]
+    assert [(r[2], r[3], r[4], r[5]) for r in rows] == [("voxel", "4", "loops", "608"), ("wall", "4", "loops", "448"),
+                                                  ("voxel", "8", "loops", "608"), ("wall", "8", "loops", "448")]
     ratio = {(r[2], r[3]): float(r[-2]) for r in rows}
     assert ratio["wall", "8"] <= 1.05 < ratio["wall", "4"]  # diagonal legs along the turned walls
 

@@ -8,7 +8,7 @@ One row per (city, cells, headings): `voxel` cuts every exposed voxel face into 
 before wall cells, `facades.build_facade_cells` without buildings), `wall` is `City.cells` (footprint edges
 cut along the real walls). Columns: cells, their area, the exposed facade area of the real geometry (each
 footprint's outline, less what touching footprints cover, layer by layer; box buildings: their voxel faces),
-and the paper-rule sweep (`plan_route`, 2-opt order) at `EnvConfig.headings` H: coverage, path, turns, the
+and the paper-rule sweep (`plan_route`, 2-opt order, `--sweeps`) at `EnvConfig.headings` H: coverage, path, turns, the
 lower bound, the gap to it, and for a turned square the path over the 0 degree square's at the same H and
 cells (`turned/aligned`, when 0 is among the angles).
 """
@@ -28,7 +28,7 @@ from shapely import affinity
 from taichi_city.city import City, city_from_dict, load_city
 from taichi_city.config import EnvConfig
 from taichi_city.facades import FacadeCells, build_facade_cells, exposed_faces
-from taichi_city.planners import PlanInput, build_view_table, lower_bound, plan_route
+from taichi_city.planners import SWEEPS, PlanInput, build_view_table, lower_bound, plan_route
 
 ROOT = Path(__file__).resolve().parents[1]
 GEOJSON = ROOT / "cities" / "geojson"
@@ -78,18 +78,19 @@ def exposed_area_m2(city: City) -> float:
     return total
 
 
-def row(city: City, kind: str, inp: PlanInput, aligned: dict) -> str:
-    """One table row; `aligned` keeps the 0 degree square's path per (kind, headings) for the ratio column."""
-    plan = plan_route(city, "2opt", inp=inp)
+def row(city: City, kind: str, inp: PlanInput, aligned: dict, sweep: str = "loops") -> str:
+    """One table row; `aligned` keeps the 0 degree square's path per (kind, headings, sweep) for the ratio
+    column."""
+    plan = plan_route(city, "2opt", inp=inp, sweep=sweep)
     bound = lower_bound(inp)
     path = plan.path_length_m
     ratio = ""
     if city.name.startswith("square_"):
         if city.name == "square_0deg":
-            aligned[kind, inp.headings] = path
-        if (kind, inp.headings) in aligned:
-            ratio = f"{path / aligned[kind, inp.headings]:.3f}"
-    return (f"| {city.name} | {kind} | {inp.headings} | {inp.cells.n:,} | {cell_area_m2(inp.cells):,.0f} | "
+            aligned[kind, inp.headings, sweep] = path
+        if (kind, inp.headings, sweep) in aligned:
+            ratio = f"{path / aligned[kind, inp.headings, sweep]:.3f}"
+    return (f"| {city.name} | {kind} | {inp.headings} | {sweep} | {inp.cells.n:,} | {cell_area_m2(inp.cells):,.0f} | "
             f"{exposed_area_m2(city):,.0f} | "
             f"{plan.coverage:.1%} | {path:,.1f} | {plan.turns:,} | {bound.total_m:,} | "
             f"{path / bound.total_m - 1:+.1%} | {ratio} |")
@@ -105,6 +106,8 @@ class WallsArgs:
     """which cells: voxel (voxel faces only), wall (City.cells)"""
     headings: tuple[int, ...] = (4, 8)
     """EnvConfig.headings of the sweep and the bound: 4 (the paper's yaws), 8 (45 degrees, diagonal moves)"""
+    sweeps: tuple[str, ...] = ("loops",)
+    """facade sweeps (planners.SWEEPS): loops, columns, walls, best"""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -118,6 +121,10 @@ def main(argv: list[str] | None = None) -> int:
     if bad_h or not args.headings:
         print(f"error: --headings takes 4 and 8, got {', '.join(map(str, bad_h)) or 'nothing'}", file=sys.stderr)
         return 2
+    bad_s = sorted(set(args.sweeps) - set(SWEEPS))
+    if bad_s or not args.sweeps:
+        print(f"error: --sweeps takes {', '.join(SWEEPS)}, got {', '.join(bad_s) or 'nothing'}", file=sys.stderr)
+        return 2
     cities = [turned_square(a) for a in args.angles]
     for path in args.cities:
         try:
@@ -125,9 +132,9 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, ValueError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
-    print("| city | cells | H | count | cell area m² | exposed facade m² | coverage | path m | turns | lower bound m "
-          "| gap | turned/aligned |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| city | cells | H | sweep | count | cell area m² | exposed facade m² | coverage | path m | turns | "
+          "lower bound m | gap | turned/aligned |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     aligned: dict = {}
     for city in cities:
         for h in args.headings:
@@ -140,7 +147,8 @@ def main(argv: list[str] | None = None) -> int:
                     use = dataclasses.replace(inp, cells=voxel, table=table)
                 else:
                     use = inp
-                print(row(city, kind, use, aligned), flush=True)
+                for sweep in args.sweeps:
+                    print(row(city, kind, use, aligned, sweep), flush=True)
     return 0
 
 

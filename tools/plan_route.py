@@ -35,8 +35,9 @@ for 4 headings).
 
 Sweep: `--sweep loops` (the default) flies one loop per row of cells around each building; `--sweep columns`
 climbs or descends beside the wall and moves along it between columns (`taichi_city.planners.columns`);
-`--sweep best` takes, per building, whichever of the two is shorter from where the drone is (summary.json
-names the sweep). Not with `--inspection camera`.
+`--sweep walls` flies every row of one wall before the next (`taichi_city.planners.walls`); `--sweep best`
+takes, per building, whichever is shortest from where the drone is (summary.json names the sweep). Not with
+`--inspection camera`.
 
 Pilot options: `--standoff`, `--safety-radius` and `--min-altitude` plan a route that keeps its distance
 from the real footprints (`taichi_city.planners.plan`); `--mission FORMAT` then writes it as a mission

@@ -16,9 +16,10 @@ from its diagonal); `min_altitude_m` keeps the flight that high above the take-o
 take-off column. Defaults are the paper's.
 
 Sweeps (`PlanInput.sweep`, `SWEEPS`): "loops" (the default, one loop per row of cells, `sweep`), "columns"
-(climb or descend beside the wall and move along it, `columns`), or "best": per building both, from the
-drone's pose, keeping the shorter (with the straight-line distance on to the next building), so no
-building's sweep is longer than its loops from there.
+(climb or descend beside the wall and move along it, `columns`), "walls" (every row of one wall before
+the next, `walls`), or "best": per building each of them, from the drone's pose, keeping the shortest (with
+the straight-line distance on to the next building), so no building's sweep is longer than its loops from
+there.
 
 `EnvConfig.headings` 8 plans in the world of 8 yaws: view table, sweep, travel and bound at 8 headings
 (diagonal moves of sqrt(2) m); `path_length_m` is a float either way.
@@ -38,12 +39,14 @@ from ..config import EnvConfig
 from ..facades import FacadeCells, build_facade_cells
 from ..routes import headings_of, turn_count
 from .columns import column_estimate_m, sweep_columns
+from .walls import sweep_walls
 from .lattice import SQRT2, ViewTable, build_view_table, route_length_m, simulate_inspection
 from .order import building_distances, path_cost, solve_order
 from .sweep import BuildingSlots, RouteBuilder, choose_entries, sweep_building
 
-SWEEPS = ("loops", "columns", "best")
-"""Facade sweep of each building: loops (`sweep`), columns (`columns`), or per building the shorter of the two."""
+SWEEPS = ("loops", "columns", "walls", "best")
+"""Facade sweep of each building: loops (`sweep`), columns (`columns`), wall by wall (`walls`), or per building
+the shortest of the three."""
 
 
 @dataclass(frozen=True)
@@ -64,7 +67,7 @@ class PlanInput:
     headings: int = 4
     """`EnvConfig.headings`: the yaws of the view table and the route (8: diagonal moves too)."""
     sweep: str = "loops"
-    """One of `SWEEPS`: loops, columns, or per building the shorter of the two from the drone's pose."""
+    """One of `SWEEPS`: loops, columns, walls, or per building the shortest of them from the drone's pose."""
 
     def __post_init__(self) -> None:
         if self.sweep not in SWEEPS:
@@ -207,8 +210,8 @@ def standoff_voxels(standoff_m: float) -> int:
 def fly_order(inp: PlanInput, ids: list[int], slots: BuildingSlots | None = None) -> RouteBuilder:
     """Travel to and sweep each building of `ids` in turn, from the start pose, with `inp.sweep`.
 
-    "best" flies both sweeps of each building from the drone's pose and keeps the one whose length plus
-    the straight-line distance on to the next building's entry (`next_entry_m`) is shorter, loops on a tie."""
+    "best" flies the sweeps of each building from the drone's pose and keeps the one whose length plus the
+    straight-line distance on to the next building's entry (`next_entry_m`) is shortest, loops on a tie."""
     free = inp.grid == EMPTY if inp.allowed is None else inp.allowed
     slots = slots or BuildingSlots(inp.table, inp.cells, inp.allowed, inp.sweep_standoff, inp.grid)
     rb = RouteBuilder(free, inp.start_pose, inp.headings)
@@ -220,6 +223,8 @@ def fly_order(inp: PlanInput, ids: list[int], slots: BuildingSlots | None = None
             sweep_building(rb, slots, b, entry)
         elif inp.sweep == "columns":
             sweep_columns(rb, slots, b, entry)
+        elif inp.sweep == "walls":
+            sweep_walls(rb, slots, b, entry)
         else:
             ahead = todo[n + 1] if n + 1 < len(todo) else None
             _sweep_best(rb, slots, b, entry, ahead)
@@ -227,22 +232,23 @@ def fly_order(inp: PlanInput, ids: list[int], slots: BuildingSlots | None = None
 
 
 def _sweep_best(rb: RouteBuilder, slots: BuildingSlots, b: int, entry, ahead) -> None:
-    """Both sweeps of `b` from the drone's pose; keep the shorter (`fly_order`)."""
+    """The sweeps of `b` from the drone's pose; keep the shortest (`fly_order`). The columns are not flown
+    where their estimate is already longer than the best so far; each sweep stops once over that best."""
     before = rb.poses[-1]
     mark = rb.mark()
     sweep_building(rb, slots, b, entry)
-    loops = rb.since(mark)
-    loops_m = loops.length_m(before) + next_entry_m(slots, loops.pose, ahead)
-    rb.rewind(mark)
-    if column_estimate_m(slots, b, before) > loops_m:  # the loops are clearly shorter: no need to fly the columns
-        rb.replay(loops)
-        return
-    if not sweep_columns(rb, slots, b, entry, budget_m=loops_m):  # already longer than the loops
-        rb.replay(loops)
-        return
-    columns = rb.since(mark)
-    if not columns.length_m(before) + next_entry_m(slots, columns.pose, ahead) < loops_m - 1e-9:
-        rb.replay(loops)
+    best = rb.since(mark)
+    best_m = best.length_m(before) + next_entry_m(slots, best.pose, ahead)
+    candidates = [sweep_walls] + ([sweep_columns] if column_estimate_m(slots, b, before) <= best_m else [])
+    for sweep in candidates:
+        rb.rewind(mark)
+        if not sweep(rb, slots, b, entry, budget_m=best_m):  # already longer than the best
+            continue
+        branch = rb.since(mark)
+        branch_m = branch.length_m(before) + next_entry_m(slots, branch.pose, ahead)
+        if branch_m < best_m - 1e-9:
+            best, best_m = branch, branch_m
+    rb.replay(best)
 
 
 def next_entry_m(slots: BuildingSlots, pose, ahead) -> float:

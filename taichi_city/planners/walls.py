@@ -1,13 +1,13 @@
 """Wall-by-wall sweep of one building: every row of one wall before the next, instead of one loop per row.
 
-A loop per row passes every outside corner of the building once per row, and at 4 headings the move
-through the corner voxel sees nothing (it faces neither wall), so a building of `R` rows pays `R` idle
-moves per outside corner. Sweeping one wall at a time in a vertical boustrophedon (its lowest row along
-the wall, one step up, back along the next row, ...) turns each corner once: with an odd number of rows
-the drone ends at the wall's far end, next to the following wall. With an even number it would end where
-it started, so the first row (in the sweep's direction) is flown as one loop around the whole building
-and the other `R - 1` rows wall by wall: two idle moves per corner instead of `R`. `plan` keeps, per
-building, the shortest of the loops, the columns and this sweep.
+A loop per row passes every outside corner once per row (at 4 headings the move through the corner voxel
+sees nothing). Sweeping one wall at a time in a vertical boustrophedon (its lowest row along the wall, up,
+back along the next row, ...) passes each corner once, but climbs between rows on every wall instead of
+once per loop, and a climb between two-layer rows has an idle move too. So it wins on few long walls with
+an odd number of rows (the drone then ends at the wall's far end, next to the following wall) and loses on
+many short ones; with an even number of rows the first row (in the sweep's direction) is one loop around
+the building and the other rows go wall by wall. `plan` keeps, per building, the shortest of the loops,
+the columns and this sweep.
 
 A wall is the cells of one footprint edge (wall cells) or one straight run of voxel cells (one normal,
 one plane, consecutive `u`). The walls are taken greedily, each the one whose slots are nearest to the
