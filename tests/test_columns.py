@@ -45,7 +45,7 @@ def plans():
         c = make()
         for h in (4, 8):
             inp = PlanInput.build(c, EnvConfig(headings=h))
-            out[name, h] = inp, {sw: plan_route(c, "2opt", inp=inp, sweep=sw) for sw in ("loops", "columns", "best")}
+            out[name, h] = inp, {sw: plan_route(c, "2opt", inp=inp, sweep=sw) for sw in ("loops", "columns", "walls", "best")}
     return out
 
 
@@ -64,10 +64,10 @@ def test_columns_cover_every_cell_with_legal_steps(plans, name, headings):
 @pytest.mark.parametrize("name", list(CITIES))
 def test_best_is_never_longer_than_the_loops(plans, name, headings):
     inp, by_sweep = plans[name, headings]
-    best, loops, columns = (by_sweep[s].path_length_m for s in ("best", "loops", "columns"))
+    best, loops, columns, walls = (by_sweep[s].path_length_m for s in ("best", "loops", "columns", "walls"))
     assert best <= loops + 1e-9
-    if inp.cells.n_buildings == 1:  # per building the shorter: on one building, the shorter of the two
-        assert best == min(loops, columns)
+    if inp.cells.n_buildings == 1:  # per building the shortest: on one building, the shortest of the three
+        assert best == min(loops, columns, walls)
 
 
 def test_columns_shorter_on_a_tall_turned_wall_at_4_headings():
@@ -96,10 +96,11 @@ def test_columns_two_thirds_of_loops_on_a_tall_aligned_wall_at_8_headings():
 
 
 def test_columns_at_4_headings_lose_on_aligned_walls(plans):
-    """Beside an aligned wall at 4 headings a column sees one cell per row: best keeps the loops there."""
+    """Beside an aligned wall at 4 headings a column sees one cell per row: best keeps the loops or the walls."""
     _, by_sweep = plans["tall box", 4]
     assert by_sweep["columns"].path_length_m > by_sweep["loops"].path_length_m
-    np.testing.assert_array_equal(by_sweep["best"].poses, by_sweep["loops"].poses)
+    shorter = min(("loops", "walls"), key=lambda s: by_sweep[s].path_length_m)
+    np.testing.assert_array_equal(by_sweep["best"].poses, by_sweep[shorter].poses)
 
 
 @pytest.mark.parametrize("headings", [4, 8])
