@@ -7,8 +7,8 @@ every move costs at least 1 m, and `L >=` the number of moves. A cell is inspect
 the walk sees it under the env's rule (`lattice` module docstring). Turns are free, so a walk that
 stands on a voxel may look along all H yaws: below, a position means a voxel and `cells(p)` the
 distinct cells seen from voxel `p` over its H yaws (empty for a voxel that is no *view position*). The
-bound ignores the one-building restriction of the paper's 3.4 (it only adds constraints, so a bound
-without it holds with it) and counts only voxels reachable from the start (a diagonal move needs both
+bounds 1 and 3 ignore the one-building restriction of the paper's 3.4 (it only adds constraints, so a
+bound without it holds with it), bound 2 uses it, and all count only voxels reachable from the start (a diagonal move needs both
 side voxels free, so the voxels it reaches are 6-connected as well: reachability is the same at H = 4
 and 8). `S_0 = cells(p_0)` is seen at the start; every bound below sums over the other reachable cells,
 `E` ("the cells"). `F_t = cells(p_t) - (cells(p_0) | ... | cells(p_{t-1}))` are the cells first seen at
@@ -54,6 +54,12 @@ positions, those moves cost at least `X_1`; the transfer moves end at voxels tha
 are other moves, of at least `W` metres (Lemma T). The weights are `planners.packing`'s (an LP over the
 moves, solved by HiGHS, or its feasible ascent). `w(e) = 1 / m(e)` and `w(e) = 1 / nu_1(e)`, `nu_1(e)` the
 largest `|D| / length` over the moves with `e in D`, are feasible, so the packing is never below them.
+With the env's one-building rule (a cell counts only while its building is the first unfinished one of
+the order) the constraint holds per move and building, less an allowance for the at most `buildings - 1`
+positions where a building is finished (`planners.packing`, proof there; brute-force checked over every
+order): `lower_bound` uses that form, so its `total_m` holds for routes under the env's rule (those the
+planners and the env fly), and a route that counts every cell it sees in any order may fly less where a
+street shows two facades at once (`position_bound_m` holds for it).
 (`packing_bound_m`.)
 
 3. Windows (`k = window_moves`; off by default: on the bundled cities it never beats 2, on the 45 degree
@@ -113,7 +119,7 @@ moves shows 9 cells new to its start); climbing through bands of 2 layers really
 metre. At H = 4 on a 45 degree staircase a position sees 2 faces and a zigzag between two bands really
 shows 4 faces per 3 m. What the bound cannot see is that such windows leave work for later (revisits,
 climbs between rows, corners), nor the moves within a part between its walls (only `W` counts moves
-between parts), nor the one-building rule.
+between parts).
 """
 
 from __future__ import annotations
@@ -155,7 +161,7 @@ class LowerBound:
     position_bound_m: float = 0.0
     """`view_term + W` (bound 1, the position count)."""
     packing_bound_m: float = 0.0
-    """`X_1 + W` (the packing over single moves)."""
+    """`X_1 + W` (the packing over single moves, with the env's one-building rule)."""
     window_bound_m: float = 0.0
     """`X_k` (the window bound over the whole walk; 0 when not computed)."""
     window_transfer_bound_m: float = 0.0
@@ -193,7 +199,7 @@ def lower_bound(inp, window_moves: int = 0) -> LowerBound:
     todo = covered & ~seen_at_start
     view_term = _ceil(np.sum(1.0 / m[todo]))
     transfer, n_parts = _transfer(grid, table, pos, cells.n, start)
-    packed, _ = packing_weight(inp)
+    packed, _ = packing_weight(inp, one_building=True)
     bounds = {"position_bound_m": float(view_term + transfer),
               "packing_bound_m": float((_ceil(packed) if h == 4 else packed) + transfer)}
     if window_moves > 0:
