@@ -467,8 +467,6 @@ def city_from_dict(data: Any, source: str = "<city>") -> City:
         (rotation,) = v.number_vector("rotation_deg", [data["rotation_deg"]], 1)
         if not -360.0 <= rotation <= 360.0:
             v.fail("rotation_deg", f"must be between -360 and 360 degrees, got {show(data['rotation_deg'])}")
-        if "origin_lonlat" not in data:
-            v.fail("rotation_deg", "needs origin_lonlat (it turns the geo-referenced frame)")
     extra = {k: data[k] for k in OPTIONAL_TOP_KEYS - {"start_yaw_deg"} if k in data}
     city = City(name, size, cell, start, int(yaw) % 360, tuple(buildings), extra)
     owner = table.owner_of(city.start_voxel)

@@ -254,7 +254,8 @@ def city_from_geojson(
     centre_lonlat = (_mean_longitude(lonlat[:, 0]), float(lonlat[:, 1].mean()))  # mean outer-ring vertex
     centre = LocalFrame(centre_lonlat)
     plans = [_to_local(s.geom, centre) for s in solids]
-    if rotation is None:
+    auto_aligned = rotation is None
+    if auto_aligned:
         rotation = dominant_wall_angle(plans, [s.top - s.bottom for s in solids])
     if rotation:
         centre = LocalFrame(centre_lonlat, rotation)
@@ -323,8 +324,8 @@ def city_from_geojson(
         **({"rotation_deg": rotation} if rotation else {}),
         "description": f"{len(buildings)} footprint{'s' if len(buildings) != 1 else ''} imported from {Path(source).name} (tools/city_gen.py "
                        f"--from-geojson); local metres about origin_lonlat, "
-                       + (f"x {rotation:g} degrees counter-clockwise from east (along the walls)" if rotation
-                          else "x east, y north"),
+                       + (f"x {rotation:g} degrees counter-clockwise from east"
+                          + (" (along the walls)" if auto_aligned else "") if rotation else "x east, y north"),
         "buildings": buildings,
     }
     try:

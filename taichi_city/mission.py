@@ -1132,9 +1132,21 @@ def city_frame(city: City, origin_lonlat: tuple[float, float] | None = None,
                rotation_deg: float | None = None) -> LocalFrame:
     """The city's geo-reference: `origin_lonlat` if given, else the city file's; `rotation_deg` (the field's x
     axis, degrees counter-clockwise from east) if given, else the city file's (an import aligned with its
-    walls), else 0. `MissionError` when it has no origin, `geo.GeoError` for an origin outside WGS84."""
+    walls), else 0. With the file's own origin its rotation (0 if it has none) is the only one that places the
+    city where it is: another `rotation_deg` is refused. `MissionError` when it has no origin or such a
+    rotation, `geo.GeoError` for an origin outside WGS84."""
+    # the city's own geo-reference is its origin with its rotation (0 when the file has none)
+    own = city.extra.get("rotation_deg")
+    if own is None and origin_lonlat is None and city.extra.get("origin_lonlat") is not None:
+        own = 0.0
     if rotation_deg is None:
-        rotation_deg = float(city.extra.get("rotation_deg", 0.0))
+        rotation_deg = float(own if own is not None else 0.0)
+    elif not (math.isfinite(float(rotation_deg)) and -360.0 <= float(rotation_deg) <= 360.0):
+        raise MissionError(f"--rotation must be a number of degrees from -360 to 360, got {rotation_deg!r}")
+    elif own is not None and abs((float(rotation_deg) - float(own) + 180.0) % 360.0 - 180.0) > 1e-9:
+        raise MissionError(f"--rotation {rotation_deg:g} contradicts city {city.name!r}'s geo-reference (rotation "
+                           f"{float(own):g} degrees: its grid was laid out at that turn, so another one puts the route "
+                           f"inside buildings): leave --rotation out, or give --origin for another placement")
     origin = origin_lonlat if origin_lonlat is not None else city.extra.get("origin_lonlat")
     if origin is None:
         raise MissionError(f"city {city.name!r} has no origin_lonlat (a generated city): give --origin LON LAT, "

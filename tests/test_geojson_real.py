@@ -494,9 +494,8 @@ def test_rotation_deg_in_a_city_file_is_checked():
     for bad, words in ((float("inf"), "finite"), ("ten", "must hold numbers"), (720, "between -360 and 360")):
         with pytest.raises(CityError, match=words):
             city_from_dict({**city, "rotation_deg": bad})
-    no_origin = {k: v for k, v in city.items() if k != "origin_lonlat"}
-    with pytest.raises(CityError, match="needs origin_lonlat"):
-        city_from_dict(no_origin)
+    no_origin = city_from_dict({k: v for k, v in city.items() if k != "origin_lonlat"})  # --origin gives it
+    assert no_origin.extra["rotation_deg"] == city["rotation_deg"]
 
 
 def test_cli_align(tmp_path):
@@ -509,3 +508,14 @@ def test_cli_align(tmp_path):
     r = run_tool("--from-geojson", str(src), "-o", str(tmp_path / "b.json"), "--align", "none")
     assert r.returncode == 0 and "grid x east" in r.stdout
     one_line_error(run_tool("-o", str(tmp_path / "c.json"), "--align", "none"), "--align applies to --from-geojson")
+
+
+def test_a_rotation_that_contradicts_the_city_is_refused():
+    from taichi_city.mission import MissionError, city_frame
+
+    c = city_from_dict(city_from_geojson(street_grid(20.0, 50.0), "g", "g.geojson")[0])
+    assert city_frame(c).rotation_deg == c.extra["rotation_deg"]
+    assert city_frame(c, rotation_deg=c.extra["rotation_deg"] - 360).rotation_deg == c.extra["rotation_deg"] - 360
+    for bad, words in ((0.0, "contradicts"), (float("nan"), "from -360 to 360"), (1e9, "from -360 to 360")):
+        with pytest.raises(MissionError, match=words):
+            city_frame(c, rotation_deg=bad)

@@ -411,7 +411,7 @@ def test_turned_frame_keeps_headings(town, tmp_path, fmt):
     from taichi_city.mission import view_table
 
     c, poses = town
-    frame = city_frame(c, rotation_deg=25.0)
+    frame = city_frame(c, tuple(c.extra["origin_lonlat"]), rotation_deg=25.0)  # another placement: origin given
     done = export_route_mission(c, poses, tmp_path / f"turned{SUFFIX[fmt]}", fmt, frame)
     first = [it for it in done.mission.files[0].items if it.command == NAV_WAYPOINT][0]
     assert first.params[3] == pytest.approx(float(frame.compass_heading_deg(90.0 * c.start_pose[3])))

@@ -264,8 +264,9 @@ def run(args: Args) -> None:
         n_features = len(as_feature_collection(geojson)["features"])
         turned = data.get("rotation_deg", 0.0)
         summary = (f"; {plural(n_features, 'feature')}, notes: {counts}; grid "
-                   + (f"turned {turned:g} degrees from east along the walls (--align none keeps x east)" if turned
-                      else "x east"))
+                   + ((f"turned {turned:g} degrees from east" + (" along the walls (--align none keeps x east)"
+                                                                        if args.align == "auto" else ""))
+                      if turned else "x east"))
     else:
         params = LayoutParams(
             n_buildings=args.buildings, size=args.size or DEFAULTS.size, seed=args.seed, style=args.style,

@@ -36,8 +36,9 @@ for 4 headings).
 Sweep: `--sweep loops` (the default) flies one loop per row of cells around each building; `--sweep columns`
 climbs or descends beside the wall and moves along it between columns (`taichi_city.planners.columns`);
 `--sweep walls` flies every row of one wall before the next (`taichi_city.planners.walls`); `--sweep best`
-takes, per building, whichever is shortest from where the drone is (summary.json names the sweep). Not with
-`--inspection camera`.
+takes, per building, whichever is shortest from where the drone is (a greedy choice: never longer than the
+loops, but the whole route may be longer than all columns or all walls; summary.json names the sweep). Not
+with `--inspection camera`.
 
 Pilot options: `--standoff`, `--safety-radius` and `--min-altitude` plan a route that keeps its distance
 from the real footprints (`taichi_city.planners.plan`); `--mission FORMAT` then writes it as a mission
@@ -131,7 +132,7 @@ class PlanArgs:
     headings: Literal[4, 8] = 4
     """yaws of the world (EnvConfig.headings): 4 (90 degree turns, the paper's), 8 (45 degrees, diagonal moves)"""
     sweep: Sweep = "loops"
-    """facade sweep of each building (--inspection paper): loops, columns, or per building the shorter from the drone's pose"""
+    """facade sweep of each building (--inspection paper): loops, columns, walls, or best (per building the shortest of them from the drone's pose)"""
 
 
 def check_args(args: PlanArgs) -> str | None:
@@ -363,6 +364,15 @@ def main(argv: list[str] | None = None) -> int:
     except CityError as e:
         print(f"plan_route: error: {e}", file=sys.stderr)
         return 2
+    if args.mission:  # the geo-reference before planning: a missing origin or a contradicting --rotation
+        from taichi_city.geo import GeoError
+        from taichi_city.mission import MissionError, city_frame
+
+        try:
+            city_frame(city, tuple(args.origin) if args.origin else None, args.rotation)
+        except (MissionError, GeoError) as e:
+            print(f"plan_route: error: {e}", file=sys.stderr)
+            return 2
     out = Path(args.out)
     written: list[str] = []
     stages = 3 + args.env_replay + args.export + bool(args.report) - (args.inspection == "camera")
@@ -451,11 +461,13 @@ def print_and_mission(args: PlanArgs, city, out: Path, summary: dict, plan, boun
                 return status
         return 0 if summary.get("env_replay", {}).get("coverage_of_seeable", plan.coverage) == 1.0 else 1
     rule = "env replay" if replayed else "numpy replay"
+    gap = "no gap: nothing to inspect" if summary["gap_to_lower_bound"] is None else \
+        f"{summary['gap_to_lower_bound']:+.1%}"
     print(f"{city.name}: sweep ({args.sweep}) + {args.order} ({args.headings} headings): {plan.path_length_m:,.1f} m, "
           f"{plan.turns:,} turns, {plan.steps:,} steps, "
           f"coverage {env_cov:.4f} ({rule}, one building at a time in order), cells seen "
           f"{summary['coverage_cells_seen']:.4f} (every cell in view, as export_coverage and report count), lower "
-          f"bound {bound.total_m:,} m (+{summary['gap_to_lower_bound']:.1%}), planned in "
+          f"bound {bound.total_m:,} m ({gap}), planned in "
           f"{plan.timings['total_s']:.2f} s -> {out}")
     missed, unseeable = summary["missed_seeable_cells"], summary["unseeable_cells"]
     if unseeable:
