@@ -11,7 +11,7 @@ import pytest
 
 from taichi_city.planners import PlanInput, lower_bound
 from taichi_city.planners.packing import packing_weight
-from test_planners_headings import BOUND_CITIES, VIEW_CITIES, brute_force_optimum, config, box, tiny
+from test_planners_headings import BOUND_CITIES, box, brute_force_optimum, config, env_actions, tiny
 
 ROOT = Path(__file__).resolve().parents[1]
 CITIES = {**BOUND_CITIES,
@@ -91,17 +91,7 @@ def brute_force_one_building(city, headings: int) -> float:
             if mask == full:
                 best = d
                 break
-            x, y, z, w = pose
-            nexts = [((x, y, z, (w + t) % headings), 0.0) for t in (1, -1)]
-            fwd, left = vec[w], vec[(w + headings // 4) % headings]
-            for dx, dy, dz in [(*fwd, 0), (*-fwd, 0), (*left, 0), (*-left, 0), (0, 0, 1), (0, 0, -1)]:
-                q = (x + int(dx), y + int(dy), z + dz)
-                if not all(0 <= q[i] < grid.shape[i] for i in range(3)) or not free[q]:
-                    continue
-                if dx and dy and not (free[x + dx, y, z] and free[x, y + dy, z]):
-                    continue
-                nexts.append(((*q, w), math.sqrt(2) if dx and dy else 1.0))
-            for p, cost in nexts:
+            for p, cost in env_actions(pose, free, vec, headings):
                 state = (p, seen(p, mask))
                 if d + cost < dist.get(state, math.inf) - 1e-12:
                     dist[state] = d + cost

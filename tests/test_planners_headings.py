@@ -184,22 +184,28 @@ def brute_force_optimum(city, headings: int) -> float:
             continue
         if mask & full == full:
             return d
-        x, y, z, w = pose
-        nexts = [((x, y, z, (w + t) % headings), 0.0) for t in (1, -1)]
-        fwd, left = vec[w], vec[(w + headings // 4) % headings]
-        for dx, dy, dz in [(*fwd, 0), (*-fwd, 0), (*left, 0), (*-left, 0), (0, 0, 1), (0, 0, -1)]:
-            q = (x + int(dx), y + int(dy), z + dz)
-            if not all(0 <= q[i] < grid.shape[i] for i in range(3)) or not free[q]:
-                continue
-            if dx and dy and not (free[x + dx, y, z] and free[x, y + dy, z]):
-                continue
-            nexts.append(((*q, w), math.sqrt(2) if dx and dy else 1.0))
-        for p, cost in nexts:
+        for p, cost in env_actions(pose, free, vec, headings):
             state = (p, seen(p, mask))
             if d + cost < dist.get(state, math.inf) - 1e-12:
                 dist[state] = d + cost
                 heapq.heappush(heap, (d + cost, state))
     raise AssertionError("no route inspects every cell")
+
+
+def env_actions(pose, free, vec, headings: int):
+    """The poses one env action from `pose` with their path length: a turn either way (0 m), a body-frame
+    move forward, back, left or right onto a free voxel without corner cutting (1 or sqrt(2) m), up or down."""
+    x, y, z, w = pose
+    out = [((x, y, z, (w + t) % headings), 0.0) for t in (1, -1)]
+    fwd, left = vec[w], vec[(w + headings // 4) % headings]
+    for dx, dy, dz in [(*fwd, 0), (*-fwd, 0), (*left, 0), (*-left, 0), (0, 0, 1), (0, 0, -1)]:
+        q = (x + int(dx), y + int(dy), z + dz)
+        if not all(0 <= q[i] < free.shape[i] for i in range(3)) or not free[q]:
+            continue
+        if dx and dy and not (free[x + dx, y, z] and free[x, y + dy, z]):
+            continue
+        out.append(((*q, w), math.sqrt(2) if dx and dy else 1.0))
+    return out
 
 
 BOUND_CITIES = {
