@@ -27,8 +27,16 @@ def packing_bound(inp) -> float:
     return (math.ceil(w - 1e-6) if inp.headings == 4 else w) + lower_bound(inp).transfer_term
 
 
-@pytest.mark.parametrize("headings", [4, 8])
-@pytest.mark.parametrize("name", list(CITIES))
+SLOW_BRUTE_FORCE = {"wall, 2 layers", "wall, 3 rows", "pillar, 3 layers"}
+"""Cities whose exact optimum takes 20-75 s: in the slow run (`-m slow`)."""
+
+
+def cases(names, slow_names, slow_pairs=()):
+    return [pytest.param(n, h, marks=pytest.mark.slow) if n in slow_names or (n, h) in slow_pairs else (n, h)
+            for n in names for h in (4, 8)]
+
+
+@pytest.mark.parametrize("name, headings", cases(CITIES, SLOW_BRUTE_FORCE, {("two apart", 8), ("long wall", 8)}))
 def test_packing_bound_below_the_optimum(name, headings):
     city = CITIES[name]()
     assert city.cells.n <= 14
@@ -104,8 +112,7 @@ TWO_BUILDING = {"two apart": CITIES["two apart"],
     "street, 2 layers": lambda: tiny((7, 4, 4), [box((1, 1, 0), (2, 3, 2)), box((4, 1, 0), (5, 2, 2))], cell=(1, 2))}
 
 
-@pytest.mark.parametrize("headings", [4, 8])
-@pytest.mark.parametrize("name", list(TWO_BUILDING))
+@pytest.mark.parametrize("name, headings", cases(TWO_BUILDING, set(), {("two apart", 8), ("street, 2 layers", 8)}))
 def test_one_building_packing_below_the_one_building_optimum(name, headings):
     city = TWO_BUILDING[name]()
     assert city.cells.n <= 14 and len(city.buildings) == 2
