@@ -199,7 +199,7 @@ def lower_bound(inp, window_moves: int = 0) -> LowerBound:
     todo = covered & ~seen_at_start
     view_term = _ceil(np.sum(1.0 / m[todo]))
     transfer, n_parts = _transfer(grid, table, pos, cells.n, start)
-    packed, _ = packing_weight(inp, one_building=True)
+    packed, _ = packing_weight(inp, one_building=True, reach=reach)  # one flood fill for both
     bounds = {"position_bound_m": float(view_term + transfer),
               "packing_bound_m": float((_ceil(packed) if h == 4 else packed) + transfer)}
     if window_moves > 0:

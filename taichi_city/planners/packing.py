@@ -49,15 +49,17 @@ ROUNDS = 12
 """Rounds of ascent; the sum barely moves after ten on the bundled cities."""
 
 
-def packing_weight(inp, one_building: bool = False) -> tuple[float, int]:
+def packing_weight(inp, one_building: bool = False, reach: np.ndarray | None = None) -> tuple[float, int]:
     """`(sum of w over the cells not seen from the start, cells the packing weighs)` for a `PlanInput`
     (module docstring). Cells no reachable pose sees weigh nothing. `one_building`: the env's rule that only
     the current building's cells count, with its allowance for the moves where a building is finished
-    (`one_building_bound`) already taken off."""
+    (`_transition_allowance`) already taken off. `reach`: the voxels reachable from the start, when the
+    caller has them (`lattice.reachable_free` with the planner's flyable voxels)."""
     grid, table, cells = inp.grid, inp.table, inp.cells
     h = table.headings
     nx, ny, nz = grid.shape
-    reach = reachable_free(grid, inp.city.start_voxel, inp.allowed)
+    if reach is None:
+        reach = reachable_free(grid, inp.city.start_voxel, inp.allowed)
     lin = table.key // h
     keep = reach.ravel()[lin]
     lin, cell = lin[keep], table.cell[keep].astype(np.int64)

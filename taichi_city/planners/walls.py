@@ -69,12 +69,10 @@ def sweep_walls(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tuple[
     if len(band_seq) % 2 == 0 and len(band_seq) > 1:  # the first band as one loop, then an odd number
         _fly_band(rb, pos, yaw, local, row == band_seq[0], first, len(band_seq), entry_xy)
         entry_xy, snake = None, band_seq[1:]
-    done_walls: set[int] = set()
     while rb.unseen:
         todo = ~rb.seen[local] & np.isin(row, snake)
         if not todo.any() or spent() > budget_m:
             break
-        walls_left = np.unique(wall[todo])
         # the next wall: the one with a slot nearest to the drone (the entry column for the first)
         here = np.array(entry_xy if entry_xy is not None else (rb.x, rb.y))
         d = np.abs(pos[todo, 0] - here[0]) + np.abs(pos[todo, 1] - here[1]) + np.abs(pos[todo, 2] - rb.z)
@@ -86,7 +84,6 @@ def sweep_walls(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tuple[
             _fly_band(rb, pos, yaw, local, (row == r) & (wall == w), first, 1, None)
             if spent() > budget_m:
                 return False
-        done_walls.add(w)
     if rb.unseen and spent() <= budget_m:
         sweep_building(rb, slots, b)
     return rb.unseen == 0 or spent() <= budget_m
