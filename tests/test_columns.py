@@ -2,6 +2,7 @@
 rule and by the Taichi env, legal steps, never longer than the loops, and shorter where columns see more."""
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -12,9 +13,11 @@ import pytest
 from taichi_city.city import EMPTY, city_from_dict
 from taichi_city.config import EnvConfig
 from taichi_city.planners import PlanInput, plan_route
-from taichi_city.planners.columns import column_estimate_m, ring_order, sweep_columns
+from taichi_city.planners import sweep as sweep_module
+from taichi_city.planners.columns import (_deadline_walk, column_cover, column_estimate_m, ring_order, sweep_columns,
+                                          turned_cells)
 from taichi_city.planners.lattice import first_bad_step
-from taichi_city.planners.sweep import BuildingSlots, RouteBuilder, sweep_building
+from taichi_city.planners.sweep import Branch, BuildingSlots, RouteBuilder, rings, sweep_building
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -193,3 +196,85 @@ def test_plan_route_cli_sweep_best(tmp_path):
     assert best["sweep"] == "best" and best["env_replay"]["coverage"] == 1.0
     assert abs(best["env_replay"]["path_length_m"] - best["path_length_m"]) < 1e-6
     assert best["path_length_m"] < summaries["loops"]["path_length_m"]
+
+
+def turned_square(angle_deg: float, headings: int):
+    sys.path.insert(0, str(ROOT / "tools"))
+    from bench_walls import turned_square as square
+
+    c = square(angle_deg)
+    return c, PlanInput.build(c, EnvConfig(headings=headings))
+
+
+@pytest.mark.parametrize("headings", [4, 8])
+@pytest.mark.parametrize("name", ["turned square", "tall box", "L shape"])
+def test_column_cover_sees_every_cell(plans, name, headings):
+    """The cover's chosen columns, each flown through its span, see every cell that some candidate column sees."""
+    inp, _ = plans[name, headings]
+    slots = BuildingSlots(inp.table, inp.cells, None, 1, inp.grid)
+    for reach in (1, 2):
+        xy, pos, yaw, local, column, chosen = column_cover(slots, 0, inp.start_pose[:2], reach=reach)
+        assert len(np.unique(chosen)) == len(chosen)
+        assert set(local[np.isin(column, chosen)].tolist()) == set(local.tolist())
+
+
+def test_cover_columns_fly_the_turned_square_as_short_as_the_aligned_one_at_4_headings():
+    """The issue's 28 m square turned 45 degrees at 4 headings: a column in a notch of the staircase sees an x and
+    a y face per row, and a cover of such columns (HiGHS) flies it within 2% of the aligned square's best sweep,
+    where the loops fly the staircase 1.35 times as long and the greedy column walk over the slots 1.2 times."""
+    aligned, a_inp = turned_square(0, 4)
+    turned, t_inp = turned_square(45, 4)
+    best_aligned = plan_route(aligned, "2opt", inp=a_inp, sweep="best").path_length_m
+    loops, columns = (plan_route(turned, "2opt", inp=t_inp, sweep=s) for s in ("loops", "columns"))
+    assert columns.coverage == 1.0 and first_bad_step(t_inp.grid == EMPTY, columns.poses, 4) is None
+    assert columns.path_length_m <= 1.02 * best_aligned
+    assert loops.path_length_m > 1.3 * best_aligned
+    slots = BuildingSlots(t_inp.table, t_inp.cells, None, 1, t_inp.grid)
+    rb = RouteBuilder(t_inp.grid == EMPTY, t_inp.start_pose, 4)
+    rb.watch_building(slots.watch(0), int(t_inp.cells.count[0]))
+    assert _deadline_walk(rb, slots, 0, None, math.inf) and rb.unseen == 0
+    assert rb.since(Branch(1, [], t_inp.start_pose, None, 0, 0, [])).length_m(t_inp.start_pose) > 1.1 * columns.path_length_m
+
+
+def trapezoid():
+    """Three aligned walls and one at 35 degrees (36.6 m long), 16 m tall."""
+    return city("trapezoid", (36, 27, 18), [{"footprint": [[2, 2], [32, 2], [32, 8], [2, 23]], "height": 16}])
+
+
+def test_hybrid_flies_columns_on_the_turned_wall_only():
+    c = trapezoid()
+    inp = PlanInput.build(c, EnvConfig(headings=4))
+    slots = BuildingSlots(inp.table, inp.cells, None, 1, inp.grid)
+    turned = turned_cells(slots, 0)
+    edge = inp.cells.edge[inp.cells.first[0]:inp.cells.first[0] + inp.cells.count[0]]
+    assert turned.any() and (edge[turned] == edge[turned][0]).all()  # one wall: the slanted one
+    loops, hybrid, best = (plan_route(c, "2opt", inp=inp, sweep=s) for s in ("loops", "hybrid", "best"))
+    assert hybrid.coverage == 1.0 and first_bad_step(inp.grid == EMPTY, hybrid.poses, 4) is None
+    assert hybrid.path_length_m < loops.path_length_m
+    assert best.path_length_m <= hybrid.path_length_m
+
+
+def courtyard():
+    """A 20 x 20 m block around an 8 x 8 m courtyard, 10 m tall (5 rows)."""
+    return city("courtyard", (26, 26, 12), [{"footprint": [[3, 3], [23, 3], [23, 23], [3, 23]],
+                                             "holes": [[[9, 9], [17, 9], [17, 17], [9, 17]]], "height": 10}])
+
+
+@pytest.mark.parametrize("headings", [4, 8])
+def test_loops_fly_a_courtyard_once_not_once_per_row(headings, monkeypatch):
+    """The courtyard is a ring of its own: the loops fly all its rows in one visit, so the drone crosses the
+    roof twice, where flying each row around both rings crosses it twice per row."""
+    c = courtyard()
+    inp = PlanInput.build(c, EnvConfig(headings=headings))
+    slots = BuildingSlots(inp.table, inp.cells, None, 1, inp.grid)
+    pos, _, _ = slots.slots(0)
+    ring = rings(inp.grid == EMPTY, pos)
+    inside = (pos[:, 0] > 8) & (pos[:, 0] < 17) & (pos[:, 1] > 8) & (pos[:, 1] < 17)
+    assert ring.max() == 1 and len(np.unique(ring[inside])) == 1 and not np.isin(ring[~inside], ring[inside]).any()
+    by_ring = plan_route(c, "2opt", inp=inp, sweep="loops")
+    monkeypatch.setattr(sweep_module, "rings", lambda free, pos: np.zeros(len(pos), dtype=np.int64))
+    by_row = plan_route(c, "2opt", inp=inp, sweep="loops")
+    assert by_ring.coverage == by_row.coverage == 1.0
+    over_roof = lambda plan: int((plan.poses[:, 2] >= 10).sum())  # poses above the roof
+    assert over_roof(by_ring) < over_roof(by_row) / 2
+    assert by_ring.path_length_m < by_row.path_length_m - 2 * 4 * 2  # 4 more crossings of at least 2 m up

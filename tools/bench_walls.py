@@ -107,7 +107,7 @@ class WallsArgs:
     headings: tuple[int, ...] = (4, 8)
     """EnvConfig.headings of the sweep and the bound: 4 (the paper's yaws), 8 (45 degrees, diagonal moves)"""
     sweeps: tuple[str, ...] = ("loops",)
-    """facade sweeps (planners.SWEEPS): loops, columns, walls, best"""
+    """facade sweeps (planners.SWEEPS): loops, columns, walls, hybrid, best"""
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -9,17 +9,23 @@ column in the notch of a turned wall's staircase sees its x face and its y face.
 at 4 headings a column sees one cell per band and loops are shorter (`plan` keeps the shorter of the two
 per building).
 
-Which columns: the building's columns are put in ring order (a walk over the 8-neighbouring columns, straight
-on first, then the smallest turn; a jump to the nearest column left when none is adjacent) and walked in
-that order. When the walk reaches the last column of the order that sees some unseen cell (its deadline,
-as in interval stabbing, which flies the fewest columns when each cell's columns are consecutive in the
-order), the drone flies, of the columns that see that cell, the one that sees the most unseen cells
-(nearest in the order on a tie). A flown column goes from the end nearest to the drone through the layers
-`[A, B]`, `A` the lowest top layer and `B` the highest bottom layer of its unseen cells there (every cell
-has a layer in that span, and no shorter span has one of each), so columns alternate up and down
-(boustrophedon). Moves are `RouteBuilder.travel` (shortest legal lattice paths, no corner cutting), and
-every pose is recorded, so cells seen on the way are skipped. Cells still unseen at the end (no column
-reached them) are left to the loop sweep (`sweep.sweep_building`).
+Which columns: a minimum-weight cover of the building's cells by columns (`column_cover`, integer
+programming with HiGHS), a column weighing its climb (the span below), one metre along the wall, and one
+per voxel it stands beyond the sweep standoff (the way out and back). Candidates stand from the sweep
+standoff to 1 or 2 voxels beyond it (`COLUMN_REACHES`); the chosen columns are flown in ring order (the
+building's slot columns walked around it: straight on first, then the smallest turn; a jump to the nearest
+column left when none is adjacent), then 2-opt and Or-opt on their plane distances. A flown column goes from
+the end nearest to the drone through the layers `[A, B]`, `A` the lowest top layer and `B` the highest
+bottom layer of its unseen cells there (every cell has a layer in that span, and no shorter span has one
+of each), so columns alternate up and down (boustrophedon). Moves are `RouteBuilder.travel` (shortest
+legal lattice paths, no corner cutting), and every pose is recorded, so cells seen on the way are skipped.
+The greedy walk over the slots is the third candidate and as the finish of a cover (`_deadline_walk`:
+along the ring order, at the last column that sees some unseen cell, the column that sees the most of
+them, as in interval stabbing); `sweep_columns` keeps the shortest of the three. Cells still unseen at the
+end are left to the loop sweep (`sweep.sweep_building`).
+
+`sweep_hybrid` flies the cover only for the turned walls (`turned_cells`: more than `TURNED_DEG` off every
+heading, where a loop flies a staircase) and the loops for the rest.
 """
 
 from __future__ import annotations
@@ -30,19 +36,161 @@ import numpy as np
 
 from ..routes import path_length_m
 from .lattice import SQRT2
+from .order import local_search
 from .sweep import BuildingSlots, RouteBuilder, _bfs_plane, sweep_building
 
 NEIGHBOURS_8 = ((1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1))
 """The 8 horizontal neighbours in heading order (index = 8-heading yaw)."""
 
 
+COLUMN_REACHES = (1, 2, None)
+"""The column sweeps tried, the shortest kept: covers whose columns stand up to 1 or 2 voxels beyond the sweep
+standoff (at 4 headings a column out from the notch of a staircase sees faces the notch does not; farther
+columns see more but zigzag), and None, the greedy walk over the slots alone."""
+
+TURNED_DEG = 10.0
+"""A wall more than this many degrees off every heading is flown by columns in the hybrid sweep."""
+
+OUT_WEIGHT = 1.0
+"""Metres a column's cover weight adds per voxel it stands beyond the sweep standoff (the way out and back)."""
+
+COVER_TIME_S = 5.0
+"""Time limit of one building's column cover (HiGHS); past it, the best cover found so far, else the greedy walk."""
+
+
 def sweep_columns(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tuple[int, int] | None = None,
-                  budget_m: float = math.inf) -> bool:
+                  budget_m: float = math.inf, only: np.ndarray | None = None) -> bool:
     """Fly from the drone's pose until every cell of building `b` is seen, by columns (module docstring).
 
     Same contract as `sweep.sweep_building`: the caller has called `rb.watch_building` for `b`; `entry_xy`
     is the column to start the ring order at (None: the column nearest to the drone). Stops, returning
-    False with cells left, once the sweep has flown more than `budget_m` metres (a shorter one is known)."""
+    False with cells left, once the sweep has flown more than `budget_m` metres (a shorter one is known).
+    `only`: bool per local cell, cover just those by columns and return (the rest is the caller's)."""
+    pos, _, _ = slots.slots(b)
+    if rb.unseen == 0 or len(pos) == 0:
+        return True
+    before, mark = rb.poses[-1], rb.mark()
+    kept = None
+    for reach in COLUMN_REACHES:  # each cover, then the greedy walk alone; the shortest is kept
+        if reach is None and only is not None:
+            continue
+        rb.rewind(mark)
+        if only is not None:
+            done = _fly_cover(rb, slots, b, entry_xy, budget_m, reach, only)
+        elif reach is None:
+            done = _deadline_walk(rb, slots, b, entry_xy, budget_m)
+        else:
+            done = _fly_cover(rb, slots, b, entry_xy, budget_m, reach)
+        if done and rb.since(mark).length_m(before) <= budget_m:
+            kept, budget_m = rb.since(mark), rb.since(mark).length_m(before)
+    if kept is None:
+        return False
+    rb.replay(kept)
+    return True
+
+
+def _fly_cover(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tuple[int, int] | None, budget_m: float,
+               reach: int, only: np.ndarray | None = None) -> bool:
+    """Fly the columns of `column_cover` in order, then (unless `only`) finish with the greedy walk; False
+    once over `budget_m` metres."""
+    start = entry_xy if entry_xy is not None else (rb.x, rb.y)
+    cover = column_cover(slots, b, start, only, reach)
+    counted, flown = len(rb.poses) - 1, 0.0
+    if cover is not None:
+        xy, pos, yaw, local, column, chosen = cover
+        for c in chosen.tolist():
+            todo = (column == c) & ~rb.seen[local]
+            if not todo.any():
+                continue
+            _fly_column(rb, tuple(int(v) for v in xy[c]), pos[todo, 2], yaw[todo], local[todo])
+            flown += path_length_m(np.array(rb.poses[counted:], dtype=np.int64))
+            counted = len(rb.poses) - 1
+            if flown > budget_m:
+                return False
+            if rb.unseen == 0:
+                return True
+    if only is not None:
+        return True
+    return _deadline_walk(rb, slots, b, entry_xy, budget_m - flown)
+
+
+def column_cover(slots: BuildingSlots, b: int, start: tuple[int, int], only: np.ndarray | None = None,
+                 reach: int = 2):
+    """The columns to fly for building `b`, in ring order from the column nearest to `start`: a minimum cover
+    of its cells (of `only` ones) by columns, each weighing its climb plus one metre, by integer programming.
+
+    Candidate columns are those of the poses from the sweep standoff to `reach` voxels beyond it (and the
+    slots); a column's climb is its span `[A, B]` of `_fly_column` over the cells it covers. Returns
+    `(xy, pos, yaw, local, column, chosen)` (candidate columns, their poses with each pose's column index,
+    the chosen column indices in flying order), or None when there is nothing to cover or no cover was found."""
+    from scipy.optimize import Bounds, LinearConstraint, milp
+    from scipy.sparse import csr_matrix
+
+    pos, yaw, local, standoff = column_poses(slots, b, reach)
+    lo, hi = slots.bounds[b], slots.bounds[b + 1]
+    spine = np.unique(slots.pos[lo:hi][slots.is_slot[lo:hi], :2], axis=0)
+    if len(pos) == 0 or len(spine) == 0:
+        return None
+    n_cells = int(slots.cells.count[b])
+    need = np.ones(n_cells, dtype=bool) if only is None else only
+    xy, column = np.unique(pos[:, :2], axis=0, return_inverse=True)
+    column = column.reshape(-1)
+    pair, at = np.unique(column * n_cells + local, return_inverse=True)  # (column, cell), once each
+    at = at.reshape(-1)
+    top = np.full(len(pair), -1)
+    bottom = np.full(len(pair), np.iinfo(np.int64).max)
+    np.maximum.at(top, at, pos[:, 2])
+    np.minimum.at(bottom, at, pos[:, 2])
+    p_col, p_cell = pair // n_cells, pair % n_cells
+    useful = need[p_cell]
+    if not useful.any():
+        return None
+    low = np.full(len(xy), np.iinfo(np.int64).max)
+    high = np.full(len(xy), -1)
+    np.minimum.at(low, p_col[useful], top[useful])
+    np.maximum.at(high, p_col[useful], bottom[useful])
+    out = np.full(len(xy), np.iinfo(np.int64).max)
+    np.minimum.at(out, column, standoff)
+    # its climb, a metre along the wall, and a metre per voxel out from the sweep standoff (in and back)
+    weight = np.where(high >= 0, np.maximum(high - low, 0) + 1.0 + OUT_WEIGHT * (out - slots.sweep_standoff), 1e6)
+    rows = np.unique(p_cell[useful], return_inverse=True)[1].reshape(-1)
+    a = csr_matrix((np.ones(int(useful.sum())), (rows, p_col[useful])), shape=(int(rows.max()) + 1, len(xy)))
+    res = milp(weight, constraints=LinearConstraint(a, lb=1), integrality=np.ones(len(xy)), bounds=Bounds(0, 1),
+               options={"time_limit": COVER_TIME_S})
+    if res.x is None:
+        return None
+    chosen = np.flatnonzero(res.x > 0.5)
+    rank = np.empty(len(spine), dtype=np.int64)
+    rank[ring_order(spine, start)] = np.arange(len(spine))
+    d = np.abs(xy[chosen][:, None, :] - spine[None, :, :]).sum(axis=2)
+    near = np.argmin(d, axis=1)
+    chosen = chosen[np.lexsort((d[np.arange(len(chosen)), near], rank[near]))]
+    if len(chosen) > 2:  # shorten the zigzags between standoffs: 2-opt and Or-opt on the way along the ring
+        pts = np.vstack([np.asarray(start)[None, :], xy[chosen]])
+        gap = np.abs(pts[:, None, :] - pts[None, :, :])
+        if slots.headings == 8:
+            dist = (SQRT2 - 1) * gap.min(axis=2) + gap.max(axis=2)
+        else:
+            dist = gap.sum(axis=2).astype(np.float64)
+        path = local_search(np.round(dist * 1000).astype(np.int64), list(range(len(pts))))
+        chosen = chosen[np.asarray(path[1:]) - 1]
+    return xy, pos, yaw, local, column, chosen
+
+
+def column_poses(slots: BuildingSlots, b: int, reach: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The poses columns may use for `b`: its slots and the flyable poses from the sweep standoff to `reach`
+    voxels beyond it; `(pos, yaw, local cell, standoff)`."""
+    lo, hi = slots.bounds[b], slots.bounds[b + 1]
+    standoff = slots.standoff[lo:hi]
+    reach = slots.sweep_standoff + reach
+    keep = slots.is_slot[lo:hi] | (slots.ok[lo:hi] & (standoff >= slots.sweep_standoff) & (standoff <= reach))
+    return slots.pos[lo:hi][keep], slots.yaw[lo:hi][keep], slots.local[lo:hi][keep], standoff[keep]
+
+
+def _deadline_walk(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tuple[int, int] | None,
+                   budget_m: float) -> bool:
+    """The greedy column walk over the slots (module docstring, "leftovers"): along the ring order, at each
+    cell's last column fly the column that sees most of the unseen cells; then the loops for what is left."""
     pos, yaw, local = slots.slots(b)
     if rb.unseen == 0 or len(pos) == 0:
         return True
@@ -87,6 +235,30 @@ def sweep_columns(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tupl
     return True
 
 
+def turned_cells(slots: BuildingSlots, b: int) -> np.ndarray:
+    """Per local cell of `b`: a wall cell whose normal is more than `TURNED_DEG` off every heading."""
+    cells = slots.cells
+    c = slice(cells.first[b], cells.first[b] + cells.count[b])
+    step = 360.0 / slots.headings
+    angle = np.degrees(np.arctan2(cells.normal[c, 1], cells.normal[c, 0])) % step
+    return cells.is_wall[c] & (np.minimum(angle, step - angle) > TURNED_DEG)
+
+
+def sweep_hybrid(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tuple[int, int] | None = None,
+                 budget_m: float = math.inf) -> bool:
+    """Columns for the turned walls (`turned_cells`: where a loop flies a staircase), then loops
+    (`sweep.sweep_building`) for the rest; same contract as `sweep_columns`."""
+    before = rb.poses[-1]
+    mark = rb.mark()
+    turned = turned_cells(slots, b)
+    if turned.any() and not sweep_columns(rb, slots, b, entry_xy, budget_m, only=turned):
+        return False
+    if rb.since(mark).length_m(before) > budget_m:
+        return False
+    sweep_building(rb, slots, b, None if turned.any() else entry_xy)
+    return rb.since(mark).length_m(before) <= budget_m
+
+
 def column_estimate_m(slots: BuildingSlots, b: int, pose: tuple[int, ...] | None = None) -> float:
     """A quick estimate of the column sweep of `b` (metres), to skip it where the loops are clearly shorter;
     from `pose`, plus the way to the nearest slot (octile at 8 headings, else Manhattan, without obstacles).
@@ -95,7 +267,7 @@ def column_estimate_m(slots: BuildingSlots, b: int, pose: tuple[int, ...] | None
     (most cells of its band) sees `k` cells of each of its `R` bands takes `1 / (k R)` of that column. Summed
     over the cells: beside aligned walls at 4 headings (`k` = 1) about `2R - 2` per cell of a row, where a
     loop flies about one."""
-    pos, _, local = slots.slots(b)
+    pos, _, local, _ = column_poses(slots, b, max(r for r in COLUMN_REACHES if r is not None))
     if len(pos) == 0:
         return 0.0
     row = slots.cells.row[slots.cells.first[b] + local].astype(np.int64)

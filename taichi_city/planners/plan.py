@@ -17,7 +17,8 @@ take-off column. Defaults are the paper's.
 
 Sweeps (`PlanInput.sweep`, `SWEEPS`): "loops" (the default, one loop per row of cells, `sweep`), "columns"
 (climb or descend beside the wall and move along it, `columns`), "walls" (every row of one wall before
-the next, `walls`), or "best": per building each of them, from the drone's pose, keeping the shortest (with
+the next, `walls`), "hybrid" (columns on the turned walls, loops elsewhere), or "best": per building each
+of them, from the drone's pose, keeping the shortest (with
 the straight-line distance on to the next building), so no building's sweep is longer than its loops from
 there.
 
@@ -38,15 +39,15 @@ from ..city import EMPTY, City
 from ..config import EnvConfig
 from ..facades import FacadeCells, build_facade_cells
 from ..routes import headings_of, turn_count
-from .columns import column_estimate_m, sweep_columns
+from .columns import column_estimate_m, sweep_columns, sweep_hybrid, turned_cells
 from .walls import sweep_walls
 from .lattice import SQRT2, ViewTable, build_view_table, route_length_m, simulate_inspection
 from .order import building_distances, path_cost, solve_order
 from .sweep import BuildingSlots, RouteBuilder, choose_entries, sweep_building
 
-SWEEPS = ("loops", "columns", "walls", "best")
-"""Facade sweep of each building: loops (`sweep`), columns (`columns`), wall by wall (`walls`), or per building
-the shortest of the three."""
+SWEEPS = ("loops", "columns", "walls", "hybrid", "best")
+"""Facade sweep of each building: loops (`sweep`), columns (`columns`), wall by wall (`walls`), columns on the
+turned walls and loops elsewhere (`columns.sweep_hybrid`), or per building the shortest of the four."""
 
 
 @dataclass(frozen=True)
@@ -225,6 +226,8 @@ def fly_order(inp: PlanInput, ids: list[int], slots: BuildingSlots | None = None
             sweep_columns(rb, slots, b, entry)
         elif inp.sweep == "walls":
             sweep_walls(rb, slots, b, entry)
+        elif inp.sweep == "hybrid":
+            sweep_hybrid(rb, slots, b, entry)
         else:
             ahead = todo[n + 1] if n + 1 < len(todo) else None
             _sweep_best(rb, slots, b, entry, ahead)
@@ -239,7 +242,8 @@ def _sweep_best(rb: RouteBuilder, slots: BuildingSlots, b: int, entry, ahead) ->
     sweep_building(rb, slots, b, entry)
     best = rb.since(mark)
     best_m = best.length_m(before) + next_entry_m(slots, best.pose, ahead)
-    candidates = [sweep_walls] + ([sweep_columns] if column_estimate_m(slots, b, before) <= best_m else [])
+    candidates = ([sweep_walls] + ([sweep_hybrid] if turned_cells(slots, b).any() else [])
+                  + ([sweep_columns] if column_estimate_m(slots, b, before) <= best_m else []))
     for sweep in candidates:
         rb.rewind(mark)
         if not sweep(rb, slots, b, entry, budget_m=best_m):  # already longer than the best

@@ -7,6 +7,12 @@ turning at corners. Standoff 1 is the shortest ring: around a rectilinear
 footprint the ring at standoff `s` is `8 (s - 1)` voxels longer than the one at standoff 1, and every
 voxel of it is free because the face is exposed.
 
+A building's slots fall into rings (`rings`): the connected parts of the flyable space around it below
+its top, such as the street side and each courtyard, or stretches of facade between neighbours that touch
+it. Where there are several, the sweep flies every row of one ring before the next (nearest first), so it
+crosses a roof once per ring, not once per row, unless flying each row around all rings is shorter (counting
+the way back to where the sweep began, near which the next building's entry was chosen).
+
 For each row of cells (a band of `cell_h` voxel layers) the sweep picks the altitude whose slots see
 the most cells still to inspect, then the one nearest to the next row, so consecutive loops are one
 or two voxels apart; leftover cells of the row (faces that exist only at another layer, e.g. a
@@ -38,6 +44,7 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
 from ..city import EMPTY
 from ..facades import FacadeCells
@@ -213,6 +220,10 @@ class BuildingSlots:
         if self.headings == 8:
             notch = pocket(grid, pos)
             self.is_slot &= ~notch | ~_has_other(cell, self.is_slot & ~notch, cells.n)
+        self.ok = ok
+        """per view pose: it may be flown (`allowed`)"""
+        self.sweep_standoff = standoff
+        self.grid = grid
 
     def watch(self, b: int) -> dict[int, int]:
         lo, hi = self.bounds[b], self.bounds[b + 1]
@@ -232,10 +243,53 @@ def sweep_building(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tup
     `choose_entries`); None for the slot nearest to the drone. Cells that no free path reaches (a
     sealed cavity) are appended to `rb.unreachable` as global cell ids.
     """
-    cells = slots.cells
     pos, yaw, local = slots.slots(b)
     if rb.unseen == 0 or len(pos) == 0:
         return
+    ring = rings(rb.free, pos)
+    if ring.max() == 0:
+        _sweep_ring(rb, slots, b, pos, yaw, local, entry_xy)
+        return
+    before, mark = rb.poses[-1], rb.mark()
+    _sweep_ring(rb, slots, b, pos, yaw, local, entry_xy)  # every ring in each row
+    by_row = rb.since(mark)
+    rb.rewind(mark)
+    left = set(range(int(ring.max()) + 1))
+    while rb.unseen:
+        here = np.array([rb.x, rb.y, rb.z])
+        todo = [r for r in sorted(left) if not rb.seen[local[ring == r]].all()]
+        if not todo:
+            break
+        r = min(todo, key=lambda r: int(np.abs(pos[ring == r] - here).sum(axis=1).min()))
+        at = ring == r
+        _sweep_ring(rb, slots, b, pos[at], yaw[at], local[at], entry_xy if len(left) == ring.max() + 1 else None)
+        left.discard(r)
+    # compared with the way back to where the sweep began: `choose_entries` plans the next building from there
+    if rb.unseen or _with_return(by_row, before) < _with_return(rb.since(mark), before):
+        rb.replay(by_row)
+
+
+def _with_return(branch: Branch, before: tuple[int, int, int, int]) -> float:
+    """Metres of `branch` from pose `before`, plus the straight way from its end back to `before`."""
+    back = np.abs(np.subtract(branch.pose[:3], before[:3]))
+    return branch.length_m(before) + float(back.sum())
+
+
+def rings(free: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """Per slot `(m, 3)`, the index of its ring: the connected part of the flyable voxels around the building
+    below the slots' top layer (within their bounding box, 2 voxels wider), so a courtyard, or a stretch of
+    facade between neighbours that touch it, is a ring of its own."""
+    lo = np.maximum(pos.min(axis=0) - (2, 2, 0), 0)
+    hi = np.minimum(pos.max(axis=0) + (3, 3, 1), free.shape)
+    labels, _ = ndimage.label(free[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]])
+    _, ring = np.unique(labels[tuple((pos - lo).T)], return_inverse=True)
+    return ring.reshape(-1)
+
+
+def _sweep_ring(rb: RouteBuilder, slots: BuildingSlots, b: int, pos: np.ndarray, yaw: np.ndarray, local: np.ndarray,
+                entry_xy: tuple[int, int] | None) -> None:
+    """The loops of one ring (`rings`), row by row (module docstring)."""
+    cells = slots.cells
     row = cells.row[cells.first[b] + local]
     bands = np.unique(row)
     up = abs(rb.z - pos[:, 2].min()) <= abs(rb.z - pos[:, 2].max())
