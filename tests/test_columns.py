@@ -196,6 +196,8 @@ def test_plan_route_cli_sweep_best(tmp_path):
     assert best["sweep"] == "best" and best["env_replay"]["coverage"] == 1.0
     assert abs(best["env_replay"]["path_length_m"] - best["path_length_m"]) < 1e-6
     assert best["path_length_m"] < summaries["loops"]["path_length_m"]
+    assert best["sweep_per_building"] == {"0": "columns"} and best["sweeps_flown"] == {"columns": 1}
+    assert summaries["loops"]["sweeps_flown"] == {"loops": 1}
 
 
 def turned_square(angle_deg: float, headings: int):
@@ -278,3 +280,15 @@ def test_loops_fly_a_courtyard_once_not_once_per_row(headings, monkeypatch):
     over_roof = lambda plan: int((plan.poses[:, 2] >= 10).sum())  # poses above the roof
     assert over_roof(by_ring) < over_roof(by_row) / 2
     assert by_ring.path_length_m < by_row.path_length_m - 2 * 4 * 2  # 4 more crossings of at least 2 m up
+
+
+@pytest.mark.parametrize("headings", [4, 8])
+def test_plan_names_the_sweep_of_each_building(plans, headings):
+    """`Plan.sweeps`: every building with cells, its sweep; under best the kept one, whose own run is as long."""
+    inp, by_sweep = plans["two buildings", headings]
+    assert by_sweep["walls"].sweeps == {0: "walls", 1: "walls"}
+    best = by_sweep["best"].sweeps
+    assert set(best) == {0, 1} and set(best.values()) <= {"loops", "columns", "walls", "hybrid"}
+    if len(set(best.values())) == 1:  # one sweep for both: the same route as flying that sweep throughout
+        np.testing.assert_array_equal(by_sweep["best"].poses, plan_route(CITIES["two buildings"](), "2opt", inp=inp,
+                                                                         sweep=best[0]).poses)

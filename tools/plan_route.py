@@ -35,10 +35,11 @@ for 4 headings).
 
 Sweep: `--sweep loops` (the default) flies one loop per row of cells around each building; `--sweep columns`
 climbs or descends beside the wall and moves along it between columns (`taichi_city.planners.columns`);
-`--sweep walls` flies every row of one wall before the next (`taichi_city.planners.walls`); `--sweep best`
-takes, per building, whichever is shortest from where the drone is (a greedy choice: never longer than the
-loops, but the whole route may be longer than all columns or all walls; summary.json names the sweep). Not
-with `--inspection camera`.
+`--sweep walls` flies every row of one wall before the next (`taichi_city.planners.walls`); `--sweep hybrid`
+flies columns on the turned walls and loops elsewhere; `--sweep best` takes, per building, whichever is
+shortest from where the drone is (a greedy choice: never longer than the loops, but the whole route may be
+longer than all columns or all walls; summary.json names the sweep of each building, `sweep_per_building`,
+and counts them, `sweeps_flown`). Not with `--inspection camera`.
 
 Pilot options: `--standoff`, `--safety-radius` and `--min-altitude` plan a route that keeps its distance
 from the real footprints (`taichi_city.planners.plan`); `--mission FORMAT` then writes it as a mission
@@ -199,6 +200,9 @@ def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str], stage=l
         "headings": args.headings,
         "order_method": args.order,
         "sweep": args.sweep,
+        "sweeps_flown": {name: sum(1 for s in plan.sweeps.values() if s == name) for name in SWEEPS
+                         if any(s == name for s in plan.sweeps.values())},
+        "sweep_per_building": {str(b): s for b, s in plan.sweeps.items()},
         "seed": args.seed,
         "buildings": inp.cells.n_buildings,
         "cells": inp.cells.n,

@@ -149,6 +149,8 @@ class Plan(RouteFigures):
     """Sum of the order's lattice distances (what the order solver minimised)."""
     timings: dict[str, float] = field(default_factory=dict)
     headings: int = 4
+    sweeps: dict[int, str] = field(default_factory=dict)
+    """Per building id with cells, the sweep it was flown with (under "best" the one kept)."""
 
     @property
     def coverage(self) -> float:
@@ -197,6 +199,7 @@ def plan_route(city: City, order: str = "2opt", seed: int = 0, time_limit_s: flo
             "total_s": t_input + (t4 - t0),
         },
         headings=inp.headings,
+        sweeps=route.sweeps,
     )
 
 
@@ -220,39 +223,45 @@ def fly_order(inp: PlanInput, ids: list[int], slots: BuildingSlots | None = None
     todo = [(b, entry) for b, entry in zip(ids, entries) if inp.cells.count[b] > 0]
     for n, (b, entry) in enumerate(todo):
         rb.watch_building(slots.watch(b), int(inp.cells.count[b]))
-        if inp.sweep == "loops":
-            sweep_building(rb, slots, b, entry)
-        elif inp.sweep == "columns":
-            sweep_columns(rb, slots, b, entry)
-        elif inp.sweep == "walls":
-            sweep_walls(rb, slots, b, entry)
-        elif inp.sweep == "hybrid":
-            sweep_hybrid(rb, slots, b, entry)
-        else:
+        if inp.sweep == "best":
             ahead = todo[n + 1] if n + 1 < len(todo) else None
-            _sweep_best(rb, slots, b, entry, ahead)
+            rb.sweeps[b] = _sweep_best(rb, slots, b, entry, ahead)
+        else:
+            SWEEP_FUNCTIONS[inp.sweep](rb, slots, b, entry)
+            rb.sweeps[b] = inp.sweep
     return rb
 
 
-def _sweep_best(rb: RouteBuilder, slots: BuildingSlots, b: int, entry, ahead) -> None:
-    """The sweeps of `b` from the drone's pose; keep the shortest (`fly_order`). The columns are not flown
-    where their estimate is already longer than the best so far; each sweep stops once over that best."""
+def _loops(rb: RouteBuilder, slots: BuildingSlots, b: int, entry, budget_m: float = math.inf) -> bool:
+    """`sweep.sweep_building` with the contract of the other sweeps (never over budget: it is the reference)."""
+    sweep_building(rb, slots, b, entry)
+    return True
+
+
+SWEEP_FUNCTIONS = {"loops": _loops, "columns": sweep_columns, "walls": sweep_walls, "hybrid": sweep_hybrid}
+
+
+def _sweep_best(rb: RouteBuilder, slots: BuildingSlots, b: int, entry, ahead) -> str:
+    """The sweeps of `b` from the drone's pose; keep the shortest (`fly_order`) and return its name. The
+    columns are not flown where their estimate is already longer than the best so far, the hybrid not where
+    no wall is turned; each sweep stops once over that best."""
     before = rb.poses[-1]
     mark = rb.mark()
     sweep_building(rb, slots, b, entry)
-    best = rb.since(mark)
+    best, name = rb.since(mark), "loops"
     best_m = best.length_m(before) + next_entry_m(slots, best.pose, ahead)
-    candidates = ([sweep_walls] + ([sweep_hybrid] if turned_cells(slots, b).any() else [])
-                  + ([sweep_columns] if column_estimate_m(slots, b, before) <= best_m else []))
+    candidates = (["walls"] + (["hybrid"] if turned_cells(slots, b).any() else [])
+                  + (["columns"] if column_estimate_m(slots, b, before) <= best_m else []))
     for sweep in candidates:
         rb.rewind(mark)
-        if not sweep(rb, slots, b, entry, budget_m=best_m):  # already longer than the best
+        if not SWEEP_FUNCTIONS[sweep](rb, slots, b, entry, budget_m=best_m):  # already longer than the best
             continue
         branch = rb.since(mark)
         branch_m = branch.length_m(before) + next_entry_m(slots, branch.pose, ahead)
         if branch_m < best_m - 1e-9:
-            best, best_m = branch, branch_m
+            best, best_m, name = branch, branch_m, sweep
     rb.replay(best)
+    return name
 
 
 def next_entry_m(slots: BuildingSlots, pose, ahead) -> float:

@@ -73,6 +73,8 @@ class RouteBuilder:
         self.seen = np.zeros(0, dtype=bool)
         self.unseen = 0
         self.unreachable: list[int] = []
+        self.sweeps: dict[int, str] = {}
+        """per building flown, the name of its sweep (`plan.fly_order`)"""
 
     # --------------------------------------------------------------------------------- recording
 
