@@ -292,3 +292,17 @@ def test_plan_names_the_sweep_of_each_building(plans, headings):
     if len(set(best.values())) == 1:  # one sweep for both: the same route as flying that sweep throughout
         np.testing.assert_array_equal(by_sweep["best"].poses, plan_route(CITIES["two buildings"](), "2opt", inp=inp,
                                                                          sweep=best[0]).poses)
+
+
+def test_best_with_a_turn_cost_trades_metres_for_turns():
+    """`PlanInput.turn_cost_m`: best counts each 90 degrees of turning as metres when it compares sweeps, so a
+    high cost gives a route with no more turns (and no shorter path) than the path-length choice; a negative or
+    NaN cost is refused."""
+    c = CITIES["L shape"]()
+    by_metres = plan_route(c, "2opt", inp=PlanInput.build(c, EnvConfig(headings=4), sweep="best"))
+    by_turns = plan_route(c, "2opt", inp=PlanInput.build(c, EnvConfig(headings=4), sweep="best", turn_cost_m=50.0))
+    assert by_turns.coverage == 1.0
+    assert by_turns.turns < by_metres.turns and by_turns.path_length_m >= by_metres.path_length_m
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="turn cost"):
+            PlanInput.build(c, sweep="best", turn_cost_m=bad)

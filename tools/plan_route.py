@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import sys
 import time
 from dataclasses import dataclass
@@ -133,7 +134,9 @@ class PlanArgs:
     headings: Literal[4, 8] = 4
     """yaws of the world (EnvConfig.headings): 4 (90 degree turns, the paper's), 8 (45 degrees, diagonal moves)"""
     sweep: Sweep = "loops"
-    """facade sweep of each building (--inspection paper): loops, columns, walls, or best (per building the shortest of them from the drone's pose)"""
+    """facade sweep of each building (--inspection paper): loops, columns, walls, hybrid, or best (per building the shortest of them from the drone's pose)"""
+    turn_cost: float | None = None
+    """metres a 90 degree turn counts for when --sweep best compares sweeps, >= 0 (default: 0, path length only; with --mission: the mission's turn and photo stop, speed x (90 / yaw rate + photo stop), 6 m at its defaults)"""
 
 
 def check_args(args: PlanArgs) -> str | None:
@@ -145,6 +148,8 @@ def check_args(args: PlanArgs) -> str | None:
         return f"--overlap {args.overlap}: must be in [0, 1)"
     if not args.speed > 0:
         return f"--speed {args.speed}: must be > 0"
+    if args.turn_cost is not None and not (math.isfinite(args.turn_cost) and args.turn_cost >= 0):
+        return f"--turn-cost {args.turn_cost}: must be a number of metres >= 0"
     if args.inspection == "camera" and not args.env_replay and (args.export or args.report):
         return ("--no-env-replay: with --inspection camera the coverage export and the report come from the env "
                 "replay; add --no-export and leave out --report, or replay")
@@ -173,6 +178,19 @@ def parse_args(argv: list[str] | None = None) -> PlanArgs:
     return args
 
 
+def turn_cost_m(args: PlanArgs) -> float:
+    """`--turn-cost`, or with `--mission` the mission's time for a 90 degree turn and its photo stop in metres
+    of flight (`SafetyLimits`: speed x (90 / yaw rate + photo stop)), else 0 (path length only)."""
+    if args.turn_cost is not None:
+        return args.turn_cost
+    if args.mission is None:
+        return 0.0
+    from taichi_city.safety import SafetyLimits
+
+    limits = SafetyLimits()
+    return limits.speed_m_s * (90.0 / limits.yaw_rate_deg_s + limits.photo_stop_s)
+
+
 def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str], stage=lambda what: None):
     """Plan, write route.csv, order.json and summary.json (with the env replay unless switched off);
     `written` collects the names of the files written so far, `stage(what)` is told each phase."""
@@ -185,7 +203,7 @@ def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str], stage=l
     if args.standoff is not None:
         cfg = dataclasses.replace(cfg, inspect_distance=max(cfg.inspect_distance, standoff_voxels(args.standoff) - 0.5))
     inp = PlanInput.build(city, cfg, standoff_m=args.standoff, safety_radius_m=args.safety_radius,
-                          min_altitude_m=args.min_altitude, sweep=args.sweep)
+                          min_altitude_m=args.min_altitude, sweep=args.sweep, turn_cost_m=turn_cost_m(args))
     stage(f"order ({args.order}) and sweep")
     plan = plan_route(city, args.order, seed=args.seed, time_limit_s=args.time_limit, inp=inp)
     stage("lower bound")

@@ -68,16 +68,21 @@ class PlanInput:
     headings: int = 4
     """`EnvConfig.headings`: the yaws of the view table and the route (8: diagonal moves too)."""
     sweep: str = "loops"
-    """One of `SWEEPS`: loops, columns, walls, or per building the shortest of them from the drone's pose."""
+    """One of `SWEEPS`: loops, columns, walls, hybrid, or per building the shortest of them from the drone's pose."""
+    turn_cost_m: float = 0.0
+    """Metres a 90 degree turn counts for when "best" compares sweeps: 0 compares path length only (the
+    paper's objective); a mission's flight time counts turns and photo stops too (`plan_route.py --mission`)."""
 
     def __post_init__(self) -> None:
         if self.sweep not in SWEEPS:
             raise ValueError(f"sweep must be one of {SWEEPS}, got {self.sweep!r}")
+        if not (math.isfinite(self.turn_cost_m) and self.turn_cost_m >= 0):
+            raise ValueError(f"turn cost must be a number of metres >= 0, got {self.turn_cost_m!r}")
 
     @classmethod
     def build(cls, city: City, cfg: EnvConfig | None = None, grid: np.ndarray | None = None,
               standoff_m: float | None = None, safety_radius_m: float = 0.0, min_altitude_m: float = 0.0,
-              sweep: str = "loops") -> PlanInput:
+              sweep: str = "loops", turn_cost_m: float = 0.0) -> PlanInput:
         """Grid, cells, the env's view table and the order distances of `city`, with the pilot options
         of the module docstring (a `ValueError` naming the option when the inspect distance is too short)."""
         t0 = time.perf_counter()
@@ -105,7 +110,8 @@ class PlanInput:
             allowed[:, :, low] = False
             allowed[i, j] |= climb
             allowed[i, j, k] = True  # the take-off point itself
-        return cls(city, grid, cells, table, distances, time.perf_counter() - t0, allowed, standoff, headings, sweep)
+        return cls(city, grid, cells, table, distances, time.perf_counter() - t0, allowed, standoff, headings, sweep,
+                   turn_cost_m)
 
     @property
     def start_pose(self) -> tuple[int, int, int, int]:
@@ -225,7 +231,7 @@ def fly_order(inp: PlanInput, ids: list[int], slots: BuildingSlots | None = None
         rb.watch_building(slots.watch(b), int(inp.cells.count[b]))
         if inp.sweep == "best":
             ahead = todo[n + 1] if n + 1 < len(todo) else None
-            rb.sweeps[b] = _sweep_best(rb, slots, b, entry, ahead)
+            rb.sweeps[b] = _sweep_best(rb, slots, b, entry, ahead, inp.turn_cost_m)
         else:
             SWEEP_FUNCTIONS[inp.sweep](rb, slots, b, entry)
             rb.sweeps[b] = inp.sweep
@@ -241,15 +247,24 @@ def _loops(rb: RouteBuilder, slots: BuildingSlots, b: int, entry, budget_m: floa
 SWEEP_FUNCTIONS = {"loops": _loops, "columns": sweep_columns, "walls": sweep_walls, "hybrid": sweep_hybrid}
 
 
-def _sweep_best(rb: RouteBuilder, slots: BuildingSlots, b: int, entry, ahead) -> str:
-    """The sweeps of `b` from the drone's pose; keep the shortest (`fly_order`) and return its name. The
-    columns are not flown where their estimate is already longer than the best so far, the hybrid not where
-    no wall is turned; each sweep stops once over that best."""
+def _sweep_best(rb: RouteBuilder, slots: BuildingSlots, b: int, entry, ahead, turn_cost_m: float = 0.0) -> str:
+    """The sweeps of `b` from the drone's pose; keep the shortest (`fly_order`; each 90 degrees of turning
+    counted as `turn_cost_m` metres) and return its name. The columns are not flown where their estimate is
+    already longer than the best so far, the hybrid not where no wall is turned; each sweep stops once its
+    length is over that best."""
     before = rb.poses[-1]
     mark = rb.mark()
+
+    def cost(branch) -> float:
+        turning = 0.0
+        if turn_cost_m and branch.poses:
+            yaw = np.array([before[3]] + [p[3] for p in branch.poses])
+            turning = turn_cost_m * 4 / rb.headings * float(np.count_nonzero(np.diff(yaw)))
+        return branch.length_m(before) + next_entry_m(slots, branch.pose, ahead) + turning
+
     sweep_building(rb, slots, b, entry)
     best, name = rb.since(mark), "loops"
-    best_m = best.length_m(before) + next_entry_m(slots, best.pose, ahead)
+    best_m = cost(best)
     candidates = (["walls"] + (["hybrid"] if turned_cells(slots, b).any() else [])
                   + (["columns"] if column_estimate_m(slots, b, before) <= best_m else []))
     for sweep in candidates:
@@ -257,7 +272,7 @@ def _sweep_best(rb: RouteBuilder, slots: BuildingSlots, b: int, entry, ahead) ->
         if not SWEEP_FUNCTIONS[sweep](rb, slots, b, entry, budget_m=best_m):  # already longer than the best
             continue
         branch = rb.since(mark)
-        branch_m = branch.length_m(before) + next_entry_m(slots, branch.pose, ahead)
+        branch_m = cost(branch)
         if branch_m < best_m - 1e-9:
             best, best_m, name = branch, branch_m, sweep
     rb.replay(best)
