@@ -60,6 +60,8 @@ positions where a building is finished (`planners.packing`, proof there; brute-f
 order): `lower_bound` uses that form, so its `total_m` holds for routes under the env's rule (those the
 planners and the env fly), and a route that counts every cell it sees in any order may fly less where a
 street shows two facades at once (`position_bound_m` holds for it).
+`planners.packing` can also pair a move into another row band with the move after it (`pairs=True`, proof
+there: constraints per pair, less one slack per building); `lower_bound` does not ask for it yet.
 (`packing_bound_m`.)
 
 3. Windows (`k = window_moves`; off by default: on the bundled cities it never beats 2, on the 45 degree
