@@ -43,10 +43,11 @@ NEIGHBOURS_8 = ((1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1,
 """The 8 horizontal neighbours in heading order (index = 8-heading yaw)."""
 
 
-COLUMN_REACHES = (1, 2, None)
-"""The column sweeps tried, the shortest kept: covers whose columns stand up to 1 or 2 voxels beyond the sweep
-standoff (at 4 headings a column out from the notch of a staircase sees faces the notch does not; farther
-columns see more but zigzag), and None, the greedy walk over the slots alone."""
+COLUMN_REACHES = {4: (1, 2, None), 8: (1, None)}
+"""Per heading count, the column sweeps tried, the shortest kept: covers whose columns stand up to 1 or 2
+voxels beyond the sweep standoff (at 4 headings a column out from the notch of a staircase sees faces the
+notch does not; farther columns see more but zigzag), and None, the greedy walk over the slots alone. At 8
+headings the cover 2 voxels out is hardly ever the shortest and costs a third of the planning time."""
 
 TURNED_DEG = 10.0
 """A wall more than this many degrees off every heading is flown by columns in the hybrid sweep."""
@@ -71,7 +72,7 @@ def sweep_columns(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tupl
         return True
     before, mark = rb.poses[-1], rb.mark()
     kept = None
-    for reach in COLUMN_REACHES:  # each cover, then the greedy walk alone; the shortest is kept
+    for reach in COLUMN_REACHES[rb.headings]:  # each cover, then the greedy walk alone; the shortest is kept
         if reach is None and only is not None:
             continue
         rb.rewind(mark)
@@ -267,7 +268,7 @@ def column_estimate_m(slots: BuildingSlots, b: int, pose: tuple[int, ...] | None
     (most cells of its band) sees `k` cells of each of its `R` bands takes `1 / (k R)` of that column. Summed
     over the cells: beside aligned walls at 4 headings (`k` = 1) about `2R - 2` per cell of a row, where a
     loop flies about one."""
-    pos, _, local, _ = column_poses(slots, b, max(r for r in COLUMN_REACHES if r is not None))
+    pos, _, local, _ = column_poses(slots, b, max(r for r in COLUMN_REACHES[slots.headings] if r is not None))
     if len(pos) == 0:
         return 0.0
     row = slots.cells.row[slots.cells.first[b] + local].astype(np.int64)
@@ -347,6 +348,8 @@ def _fly_column(rb: RouteBuilder, xy: tuple[int, int], z: np.ndarray, yaw: np.nd
                       key=lambda w: min((w - rb.yaw) % h, (rb.yaw - w) % h))
         if not todo:
             continue
+        if (rb.x, rb.y) != xy and rb.z != k:  # to the layer first where the column is free, then along it
+            _climb(rb, k)
         moved = _climb(rb, k) if (rb.x, rb.y) == xy else rb.z == k and _along(rb, xy)
         if not moved and (rb.x, rb.y, rb.z) != (xy[0], xy[1], k) and not rb.travel((xy[0], xy[1], k)):
             continue
