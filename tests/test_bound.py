@@ -121,11 +121,14 @@ def old_position_bound(inp) -> int:
 
 
 def test_window_bound_beats_the_position_count_on_a_turned_square():
+    """On the 45 degree square at 8 headings the windows beat the position counts; the packing with paired band
+    crossings beats both, so the total is the packing's, and windows add nothing there."""
     city = turned_square(45.0)
     inp = PlanInput.build(city, config(8))
     b = lower_bound(inp, bound.WINDOW_MOVES)
-    assert b.window_transfer_bound_m > max(b.position_bound_m, b.packing_bound_m, old_position_bound(inp))
-    assert b.total_m == math.floor(b.window_transfer_bound_m) > lower_bound(inp).total_m
+    assert b.window_transfer_bound_m > max(b.position_bound_m, old_position_bound(inp))
+    assert b.packing_bound_m > b.window_transfer_bound_m
+    assert b.total_m == math.floor(b.packing_bound_m - 1e-9) == lower_bound(inp).total_m
     assert b.total_m <= plan_route(city, "nn", inp=inp).path_length_m
 
 

@@ -60,12 +60,14 @@ positions where a building is finished (`planners.packing`, proof there; brute-f
 order): `lower_bound` uses that form, so its `total_m` holds for routes under the env's rule (those the
 planners and the env fly), and a route that counts every cell it sees in any order may fly less where a
 street shows two facades at once (`position_bound_m` holds for it).
-`planners.packing` can also pair a move into another row band with the move after it (`pairs=True`, proof
-there: constraints per pair, less one slack per building); `lower_bound` does not ask for it yet.
+The packing also pairs a move into another row band with the move after it (two such moves cannot follow
+each other when rows are 2 layers or more; constraints per pair, less one slack per building: `pairs=True`
+of `planners.packing`, proof there), which `lower_bound` uses: a climb beside a staircase that shows two
+new cells shares its metre with the next move.
 (`packing_bound_m`.)
 
-3. Windows (`k = window_moves`; off by default: on the bundled cities it never beats 2, on the 45 degree
-square at H = 8 it does). A *window* is a stretch `p_u, ..., p_{u+j}` of a walk, `j >= 1` moves;
+3. Windows (`k = window_moves`; off by default: on the bundled cities and the 45 degree square they do
+not beat 2). A *window* is a stretch `p_u, ..., p_{u+j}` of a walk, `j >= 1` moves;
 `New(w) = (cells(p_{u+1}) | ... | cells(p_{u+j})) - cells(p_u)`; its ratio is `|New(w)| / length(w)`.
 Lemma P. Every integer `n >= k` is a sum of integers in `k .. 2k - 1` (take `k` while at least `2k`
 remain). Lemma R. Let `omega(e)` be any number with `omega(e) >= ratio(w)` for every window `w` of a
@@ -201,7 +203,7 @@ def lower_bound(inp, window_moves: int = 0) -> LowerBound:
     todo = covered & ~seen_at_start
     view_term = _ceil(np.sum(1.0 / m[todo]))
     transfer, n_parts = _transfer(grid, table, pos, cells.n, start)
-    packed, _ = packing_weight(inp, one_building=True, reach=reach)  # one flood fill for both
+    packed, _ = packing_weight(inp, one_building=True, reach=reach, pairs=True)  # one flood fill for both
     bounds = {"position_bound_m": float(view_term + transfer),
               "packing_bound_m": float((_ceil(packed) if h == 4 else packed) + transfer)}
     if window_moves > 0:

@@ -94,8 +94,8 @@ def packing_weight(inp, one_building: bool = False, reach: np.ndarray | None = N
     (`_transition_allowance`) already taken off. `reach`: the voxels reachable from the start, when the
     caller has them (`lattice.reachable_free` with the planner's flyable voxels). `pairs`: with the paired
     band crossings as well (module docstring, "Paired band crossings"; nothing changes where the cell height
-    is 1 layer), the best of that packing less `B s` and the packing over single moves; off by default
-    (`bound.lower_bound` does not ask for it yet)."""
+    is 1 layer), the best of that packing less `B s` and the packing over single moves (`bound.lower_bound`
+    asks for it)."""
     grid, table, cells = inp.grid, inp.table, inp.cells
     h = table.headings
     nx, ny, nz = grid.shape
