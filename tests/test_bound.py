@@ -138,3 +138,14 @@ def test_distinct_cells_and_start_cells_raise_the_position_count():
 
     inp = PlanInput.build(load_city(ROOT / "cities" / "geojson" / "sample_district.json"), config(8))
     assert lower_bound(inp).position_bound_m > old_position_bound(inp)
+
+
+def test_bound_when_no_allowed_pose_sees_a_cell():
+    """A safety radius wider than the inspect distance leaves no pose that sees a cell: the bound is 0, with
+    every cell counted unreachable, not an error."""
+    from taichi_city.city import load_city
+
+    city = load_city(ROOT / "cities" / "geojson" / "sample_district.json")
+    inp = PlanInput.build(city, safety_radius_m=3.0)
+    b = lower_bound(inp)
+    assert b.total_m == 0 and b.transfer_term == 0 and b.unreachable_cells == city.cells.n

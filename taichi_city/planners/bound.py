@@ -463,6 +463,8 @@ def _transfer(grid, table, pos: _Positions, n_cells: int, start) -> tuple[int, i
     """`W` and the number of parts (module docstring)."""
     h = table.headings
     uniq = pos.lin
+    if len(uniq) == 0:  # no reachable pose sees a cell (a safety radius wider than the inspect distance)
+        return 0, 0
     lin, cell = uniq[pos.entry_position], pos.entry_cell
     nx, ny, nz = grid.shape
     cols = np.zeros((nx, ny), dtype=bool)
