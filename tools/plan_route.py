@@ -135,8 +135,8 @@ class PlanArgs:
     """yaws of the world (EnvConfig.headings): 4 (90 degree turns, the paper's), 8 (45 degrees, diagonal moves)"""
     sweep: Sweep = "loops"
     """facade sweep of each building (--inspection paper): loops, columns, walls, hybrid, or best (per building the shortest of them from the drone's pose)"""
-    turn_cost: float | None = None
-    """metres a 90 degree turn counts for when --sweep best compares sweeps, >= 0 (default: 0, path length only; with --mission: the mission's turn and photo stop, speed x (90 / yaw rate + photo stop), 6 m at its defaults)"""
+    turn_cost: float = 0.0
+    """metres a 90 degree turn counts for when --sweep best compares sweeps, >= 0 (0: path length only; e.g. 4 = 2 s of turning at the mission's 2 m/s)"""
 
 
 def check_args(args: PlanArgs) -> str | None:
@@ -148,7 +148,7 @@ def check_args(args: PlanArgs) -> str | None:
         return f"--overlap {args.overlap}: must be in [0, 1)"
     if not args.speed > 0:
         return f"--speed {args.speed}: must be > 0"
-    if args.turn_cost is not None and not (math.isfinite(args.turn_cost) and args.turn_cost >= 0):
+    if not (math.isfinite(args.turn_cost) and args.turn_cost >= 0):
         return f"--turn-cost {args.turn_cost}: must be a number of metres >= 0"
     if args.inspection == "camera" and not args.env_replay and (args.export or args.report):
         return ("--no-env-replay: with --inspection camera the coverage export and the report come from the env "
@@ -178,19 +178,6 @@ def parse_args(argv: list[str] | None = None) -> PlanArgs:
     return args
 
 
-def turn_cost_m(args: PlanArgs) -> float:
-    """`--turn-cost`, or with `--mission` the mission's time for a 90 degree turn and its photo stop in metres
-    of flight (`SafetyLimits`: speed x (90 / yaw rate + photo stop)), else 0 (path length only)."""
-    if args.turn_cost is not None:
-        return args.turn_cost
-    if args.mission is None:
-        return 0.0
-    from taichi_city.safety import SafetyLimits
-
-    limits = SafetyLimits()
-    return limits.speed_m_s * (90.0 / limits.yaw_rate_deg_s + limits.photo_stop_s)
-
-
 def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str], stage=lambda what: None):
     """Plan, write route.csv, order.json and summary.json (with the env replay unless switched off);
     `written` collects the names of the files written so far, `stage(what)` is told each phase."""
@@ -203,7 +190,7 @@ def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str], stage=l
     if args.standoff is not None:
         cfg = dataclasses.replace(cfg, inspect_distance=max(cfg.inspect_distance, standoff_voxels(args.standoff) - 0.5))
     inp = PlanInput.build(city, cfg, standoff_m=args.standoff, safety_radius_m=args.safety_radius,
-                          min_altitude_m=args.min_altitude, sweep=args.sweep, turn_cost_m=turn_cost_m(args))
+                          min_altitude_m=args.min_altitude, sweep=args.sweep, turn_cost_m=args.turn_cost)
     stage(f"order ({args.order}) and sweep")
     plan = plan_route(city, args.order, seed=args.seed, time_limit_s=args.time_limit, inp=inp)
     stage("lower bound")
@@ -223,9 +210,11 @@ def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str], stage=l
         "sweep_per_building": {str(b): s for b, s in plan.sweeps.items()},
         "seed": args.seed,
         "buildings": inp.cells.n_buildings,
+        "buildings_with_cells": int((inp.cells.count > 0).sum()),
         "cells": inp.cells.n,
         "coverage": plan.coverage,
         "path_length_m": plan.path_length_m,
+        "flight_time_s": round(plan.path_length_m / args.speed, 1),
         "turns": plan.turns,
         "steps": plan.steps,
         "order_cost_m": plan.order_cost,
@@ -492,7 +481,13 @@ def print_and_mission(args: PlanArgs, city, out: Path, summary: dict, plan, boun
           f"bound {bound.total_m:,} m ({gap}), planned in "
           f"{plan.timings['total_s']:.2f} s -> {out}")
     missed, unseeable = summary["missed_seeable_cells"], summary["unseeable_cells"]
+    if summary["inspect_distance_m"] > EnvConfig.inspect_distance:
+        print(f"plan_route: note: the inspect distance is {summary['inspect_distance_m']:g} m (raised from "
+              f"{EnvConfig.inspect_distance:g} m so that --standoff {args.standoff:g} m still sees the walls)",
+              file=sys.stderr)
     if unseeable:
+        print(f"plan_route: of the {inp.cells.n - unseeable:,} cells some allowed pose sees, the route sees "
+              f"{summary['coverage_of_seeable']:.4f}", file=sys.stderr)
         pilot = args.safety_radius > 0 or args.min_altitude > 0
         why = "no pose reachable from the take-off sees them (walled in)"
         if pilot:

@@ -45,6 +45,8 @@ from .lattice import SQRT2, ViewTable, build_view_table, route_length_m, simulat
 from .order import building_distances, path_cost, solve_order
 from .sweep import BuildingSlots, RouteBuilder, choose_entries, sweep_building
 
+STOP_SHARE = 1
+
 SWEEPS = ("loops", "columns", "walls", "hybrid", "best")
 """Facade sweep of each building: loops (`sweep`), columns (`columns`), wall by wall (`walls`), columns on the
 turned walls and loops elsewhere (`columns.sweep_hybrid`), or per building the shortest of the four."""
@@ -71,7 +73,8 @@ class PlanInput:
     """One of `SWEEPS`: loops, columns, walls, hybrid, or per building the shortest of them from the drone's pose."""
     turn_cost_m: float = 0.0
     """Metres a 90 degree turn counts for when "best" compares sweeps: 0 compares path length only (the
-    paper's objective); a mission's flight time counts turns and photo stops too (`plan_route.py --mission`)."""
+    paper's objective); more leans towards sweeps with fewer turns (a crude proxy of a mission's flight time,
+    which also counts photo stops: README, "Sweeps")."""
 
     def __post_init__(self) -> None:
         if self.sweep not in SWEEPS:
