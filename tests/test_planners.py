@@ -271,6 +271,7 @@ def tiny_city_file(tmp_path_factory):
 @pytest.mark.parametrize("script, args, message", [
     ("plan_route.py", ["--time-limit", "0"], "must be > 0"),
     ("plan_route.py", ["--turn-cost", "-1"], "--turn-cost -1.0: must be a number of metres >= 0"),
+    ("plan_route.py", ["--turn-cost", "4"], "--turn-cost 4: only --sweep best compares sweeps (this is --sweep loops)"),
     ("plan_route.py", ["--out", "{file}/plan"], "Not a directory"),
     ("plan_route.py", ["--inspection", "camera", "--no-env-replay"], "plan_route: error: --no-env-replay: with"),
     ("plan_route.py", ["--city", "{tmp}/missing.json"], "plan_route: error: "),

@@ -150,6 +150,8 @@ def check_args(args: PlanArgs) -> str | None:
         return f"--speed {args.speed}: must be > 0"
     if not (math.isfinite(args.turn_cost) and args.turn_cost >= 0):
         return f"--turn-cost {args.turn_cost}: must be a number of metres >= 0"
+    if args.turn_cost and args.sweep != "best":
+        return f"--turn-cost {args.turn_cost:g}: only --sweep best compares sweeps (this is --sweep {args.sweep})"
     if args.inspection == "camera" and not args.env_replay and (args.export or args.report):
         return ("--no-env-replay: with --inspection camera the coverage export and the report come from the env "
                 "replay; add --no-export and leave out --report, or replay")
