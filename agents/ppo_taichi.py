@@ -43,9 +43,9 @@ from taichi_city.rl import distributed
 from taichi_city.citydist import RECIPES
 from taichi_city.rl.agent import (Agent, Batch, UpdateConfig, autocast, bf16_is_fast, compute_gae, free_moves_slot,
                                   make_optimizer, minibatch_plan, ppo_update)
-from taichi_city.rl.checkpoint import (CheckpointError, SafeWriter, checkpoint_dict, claim_run_dir, load_checkpoint,
-                                       restore_resume_state, resume_run_dir, resume_state, run_name_of, sanitise,
-                                       save_checkpoint)
+from taichi_city.rl.checkpoint import (CheckpointError, SafeWriter, StopRequest, checkpoint_dict, claim_run_dir,
+                                       load_checkpoint, restore_resume_state, resume_run_dir, resume_state,
+                                       run_name_of, sanitise, save_checkpoint)
 from taichi_city.rl.checks import ArgsError, check_eval_args, check_train_args
 from taichi_city.rl.curriculum import DRAWN, CityMix, Curriculum, Stage, load_building_order
 from taichi_city.rl.drawn import DifficultyCurriculum, DrawnCities, DrawSettings
@@ -353,10 +353,10 @@ def train(args: Args, world: distributed.World, stages: list[Stage]) -> dict:
     # ask every rank to stop after the current iteration (agreed on by an all-reduce) and save; a second
     # one stops at once, without saving
     stop_asked = torch.zeros((), device=device)
+    stop_request = StopRequest()
 
-    def ask_stop(*_) -> None:
-        if stop_asked.item():
-            raise KeyboardInterrupt
+    def ask_stop(*signal_args) -> None:
+        stop_request(*signal_args)  # a second signal (more than a second later) stops at once
         stop_asked.fill_(1)
 
     for sig in (signal.SIGINT, signal.SIGTERM):

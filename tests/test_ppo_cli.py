@@ -70,8 +70,9 @@ def uninterrupted(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def interrupted(tmp_path_factory) -> tuple[Path, Path, dict]:
-    """The same command stopped by SIGTERM once training is under way. Returns its checkpoint, a copy
-    of it taken before any resume, and the output."""
+    """The same command stopped by SIGTERM once training is under way, sent twice at once as `timeout`
+    delivers it (to the process, then to its process group): still one stop, with its checkpoint. Returns
+    the checkpoint, a copy of it taken before any resume, and the output."""
     runs = tmp_path_factory.mktemp("interrupted")
     proc = subprocess.Popen([sys.executable, str(SCRIPT), *TINY, "--runs-dir", str(runs)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, cwd=ROOT)
@@ -80,6 +81,7 @@ def interrupted(tmp_path_factory) -> tuple[Path, Path, dict]:
         assert proc.poll() is None, proc.communicate()
         assert time.monotonic() < deadline
         time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=300)
     (ckpt_path,) = runs.glob("*/checkpoint.pt")
@@ -241,3 +243,20 @@ def test_bench_ppo_tiny():
     for prefix in ("env only", "rollout", "PPO"):  # the env, the env with the policy, PPO as a user runs it
         figures = [v for k, v in sps.items() if k.startswith(prefix)]
         assert figures and all(f > 0 for f in figures), (prefix, r.stdout)
+
+
+def test_stop_request_takes_a_repeated_signal_for_one():
+    """`StopRequest`: the first signal asks for a stop, the same signal again within a second changes nothing
+    (`timeout` sends it to the process and to its group), a later one stops at once."""
+    from taichi_city.rl.checkpoint import StopRequest
+
+    now = [100.0]
+    stop = StopRequest(repeat_s=1.0, clock=lambda: now[0])
+    assert not stop.asked
+    stop(signal.SIGTERM, None)
+    assert stop.asked
+    now[0] += 0.001
+    stop(signal.SIGTERM, None)  # the same signal delivered twice
+    now[0] += 2.0
+    with pytest.raises(KeyboardInterrupt):
+        stop(signal.SIGINT, None)

@@ -318,6 +318,28 @@ def claim_run_dir(runs_dir: str | Path, prefix: str) -> Path:
     raise OSError(f"cannot claim a new run folder in {runs_dir}")  # pragma: no cover - 100 collisions
 
 
+class StopRequest:
+    """What SIGINT / SIGTERM do during training: the first asks for a stop at the end of the iteration (with its
+    checkpoint); another one more than `repeat_s` later stops at once (KeyboardInterrupt). One within
+    `repeat_s` is the same signal delivered twice (`timeout` signals the process, then its process group) and
+    changes nothing."""
+
+    def __init__(self, repeat_s: float = 1.0, clock: Callable[[], float] = time.monotonic):
+        self.asked_at: float | None = None
+        self.repeat_s, self.clock = repeat_s, clock
+
+    def __call__(self, *_) -> None:
+        now = self.clock()
+        if self.asked_at is None:
+            self.asked_at = now
+        elif now - self.asked_at > self.repeat_s:
+            raise KeyboardInterrupt
+
+    @property
+    def asked(self) -> bool:
+        return self.asked_at is not None
+
+
 class SafeWriter:
     """A TensorBoard `SummaryWriter` that a full disk does not stop: the first failed write is reported in
     one line and the run goes on without logs; every `retry_s` seconds a new event file is tried (the
