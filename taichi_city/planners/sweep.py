@@ -225,7 +225,6 @@ class BuildingSlots:
         self.ok = ok
         """per view pose: it may be flown (`allowed`)"""
         self.sweep_standoff = standoff
-        self.grid = grid
 
     def watch(self, b: int) -> dict[int, int]:
         lo, hi = self.bounds[b], self.bounds[b + 1]
