@@ -53,6 +53,7 @@ import json
 import math
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -207,8 +208,7 @@ def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str], stage=l
         "headings": args.headings,
         "order_method": args.order,
         "sweep": args.sweep,
-        "sweeps_flown": {name: sum(1 for s in plan.sweeps.values() if s == name) for name in SWEEPS
-                         if any(s == name for s in plan.sweeps.values())},
+        "sweeps_flown": dict(Counter(plan.sweeps.values())),
         "sweep_per_building": {str(b): s for b, s in plan.sweeps.items()},
         "seed": args.seed,
         "buildings": inp.cells.n_buildings,

@@ -35,7 +35,7 @@ import math
 import numpy as np
 
 from ..routes import path_length_m
-from .lattice import SQRT2
+from .lattice import plane_m
 from .order import local_search
 from .sweep import BuildingSlots, RouteBuilder, _bfs_plane, sweep_building
 
@@ -76,14 +76,13 @@ def sweep_columns(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tupl
         if reach is None and only is not None:
             continue
         rb.rewind(mark)
-        if only is not None:
-            done = _fly_cover(rb, slots, b, entry_xy, budget_m, reach, only)
-        elif reach is None:
+        if reach is None:
             done = _deadline_walk(rb, slots, b, entry_xy, budget_m)
         else:
-            done = _fly_cover(rb, slots, b, entry_xy, budget_m, reach)
-        if done and rb.since(mark).length_m(before) <= budget_m:
-            kept, budget_m = rb.since(mark), rb.since(mark).length_m(before)
+            done = _fly_cover(rb, slots, b, entry_xy, budget_m, reach, only)
+        branch = rb.since(mark)
+        if done and branch.length_m(before) <= budget_m:
+            kept, budget_m = branch, branch.length_m(before)
     if kept is None:
         return False
     rb.replay(kept)
@@ -169,10 +168,7 @@ def column_cover(slots: BuildingSlots, b: int, start: tuple[int, int], only: np.
     if len(chosen) > 2:  # shorten the zigzags between standoffs: 2-opt and Or-opt on the way along the ring
         pts = np.vstack([np.asarray(start)[None, :], xy[chosen]])
         gap = np.abs(pts[:, None, :] - pts[None, :, :])
-        if slots.headings == 8:
-            dist = (SQRT2 - 1) * gap.min(axis=2) + gap.max(axis=2)
-        else:
-            dist = gap.sum(axis=2).astype(np.float64)
+        dist = plane_m(gap[..., 0], gap[..., 1], slots.headings).astype(np.float64)
         path = local_search(np.round(dist * 1000).astype(np.int64), list(range(len(pts))))
         chosen = chosen[np.asarray(path[1:]) - 1]
     return xy, pos, yaw, local, column, chosen
@@ -285,8 +281,7 @@ def column_estimate_m(slots: BuildingSlots, b: int, pose: tuple[int, ...] | None
     np.minimum.at(best, cell, share)
     way_in = 0.0
     if pose is not None:
-        dx, dy = np.abs(pos[:, 0] - pose[0]), np.abs(pos[:, 1] - pose[1])
-        plane = SQRT2 * np.minimum(dx, dy) + np.abs(dx - dy) if slots.headings == 8 else dx + dy
+        plane = plane_m(np.abs(pos[:, 0] - pose[0]), np.abs(pos[:, 1] - pose[1]), slots.headings)
         way_in = float((plane + np.abs(pos[:, 2] - pose[2])).min())
     return float(best[np.isfinite(best)].sum()) + way_in
 
@@ -297,7 +292,7 @@ def ring_order(xy: np.ndarray, start: tuple[int, int]) -> np.ndarray:
     turn, left first), else jump to the nearest unvisited column (octile distance)."""
     index = {(int(x), int(y)): i for i, (x, y) in enumerate(xy.tolist())}
     d = np.abs(xy - np.asarray(start))
-    dist = np.minimum(d[:, 0], d[:, 1]) * (SQRT2 - 1) + np.maximum(d[:, 0], d[:, 1])
+    dist = plane_m(d[:, 0], d[:, 1], 8)
     here = int(np.argmin(dist))
     visited = np.zeros(len(xy), dtype=bool)
     order = []
@@ -320,7 +315,7 @@ def ring_order(xy: np.ndarray, start: tuple[int, int]) -> np.ndarray:
         if nxt is None:
             left = np.flatnonzero(~visited)
             d = np.abs(xy[left] - xy[here])
-            dist = np.minimum(d[:, 0], d[:, 1]) * (SQRT2 - 1) + np.maximum(d[:, 0], d[:, 1])
+            dist = plane_m(d[:, 0], d[:, 1], 8)
             nxt = int(left[np.argmin(dist)])
             direction = None
         here = nxt

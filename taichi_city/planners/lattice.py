@@ -439,6 +439,14 @@ def _backtrack(dist: np.ndarray, a, b) -> list[tuple[int, int, int]]:
 # ------------------------------------------------------------------------------------------ 8-connected travel
 
 
+def plane_m(dx, dy, headings: int):
+    """Metres of the shortest lattice path over plane offsets `dx`, `dy >= 0` (scalars or arrays) without
+    obstacles: octile at 8 headings (diagonals, then straight), Manhattan at 4."""
+    if headings == 8:
+        return SQRT2 * np.minimum(dx, dy) + np.abs(dx - dy)
+    return dx + dy
+
+
 def octile_m(a, b) -> float:
     """Length of the shortest 8-connected path from `a` to `b` in free space: diagonals, then straight, then
     up or down (a lower bound on the travel with buildings)."""

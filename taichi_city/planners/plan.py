@@ -41,11 +41,9 @@ from ..facades import FacadeCells, build_facade_cells
 from ..routes import headings_of, turn_count
 from .columns import column_estimate_m, sweep_columns, sweep_hybrid, turned_cells
 from .walls import sweep_walls
-from .lattice import SQRT2, ViewTable, build_view_table, route_length_m, simulate_inspection
+from .lattice import ViewTable, build_view_table, plane_m, route_length_m, simulate_inspection
 from .order import building_distances, path_cost, solve_order
 from .sweep import BuildingSlots, RouteBuilder, choose_entries, sweep_building
-
-STOP_SHARE = 1
 
 SWEEPS = ("loops", "columns", "walls", "hybrid", "best")
 """Facade sweep of each building: loops (`sweep`), columns (`columns`), wall by wall (`walls`), columns on the
@@ -293,7 +291,6 @@ def next_entry_m(slots: BuildingSlots, pose, ahead) -> float:
         return 0.0
     if entry is None:
         entry = pos[0, :2]
-    dx, dy = abs(int(pose[0]) - int(entry[0])), abs(int(pose[1]) - int(entry[1]))
-    plane = SQRT2 * min(dx, dy) + abs(dx - dy) if slots.headings == 8 else dx + dy
+    plane = plane_m(abs(int(pose[0]) - int(entry[0])), abs(int(pose[1]) - int(entry[1])), slots.headings)
     z = int(pose[2])
-    return plane + min(abs(z - int(pos[:, 2].min())), abs(z - int(pos[:, 2].max())))
+    return float(plane) + min(abs(z - int(pos[:, 2].min())), abs(z - int(pos[:, 2].max())))

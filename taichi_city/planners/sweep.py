@@ -49,7 +49,7 @@ from scipy import ndimage
 from ..city import EMPTY
 from ..facades import FacadeCells
 from ..routes import path_length_m
-from .lattice import SQRT2, ViewTable, heading_vectors, shortest_path
+from .lattice import SQRT2, ViewTable, heading_vectors, plane_m, shortest_path
 
 BFS_RADIUS = 8
 """Lattice steps (metres at 8 headings) the in-plane search for the next slot explores before falling back
@@ -422,11 +422,7 @@ def _walk_plane(rb: RouteBuilder, pos: np.ndarray, yaw: np.ndarray, local: np.nd
         if not remaining:
             return
         r = np.array(remaining)
-        if h == 8:
-            dx, dy = np.abs(r[:, 0] - rb.x), np.abs(r[:, 1] - rb.y)
-            d1 = SQRT2 * np.minimum(dx, dy) + np.abs(dx - dy) + abs(z - rb.z)
-        else:
-            d1 = np.abs(r[:, 0] - rb.x) + np.abs(r[:, 1] - rb.y) + abs(z - rb.z)
+        d1 = plane_m(np.abs(r[:, 0] - rb.x), np.abs(r[:, 1] - rb.y), h) + abs(z - rb.z)
         if rb.z != z or (rb.x, rb.y) not in targets:  # entering the plane from elsewhere
             live_set = set(remaining)
             steps = vec.tolist()
@@ -537,10 +533,7 @@ def choose_entries(slots: BuildingSlots, ids: list[int], start: tuple[int, int])
         for ux, uy in heading_vectors(h).tolist():
             mid += np.isin(key + ux * (1 << 20) + uy, key)
         gap = np.abs(prev[:, None, :] - xy[None, :, :])
-        if h == 8:
-            step = SQRT2 * gap.min(axis=2) + np.abs(gap[..., 0] - gap[..., 1]) + cost[:, None]
-        else:
-            step = gap.sum(axis=2) + cost[:, None]
+        step = plane_m(gap[..., 0], gap[..., 1], h) + cost[:, None]
         arg = np.argmin(step, axis=0)
         cost = step[arg, np.arange(len(xy))] + n_loops * (mid >= 2)
         back.append(arg)
