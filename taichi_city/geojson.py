@@ -4,7 +4,9 @@ The import is forgiving by default: it reads the whole file, imports what it can
 per problem, each naming the feature by index and id. `strict=True` refuses the file at the first problem.
 The rules, in the order they are applied (the README lists them with the figures of the bundled extracts):
 
-1. Features that are not Polygon / MultiPolygon features are skipped; rings that are not valid polygons
+1. Features that are not Polygon / MultiPolygon features are skipped, and so are those that are not buildings
+   by their OSM tags (`building=no`; no `building` / `building:part` tag but `landuse`, `amenity`, ...;
+   no building tag in a file whose other features have one: see `NON_BUILDING_KEYS`); rings that are not valid polygons
    are repaired with shapely's `make_valid` (the reason is in the note), outline and holes apart: a hole
    only removes area (one outside its outline is dropped with a note) and zero-area spurs are left out. A
    geometry GEOS still cannot clean skips its feature with a note. Each Polygon, and each part of a
@@ -84,6 +86,12 @@ FEET = re.compile(r"(\d+(?:\.\d+)?)\s*(?:ft|feet|foot|')\s*(?:(\d+(?:\.\d+)?)\s*
 LENGTH_KEYS = frozenset({"height", "min_height"})
 """Properties that are lengths (feet are converted); the `building:*level` ones count storeys."""
 """A `building:part` belongs to the outline that holds at least this share of its area."""
+BUILDING_KEYS = ("building", "building:part")
+NON_BUILDING_KEYS = ("landuse", "landcover", "natural", "leisure", "highway", "area:highway", "amenity", "parking",
+                     "waterway", "water", "railway", "boundary", "place", "barrier", "public_transport")
+"""OSM keys of areas that are not buildings (a park, a parking lot, a pond): a feature with one of them and no
+`building` / `building:part` tag is skipped. So is one without any building tag in a file whose other features
+have one (an export of everything in an area), and one tagged `building=no`."""
 
 
 class GeoJSONError(ValueError):
@@ -466,8 +474,32 @@ def _measure(props: dict, keys: tuple[tuple[str, float], ...], label: str, rep: 
     return None
 
 
+def _building_tags(props: dict) -> tuple[bool, bool]:
+    """(has a `building` or `building:part` tag, every such tag is "no")."""
+    values = [props[k] for k in BUILDING_KEYS if props.get(k) is not None]
+    return bool(values), bool(values) and all(str(v).strip().lower() == "no" for v in values)
+
+
+def _not_a_building(props: dict, tagged_file: bool) -> str | None:
+    """Why a feature is not a building (OSM tags), or None: `building=no`; no building tag in a file whose other
+    features have one; no building tag and an area tag such as `landuse` (a park, a parking lot)."""
+    tagged, no = _building_tags(props)
+    if no:
+        return "tagged building=no"
+    if tagged:
+        return None
+    area = next((k for k in NON_BUILDING_KEYS if props.get(k) is not None), None)
+    if area is not None:
+        return f"no building tag, tagged {area}={str(props[area])[:30]!r}"
+    if tagged_file:
+        return "no building or building:part tag, unlike the file's other features"
+    return None
+
+
 def _read_features(features: list, default_height: int, rep: _Report) -> list[_Solid]:
     out = []
+    tagged_file = any(isinstance(f, dict) and isinstance(f.get("properties"), dict)
+                      and _building_tags(f["properties"])[0] for f in features)
     for n, feature in enumerate(features):
         label = _label(n, feature)
         if not isinstance(feature, dict) or feature.get("type") != "Feature":
@@ -481,6 +513,10 @@ def _read_features(features: list, default_height: int, rep: _Report) -> list[_S
             props = {}
         geom = _geometry(feature.get("geometry"), label, rep)
         if geom is None:
+            continue
+        why = _not_a_building(props, tagged_file)
+        if why is not None:
+            rep.note("skipped", label, f"skipped: not a building ({why})")
             continue
         top = _measure(props, (("height", 1.0), ("building:levels", LEVEL_HEIGHT_M)), label, rep)
         bottom = _measure(props, (("min_height", 1.0), ("building:min_level", LEVEL_HEIGHT_M)), label, rep)

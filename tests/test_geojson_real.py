@@ -519,3 +519,23 @@ def test_a_rotation_that_contradicts_the_city_is_refused():
     for bad, words in ((0.0, "contradicts"), (float("nan"), "from -360 to 360"), (1e9, "from -360 to 360")):
         with pytest.raises(MissionError, match=words):
             city_frame(c, rotation_deg=bad)
+
+
+def test_areas_that_are_not_buildings_are_skipped_by_their_tags():
+    """An OSM export of everything in an area: a park, a parking lot, `building=no` and an untagged polygon
+    beside tagged buildings are skipped with a note, not imported as 8 m blocks; a file without any building
+    tag (bare geometries) still imports every polygon."""
+    data = fc(feature(rect(0, 0, 20, 20), "house", building="house", height=6),
+              feature(rect(40, 0, 30, 30), "park", leisure="park"),
+              feature(rect(0, 40, 30, 20), "lot", amenity="parking", surface="asphalt"),
+              feature(rect(40, 40, 10, 10), "ruin", building="no", height=5),
+              feature(rect(80, 0, 10, 10), "plain"))
+    city, notes = city_from_geojson(data, "t")
+    assert len(city["buildings"]) == 1 and city["buildings"][0]["height"] == 6
+    skipped = {n.text.split(":")[0]: n.text for n in notes if n.kind == "skipped"}
+    assert set(skipped) == {"features[1] (id 'park')", "features[2] (id 'lot')", "features[3] (id 'ruin')",
+                            "features[4] (id 'plain')"}
+    assert "leisure='park'" in skipped["features[1] (id 'park')"]
+    assert "building=no" in skipped["features[3] (id 'ruin')"]
+    bare, notes = city_from_geojson(fc(feature(rect(0, 0, 20, 20), "a", height=6), feature(rect(40, 0, 10, 10), "b")), "t")
+    assert len(bare["buildings"]) == 2 and notes == []
