@@ -83,6 +83,8 @@ PART_SHARE = 0.5
 FOOT_M = 0.3048
 """One international foot, metres: OSM allows `height` in feet ("40 ft", "40'", "12'6\"")."""
 FEET = re.compile(r"(\d+(?:\.\d+)?)\s*(?:ft|feet|foot|')\s*(?:(\d+(?:\.\d+)?)\s*(?:in|inch|inches|\"))?")
+MAX_PLAUSIBLE_M = 1000.0
+"""A height or bottom above this (the tallest building is 828 m) is a data error and counts as missing."""
 LENGTH_KEYS = frozenset({"height", "min_height"})
 """Properties that are lengths (feet are converted); the `building:*level` ones count storeys."""
 """A `building:part` belongs to the outline that holds at least this share of its area."""
@@ -438,11 +440,11 @@ def _label(n: int, feature: Any) -> str:
 
 
 def _number(value: Any) -> float | None:
-    """A finite number from a number or a string like "12.5" or "12.5 m"; None if it is neither."""
+    """A finite number from a number or a string like "12.5", "12.5 m" or "12.5 metres"; None if it is neither."""
     if isinstance(value, bool):
         return None
     if isinstance(value, str):
-        text = value.strip().removesuffix("m").strip().replace(",", ".")
+        text = re.sub(r"\s*(metres|meters|metre|meter|m)$", "", value.strip().lower()).replace(",", ".")
         try:
             value = float(text)
         except ValueError:
@@ -462,11 +464,21 @@ def _measure(props: dict, keys: tuple[tuple[str, float], ...], label: str, rep: 
         if props.get(key) is None:
             continue
         value = _number(props[key])
+        if value is None and isinstance(props[key], str) and ";" in props[key]:  # OSM's list of values: "3;4"
+            values = [_number(v) for v in props[key].split(";")]
+            if values and all(v is not None for v in values):
+                value = max(values)
+                rep.note("height", label, f"property {key} {props[key][:40]!r} lists several values; the largest, "
+                         f"{value:g}, is used")
         if value is None and key in LENGTH_KEYS and isinstance(props[key], str):
             feet = FEET.fullmatch(props[key].strip().replace(",", "."))
             if feet:
                 value = (float(feet[1]) + float(feet[2] or 0) / 12) * FOOT_M
                 rep.note("feet", label, f"property {key} {props[key][:40]!r} read as {value:.2f} m (feet)")
+        if value is not None and value * scale > MAX_PLAUSIBLE_M:
+            rep.note("height", label, f"property {key} {repr(props[key])[:40]} is {value * scale:.3g} m, over "
+                     f"{MAX_PLAUSIBLE_M:g} m (no building is that tall); treated as missing")
+            continue
         if value is not None and value > 0:
             return value * scale
         shown = repr(props[key])

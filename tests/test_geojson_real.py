@@ -539,3 +539,18 @@ def test_areas_that_are_not_buildings_are_skipped_by_their_tags():
     assert "building=no" in skipped["features[3] (id 'ruin')"]
     bare, notes = city_from_geojson(fc(feature(rect(0, 0, 20, 20), "a", height=6), feature(rect(40, 0, 10, 10), "b")), "t")
     assert len(bare["buildings"]) == 2 and notes == []
+
+
+def test_lists_of_values_units_and_impossible_heights():
+    """OSM writes several values as "3;4" (the largest is taken) and metres spelt out; a height over 1000 m is
+    a data error that falls back like a missing one (it used to end the import with a NaN grid turn)."""
+    data = fc(feature(rect(0, 0, 10, 10), "list", **{"building:levels": "3;4"}),
+              feature(rect(20, 0, 10, 10), "metres", height="10 metres"),
+              feature(rect(40, 0, 10, 10), "absurd", height=1e308, **{"building:levels": 2}),
+              feature(rect(60, 0, 10, 10), "bad_list", height="3;x"))
+    city, notes = city_from_geojson(data, "t", default_height=7)
+    assert [b["height"] for b in city["buildings"]] == [12, 10, 6, 7]
+    text = "\n".join(map(str, notes))
+    assert "features[0] (id 'list'): property building:levels '3;4' lists several values; the largest, 4" in text
+    assert "features[2] (id 'absurd'): property height 1e+308 is 1e+308 m, over 1000 m" in text
+    assert "features[1]" not in text
