@@ -2,7 +2,10 @@
 
 All episodes fly in parallel in one env (one kernel launch and one network call per step). What each
 flight inspected comes from the rollout itself (`StepOutputs.cell`, the cell each step inspected), so
-the coverage exports need no second env and no replay. Called by `agents/ppo_taichi.py --eval` and by
+the coverage exports need no second env and no replay. Under the camera rule one step can inspect many
+cells and `StepOutputs.cell` names only the first, so there each recorded flight is replayed once, in one
+kernel launch, in a one-env camera env that keeps the per-cell record (`camera_record`): the exports then
+carry every cell and its GSD and incidence. Called by `agents/ppo_taichi.py --eval` and by
 `tools/evaluate.py`, as CleanRL's scripts call `cleanrl_utils/evals`.
 """
 
@@ -284,6 +287,8 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
         raise EvaluationError(f"checkpoint {checkpoint} expects {agent.obs_dim} observation floats, the env gives {env.obs_dim}")
     flights = fly(agent, env, stochastic, progress, break_loops=break_loops)
     policy = "stochastic" if stochastic else "greedy" if break_loops else "argmax"
+    records = camera_record(city_obj, cfg, order, flights, episodes, device) if cfg.inspection == "camera" else None
+    steps_of = [records[e][0] if records else flights.inspected_step(e, env.n_cells) for e in range(episodes)]
 
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -295,7 +300,7 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
         eps.append({"episode": e, "success": bool(f[STAT["success"]]), "coverage": float(f[STAT["coverage"]]),
                     "path_length_m": float(f[STAT["path_length_m"]]), "steps": int(f[STAT["steps"]]),
                     "collisions": int(f[STAT["collisions"]]), "return": float(f[STAT["return"]]),
-                    "inspected_cells": int((flights.cells[: flights.steps[e], e] >= 0).sum()), "route": route.name})
+                    "inspected_cells": int((steps_of[e] >= 0).sum()), "route": route.name})
         if flights.loop_breaks is not None:
             eps[-1]["loop_breaks"] = int(flights.loop_breaks[e])
     if export:
@@ -305,16 +310,17 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
 
         for e in tqdm(range(episodes), desc="coverage exports", unit="flight", disable=not progress or episodes < 2,
                       dynamic_ncols=True, leave=False):
-            step = flights.inspected_step(e, env.n_cells)
+            step = steps_of[e]
             folder = out_dir / f"coverage_{e:02d}"
+            quality = dict(quality=records[e][1], required_gsd_mm=cfg.camera.required_gsd_mm) if records else {}
             export_coverage(folder, city_obj, step >= 0, flights.route(e), cells=city_obj.cells, grid=city_obj.grid,
                             inspected_step=step, renderer="auto" if export_pictures else "none", log=lambda *a: None,
-                            headings=cfg.headings)
+                            headings=cfg.headings, **quality)
             eps[e]["export"] = folder.name
         from ..report import ReportRoute, write_report  # report.html: every flight on one page (taichi_city.report)
 
         write_report(out_dir / "report.html", city_obj, [
-            ReportRoute(f"episode {e}", flights.route(e), flights.inspected_step(e, env.n_cells), eps[e]["collisions"],
+            ReportRoute(f"episode {e}", flights.route(e), steps_of[e], eps[e]["collisions"],
                         {"policy": policy, "success": eps[e]["success"]}, headings=cfg.headings)
             for e in range(episodes)], title=f"PPO evaluation: {city_obj.name}")
 
@@ -337,6 +343,21 @@ def evaluate(checkpoint: str | Path, city: str | Path | City, episodes: int = 10
         f"mean {p['mean']:.0f} m, shortest {p['shortest']:.0f} m, longest {p['longest']:.0f} m"
         + (f"; the no-repeat rule changed {breaks} of the policy's choices" if breaks else "") + f" -> {out_dir}")
     return summary
+
+
+def camera_record(city: City, cfg: EnvConfig, order: list[int] | None, flights: Flights, episodes: int,
+                  device: str = "cpu") -> list[tuple[np.ndarray, dict[str, np.ndarray]]]:
+    """Per flight `e < episodes` under the camera rule: the route row each cell was inspected at (-1 never) and
+    its `InspectionEnv.cell_quality` record, from one replay of the flight's actions in a one-env camera env
+    of the same config and building order (module docstring)."""
+    from ..routes import poses_to_actions
+
+    replay = InspectionEnv(city, 1, cfg=cfg, device=device, building_order=order, quality=True)
+    out = []
+    for e in range(episodes):
+        step = replay.replay_steps(poses_to_actions(city, flights.route(e), headings=cfg.headings))
+        out.append((step, replay.cell_quality(0)))
+    return out
 
 
 def mission_limits(safety_radius_m: float | None = None, min_altitude_m: float | None = None):
