@@ -27,7 +27,9 @@ From lattice poses (`routes`) to a mission:
   waypoint (PX4 also implements NAV_DELAY's seconds).
 - Files: at most `max_waypoints` positional items (take-off and NAV_WAYPOINT) each (numbered files); every file takes off at the
   take-off point (the route's first pose), flies to where the previous file stopped at a transit
-  altitude above every roof, flies its part, climbs, returns above the take-off point and lands (RTL).
+  altitude above every roof, flies its part, climbs, returns above the take-off point and lands (RTL);
+  a transit goes around the buildings clipped at the field's ceiling (`--max-height`), which have no roof
+  to fly over, through their corners grown by the safety radius (`_Detours`).
 - Geo-referencing through `geo.LocalFrame`; compass headings; altitudes above the ground under the
   take-off point (the floor of the first pose's voxel, where the drone arms and zeroes its altitude), so a
   pose at voxel centre z = 1.5 m over take-off ground at z = 0 is written as 1.5 m.
@@ -72,6 +74,10 @@ LITCHI_MAX_ACTIONS = 15
 LITCHI_TAKE_PHOTO, LITCHI_ROTATE_AIRCRAFT = 1, 4
 TRANSIT_MARGIN_M = 2.0
 """Transit altitude: this far above the tallest roof plus the safety radius."""
+DETOUR_MARGIN_M = 1.0
+"""A transit around a clipped building (`_Detours`) passes its corners this far beyond the safety radius."""
+DETOUR_EPS_M = 0.01
+"""A detour's legs keep at least the safety radius plus this from the clipped footprints."""
 TURN_LEFT, TURN_RIGHT = -1, 1
 """CONDITION_YAW param 3: -1 counter-clockwise (a left turn seen from above), 1 clockwise, 0 the short way."""
 
@@ -615,7 +621,7 @@ def check_flyable(poses: np.ndarray) -> np.ndarray:
 def transit_height(city: City, limits: SafetyLimits, ground_z: float) -> float:
     """Local height of the transit legs: above the tallest roof by the safety radius and a margin, on a
     voxel centre, inside the field and under the maximum altitude; `MissionError` when there is none.
-    A clipped building (cut at the ceiling) has no roof to clear: the safety check refuses a transit across it."""
+    A clipped building (cut at the ceiling) has no roof to clear: the transits go around it (`_Detours`)."""
     top = max((float(b.bounds().max[2]) for b in city.buildings if b.footprint is None or not b.footprint.clipped),
               default=0.0)
     k = math.ceil(top + limits.safety_radius_m + TRANSIT_MARGIN_M - 0.5)
@@ -625,6 +631,72 @@ def transit_height(city: City, limits: SafetyLimits, ground_z: float) -> float:
                            f"{TRANSIT_MARGIN_M:g} m is above the field's ceiling ({city.size[2]} m) or the maximum "
                            f"altitude ({limits.max_altitude_m:g} m above take-off)")
     return z
+
+
+class _Detours:
+    """Transit legs around the clipped buildings: they stand to the field's ceiling, so a transit at
+    `transit_height` may not cross them. `path(a, b)` is the list of voxel-centre waypoints (x, y) between two
+    points at the transit altitude: none when the straight leg keeps the safety radius from every clipped
+    footprint, else the shortest way through the corners of those footprints grown by the radius and
+    `DETOUR_MARGIN_M` (a visibility graph, snapped to voxel centres inside the field); none either when no such
+    way exists (the safety check then names the building)."""
+
+    def __init__(self, city: City, radius_m: float):
+        polys = [shapely.Polygon(b.footprint.outer) for b in city.buildings
+                 if b.footprint is not None and b.footprint.clipped]
+        self.radius = float(radius_m)
+        self.obstacle = shapely.union_all(polys) if polys else None
+        self.cache: dict[tuple, list] = {}
+        if self.obstacle is None:
+            return
+        grown = shapely.buffer(self.obstacle, self.radius + DETOUR_MARGIN_M, join_style="mitre", mitre_limit=2.0)
+        rings = [r for g in shapely.get_parts(grown) for r in (g.exterior, *g.interiors)]
+        corners = np.concatenate([np.asarray(r.coords)[:-1] for r in rings])
+        nodes = np.unique(np.floor(corners) + 0.5, axis=0)
+        sx, sy = city.size[0], city.size[1]
+        inside = (nodes[:, 0] > 0) & (nodes[:, 0] < sx) & (nodes[:, 1] > 0) & (nodes[:, 1] < sy)
+        nodes = nodes[inside]
+        self.nodes = nodes[self._clear(shapely.points(nodes))]
+        n = len(self.nodes)
+        ii, jj = np.triu_indices(n, 1)
+        ok = self._clear(shapely.linestrings(np.stack([self.nodes[ii], self.nodes[jj]], axis=1))) if n > 1 else []
+        self.edges = (ii[ok], jj[ok], np.linalg.norm(self.nodes[ii[ok]] - self.nodes[jj[ok]], axis=1)) if n > 1 \
+            else (np.zeros(0, int), np.zeros(0, int), np.zeros(0))
+
+    def _clear(self, geoms) -> np.ndarray:
+        return shapely.distance(geoms, self.obstacle) >= self.radius + DETOUR_EPS_M
+
+    def path(self, a, b) -> list[tuple[float, float]]:
+        a, b = (float(a[0]), float(a[1])), (float(b[0]), float(b[1]))
+        if self.obstacle is None or a == b or self._clear(shapely.LineString([a, b])):
+            return []
+        if (a, b) not in self.cache:
+            self.cache[(a, b)] = self._search(np.array(a), np.array(b))
+        return self.cache[(a, b)]
+
+    def _search(self, a: np.ndarray, b: np.ndarray) -> list[tuple[float, float]]:
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import dijkstra
+
+        n = len(self.nodes)
+        if n == 0:
+            return []
+        pts = np.vstack([a, b, self.nodes])
+        ends = np.repeat([0, 1], n)
+        others = np.tile(np.arange(2, n + 2), 2)
+        ok = self._clear(shapely.linestrings(np.stack([pts[ends], pts[others]], axis=1)))
+        i = np.concatenate([ends[ok], self.edges[0] + 2])
+        j = np.concatenate([others[ok], self.edges[1] + 2])
+        w = np.concatenate([np.linalg.norm(pts[ends[ok]] - pts[others[ok]], axis=1), self.edges[2]])
+        graph = coo_matrix((w, (i, j)), shape=(n + 2, n + 2)).tocsr()
+        dist, pred = dijkstra(graph, directed=False, indices=0, return_predecessors=True)
+        if not math.isfinite(dist[1]):
+            return []
+        way, k = [], int(pred[1])
+        while k != 0:
+            way.append((float(pts[k, 0]), float(pts[k, 1])))
+            k = int(pred[k])
+        return way[::-1]
 
 
 def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: SafetyLimits | None = None,
@@ -654,6 +726,7 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
     home = tuple(float(c) for c in poses[0, :3] + 0.5)
     ground_z = float(poses[0, 2])  # the take-off voxel's floor: altitude 0
     transit_z = transit_height(city, limits, ground_z)
+    detours = _Detours(city, limits.safety_radius_m)
     heading = lambda yaw: float(frame.compass_heading_deg(step_deg * yaw))  # noqa: E731
     compass = lambda phi: float(frame.compass_heading_deg(phi))  # noqa: E731
     hold = limits.photo_stop_s
@@ -719,13 +792,18 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
         else:
             xyz, yaw, trig = last
             items.insert(0, Item(NAV_TAKEOFF, (home[0], home[1], transit_z), (0, 0, 0, heading(yaw)), "take-off"))
+            items += [Item(NAV_WAYPOINT, (x, y, transit_z), (0, acceptance_m, 0, heading(yaw)), "transit")
+                      for x, y in detours.path(home, xyz)]
             items += [Item(NAV_WAYPOINT, (xyz[0], xyz[1], transit_z), (0, acceptance_m, 0, heading(yaw)), "transit"),
                       Item(NAV_WAYPOINT, tuple(xyz), (hold, acceptance_m, 0, heading(yaw)), "transit"),
                       Item(CONDITION_YAW, None, (heading(yaw), limits.yaw_rate_deg_s, 0, 0), "transit", 0.0)]
             settle(items, 180.0)  # from wherever the transit left the nose
-        budget = max_waypoints - 2  # the climb and the return above the take-off point
-        while gi < len(groups) and sum(it.command in POSITIONAL for it in items) < budget:  # a group adds one
+        budget = max_waypoints - 2  # the climb and the return above the take-off point (and its detour)
+        added = 0
+        while gi < len(groups) and (sum(it.command in POSITIONAL for it in items) + len(detours.path(
+                groups[gi][-1].xyz, home)) < budget or added == 0):  # a group adds one waypoint
             g = groups[gi]
+            added += 1
             xyz, yaw, trig = last
             label = f"route step {g[0].row}"
             face = g[0].facing_deg
@@ -753,6 +831,8 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
             gi += 1
         xyz, yaw, _ = last
         items += [Item(NAV_WAYPOINT, (xyz[0], xyz[1], transit_z), (0, acceptance_m, 0, heading(yaw)), "return"),
+                  *(Item(NAV_WAYPOINT, (x, y, transit_z), (0, acceptance_m, 0, heading(yaw)), "return")
+                    for x, y in detours.path(xyz, home)),
                   Item(NAV_WAYPOINT, (home[0], home[1], transit_z), (0, acceptance_m, 0, heading(yaw)), "return"),
                   Item(NAV_RETURN_TO_LAUNCH, None, (0, 0, 0, 0), "return")]
         images += sum(it.command == IMAGE_START_CAPTURE for it in items)

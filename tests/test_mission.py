@@ -895,3 +895,25 @@ def test_an_incomplete_route_exports_with_a_note_on_the_cells_its_added_legs_pas
     done = export_route_mission(c, poses, tmp_path / "cut.plan", "plan", city_frame(c, (139.7, 35.68)), SafetyLimits(),
                                 EnvConfig(), max_waypoints=99, force=True)  # 0.5 m from the wall: unsafe, written
     assert any("the legs the mission adds (climbs, transits) pass" in n for n in done.notes), done.notes
+
+
+def test_transits_go_around_a_building_clipped_at_the_ceiling(tmp_path):
+    """A tower cut by --max-height stands to the ceiling with no roof to fly over: the transits between files
+    and the returns home go around it (they used to cross it, and the safety check refused every such mission),
+    and the files still re-expand to the route's cells."""
+    city = city_from_dict({
+        "name": "clipped_town", "size": [56, 34, 16], "cell": [1, 2], "start": [2.5, 16.5, 0.5],
+        "origin_lonlat": [-0.0005, 51.4779],
+        "buildings": [{"footprint": [[20, 6], [30, 6], [30, 28], [20, 28]], "height": 16, "clipped": True},
+                      {"min": [42, 12, 0], "max": [48, 20, 6]}]})
+    plan = plan_route(city, "2opt", inp=PlanInput.build(city, safety_radius_m=1.0, min_altitude_m=1.0))
+    done = export_route_mission(city, plan.poses, tmp_path / "m.plan", "plan", city_frame(city), max_waypoints=30)
+    m = done.mission
+    assert len(m.files) > 2 and all(f.waypoints <= 30 for f in m.files)
+    for r in check_mission(city, m):
+        assert r.ok, r.problems[:3]
+    around = [it.xyz for f in m.files for it in f.items if it.command == NAV_WAYPOINT and it.label == "return"
+              and 17 <= it.xyz[0] <= 33 and not 6 - 1 < it.xyz[1] < 28 + 1]
+    assert around and all(z == m.transit_z for _, _, z in around)  # past the tower's ends, at the transit altitude
+    items = read_back("plan", done.paths, m.frame, m.ground_z)
+    assert inspected(city, expand_items(items, m.frame, city.start_pose)) == inspected(city, plan.poses)
