@@ -4,7 +4,7 @@ The import is forgiving by default: it reads the whole file, imports what it can
 per problem, each naming the feature by index and id. `strict=True` refuses the file at the first problem.
 The rules, in the order they are applied (the README lists them with the figures of the bundled extracts):
 
-1. Features that are not Polygon / MultiPolygon features are skipped, and so are those that are not buildings
+1. Features that are not Polygon / MultiPolygon features are skipped (a GeometryCollection keeps its polygons), and so are those that are not buildings
    by their OSM tags (`building=no`; no `building` / `building:part` tag but `landuse`, `amenity`, ...;
    no building tag in a file whose other features have one: see `NON_BUILDING_KEYS`); rings that are not valid polygons
    are repaired with shapely's `make_valid` (the reason is in the note), outline and holes apart: a hole
@@ -554,6 +554,17 @@ def _geometry(geometry: Any, label: str, rep: _Report) -> Any:
         rep.note("skipped", label, "skipped: it has no geometry")
         return None
     kind = geometry.get("type")
+    if kind == "GeometryCollection" and isinstance(geometry.get("geometries"), list):
+        members = geometry["geometries"]
+        polys = [g for g in members if isinstance(g, dict) and g.get("type") in ("Polygon", "MultiPolygon")
+                 and isinstance(g.get("coordinates"), list)]
+        if polys:
+            if len(polys) < len(members):
+                rep.note("skipped", label, f"{len(members) - len(polys)} of the {len(members)} members of its "
+                         f"GeometryCollection are not polygons: skipped (its polygons are imported)")
+            coords = [c for g in polys for c in (g["coordinates"] if g["type"] == "MultiPolygon"
+                                                 else [g["coordinates"]])]
+            geometry, kind = {"type": "MultiPolygon", "coordinates": coords}, "MultiPolygon"
     if kind not in ("Polygon", "MultiPolygon"):
         shown = repr(kind)[:40]
         rep.note("skipped", label, f"skipped: geometry type {shown} is not a Polygon or MultiPolygon")

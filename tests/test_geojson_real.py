@@ -554,3 +554,17 @@ def test_lists_of_values_units_and_impossible_heights():
     assert "features[0] (id 'list'): property building:levels '3;4' lists several values; the largest, 4" in text
     assert "features[2] (id 'absurd'): property height 1e+308 is 1e+308 m, over 1000 m" in text
     assert "features[1]" not in text
+
+
+def test_a_feature_whose_geometry_is_a_geometry_collection_keeps_its_polygons():
+    """A Feature may carry a GeometryCollection (RFC 7946 3.1.8): its Polygon members are the building, the
+    others are skipped with a note (the whole feature used to be skipped)."""
+    gc = {"type": "GeometryCollection", "geometries": [
+        {"type": "Polygon", "coordinates": [rect(0, 0, 10, 10)]},
+        {"type": "Point", "coordinates": rect(5, 5, 1, 1)[0]},
+        {"type": "MultiPolygon", "coordinates": [[rect(20, 0, 10, 10)]]}]}
+    data = fc({"type": "Feature", "id": "gc", "properties": {"building": "yes", "height": 9}, "geometry": gc})
+    city, notes = city_from_geojson(data, "t")
+    assert [b["height"] for b in city["buildings"]] == [9, 9]
+    assert [str(n) for n in notes] == ["features[0] (id 'gc'): 1 of the 3 members of its GeometryCollection are not "
+                                       "polygons: skipped (its polygons are imported)"]
