@@ -923,6 +923,7 @@ def _start_voxel(start: tuple[float, ...] | None, frame: LocalFrame, size: list[
     p = [float(x), float(y), alt]
     for a, axis in enumerate("xyz"):
         if not (math.isfinite(p[a]) and 0 <= p[a] < size[a]):
-            rep.fail(f"--start {' '.join(f'{c:g}' for c in start)} is {p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f} m in the "
-                     f"field, outside it along {axis} (field {size} m)")
+            rep.fail(f"--start {' '.join(f'{c:.10g}' for c in start)} is {p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f} m in the "
+                     f"field, outside it along {axis} (field {size} m"
+                     + ("; --size X Y Z centres a field on --start" if axis != "z" else "") + ")")
     return [math.floor(c) + 0.5 for c in p]

@@ -568,3 +568,12 @@ def test_a_feature_whose_geometry_is_a_geometry_collection_keeps_its_polygons():
     assert [b["height"] for b in city["buildings"]] == [9, 9]
     assert [str(n) for n in notes] == ["features[0] (id 'gc'): 1 of the 3 members of its GeometryCollection are not "
                                        "polygons: skipped (its polygons are imported)"]
+
+
+def test_a_start_outside_the_field_is_named_as_typed():
+    """The refusal quotes --start with the digits the user typed (it used to round 24.94123 to 24.9412), and
+    says how to get a field about the start."""
+    data = fc(feature(rect(0, 0, 10, 10), "a", height=9))
+    with pytest.raises(GeoJSONError, match=r"--start 24\.95123 60\.17456 2 is .* outside it along x .*"
+                                           r"--size X Y Z centres a field on --start"):
+        city_from_geojson(data, "t", "t.geojson", start=(24.95123, 60.17456, 2))
