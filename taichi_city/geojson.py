@@ -304,7 +304,8 @@ def city_from_geojson(
         if any(s.top > ceiling_top for s in solids):
             solids = _cap_height(solids, ceiling_top, rep, why=f"the --size ceiling {size[2]} m")
     if not solids:
-        rep.fail("no building is left inside the field; nothing to import", explained_by_notes=True)
+        where = "inside the --size field" if size is not None else "once the geometries are cleaned (see the notes)"
+        rep.fail(f"no building is left {where}; nothing to import", explained_by_notes=True)
 
     solids = _replace_outlines_by_parts(solids, rep)
     solids = _resolve_overlaps(solids, rep)

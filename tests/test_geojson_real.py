@@ -577,3 +577,14 @@ def test_a_start_outside_the_field_is_named_as_typed():
     with pytest.raises(GeoJSONError, match=r"--start 24\.95123 60\.17456 2 is .* outside it along x .*"
                                            r"--size X Y Z centres a field on --start"):
         city_from_geojson(data, "t", "t.geojson", start=(24.95123, 60.17456, 2))
+
+
+def test_nothing_left_after_cleaning_does_not_blame_a_field_size():
+    """A polygon whose hole is its whole outline leaves nothing: the error says so (it used to say "inside the
+    field", which sent users looking for a --size they never gave), and the notes go with it."""
+    ring = rect(0, 0, 20, 20)
+    data = fc({"type": "Feature", "id": "donut", "properties": {"building": "yes"},
+               "geometry": {"type": "Polygon", "coordinates": [ring, ring]}})
+    with pytest.raises(GeoJSONError, match="no building is left once the geometries are cleaned") as e:
+        city_from_geojson(data, "t", "t.geojson")
+    assert "field" not in str(e.value) and any("(id 'donut')" in str(n) for n in e.value.notes)
