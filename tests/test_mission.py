@@ -917,3 +917,19 @@ def test_transits_go_around_a_building_clipped_at_the_ceiling(tmp_path):
     assert around and all(z == m.transit_z for _, _, z in around)  # past the tower's ends, at the transit altitude
     items = read_back("plan", done.paths, m.frame, m.ground_z)
     assert inspected(city, expand_items(items, m.frame, city.start_pose)) == inspected(city, plan.poses)
+
+
+def test_plan_route_says_why_a_route_over_the_maximum_altitude_is_refused(tmp_path):
+    """A tower cut by --max-height 120 stands to the 130 m ceiling with cells up to it, so the route climbs over
+    the mission's 120 m: the refusal says that, and what to change (it used to suggest --safety-radius and
+    --min-altitude, which change nothing here)."""
+    city = {"name": "cut_tower", "size": [30, 30, 130], "cell": [1, 2], "start": [2.5, 2.5, 0.5],
+            "origin_lonlat": [-0.0005, 51.4779],
+            "buildings": [{"footprint": [[12, 12], [18, 12], [18, 18], [12, 18]], "height": 130, "clipped": True}]}
+    (tmp_path / "c.json").write_text(json.dumps(city))
+    run = tool("plan_route.py", "--city", tmp_path / "c.json", "--out", tmp_path / "p", "--safety-radius", "1",
+               "--min-altitude", "1", "--mission", "plan", "--no-export", "--no-env-replay")
+    last = run.stderr.strip().splitlines()[-1]
+    assert run.returncode == 1 and "the mission was refused" in last, run.stderr
+    assert "climbs to 128.5 m above take-off, over the mission's maximum altitude 120 m" in last
+    assert "--max-height" in last and "--safety-radius" not in last.split("(the route climbs")[1]

@@ -514,6 +514,22 @@ def planner_name(args: PlanArgs) -> str:
     return "camera sweep" if args.inspection == "camera" else "sweep"
 
 
+def _refusal_hint(city, poses, limits) -> str:
+    """What to change when the mission is refused: the planner keeps the safety radius and the minimum altitude
+    it is given, but flies wherever the city has cells, up to its ceiling."""
+    poses = np.asarray(poses)
+    top = float(poses[:, 2].max() - poses[0, 2])  # altitude above the take-off voxel's floor of the highest pose
+    if top + 0.5 > limits.max_altitude_m:
+        clipped = any(b.footprint is not None and b.footprint.clipped for b in city.buildings)
+        cut = (f"; buildings cut by a GeoJSON import's --max-height stand to the ceiling ({city.size[2]} m, the cap "
+               f"plus --headroom) and have cells up to it: import with a cap at least --headroom under "
+               f"{limits.max_altitude_m:g} m") if clipped else ""
+        return (f"the route climbs to {top + 0.5:g} m above take-off, over the mission's maximum altitude "
+                f"{limits.max_altitude_m:g} m, to inspect the city's walls up to its {city.size[2]} m ceiling{cut}; "
+                f"or write it with tools/export_mission.py --max-altitude")
+    return "plan with --safety-radius and --min-altitude"
+
+
 def write_mission_files(args: PlanArgs, city, plan, cfg: EnvConfig, out: Path) -> int:
     """`--mission`: the planned route as a mission file, checked with the planning's safety radius and
     minimum altitude (the export's defaults, 1 m each, where the plan did not set them)."""
@@ -532,8 +548,7 @@ def write_mission_files(args: PlanArgs, city, plan, cfg: EnvConfig, out: Path) -
         frame = city_frame(city, tuple(args.origin) if args.origin else None, args.rotation)
         done = export_route_mission(city, plan.poses, path, args.mission, frame, limits, cfg)
     except SafetyError as e:
-        print(f"plan_route: the mission was refused: {e} (plan with --safety-radius and --min-altitude)",
-              file=sys.stderr)
+        print(f"plan_route: the mission was refused: {e} ({_refusal_hint(city, plan.poses, limits)})", file=sys.stderr)
         return 1
     except (MissionError, GeoError, LimitError, OSError) as e:
         print(f"plan_route: error: the mission export failed ({e}); the plan's files are in {out}", file=sys.stderr)
