@@ -933,3 +933,15 @@ def test_plan_route_says_why_a_route_over_the_maximum_altitude_is_refused(tmp_pa
     assert run.returncode == 1 and "the mission was refused" in last, run.stderr
     assert "climbs to 128.5 m above take-off, over the mission's maximum altitude 120 m" in last
     assert "--max-height" in last and "--safety-radius" not in last.split("(the route climbs")[1]
+
+
+def test_plan_route_refusal_names_an_option_that_exists(files):
+    """plan_route has no --force-unsafe: its refusal points to tools/export_mission.py with the route it wrote."""
+    out = files / "plan_force"
+    run = tool("plan_route.py", "--city", files / "town.json", "--out", out, "--mission", "plan", "--no-export",
+               "--no-env-replay")
+    last = run.stderr.strip().splitlines()[-1]
+    assert run.returncode == 1 and f"pass --force-unsafe to tools/export_mission.py --route {out / 'route.csv'}" in last
+    forced = tool("export_mission.py", "--city", files / "town.json", "--route", out / "route.csv", "--format", "plan",
+                  "--out", out / "m.plan", "--force-unsafe")
+    assert forced.returncode == 0, forced.stderr

@@ -546,7 +546,8 @@ def write_mission_files(args: PlanArgs, city, plan, cfg: EnvConfig, out: Path) -
         if args.min_altitude > 0:
             limits = replace(limits, min_altitude_m=args.min_altitude)
         frame = city_frame(city, tuple(args.origin) if args.origin else None, args.rotation)
-        done = export_route_mission(city, plan.poses, path, args.mission, frame, limits, cfg)
+        done = export_route_mission(city, plan.poses, path, args.mission, frame, limits, cfg,
+                                    force_option=f"--force-unsafe to tools/export_mission.py --route {out / 'route.csv'}")
     except SafetyError as e:
         print(f"plan_route: the mission was refused: {e} ({_refusal_hint(city, plan.poses, limits)})", file=sys.stderr)
         return 1
