@@ -16,7 +16,8 @@ The rules, in the order they are applied (the README lists them with the figures
    bottom is `min_height`, else `building:min_level` x `LEVEL_HEIGHT_M`, else 0. A value that is zero,
    negative or not a number counts as missing (with a note). Both are rounded to whole metres; a part
    thinner than 1 m is kept 1 m thick, one with a bottom but no top is one storey thick.
-4. Coordinates become local metres in the `LocalFrame` (transverse Mercator, pyproj) about the field's
+4. Coordinates (reprojected first from the CRS a legacy `crs` member names, such as UTM: `_source_crs`) become
+   local metres in the `LocalFrame` (transverse Mercator, pyproj) about the field's
    (0, 0) corner `origin_lonlat` (the field is sized about the footprints' mean vertex, its longitude a
    circular mean, so a city across the antimeridian is one field), turned by `rotation_deg` so that the
    grid's axes follow the walls: by default (`align="auto"`) the dominant wall direction, the peak of the
@@ -118,6 +119,7 @@ class Note:
 
 
 NOTE_KINDS = {
+    "crs": "coordinates reprojected from the file's crs to WGS84",
     "skipped": "skipped: not a polygon, or unusable geometry",
     "duplicate": "dropped: exact duplicate of an earlier feature",
     "height": "height or bottom missing, zero or unparsable: fallback used",
@@ -134,7 +136,7 @@ NOTE_KINDS = {
     "gap": f"closer than {GAP_M:g} m to another building: the voxels close the gap",
 }
 """Every note kind, with what it means (the README table's columns)."""
-INFO_KINDS = frozenset({"parts", "stacked", "feet"})
+INFO_KINDS = frozenset({"crs", "parts", "stacked", "feet"})
 """Note kinds that describe the data's own structure, not a problem: `strict` accepts them."""
 
 
@@ -244,6 +246,9 @@ def city_from_geojson(
     features = data.get("features")
     if not isinstance(features, list) or not features:
         rep.fail("the FeatureCollection has no features")
+    transformer = _source_crs(data.get("crs"), rep)
+    if transformer is not None:
+        features = [_reprojected(f, transformer) for f in features]
 
     solids = _read_features(features, default_height, rep)
     solids = _drop_duplicates(solids, rep)
@@ -416,6 +421,63 @@ def as_feature_collection(data: Any) -> dict | None:
     if kind in GEOMETRY_TYPES:
         return {"type": "FeatureCollection", "features": [{"type": "Feature", "properties": {}, "geometry": data}]}
     return None
+
+
+def _source_crs(crs: Any, rep: _Report) -> Any:
+    """A pyproj `Transformer` to WGS84 longitude/latitude for the legacy `crs` member of GeoJSON 2008 (an
+    export from QGIS or ogr2ogr in UTM, say), None where there is none or it is WGS84 already (CRS84, EPSG:4326,
+    as RFC 7946 has it); a CRS pyproj cannot read ends the import in one line."""
+    from pyproj import CRS, Transformer
+    from pyproj.exceptions import CRSError
+
+    if crs is None:
+        return None
+    name = None
+    if isinstance(crs, dict) and isinstance(crs.get("properties"), dict):
+        props = crs["properties"]
+        if crs.get("type") == "name":
+            name = props.get("name")
+        elif crs.get("type") == "EPSG" and isinstance(props.get("code"), (int, str)):
+            name = f"EPSG:{props['code']}"
+    if not isinstance(name, str):
+        rep.fail(f"the crs member {repr(crs)[:60]} names no coordinate reference system; GeoJSON (RFC 7946) is WGS84 "
+                 f"longitude/latitude: leave it out, or name the CRS the coordinates are in")
+    try:
+        source = CRS.from_user_input(name)
+    except CRSError:
+        rep.fail(f"crs {name[:60]!r}: not a coordinate reference system pyproj knows; reproject the file to WGS84 "
+                 f"longitude/latitude, e.g. ogr2ogr -t_srs EPSG:4326 out.geojson in.geojson")
+    if source.equals(CRS("OGC:CRS84"), ignore_axis_order=True):
+        return None
+    rep.note("crs", "crs", f"the coordinates are in {name[:60]} ({source.name}): reprojected to WGS84 "
+             f"longitude/latitude")
+    return Transformer.from_crs(source, "OGC:CRS84", always_xy=True)
+
+
+def _reprojected(feature: Any, transformer: Any) -> Any:
+    """`feature` with the positions of its geometry (and a GeometryCollection's members) reprojected; what is
+    not a list of numbers is left for the checks that follow."""
+
+    def coords(c: Any) -> Any:
+        if isinstance(c, list) and len(c) >= 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                       for v in c[:2]):
+            try:
+                x, y = transformer.transform(float(c[0]), float(c[1]))
+            except (OverflowError, ValueError):
+                return c
+            return [x, y, *c[2:]] if math.isfinite(x) and math.isfinite(y) else c
+        return [coords(v) for v in c] if isinstance(c, list) else c
+
+    def geometry(g: Any) -> Any:
+        if not isinstance(g, dict):
+            return g
+        if isinstance(g.get("geometries"), list):
+            return {**g, "geometries": [geometry(m) for m in g["geometries"]]}
+        return {**g, "coordinates": coords(g.get("coordinates"))} if "coordinates" in g else g
+
+    if not isinstance(feature, dict):
+        return feature
+    return {**feature, "geometry": geometry(feature.get("geometry"))}
 
 
 def summarize(notes: list[Note]) -> dict[str, int]:

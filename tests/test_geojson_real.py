@@ -588,3 +588,31 @@ def test_nothing_left_after_cleaning_does_not_blame_a_field_size():
     with pytest.raises(GeoJSONError, match="no building is left once the geometries are cleaned") as e:
         city_from_geojson(data, "t", "t.geojson")
     assert "field" not in str(e.value) and any("(id 'donut')" in str(n) for n in e.value.notes)
+
+
+def test_a_legacy_crs_member_is_reprojected_or_refused_in_one_line(tmp_path):
+    """A QGIS / ogr2ogr export in UTM names its CRS in a `crs` member (GeoJSON 2008): its easting / northing
+    metres are reprojected to WGS84 with a note (they used to be refused feature by feature as not lon/lat,
+    and small Web Mercator metres were read as degrees: a field thousands of km wide); CRS84 and EPSG:4326
+    change nothing; an unknown CRS is one line."""
+    def utm_square(e, n):
+        return [[e, n], [e + 20, n], [e + 20, n + 15], [e, n + 15], [e, n]]
+    feats = [{"type": "Feature", "id": f"u{i}", "properties": {"building": "yes", "height": 9},
+              "geometry": {"type": "Polygon", "coordinates": [utm_square(597000 + 30 * i, 6643000)]}} for i in range(2)]
+    data = {"type": "FeatureCollection", "crs": {"type": "name", "properties": {"name": "urn:ogc:def:crs:EPSG::25832"}},
+            "features": feats}
+    city, notes = city_from_geojson(data, "t")
+    assert [n.kind for n in notes] == ["crs"] and "ETRS89 / UTM zone 32N" in str(notes[0])
+    a, b = polygons(city)
+    # UTM's scale factor 97 km east of its central meridian is 0.99971: 300 m2 of grid are 300.2 m2 of ground
+    assert a.area == pytest.approx(300.0, abs=0.5) and a.centroid.distance(b.centroid) == pytest.approx(30.0, abs=0.05)
+    lon, lat = city["origin_lonlat"]
+    assert 10.6 < lon < 10.8 and 59.9 < lat < 60.0  # near Oslo, where these UTM 32N coordinates are
+    city_from_geojson(data, "t", strict=True)  # the data's own declaration, not a problem
+    wgs = fc(feature(rect(0, 0, 10, 10), "a", height=9))
+    plain, _ = city_from_geojson(wgs, "t")
+    for name in ("urn:ogc:def:crs:OGC:1.3:CRS84", "EPSG:4326"):
+        same, notes = city_from_geojson({**wgs, "crs": {"type": "name", "properties": {"name": name}}}, "t")
+        assert same == plain and notes == []
+    with pytest.raises(GeoJSONError, match=r"crs 'EPSG:999999': not a coordinate reference system pyproj knows"):
+        city_from_geojson({**wgs, "crs": {"type": "name", "properties": {"name": "EPSG:999999"}}}, "t")
