@@ -75,6 +75,7 @@ class RouteBuilder:
         self.unreachable: list[int] = []
         self.sweeps: dict[int, str] = {}
         """per building flown, the name of its sweep (`plan.fly_order`)"""
+        self._paths: dict[tuple[int, ...], list[tuple[int, int, int]] | None] = {}
 
     # --------------------------------------------------------------------------------- recording
 
@@ -117,7 +118,12 @@ class RouteBuilder:
             self._record()
 
     def travel(self, target: tuple[int, int, int]) -> bool:
-        path = shortest_path(self.free, (self.x, self.y, self.z), target, self.headings)
+        """Fly the shortest legal path to `target`; False (staying put) when there is none. Paths are kept per
+        (from, to): "best" flies several sweeps of a building from one pose, and they often start alike."""
+        key = (self.x, self.y, self.z, *target)
+        if key not in self._paths:
+            self._paths[key] = shortest_path(self.free, (self.x, self.y, self.z), target, self.headings)
+        path = self._paths[key]
         if path is None:
             return False
         self.follow(path)
