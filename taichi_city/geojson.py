@@ -31,7 +31,8 @@ The rules, in the order they are applied (the README lists them with the figures
    format), so no flight and no planner passes over its cut roof and the safety check gives it no top.
    The field's extent is checked against the voxel budget before anything is rasterised.
 6. An outline (a feature without `building:part`) that holds `building:part` features is replaced by its
-   parts, as in OSM's Simple 3D Buildings; what no part covers stays at the outline's height.
+   parts, as in OSM's Simple 3D Buildings; what no part covers stays at the outline's height, and so does
+   a walled-in space under a part that starts above the ground (a tower part on a podium the outline draws).
 7. Overlaps, taken from the tallest building down: where two solids overlap in plan and in height, the
    taller keeps the overlap and the lower one loses it (the union of the two solids); a building inside
    a lower one that starts above it (a tower's part on a podium) is stacked on the lower one's roof instead,
@@ -81,6 +82,8 @@ ALIGN_BIN_DEG = 0.25
 ALIGN_WINDOW_DEG = 1.5
 """Half-width of the triangular window that smooths that histogram, and of the peak's refinement, degrees."""
 PART_SHARE = 0.5
+ENCLOSED_TOL_M = 0.05
+"""The space under a raised part is walled in when its outline is within this of the walls around it."""
 FOOT_M = 0.3048
 """One international foot, metres: OSM allows `height` in feet ("40 ft", "40'", "12'6\"")."""
 FEET = re.compile(r"(\d+(?:\.\d+)?)\s*(?:ft|feet|foot|')\s*(?:(\d+(?:\.\d+)?)\s*(?:in|inch|inches|\"))?")
@@ -833,10 +836,41 @@ def _replace_outlines_by_parts(solids: list[_Solid], rep: _Report) -> list[_Soli
         what = (f"the {kept:,.0f} m2 no part covers stays at {s.top} m" if pieces
                 else "the parts cover all of it")
         rep.note("parts", s.label, f"outline replaced by its {len(by_outline[k])} building:part(s); {what}")
+        out += _fill_under_raised_parts(s, [parts[j] for j in by_outline[k]], pieces, rep)
         if pieces:
             s.geom = pieces[0] if len(pieces) == 1 else MultiPolygon(pieces)
             out.append(s)
     return out
+
+
+def _fill_under_raised_parts(outline: _Solid, parts: list[_Solid], rest: list[Any], rep: _Report) -> list[_Solid]:
+    """Where a part starts above the outline's bottom (a tower on a podium the outline draws, with no part for
+    the podium) and the space under it is walled in by the outline's `rest` pieces and its parts that stand
+    from the ground (a void the parts alone would leave, with walls no drone reaches), the outline stands
+    under the part up to the part's bottom (at most its own top). A space under a part that opens to the
+    outside (an arcade, a passage under a wing) stays empty, as Simple 3D Buildings has it."""
+    fills = []
+    for p in parts:
+        if p.bottom <= outline.bottom:
+            continue
+        top = min(outline.top, p.bottom)
+        lower = [q.geom for q in parts if q is not p and q.bottom < p.bottom]
+        walls = [q.geom for q in parts if q is not p and q.bottom <= outline.bottom and q.top >= top] + rest
+        under = shapely.intersection(p.geom, outline.geom, grid_size=10.0**-NEW_DECIMALS)
+        if lower:
+            under = shapely.difference(under, shapely.union_all(lower), grid_size=10.0**-NEW_DECIMALS)
+        pieces = [g for g in shapely.get_parts(_polygonal(under)) if g.area >= SLIVER_M2]
+        if not pieces or not walls:
+            continue
+        around = shapely.buffer(shapely.union_all(walls), ENCLOSED_TOL_M)
+        pieces = [g for g in pieces if shapely.difference(g.exterior, around).length <= ENCLOSED_TOL_M]
+        if not pieces:
+            continue
+        fills.append(_Solid(outline.n, outline.label, pieces[0] if len(pieces) == 1 else MultiPolygon(pieces), top,
+                            outline.bottom, False, clipped=outline.clipped and top == outline.top))
+        rep.note("parts", outline.label, f"under {p.label} (from {p.bottom} m) the outline stands to {top} m "
+                 f"({sum(g.area for g in pieces):,.0f} m2): the parts alone leave a walled-in void there")
+    return fills
 
 
 def _resolve_overlaps(solids: list[_Solid], rep: _Report) -> list[_Solid]:

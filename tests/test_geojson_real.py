@@ -616,3 +616,23 @@ def test_a_legacy_crs_member_is_reprojected_or_refused_in_one_line(tmp_path):
         assert same == plain and notes == []
     with pytest.raises(GeoJSONError, match=r"crs 'EPSG:999999': not a coordinate reference system pyproj knows"):
         city_from_geojson({**wgs, "crs": {"type": "name", "properties": {"name": "EPSG:999999"}}}, "t")
+
+
+def test_a_tower_part_on_an_outline_without_a_podium_part_leaves_no_walled_in_void():
+    """A podium drawn only as the outline (12 m) and a tower part from min_height 12: the outline used to lose
+    the tower's plan all the way down, a void 0-12 m walled in by the podium, whose 1 m x 2 m cells no drone
+    reaches (and the sweep spent minutes looking for a way in). The outline now stands under the tower; a
+    part over an opening to the street (an arcade) still has air under it."""
+    data = fc(feature(rect(0, 0, 50, 40), "podium", building="office", height=12),
+              feature(rect(10, 10, 15, 15), "tower", **{"building:part": "yes", "height": 60, "min_height": 12}),
+              feature(rect(60, 0, 30, 20), "block", building="yes", height=15),
+              feature(rect(60, 0, 10, 20), "wing", **{"building:part": "yes", "height": 15, "min_height": 4}))
+    city, notes = city_from_geojson(data, "t")
+    c = city_from_dict(city)
+    grid = c.voxelize()
+    tower = next(b for b in c.buildings if b.footprint.bottom == 12).footprint
+    for i, j in tower.columns():  # under the tower, inside the podium: solid to the tower's top
+        assert (grid[i, j, :60] != EMPTY).all()
+    assert any("under features[1] (id 'tower') (from 12 m) the outline stands to 12 m" in str(n) for n in notes)
+    k = next(b for b in c.buildings if b.footprint.bottom == 4).footprint.columns()[0]  # the arcade under the wing
+    assert (grid[k[0], k[1], :4] == EMPTY).all()
