@@ -388,3 +388,24 @@ def test_eight_heading_route_in_headless_chromium(browser, tmp_path):
         assert got["drone_yaw"] == pytest.approx(poses[t, 3] * np.pi / 4)
     errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
     assert not errors, errors
+
+
+def test_cli_says_why_a_route_planned_under_safety_limits_is_short_of_100(files, tmp_path):
+    """A route planned with --min-altitude 2 cannot see the lowest row of cells: the report's figures say
+    coverage under 100 %, and a note beside them says how many cells no allowed pose sees (from the summary.json
+    plan_route wrote), instead of leaving the user to wonder."""
+    out = tmp_path / "high"
+    plan = subprocess.run([sys.executable, str(ROOT / "tools" / "plan_route.py"), "--city", str(files / "city.json"),
+                           "--out", str(out), "--min-altitude", "2", "--no-export", "--no-env-replay"],
+                          capture_output=True, text=True, timeout=120)
+    unseeable = json.loads((out / "summary.json").read_text())["unseeable_cells"]
+    assert plan.returncode == 0 and unseeable > 0, plan.stderr
+    res = run_cli("--city", files / "city.json", "--route", out / "route.csv", "--out", tmp_path / "r.html",
+                  "--no-lower-bound")
+    assert res.returncode == 0, res.stderr
+    n = city_from_dict(CITY).cells.n
+    assert (f"note: route: {unseeable:,} of the {n:,} cells cannot be seen from any pose plan_route allowed under "
+            f"its minimum altitude 2 m") in res.stdout
+    other = run_cli("--city", files / "city.json", "--route", files / "wall.csv", "--out", tmp_path / "w.html",
+                    "--no-lower-bound")
+    assert other.returncode == 0 and "note:" not in other.stdout  # no summary.json beside it

@@ -81,6 +81,29 @@ class Args:
     recorded beside each route, else 4."""
 
 
+def unseeable_note(city, city_path: Path, route: Path) -> str | None:
+    """Why a route planned by `tools/plan_route.py` under a safety radius or a minimum altitude (or walled in)
+    cannot reach 100%: the cells no pose it was allowed sees, from the summary.json beside it when that
+    summary is of this city; None otherwise."""
+    import json
+
+    try:
+        data = json.loads(Path(route).with_name("summary.json").read_text())
+        same = Path(data["city"]).resolve() == Path(city_path).resolve() and data["cells"] == city.cells.n
+        n = int(data.get("unseeable_cells") or 0)
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if not same or n <= 0:
+        return None
+    limits = [f"{what} {data[key]:g} m" for what, key in (("safety radius", "safety_radius_m"),
+                                                            ("minimum altitude", "min_altitude_m"))
+              if isinstance(data.get(key), (int, float)) and data[key] > 0]
+    allowed = f" under its {' and '.join(limits)}" if limits else ""
+    return (f"{n:,} of the {city.cells.n:,} cells cannot be seen from any pose plan_route allowed{allowed} (walled "
+            f"in, or too close to the ground or to other walls; summary.json's unseeable_cells): at most "
+            f"{100 * (1 - n / city.cells.n):.1f} % can be inspected")
+
+
 def run(args: Args) -> int:
     if not args.route:
         raise ReportError("give at least one --route ROUTE.csv")
@@ -141,6 +164,10 @@ def run(args: Args) -> int:
                                title=args.title)
         bar.update()
     print(summary.text())
+    for route, name in zip(args.route, [r.name for r in routes]):
+        why = unseeable_note(city, args.city, route)
+        if why:
+            print(f"note: {name}: {why}")
     if args.screenshot is not None:
         screenshot(out, args.screenshot, size=args.screenshot_size, at=args.screenshot_at, view=args.screenshot_view)
         print(f"wrote {args.screenshot}")
