@@ -421,7 +421,7 @@ def as_feature_collection(data: Any) -> dict | None:
     if kind == "GeometryCollection" and isinstance(data.get("geometries"), list):
         return {"type": "FeatureCollection",
                 "features": [{"type": "Feature", "properties": {}, "geometry": g} for g in data["geometries"]]}
-    if kind in GEOMETRY_TYPES:
+    if isinstance(kind, str) and kind in GEOMETRY_TYPES:
         return {"type": "FeatureCollection", "features": [{"type": "Feature", "properties": {}, "geometry": data}]}
     return None
 

@@ -636,3 +636,10 @@ def test_a_tower_part_on_an_outline_without_a_podium_part_leaves_no_walled_in_vo
     assert any("under features[1] (id 'tower') (from 12 m) the outline stands to 12 m" in str(n) for n in notes)
     k = next(b for b in c.buildings if b.footprint.bottom == 4).footprint.columns()[0]  # the arcade under the wing
     assert (grid[k[0], k[1], :4] == EMPTY).all()
+
+
+@pytest.mark.parametrize("kind", [{}, [], 7, None])
+def test_a_top_level_type_that_is_not_a_string_is_one_line(kind):
+    """`{"type": {}}` used to end in "TypeError: unhashable type" (found by mutating the review's files)."""
+    with pytest.raises(GeoJSONError, match="top level must be a GeoJSON FeatureCollection, Feature or geometry"):
+        city_from_geojson({"type": kind, "features": []}, "t", "t.geojson")
