@@ -945,3 +945,14 @@ def test_plan_route_refusal_names_an_option_that_exists(files):
     forced = tool("export_mission.py", "--city", files / "town.json", "--route", out / "route.csv", "--format", "plan",
                   "--out", out / "m.plan", "--force-unsafe")
     assert forced.returncode == 0, forced.stderr
+
+
+def test_plan_route_says_that_the_minimum_altitude_counts_from_a_roof_take_off(tmp_path):
+    """Taking off from a 6 m roof with --min-altitude 1, no pose below 7 m is allowed and the walls under it
+    cannot be seen: the note says that the altitude counts from the take-off, not from the ground."""
+    city = dict(TOWN, start=[10.5, 10.5, 6.5])
+    (tmp_path / "roof.json").write_text(json.dumps(city))
+    run = tool("plan_route.py", "--city", tmp_path / "roof.json", "--out", tmp_path / "p", "--safety-radius", "1",
+               "--min-altitude", "1", "--no-export", "--no-env-replay")
+    assert "cells cannot be seen" in run.stderr, run.stderr
+    assert ("--min-altitude counts from the take-off, 6 m above the ground: the route keeps above 7 m" in run.stderr)

@@ -498,6 +498,10 @@ def print_and_mission(args: PlanArgs, city, out: Path, summary: dict, plan, boun
                     f"no --standoff up to {MAX_HINT_STANDOFF_M} m reaches them all")
             why = ("no pose the safety radius and minimum altitude allow sees them within the inspect distance "
                    f"{summary['inspect_distance_m']:g} m; {hint}")
+            floor = int(city.start_voxel[2])  # the take-off voxel's floor, metres above the field's ground
+            if args.min_altitude > 0 and floor > 0:
+                why += (f" (--min-altitude counts from the take-off, {floor} m above the ground: the route keeps "
+                        f"above {floor + args.min_altitude:g} m, so the walls below cannot be seen)")
         print(f"plan_route: {unseeable:,} of {inp.cells.n:,} cells cannot be seen: {why}", file=sys.stderr)
     if missed:
         print(f"plan_route: the route misses {missed:,} cells some reachable pose sees (coverage of the seeable "
