@@ -574,10 +574,19 @@ def _not_a_building(props: dict, tagged_file: bool) -> str | None:
     return None
 
 
+def _osm_tags(props: dict) -> dict:
+    """The properties with the OSM tags of an osmtogeojson export that nests them (`"tags": {...}` beside
+    `"type": "way"` and `"id"`) read at the top level, the tags winning."""
+    tags = props.get("tags")
+    if not isinstance(tags, dict):
+        return props
+    return {**{k: v for k, v in props.items() if k != "tags"}, **tags}
+
+
 def _read_features(features: list, default_height: int, rep: _Report) -> list[_Solid]:
     out = []
     tagged_file = any(isinstance(f, dict) and isinstance(f.get("properties"), dict)
-                      and _building_tags(f["properties"])[0] for f in features)
+                      and _building_tags(_osm_tags(f["properties"]))[0] for f in features)
     for n, feature in enumerate(features):
         label = _label(n, feature)
         if not isinstance(feature, dict) or feature.get("type") != "Feature":
@@ -589,6 +598,7 @@ def _read_features(features: list, default_height: int, rep: _Report) -> list[_S
         if not isinstance(props, dict):
             rep.note("skipped", label, "properties is not an object; read as empty")
             props = {}
+        props = _osm_tags(props)
         geom = _geometry(feature.get("geometry"), label, rep)
         if geom is None:
             continue

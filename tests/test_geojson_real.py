@@ -643,3 +643,17 @@ def test_a_top_level_type_that_is_not_a_string_is_one_line(kind):
     """`{"type": {}}` used to end in "TypeError: unhashable type" (found by mutating the review's files)."""
     with pytest.raises(GeoJSONError, match="top level must be a GeoJSON FeatureCollection, Feature or geometry"):
         city_from_geojson({"type": kind, "features": []}, "t", "t.geojson")
+
+
+def test_osm_tags_nested_under_tags_are_read():
+    """osmtogeojson without flat properties nests the OSM tags (`{"type": "way", "id": 1, "tags": {...}}`): the
+    heights and building:part in there used to be ignored (every building at the default height)."""
+    def nested(ring, fid, **tags):
+        return {"type": "Feature", "id": fid, "properties": {"type": "way", "id": fid, "tags": tags},
+                "geometry": {"type": "Polygon", "coordinates": [ring]}}
+    data = fc(nested(rect(0, 0, 20, 20), "way/1", building="yes", height="21"),
+              nested(rect(40, 0, 20, 20), "way/2", building="yes", **{"building:levels": "4"}),
+              nested(rect(80, 0, 20, 20), "way/3", landuse="grass"))
+    city, notes = city_from_geojson(data, "t", default_height=7)
+    assert [b["height"] for b in city["buildings"]] == [21, 12]
+    assert [n.kind for n in notes] == ["skipped"] and "landuse='grass'" in str(notes[0])
