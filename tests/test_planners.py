@@ -425,3 +425,14 @@ def test_safety_radius_counts_unseeable_cells_and_exports_cells_seen(tmp_path):
     assert again.returncode == 0, again.stderr
     theirs = json.loads((tmp_path / "ec" / "coverage.json").read_text())
     assert [b["inspected"] for b in theirs["buildings"]] == [b["inspected"] for b in ours["buildings"]]
+
+
+def test_plan_route_reports_progress_per_building():
+    """`progress(done, total)` after each building's sweep (plan_route's bar): once per building with cells,
+    in order, ending at the total; the route is the same as without it."""
+    city = city_from_dict(generate_city(LayoutParams(n_buildings=4, seed=3)))
+    calls = []
+    plan = plan_route(city, "nn", progress=lambda done, total: calls.append((done, total)))
+    with_cells = sum(1 for b in plan.order if city.cells.count[b] > 0)
+    assert calls == [(n, with_cells) for n in range(1, with_cells + 1)] and with_cells >= 2
+    assert np.array_equal(plan.poses, plan_route(city, "nn").poses)

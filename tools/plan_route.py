@@ -195,7 +195,12 @@ def plan_and_replay(args: PlanArgs, city, out: Path, written: list[str], stage=l
     inp = PlanInput.build(city, cfg, standoff_m=args.standoff, safety_radius_m=args.safety_radius,
                           min_altitude_m=args.min_altitude, sweep=args.sweep, turn_cost_m=args.turn_cost)
     stage(f"order ({args.order}) and sweep")
-    plan = plan_route(city, args.order, seed=args.seed, time_limit_s=args.time_limit, inp=inp)
+    with tqdm(desc="sweeps", unit="building", disable=None, leave=False, dynamic_ncols=True) as sweeps:
+        def swept(done: int, total: int) -> None:
+            sweeps.total = total
+            sweeps.update(done - sweeps.n)
+
+        plan = plan_route(city, args.order, seed=args.seed, time_limit_s=args.time_limit, inp=inp, progress=swept)
     stage("lower bound")
     bound = lower_bound(inp)
     write_route_csv(out / "route.csv", plan.poses, city=city, headings=args.headings)

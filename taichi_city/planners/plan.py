@@ -31,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -166,9 +167,11 @@ class Plan(RouteFigures):
 
 
 def plan_route(city: City, order: str = "2opt", seed: int = 0, time_limit_s: float | None = None,
-               inp: PlanInput | None = None, sweep: str | None = None) -> Plan:
+               inp: PlanInput | None = None, sweep: str | None = None,
+               progress: Callable[[int, int], None] | None = None) -> Plan:
     """Plan a full inspection route of `city` with building order `order` (see `order.ORDERS`) and facade
-    sweep `sweep` (see `SWEEPS`; None: `inp.sweep`)."""
+    sweep `sweep` (see `SWEEPS`; None: `inp.sweep`). `progress(done, total)` is called after each building's
+    sweep (a progress bar's hook: "best" at 8 headings takes minutes on a city of hundreds of buildings)."""
     t0 = time.perf_counter()
     inp = inp or PlanInput.build(city)
     if sweep is not None and sweep != inp.sweep:
@@ -187,7 +190,7 @@ def plan_route(city: City, order: str = "2opt", seed: int = 0, time_limit_s: flo
         whole = [bool(done[cells.first[b]:cells.first[b] + cells.count[b]].all()) for b in ids]
         ids = [b for b, w in zip(ids, whole) if w] + [b for b, w in zip(ids, whole) if not w]
     t2 = time.perf_counter()
-    route = fly_order(inp, ids, slots)
+    route = fly_order(inp, ids, slots, progress)
     t3 = time.perf_counter()
     poses = route.array()
     inspected_step = simulate_inspection(inp.table, cells, poses, ids)
@@ -218,7 +221,8 @@ def standoff_voxels(standoff_m: float) -> int:
     return max(1, math.ceil(standoff_m + 0.5 - 1e-9))
 
 
-def fly_order(inp: PlanInput, ids: list[int], slots: BuildingSlots | None = None) -> RouteBuilder:
+def fly_order(inp: PlanInput, ids: list[int], slots: BuildingSlots | None = None,
+              progress: Callable[[int, int], None] | None = None) -> RouteBuilder:
     """Travel to and sweep each building of `ids` in turn, from the start pose, with `inp.sweep`.
 
     "best" flies the sweeps of each building from the drone's pose and keeps the one whose length plus the
@@ -236,6 +240,8 @@ def fly_order(inp: PlanInput, ids: list[int], slots: BuildingSlots | None = None
         else:
             SWEEP_FUNCTIONS[inp.sweep](rb, slots, b, entry)
             rb.sweeps[b] = inp.sweep
+        if progress is not None:
+            progress(n + 1, len(todo))
     return rb
 
 
