@@ -56,7 +56,7 @@ import shapely
 from shapely.geometry import MultiPolygon, Polygon, box
 from tqdm import tqdm
 
-from .city import DEFAULT_FOOTPRINT_HEIGHT_M, EDGE_MARGIN_M, MAX_VOXELS, CityError, Footprint, city_from_dict
+from .city import DEFAULT_FOOTPRINT_HEIGHT_M, EDGE_MARGIN_M, EMPTY, MAX_VOXELS, CityError, Footprint, city_from_dict
 from .citygen import DEFAULT_MARGIN_M, PROGRESS_MIN_BUILDINGS
 from .geo import GeoError, LocalFrame, check_lonlat
 
@@ -137,6 +137,7 @@ NOTE_KINDS = {
     "clipped": "clipped by --size or --max-height",
     "outside": "dropped: outside the --size field or above --max-height",
     "gap": f"closer than {GAP_M:g} m to another building: the voxels close the gap",
+    "walled": "closes a walled-in space no drone reaches: its walls cannot be inspected",
 }
 """Every note kind, with what it means (the README table's columns)."""
 INFO_KINDS = frozenset({"crs", "parts", "stacked", "feet"})
@@ -348,13 +349,40 @@ def city_from_geojson(
         "buildings": buildings,
     }
     try:
-        city_from_dict(city, source=source)
+        checked = city_from_dict(city, source=source)
     except CityError as e:
         inside = re.search(r"inside building (\d+)$", str(e))
         building = int(inside.group(1)) if inside else e.building
         where = f" ({owners[building].label})" if building is not None else ""
         raise GeoJSONError(f"{e}{where}") from None
+    _note_walled_in(checked.grid, owners, rep)
     return city, rep.notes
+
+
+def _note_walled_in(grid: np.ndarray, owners: list[_Solid], rep: _Report) -> None:
+    """Note each space of free voxels that no way connects to the field's sides or its top (a void the
+    buildings close on every side): no drone gets in, so the walls around it cannot be inspected."""
+    from scipy import ndimage
+
+    labels, n = ndimage.label(grid == EMPTY)
+    if n <= 1:
+        return
+    faces = (labels[0], labels[-1], labels[:, 0], labels[:, -1], labels[:, :, -1])
+    outside = set(np.unique(np.concatenate([f.ravel() for f in faces])).tolist())
+    for k, sl in enumerate(ndimage.find_objects(labels), start=1):
+        if k in outside or sl is None:
+            continue
+        grown = tuple(slice(max(a.start - 1, 0), a.stop + 1) for a in sl)
+        pocket = labels[grown] == k
+        around = ndimage.binary_dilation(pocket) & ~pocket
+        ids = sorted(set(grid[grown][around].tolist()) - {EMPTY})
+        names = [owners[b].label for b in ids if b < len(owners)]
+        names = list(dict.fromkeys(names))  # pieces of one feature once
+        first, rest = (names[0], names[1:]) if names else ("buildings", [])
+        also = f" (with {', '.join(rest[:3])}{' ...' if len(rest) > 3 else ''})" if rest else ""
+        z = sl[2]
+        rep.note("walled", first, f"closes{also} a walled-in space of {int(pocket.sum()):,} m3 at {z.start}-{z.stop} m "
+                 f"that no way reaches from outside: the walls around it cannot be inspected")
 
 
 def dominant_wall_angle(plans: list[Any], heights: list[float]) -> float:

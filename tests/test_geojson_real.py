@@ -657,3 +657,21 @@ def test_osm_tags_nested_under_tags_are_read():
     city, notes = city_from_geojson(data, "t", default_height=7)
     assert [b["height"] for b in city["buildings"]] == [21, 12]
     assert [n.kind for n in notes] == ["skipped"] and "landuse='grass'" in str(notes[0])
+
+
+def test_a_walled_in_space_is_noted():
+    """A courtyard roofed over by a building that starts at the block's eaves (a glass roof mapped with
+    min_height) is air no drone reaches: the import says so, naming the buildings, instead of leaving the
+    planner to find cells it cannot see."""
+    block = {"type": "Feature", "id": "block", "properties": {"building": "yes", "height": 12},
+             "geometry": {"type": "Polygon", "coordinates": [rect(0, 0, 40, 40), rect(10, 10, 20, 20)]}}
+    data = fc(block, feature(rect(9, 9, 22, 22), "glass_roof", building="roof", height=14, min_height=12),
+              feature(rect(60, 0, 10, 10), "house", building="house", height=6))
+    city, notes = city_from_geojson(data, "t")
+    walled = [str(n) for n in notes if n.kind == "walled"]
+    assert walled == ["features[0] (id 'block'): closes (with features[1] (id 'glass_roof')) a walled-in space of "
+                      "4,800 m3 at 0-12 m that no way reaches from outside: the walls around it cannot be inspected"]
+    with pytest.raises(GeoJSONError, match="walled-in space"):
+        city_from_geojson(data, "t", strict=True)
+    _, open_notes = city_from_geojson(fc(block, feature(rect(60, 0, 10, 10), "house", height=6)), "t")
+    assert not [n for n in open_notes if n.kind == "walled"]  # an open courtyard is reachable from above
