@@ -355,13 +355,15 @@ def city_from_geojson(
         building = int(inside.group(1)) if inside else e.building
         where = f" ({owners[building].label})" if building is not None else ""
         raise GeoJSONError(f"{e}{where}") from None
-    _note_walled_in(checked.grid, owners, rep)
+    roofs = [b["height"] for b, s in zip(buildings, owners) if not s.clipped]
+    _note_walled_in(checked.grid[:, :, :min(max(roofs, default=0) + 1, city_size[2])], owners, rep)
     return city, rep.notes
 
 
 def _note_walled_in(grid: np.ndarray, owners: list[_Solid], rep: _Report) -> None:
     """Note each space of free voxels that no way connects to the field's sides or its top (a void the
-    buildings close on every side): no drone gets in, so the walls around it cannot be inspected."""
+    buildings close on every side): no drone gets in, so the walls around it cannot be inspected. `grid`:
+    the field up to a layer above every roof but the clipped buildings' (the open air above joins there)."""
     from scipy import ndimage
 
     labels, n = ndimage.label(grid == EMPTY)
