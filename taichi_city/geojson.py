@@ -4,7 +4,8 @@ The import is forgiving by default: it reads the whole file, imports what it can
 per problem, each naming the feature by index and id. `strict=True` refuses the file at the first problem.
 The rules, in the order they are applied (the README lists them with the figures of the bundled extracts):
 
-1. Features that are not Polygon / MultiPolygon features are skipped (a GeometryCollection keeps its polygons), and so are those that are not buildings
+1. Features that are not Polygon / MultiPolygon features are skipped (a GeometryCollection keeps its polygons; a
+   closed LineString tagged as a building is its outline), and so are those that are not buildings
    by their OSM tags (`building=no`; no `building` / `building:part` tag but `landuse`, `amenity`, ...;
    no building tag in a file whose other features have one: see `NON_BUILDING_KEYS`); rings that are not valid polygons
    are repaired with shapely's `make_valid` (the reason is in the note), outline and holes apart: a hole
@@ -629,7 +630,7 @@ def _read_features(features: list, default_height: int, rep: _Report) -> list[_S
             rep.note("skipped", label, "properties is not an object; read as empty")
             props = {}
         props = _osm_tags(props)
-        geom = _geometry(feature.get("geometry"), label, rep)
+        geom = _geometry(feature.get("geometry"), label, rep, _building_tags(props)[0])
         if geom is None:
             continue
         why = _not_a_building(props, tagged_file)
@@ -654,12 +655,19 @@ def _read_features(features: list, default_height: int, rep: _Report) -> list[_S
     return out
 
 
-def _geometry(geometry: Any, label: str, rep: _Report) -> Any:
-    """The (Multi)Polygon of a GeoJSON geometry in degrees, or None (with a note) when there is none."""
+def _geometry(geometry: Any, label: str, rep: _Report, building: bool = False) -> Any:
+    """The (Multi)Polygon of a GeoJSON geometry in degrees, or None (with a note) when there is none.
+    `building`: the feature is tagged as one, so a closed LineString (an OSM way exported as a line) is read
+    as its outline."""
     if not isinstance(geometry, dict):
         rep.note("skipped", label, "skipped: it has no geometry")
         return None
     kind = geometry.get("type")
+    line = geometry.get("coordinates")
+    if (kind == "LineString" and building and isinstance(line, list) and len(line) >= 4
+            and isinstance(line[0], list) and line[0] == line[-1]):
+        rep.note("repaired", label, "a closed LineString tagged as a building: read as its outline (a Polygon)")
+        geometry, kind = {"type": "Polygon", "coordinates": [line]}, "Polygon"
     if kind == "GeometryCollection" and isinstance(geometry.get("geometries"), list):
         members = geometry["geometries"]
         polys = [g for g in members if isinstance(g, dict) and g.get("type") in ("Polygon", "MultiPolygon")

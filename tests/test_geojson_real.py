@@ -675,3 +675,19 @@ def test_a_walled_in_space_is_noted():
         city_from_geojson(data, "t", strict=True)
     _, open_notes = city_from_geojson(fc(block, feature(rect(60, 0, 10, 10), "house", height=6)), "t")
     assert not [n for n in open_notes if n.kind == "walled"]  # an open courtyard is reachable from above
+
+
+def test_a_closed_line_tagged_as_a_building_is_its_outline():
+    """Some exports write an OSM way as a LineString even when it is closed: tagged as a building, it is read as
+    its outline with a note (it used to be skipped); an open line, or an untagged closed one, is still skipped."""
+    ring = rect(0, 0, 20, 10)
+    line = lambda fid, coords, **p: {"type": "Feature", "id": fid, "properties": p,  # noqa: E731
+                                     "geometry": {"type": "LineString", "coordinates": coords}}
+    data = fc(line("closed", ring, building="yes", height=9), line("open", rect(40, 0, 10, 10)[:-1], building="yes"),
+              line("fence", rect(0, 30, 10, 10), barrier="fence"))
+    city, notes = city_from_geojson(data, "t")
+    assert [b["height"] for b in city["buildings"]] == [9]
+    assert polygons(city)[0].area == pytest.approx(200.0, abs=0.5)
+    kinds = {str(n).split(":")[0]: n.kind for n in notes}
+    assert kinds == {"features[0] (id 'closed')": "repaired", "features[1] (id 'open')": "skipped",
+                     "features[2] (id 'fence')": "skipped"}
