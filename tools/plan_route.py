@@ -36,7 +36,8 @@ for 4 headings).
 Sweep: `--sweep loops` (the default) flies one loop per row of cells around each building; `--sweep columns`
 climbs or descends beside the wall and moves along it between columns (`taichi_city.planners.columns`);
 `--sweep walls` flies every row of one wall before the next (`taichi_city.planners.walls`); `--sweep hybrid`
-flies columns on the turned walls and loops elsewhere; `--sweep best` takes, per building, whichever is
+flies columns on the turned walls and loops elsewhere; `--sweep zigzag` flies two rows per loop, crossing
+between them where a cell is due (`taichi_city.planners.zigzag`); `--sweep best` takes, per building, whichever is
 shortest from where the drone is (a greedy choice: never longer than the loops, but the whole route may be
 longer than all columns or all walls; summary.json names the sweep of each building, `sweep_per_building`,
 and counts them, `sweeps_flown`). Not with `--inspection camera`.
@@ -135,7 +136,7 @@ class PlanArgs:
     headings: Literal[4, 8] = 4
     """yaws of the world (EnvConfig.headings): 4 (90 degree turns, the paper's), 8 (45 degrees, diagonal moves)"""
     sweep: Sweep = "loops"
-    """facade sweep of each building (--inspection paper): loops, columns, walls, hybrid, or best (per building the shortest of them from the drone's pose)"""
+    """facade sweep of each building (--inspection paper): loops, columns, walls, hybrid, zigzag, or best (per building the shortest of them from the drone's pose)"""
     turn_cost: float = 0.0
     """metres a 90 degree turn counts for when --sweep best compares sweeps, >= 0 (0: path length only; e.g. 4 = 2 s of turning at the mission's 2 m/s)"""
 

@@ -1,7 +1,7 @@
 """Classical inspection routes: facade sweeps, lattice travel, building orders and a lower bound.
 
 `plan_route(city, order, sweep=...)` gives a `Plan` (poses, building order, numpy replay of the env's rule);
-the facade sweep is one of `SWEEPS` (loops, columns, walls, or per building the shortest);
+the facade sweep is one of `SWEEPS` (loops, columns, walls, hybrid, zigzag, or per building the shortest);
 `lower_bound(inp)` a provable bound on the path length of any route that inspects every cell. Both at
 4 or 8 headings (`EnvConfig.headings`). Plain numpy; no Taichi.
 """

@@ -17,8 +17,9 @@ take-off column. Defaults are the paper's.
 
 Sweeps (`PlanInput.sweep`, `SWEEPS`): "loops" (the default, one loop per row of cells, `sweep`), "columns"
 (climb or descend beside the wall and move along it, `columns`), "walls" (every row of one wall before
-the next, `walls`), "hybrid" (columns on the turned walls, loops elsewhere), or "best": per building each
-of them, from the drone's pose, keeping the shortest (with
+the next, `walls`), "hybrid" (columns on the turned walls, loops elsewhere), "zigzag" (two rows per loop,
+crossing between them where a cell is due, `zigzag`), or "best": per building each of them, from the drone's
+pose, keeping the shortest (with
 the straight-line distance on to the next building), so no building's sweep is longer than its loops from
 there.
 
@@ -42,13 +43,15 @@ from ..facades import FacadeCells, build_facade_cells
 from ..routes import headings_of, turn_count
 from .columns import column_estimate_m, sweep_columns, sweep_hybrid, turned_cells
 from .walls import sweep_walls
+from .zigzag import sweep_zigzag
 from .lattice import ViewTable, build_view_table, plane_m, route_length_m, simulate_inspection
 from .order import building_distances, path_cost, solve_order
 from .sweep import BuildingSlots, RouteBuilder, choose_entries, sweep_building
 
-SWEEPS = ("loops", "columns", "walls", "hybrid", "best")
+SWEEPS = ("loops", "columns", "walls", "hybrid", "zigzag", "best")
 """Facade sweep of each building: loops (`sweep`), columns (`columns`), wall by wall (`walls`), columns on the
-turned walls and loops elsewhere (`columns.sweep_hybrid`), or per building the shortest of the four."""
+turned walls and loops elsewhere (`columns.sweep_hybrid`), two rows per loop (`zigzag`), or per building the
+shortest of the five."""
 
 
 @dataclass(frozen=True)
@@ -69,7 +72,8 @@ class PlanInput:
     headings: int = 4
     """`EnvConfig.headings`: the yaws of the view table and the route (8: diagonal moves too)."""
     sweep: str = "loops"
-    """One of `SWEEPS`: loops, columns, walls, hybrid, or per building the shortest of them from the drone's pose."""
+    """One of `SWEEPS`: loops, columns, walls, hybrid, zigzag, or per building the shortest of them from the drone's
+    pose."""
     turn_cost_m: float = 0.0
     """Metres a 90 degree turn counts for when "best" compares sweeps: 0 compares path length only (the
     paper's objective); more leans towards sweeps with fewer turns (a crude proxy of a mission's flight time,
@@ -251,7 +255,8 @@ def _loops(rb: RouteBuilder, slots: BuildingSlots, b: int, entry, budget_m: floa
     return True
 
 
-SWEEP_FUNCTIONS = {"loops": _loops, "columns": sweep_columns, "walls": sweep_walls, "hybrid": sweep_hybrid}
+SWEEP_FUNCTIONS = {"loops": _loops, "columns": sweep_columns, "walls": sweep_walls, "hybrid": sweep_hybrid,
+                   "zigzag": sweep_zigzag}
 
 
 def _sweep_best(rb: RouteBuilder, slots: BuildingSlots, b: int, entry, ahead, turn_cost_m: float = 0.0) -> str:
@@ -272,7 +277,7 @@ def _sweep_best(rb: RouteBuilder, slots: BuildingSlots, b: int, entry, ahead, tu
     sweep_building(rb, slots, b, entry)
     best, name = rb.since(mark), "loops"
     best_m = cost(best)
-    candidates = (["walls"] + (["hybrid"] if turned_cells(slots, b).any() else [])
+    candidates = (["walls", "zigzag"] + (["hybrid"] if turned_cells(slots, b).any() else [])
                   + (["columns"] if column_estimate_m(slots, b, before) <= best_m else []))
     for sweep in candidates:
         rb.rewind(mark)
