@@ -48,7 +48,8 @@ def plans():
         c = make()
         for h in (4, 8):
             inp = PlanInput.build(c, EnvConfig(headings=h))
-            out[name, h] = inp, {sw: plan_route(c, "2opt", inp=inp, sweep=sw) for sw in ("loops", "columns", "walls", "best")}
+            out[name, h] = inp, {sw: plan_route(c, "2opt", inp=inp, sweep=sw)
+                                 for sw in ("loops", "columns", "walls", "zigzag", "best")}
     return out
 
 
@@ -67,10 +68,11 @@ def test_columns_cover_every_cell_with_legal_steps(plans, name, headings):
 @pytest.mark.parametrize("name", list(CITIES))
 def test_best_is_never_longer_than_the_loops(plans, name, headings):
     inp, by_sweep = plans[name, headings]
-    best, loops, columns, walls = (by_sweep[s].path_length_m for s in ("best", "loops", "columns", "walls"))
+    best, loops, columns, walls, zigzag = (by_sweep[s].path_length_m
+                                           for s in ("best", "loops", "columns", "walls", "zigzag"))
     assert best <= loops + 1e-9
-    if inp.cells.n_buildings == 1:  # per building the shortest: on one building, the shortest of the three
-        assert best == min(loops, columns, walls)
+    if inp.cells.n_buildings == 1:  # per building the shortest: on one building, the shortest of them
+        assert best == min(loops, columns, walls, zigzag)
 
 
 def test_columns_shorter_on_a_tall_turned_wall_at_4_headings():
@@ -99,10 +101,11 @@ def test_columns_two_thirds_of_loops_on_a_tall_aligned_wall_at_8_headings():
 
 
 def test_columns_at_4_headings_lose_on_aligned_walls(plans):
-    """Beside an aligned wall at 4 headings a column sees one cell per row: best keeps the loops or the walls."""
+    """Beside an aligned wall at 4 headings a column sees one cell per row: best keeps the loops, the walls or the
+    zigzag."""
     _, by_sweep = plans["tall box", 4]
     assert by_sweep["columns"].path_length_m > by_sweep["loops"].path_length_m
-    shorter = min(("loops", "walls"), key=lambda s: by_sweep[s].path_length_m)
+    shorter = min(("loops", "walls", "zigzag"), key=lambda s: by_sweep[s].path_length_m)
     np.testing.assert_array_equal(by_sweep["best"].poses, by_sweep[shorter].poses)
 
 
@@ -288,7 +291,7 @@ def test_plan_names_the_sweep_of_each_building(plans, headings):
     inp, by_sweep = plans["two buildings", headings]
     assert by_sweep["walls"].sweeps == {0: "walls", 1: "walls"}
     best = by_sweep["best"].sweeps
-    assert set(best) == {0, 1} and set(best.values()) <= {"loops", "columns", "walls", "hybrid"}
+    assert set(best) == {0, 1} and set(best.values()) <= {"loops", "columns", "walls", "hybrid", "zigzag"}
     if len(set(best.values())) == 1:  # one sweep for both: the same route as flying that sweep throughout
         np.testing.assert_array_equal(by_sweep["best"].poses, plan_route(CITIES["two buildings"](), "2opt", inp=inp,
                                                                          sweep=best[0]).poses)
