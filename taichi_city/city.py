@@ -12,7 +12,9 @@ A city file is JSON (see the README for the format). A building is one of
   ground when its `min` z is above 0. `"clipped": true` marks a footprint cut at the field's ceiling (the
   real building is taller, e.g. cut by the GeoJSON import's `--max-height`): its `height` must then be the
   field's height, so its voxels reach the ceiling and nothing flies over it, and the safety check
-  (`safety.Obstacles`) treats it as unbounded upwards.
+  (`safety.Obstacles`) treats it as unbounded upwards. `"cut_height"` (whole metres, optional, only with
+  `clipped`) is where it was cut: what is inspected ends there (no facade cell above it), while the building
+  stands to the ceiling as an obstacle; without it the cells go up to the ceiling.
 
 Buildings made of boxes keep at least 1 m from every other building. Two footprint buildings may touch
 (terraced rows) but not share voxels; a wall they share has no exposed face, hence no facade cells.
@@ -90,7 +92,7 @@ TOP_KEYS = {"name", "size", "cell", "start", "buildings"}
 OPTIONAL_TOP_KEYS = {"start_yaw_deg", "origin_lonlat", "rotation_deg", "description"}
 BOX_KEYS = {"min", "max"}
 FOOTPRINT_KEYS = {"footprint"}
-OPTIONAL_FOOTPRINT_KEYS = {"holes", "height", "bottom", "clipped"}
+OPTIONAL_FOOTPRINT_KEYS = {"holes", "height", "bottom", "clipped", "cut_height"}
 
 DEFAULT_FOOTPRINT_HEIGHT_M = 8
 """Height of a footprint building without `"height"`: the paper's 8 m."""
@@ -123,7 +125,8 @@ class Footprint:
     """An extruded polygon: outer ring and holes in local metres (x east, y north), from z = `bottom` to `height`.
 
     Rings are stored without a repeated closing vertex; their orientation does not matter. `clipped`: the real
-    building goes on above `height`, which is the field's ceiling (see the module docstring).
+    building goes on above `height`, which is the field's ceiling (see the module docstring); `cut_height`: where
+    it was cut, the top of its facade cells (None: the ceiling).
     """
 
     outer: Ring
@@ -131,6 +134,7 @@ class Footprint:
     height: int = DEFAULT_FOOTPRINT_HEIGHT_M
     bottom: int = 0
     clipped: bool = False
+    cut_height: int | None = None
 
     def columns(self, max_columns: int = MAX_COLUMNS) -> np.ndarray:
         """`(m, 2)` int64 voxel columns `(i, j)` whose centre `(i + .5, j + .5)` is inside, sorted.
@@ -319,6 +323,8 @@ def _footprint_json(fp: Footprint) -> dict[str, Any]:
         out["bottom"] = fp.bottom
     if fp.clipped:
         out["clipped"] = True
+    if fp.cut_height is not None:
+        out["cut_height"] = fp.cut_height
     return out
 
 
@@ -622,7 +628,15 @@ class _Validator:
         if not 0 <= bottom < height:
             self.fail("bottom", f"must be a whole number of metres from 0 to below the height {height}, "
                       f"got {show(bottom)}", i)
-        building = Building.from_footprint(Footprint(outer, tuple(holes), height, bottom, clipped))
+        cut = raw.get("cut_height")
+        if cut is not None:
+            if not clipped:
+                self.fail("cut_height", "is only for a clipped building (\"clipped\": true)", i)
+            cut = self.whole("cut_height", cut, i, f"of metres from above the bottom {bottom} to the height {height}")
+            if not bottom < cut <= height:
+                self.fail("cut_height", f"must be a whole number of metres from above the bottom {bottom} to the "
+                          f"height {height}, got {show(cut)}", i)
+        building = Building.from_footprint(Footprint(outer, tuple(holes), height, bottom, clipped, cut))
         if not building.boxes:
             self.fail("footprint", "covers no voxel centre (a building needs at least one 1 m column)", i)
         b = building.bounds()

@@ -372,6 +372,18 @@ def build_facade_cells(grid: np.ndarray, cell: tuple[int, int], buildings: Seque
     d = np.repeat(np.arange(4, dtype=np.int32), [len(f) for f in faces])
     del faces
     b = grid[i, j, k].astype(np.int32)
+    # A clipped footprint's faces above its cut are no cells (what is inspected ends there) but keep their
+    # lookup slots (-1), so that a ray hitting them finds no cell rather than another column's.
+    every_face = None
+    cuts = [(n, x.footprint.cut_height) for n, x in enumerate(buildings or ())
+            if x.footprint is not None and x.footprint.cut_height is not None]
+    if cuts:
+        top = np.full(n_buildings, np.iinfo(np.int32).max, dtype=np.int64)
+        for n, cut in cuts:
+            top[n] = cut
+        keep = k < top[b]
+        every_face = (i, j, k, d, keep)
+        i, j, k, d, b = i[keep], j[keep], k[keep], d[keep], b[keep]
     across_x = DIRECTIONS[d, 0] != 0
     plane, along = np.where(across_x, i, j), np.where(across_x, j, i)
     u, row = along // cell_w, k // cell_h
@@ -421,7 +433,8 @@ def build_facade_cells(grid: np.ndarray, cell: tuple[int, int], buildings: Seque
             width = edges.length[e] / walls.segments[bi][e]
             vec = (edges.p1[e] - edges.p0[e]) / edges.length[e][:, None]
             mid = edges.p0[e] + ((s + 0.5) * width)[:, None] * vec
-            z0, z1 = np.maximum(r * cell_h, fp.bottom), np.minimum((r + 1) * cell_h, fp.height)
+            top = fp.height if fp.cut_height is None else fp.cut_height
+            z0, z1 = np.maximum(r * cell_h, fp.bottom), np.minimum((r + 1) * cell_h, top)
             centre[c] = np.stack([mid[:, 0], mid[:, 1], 0.5 * (z0 + z1)], axis=1).astype(np.float32)
             normal[c, :2] = edges.normal[e]
             direction[c] = np.argmax(edges.normal[e] @ DIRECTIONS.T.astype(np.float64), axis=1)
@@ -434,6 +447,11 @@ def build_facade_cells(grid: np.ndarray, cell: tuple[int, int], buildings: Seque
     first = (np.cumsum(count) - count).astype(np.int32)
 
     # Face lookup: each (column, direction) with exposed faces reserves slots for k = 0 .. top.
+    if every_face is not None:
+        i, j, k, d, keep = every_face
+        cell_of = np.full(len(keep), -1, dtype=np.int32)
+        cell_of[keep] = face_cell
+        face_cell = cell_of
     column_base = np.full((grid.shape[0], grid.shape[1], 4), -1, dtype=np.int32)
     col_key = (i.astype(np.int64) * grid.shape[1] + j) * 4 + d
     order = np.lexsort((k, col_key))

@@ -333,6 +333,8 @@ def city_from_geojson(
         city_size = [int(math.ceil(far[0])) + margin, int(math.ceil(far[1])) + margin, tallest + headroom]
     for b, s in zip(buildings, owners):
         if s.clipped:  # it stands to the ceiling, so that nothing flies over its cut roof (city.py's format)
+            if b["height"] < city_size[2]:
+                b["cut_height"] = b["height"]  # what is inspected ends at the cut
             b["height"] = city_size[2]
             b["clipped"] = True
     city = {

@@ -261,6 +261,24 @@ def test_max_height_cuts_and_sets_the_ceiling():
         city_from_geojson(data, "t", "t.geojson", max_height=5)
 
 
+def test_max_height_clips_what_is_inspected():
+    """The cut tower stands to the ceiling, but its facade cells end at the cap (`cut_height`): the route never
+    climbs above the cap to inspect it, it sees every cell, and the file round-trips."""
+    from taichi_city.city import load_city
+    from taichi_city.planners import plan_route
+
+    data = fc(feature(rect(0, 0, 10, 10), "tower", height=320), feature(rect(30, 0, 10, 10), "house", height=9))
+    city, _ = city_from_geojson(data, "t", "t.geojson", max_height=20, headroom=10)
+    assert city["buildings"][0]["cut_height"] == 20 and city["buildings"][0]["height"] == city["size"][2] == 30
+    c = city_from_dict(city)
+    tower = c.cells.building == 0
+    assert c.cells.centre[tower, 2].max() < 20 and c.cells.centre[tower, 2].max() > 18  # rows up to the cap
+    assert (c.grid[:, :, 25] == 0).any()  # still an obstacle above it
+    plan = plan_route(c)
+    assert plan.coverage == 1.0 and plan.poses[:, 2].max() < 20
+    assert city_from_dict(json.loads(json.dumps(c.to_json()))).cells.n == c.cells.n
+
+
 def test_size_and_start_place_the_field():
     data = fc(feature(rect(0, 0, 10, 10), "a", height=9), feature(rect(200, 0, 10, 10), "far", height=9))
     start = (LON0 + 20 / M_PER_DEG_LON, LAT0 + 5 / M_PER_DEG_LAT, 3.2)

@@ -199,6 +199,9 @@ def test_a_clipped_building_has_no_top():
     ({"height": 12, "clipped": "yes"}, "clipped: must be true or false"),
     ({"height": 12}, "12 m is closer than 1 m to the ceiling 12"),
     ({"height": 14}, "14 m is above the ceiling 12"),
+    ({"height": 9, "cut_height": 8}, "cut_height: is only for a clipped building"),
+    ({"height": 12, "clipped": True, "cut_height": 13}, "cut_height: must be a whole number of metres from above"),
+    ({"height": 12, "clipped": True, "cut_height": 7.5}, "cut_height: must be a whole number of metres"),
 ])
 def test_clipped_buildings_are_validated(building, message):
     from taichi_city.city import CityError

@@ -530,10 +530,11 @@ def _refusal_hint(city, poses, limits) -> str:
     poses = np.asarray(poses)
     top = float(poses[:, 2].max() - poses[0, 2])  # altitude above the take-off voxel's floor of the highest pose
     if top + 0.5 > limits.max_altitude_m:
-        clipped = any(b.footprint is not None and b.footprint.clipped for b in city.buildings)
-        cut = (f"; buildings cut by a GeoJSON import's --max-height stand to the ceiling ({city.size[2]} m, the cap "
-               f"plus --headroom) and have cells up to it: import with a cap at least --headroom under "
-               f"{limits.max_altitude_m:g} m") if clipped else ""
+        uncut = any(b.footprint is not None and b.footprint.clipped and b.footprint.cut_height is None
+                    for b in city.buildings)
+        cut = (f"; buildings cut at the ceiling with no \"cut_height\" (a city file imported before it was written) "
+               f"have cells up to the ceiling ({city.size[2]} m): import again, so that their cells end at the "
+               f"--max-height cap") if uncut else ""
         return (f"the route climbs to {top + 0.5:g} m above take-off, over the mission's maximum altitude "
                 f"{limits.max_altitude_m:g} m, to inspect the city's walls up to its {city.size[2]} m ceiling{cut}; "
                 f"or write it with tools/export_mission.py --max-altitude")

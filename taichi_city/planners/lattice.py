@@ -145,7 +145,7 @@ def build_view_table(grid: np.ndarray, cells: FacadeCells, inspect_distance: flo
         i, j, k = vox.T
         face_cell = cells.slot_cell[cells.column_base[i, j, d] + k]
         dx, dy = DIRECTIONS[d]
-        for n, ok, lin in _free_runs(i, j, k, dx, dy, n_max, free, np.ones(len(vox), dtype=bool)):
+        for n, ok, lin in _free_runs(i, j, k, dx, dy, n_max, free, face_cell >= 0):  # -1: above a cut
             keys.append(lin * headings + ((d + 2) % 4) * per_axis)
             found.append(face_cell[ok])
             offs.append(np.full(int(ok.sum()), n, dtype=np.int8))
