@@ -76,6 +76,7 @@ class RouteBuilder:
         self.sweeps: dict[int, str] = {}
         """per building flown, the name of its sweep (`plan.fly_order`)"""
         self._paths: dict[tuple[int, ...], list[tuple[int, int, int]] | None] = {}
+        self._reach: np.ndarray | None = None
 
     # --------------------------------------------------------------------------------- recording
 
@@ -122,7 +123,13 @@ class RouteBuilder:
         (from, to): "best" flies several sweeps of a building from one pose, and they often start alike."""
         key = (self.x, self.y, self.z, *target)
         if key not in self._paths:
-            self._paths[key] = shortest_path(self.free, (self.x, self.y, self.z), target, self.headings)
+            if self._reach is None:  # the free voxels connected to the drone: a sealed void fails at once, not
+                labels, _ = ndimage.label(self.free)  # after a search of the whole field
+                here = labels[self.x, self.y, self.z]
+                self._reach = labels == here if here > 0 else self.free
+            reachable = all(0 <= c < n for c, n in zip(target, self.shape)) and bool(self._reach[target])
+            self._paths[key] = shortest_path(self.free, (self.x, self.y, self.z), target, self.headings) \
+                if reachable else None
         path = self._paths[key]
         if path is None:
             return False
