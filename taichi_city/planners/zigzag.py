@@ -12,7 +12,9 @@ one move per cell as the loops fly, but passes each outside corner once for two 
 corner voxel sees nothing) and climbs between rows half as often. Along a turned wall's staircase the ring's
 columns are its notches, two moves apart, each seeing an x and a y face per row: the zigzag crosses once per
 notch, 3 moves for the 4 faces of two rows where two loops fly 4. An odd row out, and cells that no slot of
-the two layers sees, are left to the loop sweep (`sweep.sweep_building`).
+the two layers sees, are left to the loop sweep (`sweep.sweep_building`). A building whose flyable
+surroundings fall apart below its roof (`sweep.rings`: a courtyard, ...) is flown ring by ring, nearest first,
+every pair of rows of one before the next, so the roof is crossed once per ring.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import numpy as np
 
 from ..routes import path_length_m
 from .columns import _along, ring_order
-from .sweep import BuildingSlots, RouteBuilder, sweep_building
+from .sweep import BuildingSlots, RouteBuilder, rings, sweep_building
 
 
 def sweep_zigzag(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tuple[int, int] | None = None,
@@ -36,7 +38,6 @@ def sweep_zigzag(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tuple
     if rb.unseen == 0 or len(pos) == 0:
         return True
     row = slots.cells.row[slots.cells.first[b] + local]
-    bands = np.unique(row)
     n_start = len(rb.poses)
 
     def spent() -> float:
@@ -45,18 +46,26 @@ def sweep_zigzag(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tuple
     views: dict[tuple[int, int, int], list[tuple[int, int]]] = defaultdict(list)  # position -> (yaw, cell)
     for p, w, c in zip(map(tuple, pos.tolist()), yaw.tolist(), local.tolist()):
         views[p].append((w, c))
-    up = abs(rb.z - pos[:, 2].min()) <= abs(rb.z - pos[:, 2].max())
-    order = bands if up else bands[::-1]
-    for lower, upper in zip(order[0::2], order[1::2]):
-        if rb.unseen == 0 or spent() > budget_m:
-            break
-        lo, hi = (lower, upper) if lower < upper else (upper, lower)
-        z_lo = int(pos[row == lo, 2].max())  # the top layer of the lower row, the bottom one of the upper
-        z_hi = int(pos[row == hi, 2].min())
-        if z_hi != z_lo + 1:
-            continue  # the rows do not meet (a gap between them): left to the loops
-        _zigzag(rb, pos, yaw, local, row, (lo, hi), (z_lo, z_hi), views, entry_xy)
-        entry_xy = None
+    ring = rings(rb.free, pos)
+    left = set(range(int(ring.max()) + 1))
+    while left and rb.unseen and spent() <= budget_m:  # each ring (a courtyard, ...) through all its rows, nearest first
+        here = np.array([rb.x, rb.y, rb.z])
+        r = min(left, key=lambda r: int(np.abs(pos[ring == r] - here).sum(axis=1).min()))
+        left.discard(r)
+        at = ring == r
+        p_r, row_r = pos[at], row[at]
+        up = abs(rb.z - p_r[:, 2].min()) <= abs(rb.z - p_r[:, 2].max())
+        order = np.unique(row_r) if up else np.unique(row_r)[::-1]
+        for lower, upper in zip(order[0::2], order[1::2]):
+            if rb.unseen == 0 or spent() > budget_m:
+                break
+            lo, hi = (lower, upper) if lower < upper else (upper, lower)
+            z_lo = int(p_r[row_r == lo, 2].max())  # the top layer of the lower row, the bottom one of the upper
+            z_hi = int(p_r[row_r == hi, 2].min())
+            if z_hi != z_lo + 1:
+                continue  # the rows do not meet (a gap between them): left to the loops
+            _zigzag(rb, p_r, yaw[at], local[at], row_r, (lo, hi), (z_lo, z_hi), views, entry_xy)
+            entry_xy = None
     if rb.unseen and spent() <= budget_m:
         sweep_building(rb, slots, b)
     return rb.unseen == 0 or spent() <= budget_m
