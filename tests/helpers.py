@@ -37,3 +37,27 @@ def random_city(seed: int, size=(18, 16, 8), n_buildings: int = 3, max_side: int
         "start_yaw_deg": int(rng.integers(0, 4)) * 90,
         "buildings": buildings,
     })
+
+
+def plans_by_sweep(cities: dict, sweeps: tuple[str, ...], headings: tuple[int, ...] = (4, 8)) -> dict:
+    """`{(name, H): (city, PlanInput, {sweep: Plan})}` for each city maker of `cities` at each heading count."""
+    from taichi_city.config import EnvConfig
+    from taichi_city.planners import PlanInput, plan_route
+
+    out = {}
+    for name, make in cities.items():
+        c = make()
+        for h in headings:
+            inp = PlanInput.build(c, EnvConfig(headings=h))
+            out[name, h] = (c, inp, {s: plan_route(c, inp=inp, sweep=s) for s in sweeps})
+    return out
+
+
+def assert_covers_with_legal_steps(inp, by_sweep: dict, headings: int) -> None:
+    """Every plan of `by_sweep` sees every cell (numpy replay of the env's rule) with legal lattice steps."""
+    from taichi_city.city import EMPTY
+    from taichi_city.planners.lattice import first_bad_step
+
+    for sweep, plan in by_sweep.items():
+        assert plan.coverage == 1.0 and not plan.unreachable, sweep
+        assert first_bad_step(inp.grid == EMPTY, plan.poses, headings) is None, sweep

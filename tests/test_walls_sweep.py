@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import assert_covers_with_legal_steps, plans_by_sweep
 
-from taichi_city.city import EMPTY, city_from_dict
+from taichi_city.city import city_from_dict
 from taichi_city.config import EnvConfig
-from taichi_city.planners import PlanInput, plan_route
-from taichi_city.planners.lattice import first_bad_step
+from taichi_city.planners import PlanInput
 from taichi_city.planners.sweep import BuildingSlots
 from taichi_city.planners.walls import wall_ids
 
@@ -38,22 +38,14 @@ CITIES = {
 
 @pytest.fixture(scope="module")
 def plans():
-    out = {}
-    for name, make in CITIES.items():
-        c = make()
-        for headings in (4, 8):
-            inp = PlanInput.build(c, EnvConfig(headings=headings))
-            out[name, headings] = (c, inp, {s: plan_route(c, inp=inp, sweep=s) for s in ("loops", "walls", "best")})
-    return out
+    return plans_by_sweep(CITIES, ("loops", "walls", "best"))
 
 
 @pytest.mark.parametrize("headings", [4, 8])
 @pytest.mark.parametrize("name", list(CITIES))
 def test_walls_cover_every_cell_with_legal_steps(plans, name, headings):
     c, inp, by_sweep = plans[name, headings]
-    for sweep, plan in by_sweep.items():
-        assert plan.coverage == 1.0 and not plan.unreachable, sweep
-        assert first_bad_step(inp.grid == EMPTY, plan.poses, headings) is None, sweep
+    assert_covers_with_legal_steps(inp, by_sweep, headings)
 
 
 @pytest.mark.parametrize("headings", [4, 8])

@@ -9,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import assert_covers_with_legal_steps, plans_by_sweep
 
-from taichi_city.city import EMPTY, city_from_dict
+from taichi_city.city import city_from_dict
 from taichi_city.config import EnvConfig
 from taichi_city.planners import PlanInput, plan_route
-from taichi_city.planners.lattice import first_bad_step
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 from bench_walls import turned_square  # noqa: E402
@@ -37,22 +37,14 @@ CITIES = {
 
 @pytest.fixture(scope="module")
 def plans():
-    out = {}
-    for name, make in CITIES.items():
-        c = make()
-        for headings in (4, 8):
-            inp = PlanInput.build(c, EnvConfig(headings=headings))
-            out[name, headings] = (c, inp, {s: plan_route(c, inp=inp, sweep=s) for s in ("loops", "zigzag", "best")})
-    return out
+    return plans_by_sweep(CITIES, ("loops", "zigzag", "best"))
 
 
 @pytest.mark.parametrize("headings", [4, 8])
 @pytest.mark.parametrize("name", list(CITIES))
 def test_zigzag_covers_every_cell_with_legal_steps(plans, name, headings):
     c, inp, by_sweep = plans[name, headings]
-    for sweep, plan in by_sweep.items():
-        assert plan.coverage == 1.0 and not plan.unreachable, sweep
-        assert first_bad_step(inp.grid == EMPTY, plan.poses, headings) is None, sweep
+    assert_covers_with_legal_steps(inp, by_sweep, headings)
     assert by_sweep["best"].path_length_m <= by_sweep["loops"].path_length_m + 1e-9
 
 
