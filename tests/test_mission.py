@@ -580,8 +580,15 @@ def test_plan_route_writes_a_mission(files):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["safety_radius_m"] == 1.0 and summary["sweep_standoff_voxels"] == 1
     refused = tool("plan_route.py", "--city", files / "town.json", "--out", files / "plan_paper", "--mission", "plan",
-                   "--no-export", "--no-env-replay")
+                   "--safety-radius", "0", "--min-altitude", "0", "--no-export", "--no-env-replay")
     assert refused.returncode == 1 and "the mission was refused" in refused.stderr.strip().splitlines()[-1]
+    # left out, the pilot options are the check's own (1 m each): the route planned is one it accepts
+    default = tool("plan_route.py", "--city", files / "town.json", "--out", files / "plan_default", "--mission", "plan",
+                   "--no-export", "--no-env-replay")
+    assert default.returncode == 0, default.stderr
+    assert "planning with the safety check's safety radius 1 m and minimum altitude 1 m" in default.stderr
+    summary = json.loads((files / "plan_default" / "summary.json").read_text())
+    assert summary["safety_radius_m"] == 1.0 and summary["min_altitude_m"] == 1.0
 
 
 # ------------------------------------------------------------------------------------------ judged cities
@@ -939,7 +946,7 @@ def test_plan_route_refusal_names_an_option_that_exists(files):
     """plan_route has no --force-unsafe: its refusal points to tools/export_mission.py with the route it wrote."""
     out = files / "plan_force"
     run = tool("plan_route.py", "--city", files / "town.json", "--out", out, "--mission", "plan", "--no-export",
-               "--no-env-replay")
+               "--no-env-replay", "--safety-radius", "0", "--min-altitude", "0")  # the paper's lattice: refused
     last = run.stderr.strip().splitlines()[-1]
     assert run.returncode == 1 and f"pass --force-unsafe to tools/export_mission.py --route {out / 'route.csv'}" in last
     forced = tool("export_mission.py", "--city", files / "town.json", "--route", out / "route.csv", "--format", "plan",

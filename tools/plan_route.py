@@ -44,7 +44,9 @@ and counts them, `sweeps_flown`). Not with `--inspection camera`.
 
 Pilot options: `--standoff`, `--safety-radius` and `--min-altitude` plan a route that keeps its distance
 from the real footprints (`taichi_city.planners.plan`); `--mission FORMAT` then writes it as a mission
-file (`tools/export_mission.py`), refused with exit status 1 when it fails the safety check.
+file (`tools/export_mission.py`), refused with exit status 1 when it fails the safety check. With `--mission`,
+the pilot options left out are the check's own (1 m radius, 1 m above take-off), so the route planned is one
+the check accepts; without it they are 0 (the paper's lattice).
 """
 
 from __future__ import annotations
@@ -113,10 +115,10 @@ class PlanArgs:
     """also write the inspection report here (one HTML file, taichi_city.report)"""
     standoff: float | None = None
     """sweep the walls from at least this far, m, > 0 (pilots fly 3-10; default: the paper's 0.5 m slots)"""
-    safety_radius: float = 0.0
-    """keep every move this far from the real footprints, m (drone radius + position error)"""
-    min_altitude: float = 0.0
-    """fly at least this high above take-off, m"""
+    safety_radius: float | None = None
+    """keep every move this far from the real footprints, m (drone radius + position error; default 0, with --mission the check's 1 m)"""
+    min_altitude: float | None = None
+    """fly at least this high above take-off, m (default 0, with --mission the check's 1 m)"""
     mission: MissionFormat | None = None
     """also write a mission file (tools/export_mission.py), checked with --safety-radius, --min-altitude (or 1 m)"""
     mission_out: str | None = None
@@ -167,9 +169,29 @@ def check_args(args: PlanArgs) -> str | None:
         if value is not None and not value > 0:
             return f"{flag} {value}: must be > 0"
     for flag, value in (("--safety-radius", args.safety_radius), ("--min-altitude", args.min_altitude)):
-        if not value >= 0:
+        if value is not None and not value >= 0:
             return f"{flag} {value}: must be >= 0"
     return None
+
+
+def pilot_defaults(args: PlanArgs) -> str | None:
+    """Fill in `--safety-radius` and `--min-altitude` left out: 0 (the paper's lattice), or with `--mission` the
+    limits its safety check applies (`SafetyLimits`), so that the route planned is the one the check accepts.
+    Returns the note to print when the mission's were taken."""
+    from taichi_city.safety import SafetyLimits
+
+    check = SafetyLimits()
+    taken = []
+    if args.safety_radius is None:
+        args.safety_radius = check.safety_radius_m if args.mission else 0.0
+        taken += [f"safety radius {args.safety_radius:g} m"] if args.mission else []
+    if args.min_altitude is None:
+        args.min_altitude = check.min_altitude_m if args.mission else 0.0
+        taken += [f"minimum altitude {args.min_altitude:g} m"] if args.mission else []
+    if not taken:
+        return None
+    return (f"plan_route: --mission: planning with the safety check's {' and '.join(taken)} "
+            f"(--safety-radius and --min-altitude set them)")
 
 
 def parse_args(argv: list[str] | None = None) -> PlanArgs:
@@ -179,6 +201,9 @@ def parse_args(argv: list[str] | None = None) -> PlanArgs:
     if problem:
         print(f"plan_route: error: {problem}", file=sys.stderr)
         sys.exit(2)
+    note = pilot_defaults(args)
+    if note:
+        print(note, file=sys.stderr)
     return args
 
 
