@@ -538,6 +538,12 @@ def print_and_mission(args: PlanArgs, city, out: Path, summary: dict, plan, boun
         print(f"plan_route: the route misses {missed:,} cells some reachable pose sees (coverage of the seeable "
               f"cells {summary['coverage_of_seeable']:.4f})", file=sys.stderr)
     if args.mission:
+        zigzags = sum(1 for v in plan.sweeps.values() if v == "zigzag")
+        if zigzags:  # shorter in metres, slower to fly: a waypoint at nearly every metre
+            print(f"plan_route: note: {zigzags} building(s) flown by the zigzag (--sweep {args.sweep}), which climbs "
+                  f"and descends one metre at nearly every step along the walls: the mission gets a waypoint there "
+                  f"and flies far longer than by the loops (paper60: 532 against 216 min); --sweep loops, or --sweep "
+                  f"best with --turn-cost, for the shorter flight", file=sys.stderr)
         cfg = EnvConfig(inspect_distance=summary["inspect_distance_m"], headings=args.headings)
         status = write_mission_files(args, city, plan, cfg, out)
         if status:
