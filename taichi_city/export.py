@@ -142,11 +142,10 @@ def _exposed_faces_by_direction(grid: np.ndarray, cells: FacadeCells, true_walls
             continue
         i, j, k = vox.T
         face_cell = cells.slot_cell[cells.column_base[i, j, d] + k]
-        has_cell = face_cell >= 0  # a clipped building's faces above its cut have none
-        if not has_cell.all():
-            vox, face_cell, (i, j, k) = vox[has_cell], face_cell[has_cell], vox[has_cell].T
+        keep = face_cell >= 0  # a clipped building's faces above its cut have no cell
         if true_walls:
-            keep = ~cells.is_wall[face_cell]
+            keep &= ~cells.is_wall[np.maximum(face_cell, 0)]
+        if not keep.all():
             vox, face_cell, (i, j, k) = vox[keep], face_cell[keep], vox[keep].T
         dx, dy = DIRECTIONS[d]
         base = vox.astype(np.float32)

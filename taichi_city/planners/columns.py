@@ -334,23 +334,20 @@ def _fly_column(rb: RouteBuilder, xy: tuple[int, int], z: np.ndarray, yaw: np.nd
     if low > high:  # one layer sees them all: the one nearest to the drone
         low = high = min(max(rb.z, high), low)
     layers = range(low, high + 1) if abs(rb.z - low) <= abs(rb.z - high) else range(high, low - 1, -1)
-    h = rb.headings
     for k in layers:
         at = z == k
         if not at.any():
             continue
-        todo = sorted({int(w) for w, c in zip(yaw[at].tolist(), local[at].tolist()) if not rb.seen[c]},
-                      key=lambda w: min((w - rb.yaw) % h, (rb.yaw - w) % h))
-        if not todo:
+        here = list(zip(yaw[at].tolist(), local[at].tolist()))
+        if all(rb.seen[c] for _, c in here):
             continue
+        yaw_before = rb.yaw  # the turns are ordered from the yaw before the climb
         if (rb.x, rb.y) != xy and rb.z != k:  # to the layer first where the column is free, then along it
             _climb(rb, k)
         moved = _climb(rb, k) if (rb.x, rb.y) == xy else rb.z == k and _along(rb, xy)
         if not moved and (rb.x, rb.y, rb.z) != (xy[0], xy[1], k) and not rb.travel((xy[0], xy[1], k)):
             continue
-        for w in todo:
-            if not rb.seen[local[at][yaw[at] == w]].all():
-                rb.face(w)
+        rb.look(here, yaw_before)
 
 
 def _climb(rb: RouteBuilder, k: int) -> bool:

@@ -136,6 +136,20 @@ class RouteBuilder:
         self.follow(path)
         return True
 
+    def look(self, views, from_yaw: int | None = None) -> None:
+        """Turn in place to every yaw of `views` (`(yaw, local cell)` pairs seen from here) that sees a cell still
+        unseen, the nearest turn (from `from_yaw`, default the drone's yaw) first."""
+        views = list(views)
+        h, ref = self.headings, self.yaw if from_yaw is None else from_yaw
+        todo = sorted({w for w, c in views if not self.seen[c]}, key=lambda w: min((w - ref) % h, (ref - w) % h))
+        for w in todo:
+            if any(not self.seen[c] for v, c in views if v == w):
+                self.face(w)
+
+    def metres_since(self, n_poses: int) -> float:
+        """Metres flown from pose `n_poses - 1` (where a sweep began) to the drone's pose."""
+        return path_length_m(np.array(self.poses[n_poses - 1:], dtype=np.int64)) if len(self.poses) > n_poses else 0.0
+
     def array(self) -> np.ndarray:
         return np.array(self.poses, dtype=np.int64)
 

@@ -22,7 +22,6 @@ import math
 
 import numpy as np
 
-from ..routes import path_length_m
 from .sweep import BuildingSlots, RouteBuilder, _walk_plane, sweep_building
 
 
@@ -60,9 +59,6 @@ def sweep_walls(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tuple[
     wall = wall_ids(slots, b, local)
     n_start = len(rb.poses)
 
-    def spent() -> float:
-        return path_length_m(np.array(rb.poses[n_start - 1:], dtype=np.int64)) if len(rb.poses) > n_start else 0.0
-
     up = abs(rb.z - pos[:, 2].min()) <= abs(rb.z - pos[:, 2].max())
     band_seq = bands if up else bands[::-1]
     snake = band_seq
@@ -71,7 +67,7 @@ def sweep_walls(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tuple[
         entry_xy, snake = None, band_seq[1:]
     while rb.unseen:
         todo = ~rb.seen[local] & np.isin(row, snake)
-        if not todo.any() or spent() > budget_m:
+        if not todo.any() or rb.metres_since(n_start) > budget_m:
             break
         # the next wall: the one with a slot nearest to the drone (the entry column for the first)
         here = np.array(entry_xy if entry_xy is not None else (rb.x, rb.y))
@@ -82,11 +78,11 @@ def sweep_walls(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tuple[
         nearest_low = abs(rb.z - pos[wall == w, 2].min()) <= abs(rb.z - pos[wall == w, 2].max())
         for r in (rows_here if nearest_low else rows_here[::-1]):
             _fly_band(rb, pos, yaw, local, (row == r) & (wall == w), first, 1, None)
-            if spent() > budget_m:
+            if rb.metres_since(n_start) > budget_m:
                 return False
-    if rb.unseen and spent() <= budget_m:
+    if rb.unseen and rb.metres_since(n_start) <= budget_m:
         sweep_building(rb, slots, b)
-    return rb.unseen == 0 or spent() <= budget_m
+    return rb.unseen == 0 or rb.metres_since(n_start) <= budget_m
 
 
 def _fly_band(rb: RouteBuilder, pos: np.ndarray, yaw: np.ndarray, local: np.ndarray, mask: np.ndarray, first: int,

@@ -24,7 +24,6 @@ from collections import defaultdict
 
 import numpy as np
 
-from ..routes import path_length_m
 from .columns import _along, ring_order
 from .sweep import BuildingSlots, RouteBuilder, rings, sweep_building
 
@@ -40,15 +39,12 @@ def sweep_zigzag(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tuple
     row = slots.cells.row[slots.cells.first[b] + local]
     n_start = len(rb.poses)
 
-    def spent() -> float:
-        return path_length_m(np.array(rb.poses[n_start - 1:], dtype=np.int64)) if len(rb.poses) > n_start else 0.0
-
     views: dict[tuple[int, int, int], list[tuple[int, int]]] = defaultdict(list)  # position -> (yaw, cell)
     for p, w, c in zip(map(tuple, pos.tolist()), yaw.tolist(), local.tolist()):
         views[p].append((w, c))
     ring = rings(rb.free, pos)
     left = set(range(int(ring.max()) + 1))
-    while left and rb.unseen and spent() <= budget_m:  # each ring (a courtyard, ...) through all its rows, nearest first
+    while left and rb.unseen and rb.metres_since(n_start) <= budget_m:  # each ring (a courtyard, ...) through all its rows, nearest first
         here = np.array([rb.x, rb.y, rb.z])
         r = min(left, key=lambda r: int(np.abs(pos[ring == r] - here).sum(axis=1).min()))
         left.discard(r)
@@ -57,7 +53,7 @@ def sweep_zigzag(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tuple
         up = abs(rb.z - p_r[:, 2].min()) <= abs(rb.z - p_r[:, 2].max())
         order = np.unique(row_r) if up else np.unique(row_r)[::-1]
         for lower, upper in zip(order[0::2], order[1::2]):
-            if rb.unseen == 0 or spent() > budget_m:
+            if rb.unseen == 0 or rb.metres_since(n_start) > budget_m:
                 break
             lo, hi = (lower, upper) if lower < upper else (upper, lower)
             z_lo = int(p_r[row_r == lo, 2].max())  # the top layer of the lower row, the bottom one of the upper
@@ -66,9 +62,9 @@ def sweep_zigzag(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tuple
                 continue  # the rows do not meet (a gap between them): left to the loops
             _zigzag(rb, p_r, yaw[at], local[at], row_r, (lo, hi), (z_lo, z_hi), views, entry_xy)
             entry_xy = None
-    if rb.unseen and spent() <= budget_m:
+    if rb.unseen and rb.metres_since(n_start) <= budget_m:
         sweep_building(rb, slots, b)
-    return rb.unseen == 0 or spent() <= budget_m
+    return rb.unseen == 0 or rb.metres_since(n_start) <= budget_m
 
 
 def _zigzag(rb: RouteBuilder, pos: np.ndarray, yaw: np.ndarray, local: np.ndarray, row: np.ndarray,
@@ -103,23 +99,11 @@ def _zigzag(rb: RouteBuilder, pos: np.ndarray, yaw: np.ndarray, local: np.ndarra
         if (rb.x, rb.y, rb.z) != target and not (rb.z == target[2] and _along(rb, target[:2])) \
                 and not rb.travel(target):  # in the layer first (a few metres around a corner), else in 3D
             continue
-        _look(rb, views)
+        rb.look(views.get((rb.x, rb.y, rb.z), ()))
         other = 1 - side
         if any(not rb.seen[c] for c in due[other].get(i, ())) and rb.free[target[0], target[1], layers[other]]:
             rb.step_to((target[0], target[1], layers[other]))
             side = other
-            _look(rb, views)
+            rb.look(views.get((rb.x, rb.y, rb.z), ()))
         if rb.unseen == 0:
             return
-
-
-def _look(rb: RouteBuilder, views) -> None:
-    """Turn to every yaw from which the drone's position sees a cell still unseen, the nearest turn first."""
-    here = views.get((rb.x, rb.y, rb.z))
-    if not here:
-        return
-    h = rb.headings
-    todo = sorted({w for w, c in here if not rb.seen[c]}, key=lambda w: min((w - rb.yaw) % h, (rb.yaw - w) % h))
-    for w in todo:
-        if any(not rb.seen[c] for v, c in here if v == w):
-            rb.face(w)
