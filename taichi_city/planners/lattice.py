@@ -201,9 +201,13 @@ def _diagonal_views(grid, free, cells: FacadeCells, faces: list[np.ndarray], ins
 def reachable_free(grid: np.ndarray, start: tuple[int, int, int], allowed: np.ndarray | None = None) -> np.ndarray:
     """Bool grid of the free voxels connected to `start` by lattice moves (6-connectivity); with `allowed`
     (a planner's flyable voxels: safety radius, minimum altitude) only through those."""
+    return connected_free(grid == EMPTY if allowed is None else allowed & (grid == EMPTY), start)
+
+
+def connected_free(free: np.ndarray, start: tuple[int, int, int]) -> np.ndarray:
+    """Bool grid of the voxels of `free` connected to `start` (6-connectivity; none when `start` is not free)."""
     from scipy import ndimage
 
-    free = grid == EMPTY if allowed is None else allowed & (grid == EMPTY)
     labels, _ = ndimage.label(free)
     lab = labels[tuple(start)]
     return labels == lab if lab > 0 else np.zeros_like(free)

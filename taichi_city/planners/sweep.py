@@ -49,7 +49,7 @@ from scipy import ndimage
 from ..city import EMPTY
 from ..facades import FacadeCells
 from ..routes import path_length_m
-from .lattice import SQRT2, ViewTable, heading_vectors, plane_m, shortest_path
+from .lattice import SQRT2, ViewTable, connected_free, heading_vectors, plane_m, shortest_path
 
 BFS_RADIUS = 8
 """Lattice steps (metres at 8 headings) the in-plane search for the next slot explores before falling back
@@ -124,9 +124,8 @@ class RouteBuilder:
         key = (self.x, self.y, self.z, *target)
         if key not in self._paths:
             if self._reach is None:  # the free voxels connected to the drone: a sealed void fails at once, not
-                labels, _ = ndimage.label(self.free)  # after a search of the whole field
-                here = labels[self.x, self.y, self.z]
-                self._reach = labels == here if here > 0 else self.free
+                here = (self.x, self.y, self.z)  # after a search of the whole field
+                self._reach = connected_free(self.free, here) if self.free[here] else self.free
             reachable = all(0 <= c < n for c, n in zip(target, self.shape)) and bool(self._reach[target])
             self._paths[key] = shortest_path(self.free, (self.x, self.y, self.z), target, self.headings) \
                 if reachable else None
