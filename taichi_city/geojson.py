@@ -557,8 +557,10 @@ def _number(value: Any) -> float | None:
     return None
 
 
-def _measure(props: dict, keys: tuple[tuple[str, float], ...], label: str, rep: _Report) -> float | None:
-    """The first usable (positive, finite) value of `keys`, each scaled; notes the unusable ones."""
+def _measure(props: dict, keys: tuple[tuple[str, float], ...], label: str, rep: _Report,
+             zero_ok: bool = False) -> float | None:
+    """The first usable (positive, finite) value of `keys`, each scaled; notes the unusable ones. `zero_ok`: a
+    zero is usable too (a bottom of 0 is the ground, as OSM's `min_height=0` says), not a problem noted."""
     for key, scale in keys:
         if props.get(key) is None:
             continue
@@ -578,8 +580,8 @@ def _measure(props: dict, keys: tuple[tuple[str, float], ...], label: str, rep: 
             rep.note("height", label, f"property {key} {repr(props[key])[:40]} is {value * scale:.3g} m, over "
                      f"{MAX_PLAUSIBLE_M:g} m (no building is that tall); treated as missing")
             continue
-        if value is not None and value > 0:
-            return value * scale
+        if value is not None and (value > 0 or (zero_ok and value == 0)):
+            return value * scale + 0.0  # + 0.0: no -0.0
         shown = repr(props[key])
         rep.note("height", label, f"property {key} {shown[:40]} is not a positive number; treated as missing")
     return None
@@ -640,7 +642,8 @@ def _read_features(features: list, default_height: int, rep: _Report) -> list[_S
             rep.note("skipped", label, f"skipped: not a building ({why})")
             continue
         top = _measure(props, (("height", 1.0), ("building:levels", LEVEL_HEIGHT_M)), label, rep)
-        bottom = _measure(props, (("min_height", 1.0), ("building:min_level", LEVEL_HEIGHT_M)), label, rep)
+        bottom = _measure(props, (("min_height", 1.0), ("building:min_level", LEVEL_HEIGHT_M)), label, rep,
+                          zero_ok=True)
         top_m = max(1, math.floor(top + 0.5)) if top is not None else default_height
         bottom_m = math.floor(bottom + 0.5) if bottom is not None else 0
         if bottom_m >= top_m and top is None:
