@@ -157,9 +157,13 @@ def load_geojson(path: str | Path) -> Any:
         if path.stat().st_size > MAX_FILE_BYTES:
             raise GeoJSONError(f"{path}: {path.stat().st_size:,} bytes; the import reads at most "
                                f"{MAX_FILE_BYTES:,} (cut the area first)")
-        raw = path.read_bytes()
+        with path.open("rb") as f:
+            raw = f.read(MAX_FILE_BYTES + 1)  # a pipe (/dev/stdin) is read too; a device like /dev/zero stops here
     except OSError as e:
         raise GeoJSONError(f"{path}: cannot read the GeoJSON file ({e.strerror})") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise GeoJSONError(f"{path}: over {MAX_FILE_BYTES:,} bytes; the import reads at most {MAX_FILE_BYTES:,} "
+                           f"(cut the area first)")
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:

@@ -3,11 +3,13 @@ case a reviewer found wrong, with what the import must do instead."""
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from taichi_city.geojson import GeoJSONError, city_from_geojson
 
-from test_geojson_real import fc, feature, rect
+from test_geojson_real import ROOT, TOOL, fc, feature, rect
 
 
 def notes_of(data: dict, **kw) -> tuple[dict, list[str]]:
@@ -42,3 +44,41 @@ def test_a_negative_bottom_is_still_noted():
     assert len(notes) == 1 and "min_height -2 is not a positive number" in notes[0]
     with pytest.raises(GeoJSONError, match="min_height -2"):
         city_from_geojson(data, "t", "t.geojson", strict=True)
+
+
+def run_city_gen(*args: str, timeout: float = 60, limit_bytes: int = 3 * 2**30, stdin: bytes | None = None):
+    """tools/city_gen.py as a user runs it, under a memory limit and a timeout."""
+    import resource
+    import subprocess
+    import sys
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (limit_bytes, limit_bytes))
+
+    return subprocess.run([sys.executable, str(TOOL), *args], capture_output=True, cwd=ROOT, timeout=timeout,
+                          preexec_fn=limit, input=stdin)
+
+
+def one_line(r) -> str:
+    err = r.stderr.decode()
+    assert r.returncode == 1, err
+    assert "Traceback" not in err, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def test_a_device_that_never_ends_is_refused_after_the_size_limit(tmp_path):
+    """/dev/zero reports a size of 0 and never ends: the import used to read it until memory ran out (it hung
+    under the 3 GB limit here); it now stops reading at the file limit, in one line."""
+    line = one_line(run_city_gen("--from-geojson", "/dev/zero", "-o", str(tmp_path / "c.json"), timeout=60))
+    assert "/dev/zero: over 268,435,456 bytes" in line
+
+
+def test_a_pipe_is_still_read(tmp_path):
+    """osmtogeojson x.osm | city_gen.py --from-geojson /dev/stdin: the bounded read keeps pipes working."""
+    data = fc(feature(rect(0, 0, 10, 10), "way/1", building="yes", height=9))
+    r = run_city_gen("--from-geojson", "/dev/stdin", "-o", str(tmp_path / "c.json"), "--no-png",
+                     stdin=json.dumps(data).encode())
+    assert r.returncode == 0, r.stderr.decode()
+    assert json.loads((tmp_path / "c.json").read_text())["buildings"][0]["height"] == 9
