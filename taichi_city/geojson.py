@@ -177,6 +177,9 @@ def load_geojson(path: str | Path) -> Any:
     except RecursionError:
         raise GeoJSONError(f"{path}: JSON nested too deeply to parse (GeoJSON needs at most 5 levels of "
                            f"arrays)") from None
+    except ValueError as e:  # an integer of more than sys.get_int_max_str_digits() digits
+        raise GeoJSONError(f"{path}: not usable JSON: {str(e).split(':')[0].lower()} (no coordinate or height "
+                           f"has that many digits)") from None
 
 
 # ------------------------------------------------------------------------------------------ the import

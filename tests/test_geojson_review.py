@@ -82,3 +82,17 @@ def test_a_pipe_is_still_read(tmp_path):
                      stdin=json.dumps(data).encode())
     assert r.returncode == 0, r.stderr.decode()
     assert json.loads((tmp_path / "c.json").read_text())["buildings"][0]["height"] == 9
+
+
+def test_an_integer_of_thousands_of_digits_is_one_line(tmp_path):
+    """Python's json refuses integers over 4,300 digits with a ValueError, which load_geojson did not catch: a
+    traceback. Now one line, as city files have it."""
+    data = json.dumps(fc(feature(rect(0, 0, 10, 10), "way/1", building="yes", height=12)))
+    for name, text in (("height", data.replace('"height": 12', '"height": ' + "1" * 5000)),
+                       ("coordinate", data.replace("[[[24.94,", "[[[" + "2" * 5000 + ",", 1))):
+        src = tmp_path / f"{name}.geojson"
+        src.write_text(text)
+        assert text != data
+        line = one_line(run_city_gen("--from-geojson", str(src), "-o", str(tmp_path / "c.json")))
+        assert line.endswith("not usable JSON: exceeds the limit (4300 digits) for integer string conversion "
+                             "(no coordinate or height has that many digits)"), line
