@@ -164,6 +164,10 @@ def load_geojson(path: str | Path) -> Any:
     if len(raw) > MAX_FILE_BYTES:
         raise GeoJSONError(f"{path}: over {MAX_FILE_BYTES:,} bytes; the import reads at most {MAX_FILE_BYTES:,} "
                            f"(cut the area first)")
+    wide = _wide_encoding(raw)  # before decoding: without a BOM, ASCII in UTF-16 is valid UTF-8 full of NULs
+    if wide:
+        raise GeoJSONError(f"{path}: {wide.upper()} text, not UTF-8; GeoJSON must be UTF-8 (RFC 7946): re-encode "
+                           f"it, e.g. iconv -f {wide} -t utf-8")
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:
@@ -180,6 +184,22 @@ def load_geojson(path: str | Path) -> Any:
     except ValueError as e:  # an integer of more than sys.get_int_max_str_digits() digits
         raise GeoJSONError(f"{path}: not usable JSON: {str(e).split(':')[0].lower()} (no coordinate or height "
                            f"has that many digits)") from None
+
+
+def _wide_encoding(raw: bytes) -> str | None:
+    """"utf-16" / "utf-32" when `raw` is text in one of them (a byte order mark, as Windows tools write it, or
+    an ASCII first character padded with NUL bytes), else None."""
+    if raw.startswith((b"\xff\xfe\0\0", b"\0\0\xfe\xff")):
+        return "utf-32"
+    if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
+        return "utf-16"
+    head = raw[:4]
+    if len(head) == 4 and (head[1:] == b"\0\0\0" or head[:3] == b"\0\0\0") and any(head):
+        return "utf-32"
+    if len(head) == 4 and ((head[1] == head[3] == 0 and head[0] and head[2])
+                           or (head[0] == head[2] == 0 and head[1] and head[3])):
+        return "utf-16"
+    return None
 
 
 # ------------------------------------------------------------------------------------------ the import

@@ -96,3 +96,27 @@ def test_an_integer_of_thousands_of_digits_is_one_line(tmp_path):
         line = one_line(run_city_gen("--from-geojson", str(src), "-o", str(tmp_path / "c.json")))
         assert line.endswith("not usable JSON: exceeds the limit (4300 digits) for integer string conversion "
                              "(no coordinate or height has that many digits)"), line
+
+
+@pytest.mark.parametrize("encoding, named", [("utf-16", "UTF-16"), ("utf-16-le", "UTF-16"), ("utf-16-be", "UTF-16"),
+                                             ("utf-32", "UTF-32"), ("utf-32-le", "UTF-32")])
+def test_utf16_and_utf32_files_are_named_with_the_right_iconv(tmp_path, encoding, named):
+    """A UTF-16 file (what Windows PowerShell's '>' writes) used to be called 'binary data (byte 0xff at offset 0)'
+    and told to re-encode with 'iconv -f latin1', which garbles it. Latin-1 and binary files keep their lines."""
+    src = tmp_path / "w.geojson"
+    src.write_bytes(json.dumps(fc(feature(rect(0, 0, 10, 10), "way/1", building="yes"))).encode(encoding))
+    line = one_line(run_city_gen("--from-geojson", str(src), "-o", str(tmp_path / "c.json")))
+    family = named.lower()
+    assert line.endswith(f"w.geojson: {named} text, not UTF-8; GeoJSON must be UTF-8 (RFC 7946): re-encode it, e.g. "
+                         f"iconv -f {family} -t utf-8"), line
+
+
+def test_latin1_and_binary_keep_their_messages(tmp_path):
+    from taichi_city.geojson import load_geojson
+
+    cases = {"latin1.geojson": ('{"type": "FeatureCollection", "name": "Caf\u00e9"}'.encode("latin-1"), "not UTF-8 text"),
+             "png.geojson": (b"\x89PNG\r\n\x1a\n\0\0\0\rIHDR" + bytes(range(256)), "binary data")}
+    for name, (raw, words) in cases.items():
+        (tmp_path / name).write_bytes(raw)
+        with pytest.raises(GeoJSONError, match=words):
+            load_geojson(tmp_path / name)
