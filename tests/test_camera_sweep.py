@@ -37,6 +37,48 @@ def test_geometry_of_the_issue_camera():
         SweepGeometry.of(CameraConfig(), overlap=1.0)
 
 
+@pytest.mark.parametrize("pitch", [0.0, 20.0, -30.0, 45.0])
+def test_geometry_band_follows_the_pitch_as_the_view_rule_does(pitch):
+    """The band the sweep plans with is the one the camera rule sees from the standoff: cells 0.5 m to the side
+    of the point in front of the drone are in view just inside it and out of view just outside it (a pitched
+    camera sees an off-centre band; the sweep used to assume a level one)."""
+    from taichi_city.camera import in_view
+
+    cam = CameraConfig(pitch_deg=pitch)
+    geo = SweepGeometry.of(cam)
+    d, lo, hi = geo.distance_m, geo.band_lo_m, geo.band_hi_m
+    normal = np.array([[-1.0, 0.0, 0.0]], np.float32)  # a wall facing the camera at yaw 0 (+x)
+
+    def seen(a, b):
+        return bool(in_view(cam, np.array([[d, a, b]], np.float32), normal, np.zeros(3, np.float32), 0)[0])
+
+    for b in np.linspace(lo + 1e-3, hi - 1e-3, 7):
+        assert seen(0.5, b) and seen(-0.5, b), (pitch, b)
+    assert not seen(0.5, hi + 0.02) and not seen(0.5, lo - 0.02)
+    if pitch == 0:
+        assert lo == pytest.approx(-hi)
+    else:  # pitched up the band moves up, down it moves down
+        assert np.sign(lo + hi) == np.sign(pitch)
+    assert geo.spacing_m == max(1, int(np.floor((hi - lo) * 0.8 + 1e-9)))
+
+
+@pytest.mark.parametrize("pitch", [20.0, -30.0])
+def test_pitched_camera_loops_see_their_band(pitch, monkeypatch):
+    """With a pitched camera every cell is seen by the loops themselves (none left for a direct visit), as with a
+    level one: the loops are spaced and placed for the band the pitched camera sees. Before, the sweep planned
+    the level band and visited about 100 cells one by one afterwards (the route 1.3-2.2x longer)."""
+    from taichi_city.planners import camera_sweep
+
+    visits = []
+    orig = camera_sweep._visit
+    monkeypatch.setattr(camera_sweep, "_visit", lambda rb, free, c: (visits.append(c), orig(rb, free, c))[1])
+    city = city_from_dict(DISTRICT)
+    cfg = EnvConfig(inspection="camera", camera=CameraConfig(pitch_deg=pitch))
+    plan = plan_camera_sweep(city, cfg)
+    assert not plan.unreachable and visits == []
+    assert replay_coverage(city, plan, cfg) == 1.0
+
+
 def replay_coverage(city, plan, cfg) -> float:
     env = InspectionEnv(city, 1, cfg, building_order=plan.order)
     steps = env.replay_steps(poses_to_actions(city, plan.poses))

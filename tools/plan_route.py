@@ -19,9 +19,11 @@ take-off) sees; they are printed with a hint. The exit status is 0 when the rout
 (`missed_seeable_cells` 0), 1 otherwise.
 
 Camera: `--inspection camera` plans the camera sweep (`taichi_city.planners.camera_sweep`: standoff from
-the GSD target, loops spaced by the camera's vertical footprint less `--overlap`) for the camera given by
+the GSD target, loops spaced by the band of wall the camera sees at its `--camera.pitch-deg`, less
+`--overlap`, and placed so that the band reaches the lowest and highest cells) for the camera given by
 `--camera.*` (default: 84 deg, 4000 x 3000 px, 2-20 m, incidence <= 30 deg, 2 mm/px) and replays it in the
 env under the camera rule, every cell in view counting; summary.json adds photos, loops, the standoff, the
+band each loop sees (`loop_band_m`, metres below and above the camera), the
 flight time at `--speed`, the cells no free pose sees under the camera rule (in gaps narrower than the min
 range) and the share of cells at the required GSD; the exit status is 0 when every cell some pose sees was
 inspected. A camera that cannot work (zero field of view, a GSD it cannot reach within its range) is refused
@@ -361,6 +363,7 @@ def plan_camera_and_replay(args: PlanArgs, city, out: Path, written: list[str], 
         "order_method": args.order, "seed": args.seed, "buildings": inp.cells.n_buildings, "cells": inp.cells.n,
         "coverage": plan.coverage, "path_length_m": plan.path_length_m, "turns": plan.turns, "steps": plan.steps,
         "photos": plan.photos, "loops": plan.loops, "standoff_m": geo.distance_m, "loop_spacing_m": geo.spacing_m,
+        "loop_band_m": [round(geo.band_lo_m, 3), round(geo.band_hi_m, 3)],
         "overlap": args.overlap, "speed_m_s": args.speed, "flight_time_s": round(plan.path_length_m / args.speed, 1),
         "unreachable_cells": len(plan.unreachable), "unseeable_cells": len(plan.unseeable),
         "order_cost_m": plan.order_cost,
@@ -489,9 +492,11 @@ def print_and_mission(args: PlanArgs, city, out: Path, summary: dict, plan, boun
     if args.inspection == "camera":
         geo = plan.geometry
         rule = "env replay, camera rule" if replayed else "the planner's own tracking, camera rule"
+        band = (f" (pitched {args.camera.pitch_deg:g} deg: each sees {geo.band_lo_m:+.2f} to {geo.band_hi_m:+.2f} m "
+                f"about its height)") if args.camera.pitch_deg else ""
         print(f"{city.name}: camera sweep + {args.order}: {plan.path_length_m:,} m ({summary['flight_time_s']:,.0f} s at "
               f"{args.speed:g} m/s), {plan.turns:,} turns, {plan.photos:,} photos, {plan.loops:,} loops "
-              f"{geo.spacing_m} m apart at {geo.distance_m:g} m from the walls, coverage {env_cov:.4f} ({rule}; "
+              f"{geo.spacing_m} m apart at {geo.distance_m:g} m from the walls{band}, coverage {env_cov:.4f} ({rule}; "
               f"{len(plan.unseeable)} cells no free pose sees), planned in {plan.timings['total_s']:.2f} s "
               f"-> {out}")
         if args.mission:

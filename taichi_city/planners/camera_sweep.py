@@ -2,12 +2,15 @@
 loops spaced by the camera's vertical footprint and an overlap, like QGroundControl's Structure Scan.
 
 Standoff: the lattice distance from the wall (`s - 0.5` m for `s` voxels, within `min_range_m` and the
-camera's reach) whose view covers the tallest patch of the wall, seen from in front of it. From `d` metres
-the camera counts a cell `a` m along and `b` m up from the point in front of it when
-`a^2 + b^2 <= min(d^2 tan^2(max_incidence), reach^2 - d^2)`, `|a| <= d tan(hfov/2)`, `|b| <= d tan(vfov/2)`;
-the drone passes every cell within `a <= 0.5` m, so the patch's half height is `b_max(d)` at `a = 0.5`.
-Loops: `spacing = max(1, floor(2 b_max (1 - overlap)))` metres apart, the lowest one just high enough to see
-the lowest cells, until the highest is seen. Each loop flies the ring of slots at the standoff facing the
+camera's reach) whose view covers the tallest band of the wall, seen from in front of it. From `d` metres
+the camera, pitched by `p` (`pitch_deg`, positive up), counts a cell `a` m along and `b` m up from the
+point in front of it when `a^2 + b^2 <= min(d^2 tan^2(max_incidence), reach^2 - d^2)` (incidence and
+range), `d tan(p - vfov/2) <= b <= d tan(p + vfov/2)` (the frustum's bottom and top planes: they do not
+depend on `a`) and `|a| <= (d cos p + b sin p) tan(hfov/2)` (its side planes). The drone passes every cell
+within `a <= 0.5` m, so the band is `b_lo(d) .. b_hi(d)` at `a = 0.5`: `-b_max .. b_max` for a level camera,
+shifted up (down) and cut by the incidence limit for a camera pitched up (down).
+Loops: `spacing = max(1, floor((b_hi - b_lo) (1 - overlap)))` metres apart, the lowest one just high enough
+to see the lowest cells (its band's bottom at or under them), until the highest is seen. Each loop flies the ring of slots at the standoff facing the
 walls (`sweep._walk_plane`: along the walls, around corners), skipping slots whose cells the camera has
 already seen; a cell whose slot cannot be flown (a neighbour within the standoff) or that no loop saw is
 then visited directly from the nearest free pose that sees it. Seeing follows the env's rule exactly
@@ -42,34 +45,64 @@ class SweepGeometry:
     standoff: int
     """Voxels from the wall to the loop's slots (the drone is `standoff - 0.5` m from the face)."""
     distance_m: float
-    half_height_m: float
-    """`b_max`: the patch's half height from the standoff."""
+    band_lo_m: float
+    band_hi_m: float
+    """`b_lo`, `b_hi`: the band of the wall the camera sees from the standoff, metres above (below, < 0) the
+    camera's height (`-b_max`, `b_max` for a level camera)."""
     spacing_m: int
     """Metres between consecutive loops."""
 
+    @property
+    def half_height_m(self) -> float:
+        """Half the band's height (`b_max` for a level camera)."""
+        return (self.band_hi_m - self.band_lo_m) / 2
+
+    @staticmethod
+    def band(cam: CameraConfig, d: float) -> tuple[float, float] | None:
+        """`(b_lo, b_hi)` seen from `d` m in front of a wall (module docstring), or None when the camera sees
+        no cell there (out of range, or the frustum misses the incidence disc)."""
+        reach = cam.reach_m
+        if d < cam.min_range_m or d > reach:
+            return None
+        tan_inc = math.tan(math.radians(cam.max_incidence_deg)) if cam.max_incidence_deg < 90 else math.inf
+        radius2 = min((d * tan_inc) ** 2, reach ** 2 - d ** 2)
+        if radius2 < 0.25:
+            return None
+        disc = math.sqrt(radius2 - 0.25)
+        p, half_v = math.radians(cam.pitch_deg), math.radians(cam.vfov) / 2
+        lo = -disc if p - half_v <= -math.pi / 2 else max(-disc, d * math.tan(p - half_v))
+        hi = disc if p + half_v >= math.pi / 2 else min(disc, d * math.tan(p + half_v))
+        # side planes at a = 0.5: (d cos p + b sin p) tan(hfov/2) >= 0.5
+        need = 0.5 / math.tan(math.radians(cam.hfov_deg) / 2) - d * math.cos(p)
+        sp = math.sin(p)
+        if abs(sp) < 1e-12:
+            if need > 0:
+                return None
+        elif sp > 0:
+            lo = max(lo, need / sp)
+        else:
+            hi = min(hi, need / sp)
+        return (lo, hi) if hi >= lo else None
+
     @classmethod
     def of(cls, cam: CameraConfig, overlap: float = 0.2) -> SweepGeometry:
-        """The standoff with the tallest patch and its loop spacing; ValueError when no lattice standoff
+        """The standoff with the tallest band and its loop spacing; ValueError when no lattice standoff
         (0.5, 1.5, ... m) lies within the camera's range and sees a cell in front of it."""
         if not 0 <= overlap < 1:
             raise ValueError(f"overlap {overlap!r}: must be in [0, 1)")
         reach, best = cam.reach_m, None
-        tan_inc = math.tan(math.radians(cam.max_incidence_deg)) if cam.max_incidence_deg < 90 else math.inf
         for s in range(1, int(reach + 0.5) + 1):
             d = s - 0.5
-            if d < cam.min_range_m or d > reach:
-                continue
-            radius2 = min((d * tan_inc) ** 2, reach ** 2 - d ** 2)
-            if radius2 < 0.25 or d * math.tan(math.radians(cam.hfov_deg) / 2) < 0.5:
-                continue
-            b = min(math.sqrt(radius2 - 0.25), d * math.tan(math.radians(cam.vfov) / 2))
-            if best is None or b > best[2] + 1e-9:
-                best = (s, d, b)
+            band = cls.band(cam, d)
+            if band is not None and (best is None or band[1] - band[0] > best[2][1] - best[2][0] + 1e-9):
+                best = (s, d, band)
         if best is None:
+            pitched = f" pitched {cam.pitch_deg:g} deg" if cam.pitch_deg else ""
             raise ValueError(f"the camera's range {cam.min_range_m:g} to {reach:.3g} m (reach with the GSD target) "
-                             "holds no lattice standoff (0.5, 1.5, ... m) that sees the wall in front of it")
-        s, d, b = best
-        return cls(s, d, b, max(1, int(math.floor(2 * b * (1 - overlap) + 1e-9))))
+                             f"holds no lattice standoff (0.5, 1.5, ... m) from which the camera{pitched} sees the "
+                             "wall in front of it within its incidence limit")
+        s, d, (lo, hi) = best
+        return cls(s, d, lo, hi, max(1, int(math.floor((hi - lo) * (1 - overlap) + 1e-9))))
 
 
 class CameraRouteBuilder(RouteBuilder):
@@ -150,13 +183,13 @@ class CameraPlan(RouteFigures):
 def loop_altitudes(z_lo: float, z_hi: float, geo: SweepGeometry, top: int) -> list[int]:
     """Voxel layers of the loops that see cell centres from `z_lo` to `z_hi` m (module docstring), within
     layers 0 .. top."""
-    b = geo.half_height_m
-    k = int(math.floor(z_lo + b - 0.5))  # highest layer whose centre still sees the lowest cells
+    lo, hi = geo.band_lo_m, geo.band_hi_m
+    k = int(math.floor(z_lo - lo - 0.5 + 1e-9))  # highest layer whose band still reaches down to the lowest cells
     k = min(max(k, 0), top)
     out = [k]
-    while out[-1] + 0.5 + b < z_hi - 1e-9 and out[-1] + geo.spacing_m <= top:
+    while out[-1] + 0.5 + hi < z_hi - 1e-9 and out[-1] + geo.spacing_m <= top:
         out.append(out[-1] + geo.spacing_m)
-    if out[-1] + 0.5 + b < z_hi - 1e-9 and out[-1] < top:
+    if out[-1] + 0.5 + hi < z_hi - 1e-9 and out[-1] < top:
         out.append(top)
     return out
 
@@ -175,7 +208,8 @@ def sweep_building_camera(rb: CameraRouteBuilder, inp: PlanInput, free: np.ndarr
     for k in layers:
         if rb.unseen == 0:
             break
-        near = np.abs(centre[:, 2] - (k + 0.5)) <= geo.half_height_m + 1e-6
+        up = centre[:, 2] - (k + 0.5)
+        near = (up >= geo.band_lo_m - 1e-6) & (up <= geo.band_hi_m + 1e-6)
         pos, yaw, local = [], [], []
         for c in np.flatnonzero(near & ~rb.seen).tolist():
             slot = _slot(centre[c], int(direction[c]), geo.standoff, k, free)
