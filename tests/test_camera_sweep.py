@@ -116,6 +116,34 @@ def test_plan_route_camera_cli_and_export(tmp_path):
     assert "property float gsd_mm" in header and "property float incidence_deg" in header
 
 
+PAIR = {"name": "pair", "size": [40, 30, 12], "cell": [1, 2], "start": [1.5, 1.5, 0.5],
+        "buildings": [{"min": [6, 8, 0], "max": [14, 16, 8]}, {"min": [18, 4, 0], "max": [26, 12, 6]}]}
+"""Two buildings 4 m apart, staggered: sweeping one, the camera also sees a cell of the other's wall."""
+
+
+def test_plan_route_photos_are_the_missions(tmp_path, capsys):
+    """summary.json's `photos` (and the printed line) count what the env replay and the mission count, every cell
+    in view; the sweep's own one-building count is `planner_photos`. Before, the summary gave the planner's count
+    and the mission one more photo point (sample_district: 1,783 against 1,786)."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    import plan_route
+
+    city = tmp_path / "pair.json"
+    city.write_text(json.dumps(PAIR))
+    out = tmp_path / "plan"
+    assert plan_route.main(["--city", str(city), "--out", str(out), "--inspection", "camera", "--no-export"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["photos"] == summary["env_replay"]["photos"] > summary["planner_photos"]
+    assert f"{summary['photos']:,} photos," in capsys.readouterr().out
+    from taichi_city.mission import CameraViews, photo_rows
+    from taichi_city.routes import read_route_csv
+
+    c = city_from_dict(PAIR)
+    poses = read_route_csv(out / "route.csv", c)
+    cfg = EnvConfig(inspection="camera")
+    assert int(photo_rows(c, poses, table=CameraViews(c, cfg)).sum()) == summary["photos"]  # the mission's points
+
+
 @pytest.mark.parametrize("flags, message", [
     (["--camera.hfov-deg", "0"], "camera hfov_deg 0.0: the field of view must be between 0 and 180"),
     (["--camera.required-gsd-mm", "0.5"], "camera required_gsd_mm 0.5: this camera"),

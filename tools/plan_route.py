@@ -22,12 +22,14 @@ Camera: `--inspection camera` plans the camera sweep (`taichi_city.planners.came
 the GSD target, loops spaced by the band of wall the camera sees at its `--camera.pitch-deg`, less
 `--overlap`, and placed so that the band reaches the lowest and highest cells) for the camera given by
 `--camera.*` (default: 84 deg, 4000 x 3000 px, 2-20 m, incidence <= 30 deg, 2 mm/px) and replays it in the
-env under the camera rule, every cell in view counting; summary.json adds photos, loops, the standoff, the
-band each loop sees (`loop_band_m`, metres below and above the camera), the
-flight time at `--speed`, the cells no free pose sees under the camera rule (in gaps narrower than the min
-range) and the share of cells at the required GSD; the exit status is 0 when every cell some pose sees was
-inspected. A camera that cannot work (zero field of view, a GSD it cannot reach within its range) is refused
-in one line. `--mission` writes the camera's photo points (a photo wherever the camera sees a new cell).
+env under the camera rule, every cell in view counting; summary.json adds photos (the env replay's count,
+every cell in view: the mission's photo points; `planner_photos` is the sweep's own count, one building at a
+time, a few fewer where a pose also sees a neighbour's wall), loops, the standoff, the band each loop sees
+(`loop_band_m`, metres below and above the camera), the flight time at `--speed`, the cells no free pose
+sees under the camera rule (in gaps narrower than the min range) and the share of cells at the required GSD;
+the exit status is 0 when every cell some pose sees was inspected. A camera that cannot work (zero field of
+view, a GSD it cannot reach within its range) is refused in one line. `--mission` writes the camera's photo
+points (a photo wherever the camera sees a new cell).
 
 Headings: `--headings 8` plans in the world of 8 yaws (45 degree turns, diagonal moves of sqrt(2) m without
 corner cutting, `EnvConfig.headings`): the sweep follows turned walls with diagonal legs, the bound is the
@@ -342,6 +344,13 @@ def standoff_hint(inp: PlanInput, inspect_distance: float) -> int | None:
     return None
 
 
+PLANNER_PHOTOS_RULE = ("the planner's own count: poses at which the camera sees a cell of the building being swept "
+                       "that no earlier pose saw (one building at a time; the env replay and the mission count every "
+                       "cell in view, so a view of a neighbouring building's wall adds a few)")
+REPLAY_PHOTOS_RULE = ("poses at which the camera sees a cell no earlier pose saw, every cell in view counting (the env "
+                      "replay): the mission's photo points; planner_photos counts one building at a time")
+
+
 def plan_camera_and_replay(args: PlanArgs, city, out: Path, written: list[str], stage=lambda what: None):
     """`--inspection camera`: the camera sweep, its files and its replay in the env under the camera rule
     (every cell in view counts, as in the coverage export); same returns as `plan_and_replay`, the bound
@@ -362,7 +371,7 @@ def plan_camera_and_replay(args: PlanArgs, city, out: Path, written: list[str], 
         "city": str(args.city), "inspection": "camera", "camera": dataclasses.asdict(args.camera),
         "order_method": args.order, "seed": args.seed, "buildings": inp.cells.n_buildings, "cells": inp.cells.n,
         "coverage": plan.coverage, "path_length_m": plan.path_length_m, "turns": plan.turns, "steps": plan.steps,
-        "photos": plan.photos, "loops": plan.loops, "standoff_m": geo.distance_m, "loop_spacing_m": geo.spacing_m,
+        "photos": plan.photos, "planner_photos": plan.photos, "photos_rule": PLANNER_PHOTOS_RULE, "loops": plan.loops, "standoff_m": geo.distance_m, "loop_spacing_m": geo.spacing_m,
         "loop_band_m": [round(geo.band_lo_m, 3), round(geo.band_hi_m, 3)],
         "overlap": args.overlap, "speed_m_s": args.speed, "flight_time_s": round(plan.path_length_m / args.speed, 1),
         "unreachable_cells": len(plan.unreachable), "unseeable_cells": len(plan.unseeable),
@@ -392,8 +401,10 @@ def plan_camera_and_replay(args: PlanArgs, city, out: Path, written: list[str], 
         seen = inspected_step >= 0
         seeable = np.ones(len(seen), bool)
         seeable[plan.unseeable] = False
+        photos = int(len(np.unique(inspected_step[seen])))
+        summary.update(photos=photos, photos_rule=REPLAY_PHOTOS_RULE)  # what the mission photographs
         summary["env_replay"] = {"coverage": float(seen.mean()), "coverage_of_seeable": float(seen[seeable].mean()),
-                                 "photos": int(len(np.unique(inspected_step[seen]))),
+                                 "photos": photos,
                                  "path_length_m": plan.path_length_m, "collisions": stats["collisions"],
                                  "seconds": round(time.perf_counter() - t0, 2)}
     else:
@@ -492,10 +503,11 @@ def print_and_mission(args: PlanArgs, city, out: Path, summary: dict, plan, boun
     if args.inspection == "camera":
         geo = plan.geometry
         rule = "env replay, camera rule" if replayed else "the planner's own tracking, camera rule"
+        photo_rule = "" if replayed else " (the planner's count, one building at a time)"
         band = (f" (pitched {args.camera.pitch_deg:g} deg: each sees {geo.band_lo_m:+.2f} to {geo.band_hi_m:+.2f} m "
                 f"about its height)") if args.camera.pitch_deg else ""
         print(f"{city.name}: camera sweep + {args.order}: {plan.path_length_m:,} m ({summary['flight_time_s']:,.0f} s at "
-              f"{args.speed:g} m/s), {plan.turns:,} turns, {plan.photos:,} photos, {plan.loops:,} loops "
+              f"{args.speed:g} m/s), {plan.turns:,} turns, {summary['photos']:,} photos{photo_rule}, {plan.loops:,} loops "
               f"{geo.spacing_m} m apart at {geo.distance_m:g} m from the walls{band}, coverage {env_cov:.4f} ({rule}; "
               f"{len(plan.unseeable)} cells no free pose sees), planned in {plan.timings['total_s']:.2f} s "
               f"-> {out}")
