@@ -727,6 +727,12 @@ def _geometry(geometry: Any, label: str, rep: _Report, building: bool = False) -
             rep.note("skipped", label, f"skipped{where}: {problem}")
             continue
         rings = [[(float(c[0]), float(c[1])) for c in ring] for ring in polygon]
+        unclosed = [r for r, ring in enumerate(rings) if ring[0] != ring[-1]]
+        if unclosed:
+            rings_named = (f"ring {unclosed[0]}" if len(unclosed) == 1
+                           else f"rings {', '.join(map(str, unclosed))}") + (f" of{where}" if where else "")
+            rep.note("repaired", label, f"{rings_named} {'is' if len(unclosed) == 1 else 'are'} not closed (RFC 7946: "
+                     f"the last position repeats the first): closed")
         polygons.append(Polygon(rings[0], rings[1:]))
     if not polygons:
         return None

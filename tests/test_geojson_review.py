@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import pytest
+from shapely.geometry import Polygon
 
 from taichi_city.geojson import GeoJSONError, city_from_geojson
 
@@ -120,3 +121,28 @@ def test_latin1_and_binary_keep_their_messages(tmp_path):
         (tmp_path / name).write_bytes(raw)
         with pytest.raises(GeoJSONError, match=words):
             load_geojson(tmp_path / name)
+
+
+def test_an_unclosed_ring_is_closed_with_a_note():
+    """RFC 7946 rings repeat their first position last. An unclosed one (a hand-written or truncated export) was
+    closed silently by shapely; now the note says so, and --strict refuses it. Closed rings get no note."""
+    ring = rect(0, 0, 10, 10)
+    holed = [rect(20, 0, 20, 20), rect(25, 5, 5, 5)[:-1]]  # an unclosed hole
+    mp = {"type": "MultiPolygon", "coordinates": [[rect(50, 0, 10, 10)], [rect(70, 0, 10, 10)[:-1]]]}
+    data = fc(feature(ring[:-1], "open", building="yes"), feature(rect(0, 20, 10, 10)[:3], "triangle", building="yes"),
+              {"type": "Feature", "id": "hole", "properties": {"building": "yes"},
+               "geometry": {"type": "Polygon", "coordinates": holed}},
+              {"type": "Feature", "id": "mp", "properties": {"building": "yes"}, "geometry": mp},
+              feature(rect(0, 40, 10, 10), "closed", building="yes"))
+    city, notes = notes_of(data, align="none")
+    assert notes == [
+        "features[0] (id 'open'): ring 0 is not closed (RFC 7946: the last position repeats the first): closed",
+        "features[1] (id 'triangle'): ring 0 is not closed (RFC 7946: the last position repeats the first): closed",
+        "features[2] (id 'hole'): ring 1 is not closed (RFC 7946: the last position repeats the first): closed",
+        "features[3] (id 'mp'): ring 0 of polygon 1 of the MultiPolygon is not closed (RFC 7946: the last position "
+        "repeats the first): closed"]
+    areas = sorted(round(Polygon(b["footprint"], b.get("holes", [])).area) for b in city["buildings"])
+    assert areas == [50, 100, 100, 100, 100, 375]  # the triangle is half the square; the hole removes 25 m2
+    with pytest.raises(GeoJSONError, match="'open'.*not closed"):
+        city_from_geojson(data, "t", "t.geojson", strict=True)
+
