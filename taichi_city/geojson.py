@@ -727,6 +727,15 @@ def _geometry(geometry: Any, label: str, rep: _Report, building: bool = False) -
             rep.note("skipped", label, f"skipped{where}: {problem}")
             continue
         rings = [[(float(c[0]), float(c[1])) for c in ring] for ring in polygon]
+        distinct = [len(set(ring)) for ring in rings]
+        if distinct[0] < 3:
+            rep.note("skipped", label, f"skipped{where}: its outline has {_positions(distinct[0])}; a polygon needs "
+                     f"at least 3")
+            continue
+        for h in [r for r in range(1, len(rings)) if distinct[r] < 3]:
+            rep.note("repaired", label, f"hole {h - 1}{where and ' of' + where} has {_positions(distinct[h])}, no "
+                     f"area: dropped")
+        rings = [rings[0]] + [ring for r, ring in enumerate(rings) if r and distinct[r] >= 3]
         unclosed = [r for r, ring in enumerate(rings) if ring[0] != ring[-1]]
         if unclosed:
             rings_named = (f"ring {unclosed[0]}" if len(unclosed) == 1
@@ -737,6 +746,10 @@ def _geometry(geometry: Any, label: str, rep: _Report, building: bool = False) -
     if not polygons:
         return None
     return polygons[0] if kind == "Polygon" else MultiPolygon(polygons)
+
+
+def _positions(n: int) -> str:
+    return f"only {n} distinct position{'s' if n != 1 else ''}"
 
 
 def _rings_problem(polygon: Any) -> str | None:
@@ -817,6 +830,7 @@ def _clean(geom: Any, s: _Solid, rep: _Report) -> Any:
     An invalid polygon is repaired ring by ring: its outline with `make_valid`, less its holes (each repaired
     alike), so a hole only ever removes area (one outside its outline is dropped, with a note) and the
     zero-area spurs `make_valid` returns beside the polygon are left out."""
+    given = geom
     if not geom.is_valid:
         reason = shapely.is_valid_reason(geom)
         pieces, stray = [], []
@@ -845,7 +859,10 @@ def _clean(geom: Any, s: _Solid, rep: _Report) -> Any:
         rep.note("repaired", s.label, f"a ring of over {MAX_RING_POINTS:,} vertices simplified (tolerance {tol:g} m)")
         geom = simple
     if geom.is_empty:
-        rep.note("tiny", s.label, "dropped: nothing is left of it on the centimetre grid")
+        width = 2 * given.area / max(given.length, 1e-12)  # a thin strip's width; a line's is 0
+        what = ("its positions lie on one line, or within a centimetre of it" if width < COORD_GRID_M
+                else "it is under a centimetre across")
+        rep.note("tiny", s.label, f"dropped: {what} ({given.area:.2g} m2): nothing is left of it on the centimetre grid")
     return geom
 
 

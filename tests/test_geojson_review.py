@@ -146,3 +146,25 @@ def test_an_unclosed_ring_is_closed_with_a_note():
     with pytest.raises(GeoJSONError, match="'open'.*not closed"):
         city_from_geojson(data, "t", "t.geojson", strict=True)
 
+
+def test_degenerate_rings_say_what_is_wrong():
+    """A ring of 2 distinct positions was 'not a valid polygon (Too few points ...); repaired with make_valid' and
+    then 'dropped: nothing is left of it on the centimetre grid'; a degenerate hole was 'hole 0 lies outside the
+    outline'; positions on one line were 'nothing is left ... on the centimetre grid'. Each now says what it is."""
+    a = rect(0, 0, 10, 10)
+    line = [a[0], a[1], [2 * a[1][0] - a[0][0], a[1][1]], a[0]]
+    holed = [rect(20, 0, 20, 20), [rect(25, 5, 3, 3)[0], rect(25, 5, 3, 3)[1], rect(25, 5, 3, 3)[0]]]
+    data = fc(feature([a[0], a[1], a[0]], "two", building="yes"), feature([a[0]] * 4, "one", building="yes"),
+              feature(line, "line", building="yes"),
+              {"type": "Feature", "id": "hole", "properties": {"building": "yes"},
+               "geometry": {"type": "Polygon", "coordinates": holed}},
+              feature(rect(0, 40, 10, 10), "ok", building="yes"))
+    city, notes = notes_of(data, align="none")
+    assert notes[:2] == [
+        "features[0] (id 'two'): skipped: its outline has only 2 distinct positions; a polygon needs at least 3",
+        "features[1] (id 'one'): skipped: its outline has only 1 distinct position; a polygon needs at least 3"]
+    assert notes[2] == "features[3] (id 'hole'): hole 0 has only 2 distinct positions, no area: dropped"
+    assert notes[3].startswith("features[2] (id 'line'): dropped: its positions lie on one line, or within a "
+                               "centimetre of it (")
+    assert notes[3].endswith(" m2): nothing is left of it on the centimetre grid") and len(notes) == 4
+    assert sorted(round(Polygon(b["footprint"], b.get("holes", [])).area) for b in city["buildings"]) == [100, 400]
