@@ -25,6 +25,9 @@ From lattice poses (`routes`) to a mission:
   there for the turn and the photos: ArduPilot runs the commands after a waypoint while it executes the
   next navigation command, which then is the delay at that place instead of the flight to the next
   waypoint (PX4 also implements NAV_DELAY's seconds).
+- Gimbal: each file sets the camera's pitch after take-off (DO_GIMBAL_MANAGER_PITCHYAW; Litchi: every row's
+  gimbal pitch): the pitch of the camera the photo points were computed for (`CameraConfig.pitch_deg`; level
+  for the paper rule), so a gimbal left pointing down by an earlier flight does not photograph the ground.
 - Files: at most `max_waypoints` positional items (take-off and NAV_WAYPOINT) each (numbered files); every file takes off at the
   take-off point (the route's first pose), flies to where the previous file stopped at a transit
   altitude above every roof, flies its part, climbs, returns above the take-off point and lands (RTL);
@@ -64,6 +67,9 @@ SUFFIX = {"plan": ".plan", "wpl": ".waypoints", "kml": ".kml", "litchi": ".csv"}
 
 NAV_WAYPOINT, NAV_RETURN_TO_LAUNCH, NAV_TAKEOFF, NAV_DELAY = 16, 20, 22, 93
 CONDITION_YAW, DO_CHANGE_SPEED, DO_SET_CAM_TRIGG_DIST, IMAGE_START_CAPTURE = 115, 178, 206, 2000
+DO_GIMBAL_MANAGER_PITCHYAW = 1000
+"""Params: pitch (degrees, positive up), yaw (0: straight ahead; flags 0, in the vehicle's frame), pitch and yaw
+rates 0 (the angles are used); ArduPilot 4.3+ and PX4 1.13+ run it as a mission command."""
 POSITIONAL = (NAV_WAYPOINT, NAV_TAKEOFF)
 FRAME_GLOBAL, FRAME_MISSION, FRAME_GLOBAL_RELATIVE_ALT = 0, 2, 3
 FIRMWARE = {"ardupilot": 3, "px4": 12}
@@ -139,6 +145,8 @@ class Mission:
     route_length_m: float
     transit_z: float
     photo_points: int
+    gimbal_pitch_deg: float = 0.0
+    """The camera's pitch every file sets (degrees, positive up)."""
 
     @property
     def waypoints(self) -> int:
@@ -171,7 +179,7 @@ class Mission:
                 f"{self.per_km(self.waypoints):,.1f} per km{holds}) "
                 f"for {self.lattice_poses:,} lattice poses ({self.per_km(self.lattice_poses):,.1f} per km, "
                 f"{self.lattice_poses / max(self.waypoints, 1):.1f}x fewer waypoints), {self.photo_points:,} photo points "
-                f"({self.images:,} images), "
+                f"({self.images:,} images, gimbal pitch {self.gimbal_pitch_deg:g} deg), "
                 f"route {self.route_length_m:,.0f} m")
 
 
@@ -701,11 +709,12 @@ class _Detours:
 
 def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: SafetyLimits | None = None,
                   cfg: EnvConfig | None = None, max_waypoints: int = 200, acceptance_m: float = 0.5,
-                  facing_legs: bool = True, table=None) -> Mission:
+                  facing_legs: bool = True, table=None, gimbal_pitch_deg: float | None = None) -> Mission:
     """The mission of lattice `poses` (the module docstring), split into files of at most `max_waypoints`
     positional items; `facing_legs=False` keeps every leg on the lattice; `table`: `view_table(city, cfg)`
-    where the caller has it."""
+    where the caller has it; `gimbal_pitch_deg`: the camera pitch the files set (`gimbal_pitch(cfg, ...)`)."""
     limits = limits or SafetyLimits()
+    gimbal = gimbal_pitch(cfg, gimbal_pitch_deg)
     if max_waypoints < 8:
         raise MissionError(f"max waypoints per file must be at least 8 (take-off, transits and one leg), "
                            f"got {max_waypoints}")
@@ -766,7 +775,8 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
     gi = 0  # next group to fly to
     first_file = True
     while gi < len(groups) or first_file:
-        items: list[Item] = [Item(DO_CHANGE_SPEED, None, (1, limits.speed_m_s, -1, 0), "speed")]
+        items: list[Item] = [Item(DO_CHANGE_SPEED, None, (1, limits.speed_m_s, -1, 0), "speed"),
+                             Item(DO_GIMBAL_MANAGER_PITCHYAW, None, (gimbal, 0, 0, 0), "gimbal")]
         photos: list = []
         images = 0
         if first_file:
@@ -842,7 +852,23 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
         files.append(MissionFile(items, photos, images))
     length = path_length_m(poses)
     n_photos = int(photo.sum())
-    return Mission(frame, home, ground_z, files, limits, city.size, len(poses), length, transit_z, n_photos)
+    return Mission(frame, home, ground_z, files, limits, city.size, len(poses), length, transit_z, n_photos, gimbal)
+
+
+def gimbal_pitch(cfg: EnvConfig | None, given: float | None = None) -> float:
+    """The camera pitch a mission sets (degrees, positive up): `given`, else the camera's of a camera rule, else
+    level. `MissionError` when `given` contradicts the camera the photo points are computed for, or is not a
+    pitch a gimbal takes (-90 to 90 degrees)."""
+    own = float(cfg.camera.pitch_deg) if cfg is not None and cfg.inspection == "camera" else None
+    if given is None:
+        return own if own is not None else 0.0
+    if not (math.isfinite(float(given)) and -90.0 <= float(given) <= 90.0):
+        raise MissionError(f"gimbal pitch {given!r}: must be a number of degrees from -90 (down) to 90 (up)")
+    if own is not None and abs(float(given) - own) > 1e-9:
+        raise MissionError(f"gimbal pitch {float(given):g} deg contradicts the camera's pitch {own:g} deg that the photo "
+                           "points were computed for: leave the gimbal pitch out (the camera's is used), or give "
+                           "the camera's pitch (--camera.pitch-deg) instead")
+    return float(given)
 
 
 # ------------------------------------------------------------------------------------------ checking
@@ -895,8 +921,10 @@ def file_names(out: Path, n: int) -> list[Path]:
 
 
 def write_mission(mission: Mission, fmt: str, out: str | Path, firmware: str = "ardupilot",
-                  gimbal_pitch_deg: float = 0.0) -> list[Path]:
-    """Write every file of `mission` in `fmt` (one of `FORMATS`); returns the paths written."""
+                  gimbal_pitch_deg: float | None = None) -> list[Path]:
+    """Write every file of `mission` in `fmt` (one of `FORMATS`); returns the paths written. The Litchi gimbal
+    pitch is the mission's (`gimbal_pitch_deg` overrides it, for Litchi only: the other formats carry the
+    mission's DO_GIMBAL_MANAGER_PITCHYAW)."""
     if fmt not in FORMATS:
         raise MissionError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
     if firmware not in FIRMWARE:
@@ -912,7 +940,7 @@ def write_mission(mission: Mission, fmt: str, out: str | Path, firmware: str = "
         elif fmt == "kml":
             text = _kml(mission, f, path.stem)
         else:
-            text = _litchi(mission, f, gimbal_pitch_deg)
+            text = _litchi(mission, f, mission.gimbal_pitch_deg if gimbal_pitch_deg is None else gimbal_pitch_deg)
         path.write_text(text)
     return paths
 
@@ -1263,16 +1291,18 @@ class MissionExport:
 def export_route_mission(city: City, poses: np.ndarray, out: str | Path, fmt: str, frame: LocalFrame,
                          limits: SafetyLimits | None = None, cfg: EnvConfig | None = None,
                          max_waypoints: int | None = None, force: bool = False, firmware: str = "ardupilot",
-                         gimbal_pitch_deg: float = 0.0, force_option: str = "--force-unsafe") -> MissionExport:
+                         gimbal_pitch_deg: float | None = None, force_option: str = "--force-unsafe") -> MissionExport:
     """Check a lattice route, build its mission, check the mission as flown, check that its re-expansion
     sees the route's cells, and write it in `fmt`. Unsafe routes or missions raise `SafetyError` naming the
     first step at fault (with `force`, they are written and the problems become notes; `force_option` is the
-    option the message names). This is the one
+    option the message names). `gimbal_pitch_deg` (None: the camera's pitch, level for the paper rule) is the
+    camera pitch the files set; one that contradicts a camera rule's is a `MissionError`. This is the one
     call behind `tools/export_mission.py`, `tools/plan_route.py --mission` and the PPO evaluation's."""
     from .safety import SafetyError, check_route
 
     limits = limits or SafetyLimits()
     poses = check_flyable(poses)
+    gimbal = gimbal_pitch(cfg, gimbal_pitch_deg)
     if fmt not in FORMATS:
         raise MissionError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
     cap = max_waypoints if max_waypoints is not None else 200
@@ -1294,7 +1324,7 @@ def export_route_mission(city: City, poses: np.ndarray, out: str | Path, fmt: st
 
     if not route_report.ok:
         refuse(route_report, "the route")
-    mission = build_mission(city, poses, frame, limits, cfg, cap, table=table)
+    mission = build_mission(city, poses, frame, limits, cfg, cap, table=table, gimbal_pitch_deg=gimbal)
     reports = check_mission(city, mission, obstacles)
     for k, r in enumerate(reports):
         if not r.ok:
@@ -1309,7 +1339,7 @@ def export_route_mission(city: City, poses: np.ndarray, out: str | Path, fmt: st
         notes.append(f"the legs the mission adds (climbs, transits) pass {len(seen_mission - seen_route):,} cells the "
                      "route did not inspect; they are not photographed (the route covers "
                      f"{len(seen_route):,} of {city.cells.n:,} cells)")
-    paths = write_mission(mission, fmt, out, firmware, gimbal_pitch_deg)
+    paths = write_mission(mission, fmt, out, firmware)
     return MissionExport(mission, paths, route_report, reports, notes, fmt)
 
 

@@ -737,6 +737,42 @@ def test_camera_mission_clis_carry_the_camera(camera_town, tmp_path):
     assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1].startswith("export_mission: error: camera hfov_deg")
 
 
+def test_missions_set_the_cameras_pitch(camera_town, tmp_path):
+    """Every file sets the gimbal to the pitch of the camera the photo points were computed for (the QGC plan and
+    WPL files with DO_GIMBAL_MANAGER_PITCHYAW after the speed, Litchi in every row's gimbal pitch); the paper rule
+    flies a level camera; a gimbal pitch that contradicts the camera's is refused. Before, plan_route --mission of
+    a camera pitched -20 degrees wrote Litchi rows at 0 and no gimbal command at all."""
+    from taichi_city.mission import DO_GIMBAL_MANAGER_PITCHYAW, MissionError, gimbal_pitch
+
+    from taichi_city.config import CameraConfig
+
+    c, _, plan = camera_town
+    cfg = EnvConfig(inspection="camera", camera=CameraConfig(pitch_deg=-20.0))
+    assert gimbal_pitch(cfg) == -20.0 and gimbal_pitch(EnvConfig()) == 0.0 and gimbal_pitch(None, 10) == 10.0
+    limits = SafetyLimits(drone_radius_m=1.0, position_error_m=0.0, min_altitude_m=1.0)
+    m = build_mission(c, plan.poses, city_frame(c), limits, cfg, max_waypoints=90)
+    assert len(m.files) > 1 and m.gimbal_pitch_deg == -20.0 and "gimbal pitch -20 deg" in m.summary()
+    plan_files = write_mission(m, "plan", tmp_path / "p.plan")
+    for path in plan_files:
+        items = json.loads(path.read_text())["mission"]["items"]
+        assert [it["command"] for it in items[:3]] == [NAV_TAKEOFF, DO_CHANGE_SPEED, DO_GIMBAL_MANAGER_PITCHYAW]
+        assert items[2]["params"][:4] == [-20.0, 0.0, 0.0, 0.0] and items[2]["frame"] == 2
+    loader, _ = read_wpl(write_mission(m, "wpl", tmp_path / "p.waypoints")[0], m.frame, m.ground_z)
+    gimbals = [loader.wp(n) for n in range(loader.count()) if loader.wp(n).command == DO_GIMBAL_MANAGER_PITCHYAW]
+    assert len(gimbals) == 1 and gimbals[0].param1 == -20.0
+    for path in write_mission(m, "litchi", tmp_path / "p.csv"):
+        rows = list(csv.DictReader(path.open()))
+        assert rows and {r["gimbalpitchangle"] for r in rows} == {"-20"}
+    # the re-expansion ignores the gimbal command: the same poses as without it
+    items = read_back("plan", plan_files, m.frame, m.ground_z)
+    assert DO_GIMBAL_MANAGER_PITCHYAW in [it[0] for it in items]
+    level = build_mission(c, plan.poses, city_frame(c), limits, max_waypoints=90)
+    assert level.gimbal_pitch_deg == 0.0
+    assert {it.params[0] for f in level.files for it in f.items if it.command == DO_GIMBAL_MANAGER_PITCHYAW} == {0.0}
+    with pytest.raises(MissionError, match="gimbal pitch 0 deg contradicts the camera's pitch -20 deg"):
+        export_route_mission(c, plan.poses, tmp_path / "x.plan", "plan", city_frame(c), limits, cfg, gimbal_pitch_deg=0)
+
+
 # ------------------------------------------------------------------------------------------ 8 headings
 
 DIAMOND_TOWN = {"name": "diamond_town", "size": [40, 30, 10], "cell": [1, 2], "start": [22.5, 10.5, 0.5],

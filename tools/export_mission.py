@@ -84,8 +84,10 @@ class Args:
     default: the one recorded beside the route, else 3 m)."""
     firmware: Literal["ardupilot", "px4"] = "ardupilot"
     """firmwareType of the .plan file."""
-    gimbal_pitch: float = 0.0
-    """Litchi gimbal pitch, degrees (0 = horizontal, facing the walls)."""
+    gimbal_pitch: float | None = None
+    """Camera pitch every file sets, degrees, positive up (DO_GIMBAL_MANAGER_PITCHYAW; Litchi: the rows' gimbal
+    pitch); default: the camera's --camera.pitch-deg (or the one recorded beside the route), level for the
+    paper rule; one that contradicts the camera's is refused."""
     force_unsafe: bool = False
     """Write the mission even if the route or a file as flown fails the safety check (the problems are printed)."""
     force_city: bool = False
