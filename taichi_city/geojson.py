@@ -175,7 +175,13 @@ def load_geojson(path: str | Path) -> Any:
         raise GeoJSONError(f"{path}: {kind} (byte 0x{raw[e.start]:02x} at offset {e.start}); GeoJSON must be "
                            f"UTF-8 (RFC 7946): re-encode it, e.g. iconv -f latin1 -t utf-8") from None
     try:
-        return json.loads(text)
+        try:
+            return json.loads(text)
+        except json.JSONDecodeError:
+            sequence = _feature_sequence(text)
+            if sequence is None:
+                raise
+            return sequence
     except json.JSONDecodeError as e:
         raise GeoJSONError(f"{path}: not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
     except RecursionError:
@@ -184,6 +190,31 @@ def load_geojson(path: str | Path) -> Any:
     except ValueError as e:  # an integer of more than sys.get_int_max_str_digits() digits
         raise GeoJSONError(f"{path}: not usable JSON: {str(e).split(':')[0].lower()} (no coordinate or height "
                            f"has that many digits)") from None
+
+
+def _feature_sequence(text: str) -> dict | None:
+    """The FeatureCollection of a sequence of GeoJSON texts, one Feature (or geometry) a line: newline-delimited
+    GeoJSON (GeoJSONL, as Microsoft's building footprints ship; ogr2ogr -f GeoJSONSeq) or RFC 8142's text
+    sequence (each text after an RS character, 0x1e). None when the first text is not a Feature or geometry (then
+    the file is no sequence); a later line that is not JSON raises `json.JSONDecodeError` at its place in `text`,
+    and one that is no Feature is kept, for the import to skip with a note."""
+    pieces = [(m.start(), m.group()) for m in re.finditer(r"[^\n\x1e]+", text) if m.group().strip()]
+    if len(pieces) < 2 and "\x1e" not in text:
+        return None
+    features = []
+    for k, (offset, piece) in enumerate(pieces):
+        try:
+            item = json.loads(piece)
+        except json.JSONDecodeError as e:
+            if k == 0:
+                return None
+            raise json.JSONDecodeError(e.msg, text, offset + e.pos) from None
+        if isinstance(item, dict) and item.get("type") in GEOMETRY_TYPES:
+            item = {"type": "Feature", "properties": {}, "geometry": item}
+        elif k == 0 and not (isinstance(item, dict) and item.get("type") == "Feature"):
+            return None
+        features.append(item)
+    return {"type": "FeatureCollection", "features": features}
 
 
 def _wide_encoding(raw: bytes) -> str | None:

@@ -168,3 +168,39 @@ def test_degenerate_rings_say_what_is_wrong():
                                "centimetre of it (")
     assert notes[3].endswith(" m2): nothing is left of it on the centimetre grid") and len(notes) == 4
     assert sorted(round(Polygon(b["footprint"], b.get("holes", [])).area) for b in city["buildings"]) == [100, 400]
+
+
+def test_newline_delimited_and_rs_sequences_are_read(tmp_path):
+    """Microsoft's building footprints ship as GeoJSONL (one Feature a line, height -1, confidence), as ogr2ogr -f
+    GeoJSONSeq writes (RFC 8142 puts an RS, 0x1e, before each text). They were 'not valid JSON (line 2, column
+    1: Extra data)' or '(line 1, column 1: Expecting value)'; now each line is a feature."""
+    from taichi_city.geojson import load_geojson
+
+    feats = [{"type": "Feature", "properties": {"height": -1, "confidence": 0.9},
+              "geometry": {"type": "Polygon", "coordinates": [rect(20 * k, 0, 10, 10)]}} for k in range(3)]
+    lines = [json.dumps(f) for f in feats]
+    for name, text in (("nl.geojsonl", "\n".join(lines) + "\n"), ("crlf.geojsonl", "\r\n".join(lines)),
+                       ("rs.geojsons", "".join("\x1e" + t + "\n" for t in lines)),
+                       ("one_rs.geojsons", "\x1e" + lines[0] + "\n")):
+        (tmp_path / name).write_text(text)
+        data = load_geojson(tmp_path / name)
+        assert data["type"] == "FeatureCollection" and data["features"] == feats[:1 if "one" in name else 3], name
+    city, notes = notes_of(load_geojson(tmp_path / "nl.geojsonl"), align="none")
+    assert len(city["buildings"]) == 3 and len(notes) == 3 and all("height -1" in n for n in notes)
+    # a bare geometry a line is a feature; a later line that is no Feature is skipped with a note
+    (tmp_path / "mixed.geojsonl").write_text(json.dumps(feats[0]["geometry"]) + "\n" + json.dumps([1, 2]) + "\n")
+    city, notes = notes_of(load_geojson(tmp_path / "mixed.geojsonl"))
+    assert len(city["buildings"]) == 1 and notes == ["features[1]: skipped: not a GeoJSON Feature"]
+
+
+def test_a_broken_sequence_line_is_named_and_other_json_errors_stay(tmp_path):
+    from taichi_city.geojson import load_geojson
+
+    good = json.dumps({"type": "Feature", "properties": {}, "geometry": None})
+    cases = {"broken_line.geojsonl": (good + "\n" + good + "\n" + '{"type": "Feature", "x": 1', "line 3, column 27: Expecting .,. delimiter"),
+             "two_collections.geojson": ('{"type": "FeatureCollection", "features": []}\n{}', "line 2, column 1: Extra data"),
+             "trailing_comma.geojson": ('{"type": "FeatureCollection", "features": [],}', "line 1, column 46")}
+    for name, (text, where) in cases.items():
+        (tmp_path / name).write_text(text)
+        with pytest.raises(GeoJSONError, match=f"not valid JSON \\({where}"):
+            load_geojson(tmp_path / name)
