@@ -90,7 +90,7 @@ FOOT_M = 0.3048
 FEET = re.compile(r"(\d+(?:\.\d+)?)\s*(?:ft|feet|foot|')\s*(?:(\d+(?:\.\d+)?)\s*(?:in|inch|inches|\"))?")
 MAX_PLAUSIBLE_M = 1000.0
 """A height or bottom above this (the tallest building is 828 m) is a data error and counts as missing."""
-LENGTH_KEYS = frozenset({"height", "min_height"})
+LENGTH_KEYS = frozenset({"height", "min_height", "roof:height"})
 """Properties that are lengths (feet are converted); the `building:*level` ones count storeys."""
 """A `building:part` belongs to the outline that holds at least this share of its area."""
 BUILDING_KEYS = ("building", "building:part")
@@ -128,6 +128,7 @@ NOTE_KINDS = {
     "duplicate": "dropped: exact duplicate of an earlier feature",
     "height": "height or bottom missing, zero or unparsable: fallback used",
     "feet": "height given in feet: converted to metres",
+    "roof": "top from building:levels plus the roof (roof:height or roof:levels)",
     "repaired": "invalid polygon repaired (make_valid) or simplified",
     "parts": "outline replaced by its building:parts",
     "stacked": "stacked on the roof of the building it stands in",
@@ -141,7 +142,7 @@ NOTE_KINDS = {
     "walled": "closes a walled-in space no drone reaches: its walls cannot be inspected",
 }
 """Every note kind, with what it means (the README table's columns)."""
-INFO_KINDS = frozenset({"crs", "parts", "stacked", "feet"})
+INFO_KINDS = frozenset({"crs", "parts", "stacked", "feet", "roof"})
 """Note kinds that describe the data's own structure, not a problem: `strict` accepts them."""
 
 
@@ -699,7 +700,17 @@ def _read_features(features: list, default_height: int, rep: _Report) -> list[_S
         if why is not None:
             rep.note("skipped", label, f"skipped: not a building ({why})")
             continue
-        top = _measure(props, (("height", 1.0), ("building:levels", LEVEL_HEIGHT_M)), label, rep)
+        top = _measure(props, (("height", 1.0),), label, rep)
+        if top is None:  # OSM's building:levels counts no roof; roof:height / roof:levels say how much stands above
+            top = _measure(props, (("building:levels", LEVEL_HEIGHT_M),), label, rep)
+            for key, scale in (("roof:height", 1.0), ("roof:levels", LEVEL_HEIGHT_M)) if top is not None else ():
+                roof = _measure(props, ((key, scale),), label, rep, zero_ok=True)
+                if roof is not None:
+                    if roof:
+                        rep.note("roof", label, f"top {top:.3g} m from building:levels (no roof) + {roof:.3g} m of "
+                                 f"roof from {key} {str(props[key])[:20]!r} = {top + roof:.3g} m")
+                        top += roof
+                    break
         bottom = _measure(props, (("min_height", 1.0), ("building:min_level", LEVEL_HEIGHT_M)), label, rep,
                           zero_ok=True)
         top_m = max(1, math.floor(top + 0.5)) if top is not None else default_height

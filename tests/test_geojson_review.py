@@ -204,3 +204,25 @@ def test_a_broken_sequence_line_is_named_and_other_json_errors_stay(tmp_path):
         (tmp_path / name).write_text(text)
         with pytest.raises(GeoJSONError, match=f"not valid JSON \\({where}"):
             load_geojson(tmp_path / name)
+
+
+def test_the_roof_stands_on_building_levels():
+    """OSM's building:levels counts no roof (roof:levels are apart) while height includes it: a house of 2 levels
+    with roof:height=3 was a 6 m block whose real ridge is at 9 m, so routes and the safety check ran where the
+    roof is. Now the roof is added (roof:height, else roof:levels x 3 m), with an info note --strict accepts; a
+    height tag wins, a flat roof (0) adds nothing."""
+    tags = [{"building:levels": 2, "roof:height": 3}, {"building:levels": "3", "roof:levels": "1"},
+            {"height": 12, "roof:height": 4}, {"building:levels": 2, "roof:height": "0"},
+            {"building:levels": 2, "roof:height": 2.4, "roof:levels": 1}, {"roof:height": 5},
+            {"building:levels": 2, "roof:height": "10 ft"}]
+    data = fc(*[feature(rect(20 * k, 0, 10, 10), f"r{k}", building="yes", **t) for k, t in enumerate(tags)])
+    city, notes = notes_of(data, align="none", strict=True)
+    assert [b["height"] for b in city["buildings"]] == [9, 12, 12, 6, 8, 8, 9]
+    assert notes[:2] == ["features[0] (id 'r0'): top 6 m from building:levels (no roof) + 3 m of roof from "
+                         "roof:height '3' = 9 m",
+                         "features[1] (id 'r1'): top 9 m from building:levels (no roof) + 3 m of roof from "
+                         "roof:levels '1' = 12 m"]
+    assert len(notes) == 5  # r4 and r6 too, and r6's feet
+    _, bad = notes_of(fc(feature(rect(0, 0, 10, 10), "x", building="yes", **{"building:levels": 2,
+                                                                              "roof:height": "steep"})))
+    assert bad == ["features[0] (id 'x'): property roof:height 'steep' is not a positive number; treated as missing"]
