@@ -668,9 +668,25 @@ def _not_a_building(props: dict, tagged_file: bool) -> str | None:
     return None
 
 
+HSTORE_PAIR = re.compile(r'"((?:[^"\\]|\\.)*)"\s*=>\s*(?:"((?:[^"\\]|\\.)*)"|NULL)')
+"""One `"key"=>"value"` pair of GDAL's `other_tags` (a PostgreSQL hstore string)."""
+
+
+def _hstore(text: str) -> dict:
+    """The tags of an hstore string such as GDAL's OSM driver writes in `other_tags`
+    (`"building:levels"=>"3","height"=>"12"`), backslash escapes undone."""
+    unescape = lambda t: re.sub(r"\\(.)", r"\1", t)  # noqa: E731
+    return {unescape(m[1]): unescape(m[2]) for m in HSTORE_PAIR.finditer(text) if m[2] is not None}
+
+
 def _osm_tags(props: dict) -> dict:
     """The properties with the OSM tags of an osmtogeojson export that nests them (`"tags": {...}` beside
-    `"type": "way"` and `"id"`) read at the top level, the tags winning."""
+    `"type": "way"` and `"id"`) read at the top level, the tags winning; and those of a GDAL export of OSM data
+    (ogr2ogr or QGIS from a .osm / .osm.pbf file: the tags without a column of their own, such as `height` and
+    `building:levels`, in one `other_tags` hstore string), the columns winning."""
+    other = props.get("other_tags")
+    if isinstance(other, str) and "=>" in other:
+        props = {**_hstore(other), **{k: v for k, v in props.items() if k != "other_tags" and v is not None}}
     tags = props.get("tags")
     if not isinstance(tags, dict):
         return props

@@ -226,3 +226,22 @@ def test_the_roof_stands_on_building_levels():
     _, bad = notes_of(fc(feature(rect(0, 0, 10, 10), "x", building="yes", **{"building:levels": 2,
                                                                               "roof:height": "steep"})))
     assert bad == ["features[0] (id 'x'): property roof:height 'steep' is not a positive number; treated as missing"]
+
+
+def test_gdal_other_tags_are_read():
+    """ogr2ogr (and QGIS) reading a .osm / .osm.pbf file give each tag without a column of its own in one
+    `other_tags` hstore string: height and building:levels were ignored, every building imported at the
+    default 8 m without a note. Now they are read; a column wins over other_tags, a null column does not."""
+    def gdal(ring, way, building, other):
+        return {"type": "Feature", "properties": {"osm_id": None, "osm_way_id": way, "name": None, "type": None,
+                                                  "building": building, "other_tags": other},
+                "geometry": {"type": "MultiPolygon", "coordinates": [[ring]]}}
+
+    data = fc(gdal(rect(0, 0, 10, 10), "101", "yes", '"building:levels"=>"4","roof:shape"=>"flat"'),
+              gdal(rect(20, 0, 10, 10), "102", "yes", '"height"=>"21.5","name:de"=>"Haus \\"A\\""'),
+              gdal(rect(40, 0, 10, 10), "103", None, '"building:part"=>"yes","min_height"=>"3","height"=>"9"'),
+              gdal(rect(60, 0, 10, 10), "104", "yes", None),
+              gdal(rect(80, 0, 10, 10), "105", None, '"landuse"=>"grass"'))
+    city, notes = notes_of(data, align="none")
+    assert [(b["height"], b.get("bottom", 0)) for b in city["buildings"]] == [(12, 0), (22, 0), (9, 3), (8, 0)]
+    assert len(notes) == 1 and "skipped: not a building (no building tag, tagged landuse='grass')" in notes[0]
