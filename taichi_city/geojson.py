@@ -590,7 +590,11 @@ def _label(n: int, feature: Any) -> str:
     """`features[n]`, with the feature's id or name when it has one."""
     if isinstance(feature, dict):
         props = feature.get("properties") if isinstance(feature.get("properties"), dict) else {}
-        ident = feature.get("id", props.get("id", props.get("@id", props.get("name"))))
+        ident = next((v for v in (feature.get("id"), props.get("id"), props.get("@id")) if v is not None), None)
+        if ident is None and props.get("osm_way_id") is not None:  # GDAL's OSM driver: a closed way ...
+            ident = f"way/{props['osm_way_id']}"
+        if ident is None:  # ... or, in its multipolygons layer, a relation (a node or way in its other layers)
+            ident = next((v for v in (props.get("osm_id"), props.get("name")) if v is not None), None)
         if isinstance(ident, (str, int, float)) and not isinstance(ident, bool):
             text = repr(ident)
             return f"features[{n}] (id {text[:60] + '...' if len(text) > 60 else text})"

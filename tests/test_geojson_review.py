@@ -245,3 +245,19 @@ def test_gdal_other_tags_are_read():
     city, notes = notes_of(data, align="none")
     assert [(b["height"], b.get("bottom", 0)) for b in city["buildings"]] == [(12, 0), (22, 0), (9, 3), (8, 0)]
     assert len(notes) == 1 and "skipped: not a building (no building tag, tagged landuse='grass')" in notes[0]
+
+
+def test_notes_name_gdal_osm_ids():
+    """GDAL's OSM driver writes osm_way_id (a closed way) or osm_id (a relation in its multipolygons layer) and no
+    feature id: notes said only 'features[0]'. A null id no longer hides the properties' one either."""
+    def f(ring, **props):
+        return {"type": "Feature", "id": None, "properties": props,
+                "geometry": {"type": "Polygon", "coordinates": [ring]}}
+
+    data = fc(f(rect(0, 0, 10, 10), osm_id=None, osm_way_id="101", building="yes", height="-1"),
+              f(rect(20, 0, 10, 10), osm_id="7", osm_way_id=None, building="yes", height="-1"),
+              f(rect(40, 0, 10, 10), id=5, building="yes", height="-1"))
+    _, notes = notes_of(data, align="none")
+    assert [n.split(":")[0] for n in notes] == ["features[0] (id 'way/101')", "features[1] (id '7')",
+                                                "features[2] (id 5)"]
+
