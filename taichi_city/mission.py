@@ -845,6 +845,7 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
                     for x, y in detours.path(xyz, home)),
                   Item(NAV_WAYPOINT, (home[0], home[1], transit_z), (0, acceptance_m, 0, heading(yaw)), "return"),
                   Item(NAV_RETURN_TO_LAUNCH, None, (0, 0, 0, 0), "return")]
+        items = _merge_repeats(items)
         images += sum(it.command == IMAGE_START_CAPTURE for it in items)
         seq = iter(range(1, len(items) + 1))  # param 4 of a single capture: its sequence number from 1 in each file
         items = [replace(it, params=(*it.params[:3], float(next(seq)))) if it.command == IMAGE_START_CAPTURE else it
@@ -853,6 +854,27 @@ def build_mission(city: City, poses: np.ndarray, frame: LocalFrame, limits: Safe
     length = path_length_m(poses)
     n_photos = int(photo.sum())
     return Mission(frame, home, ground_z, files, limits, city.size, len(poses), length, transit_z, n_photos, gimbal)
+
+
+def _merge_repeats(items: list[Item]) -> list[Item]:
+    """`items` without a NAV_WAYPOINT at the position of the positional item before it: where a file's part
+    starts or ends in the take-off column or at the transit altitude, the transit, the arrival and the return
+    legs have no length (a file could fly to its take-off point at the transit altitude four times over). A
+    repeat right after a waypoint merges into it (the longer hold, the later heading); one after commands drops
+    (they run where the drone already is)."""
+    out: list[Item] = []
+    last = None  # index in `out` of the last positional item
+    for it in items:
+        if it.command == NAV_WAYPOINT and last is not None and np.allclose(out[last].xyz, it.xyz, rtol=0, atol=1e-9):
+            prev = out[last]
+            if last == len(out) - 1 and prev.command == NAV_WAYPOINT:
+                out[last] = replace(prev, params=(max(prev.params[0], it.params[0]), prev.params[1], prev.params[2],
+                                                  it.params[3]))
+            continue
+        out.append(it)
+        if it.command in POSITIONAL:
+            last = len(out) - 1
+    return out
 
 
 def gimbal_pitch(cfg: EnvConfig | None, given: float | None = None) -> float:

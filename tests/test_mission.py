@@ -214,6 +214,32 @@ def test_altitudes_are_above_the_ground_under_take_off(tmp_path, fmt):
     assert legs and all(it[1][2] == pytest.approx(1.5, abs=1e-3) for it in legs if it[1][2] < 5)
 
 
+def test_no_waypoint_repeats_the_position_before_it(tmp_path):
+    """A file whose part starts or ends in the take-off column or at the transit altitude (7.5 m here) used to fly
+    legs of no length: the take-off, the transit and the arrival at one point (the same place up to four times in
+    a row), or the last waypoint and the return above it. Each position is now written once, at every file size,
+    and the files still fly the route's cells safely."""
+    c = city_from_dict(OPEN)
+    poses = [(0, 0, z, 0) for z in range(0, 8)]  # the take-off column up to the transit altitude
+    for _ in range(4):  # back and forth at the transit altitude, through the take-off column
+        poses += [(x, 0, 7, 0) for x in range(1, 4)] + [(3, 0, 7, 1), (3, 0, 7, 2)]
+        poses += [(x, 0, 7, 2) for x in range(2, -1, -1)] + [(0, 0, 7, 3), (0, 0, 7, 0)]
+    poses += [(0, 0, z, 0) for z in range(6, 0, -1)] + [(x, 0, 1, 0) for x in range(1, 4)]
+    poses = np.array(poses)
+    limits = SafetyLimits(min_altitude_m=1.0)
+    for cap in range(8, 13):
+        m = build_mission(c, poses, city_frame(c), limits, max_waypoints=cap, facing_legs=False)
+        assert m.transit_z == 7.5 and len(m.files) > 1
+        for f in m.files:
+            where = [it.xyz for it in f.items if it.command in (NAV_TAKEOFF, NAV_WAYPOINT)]
+            repeats = [a for a, b in zip(where, where[1:]) if np.allclose(a, b)]
+            assert not repeats, (cap, repeats)
+        for r in check_mission(c, m):
+            assert r.ok, r.problems[:2]
+        items = [(it.command, it.xyz, it.params) for f in m.files for it in f.items]
+        assert inspected(c, expand_items(items, m.frame, c.start_pose)) == inspected(c, poses)
+
+
 def test_turns_on_the_spot_hold_at_the_waypoint(tmp_path):
     """ArduPilot runs the commands after waypoint A during the next navigation command: a turn (and its photo)
     at A is followed by a NAV_DELAY (relative, params 2-4 = -1) of at least the turn at the yaw rate plus the
