@@ -124,6 +124,12 @@ class MissionFile:
         return sum(it.command == NAV_WAYPOINT for it in self.items)
 
     @property
+    def waits_s(self) -> float:
+        """Seconds the file holds the drone still as an autopilot runs it: the NAV_WAYPOINT holds (param 1) and
+        the NAV_DELAYs (the turns on the spot and the photos run during them)."""
+        return float(sum(it.params[0] for it in self.items if it.command in (NAV_WAYPOINT, NAV_DELAY)))
+
+    @property
     def holds(self) -> int:
         """NAV_DELAY items holding the drone in place during a turn on the spot and its photos."""
         return sum(it.command == NAV_DELAY for it in self.items)
@@ -1300,14 +1306,25 @@ class MissionExport:
     fmt: str = ""
     """The format written (`FORMATS`)."""
 
+    @property
+    def flight_time_s(self) -> float:
+        """Flight time of all files as flown (transits included) at the mission's speed: for the QGC plan and
+        WPL files the waits they command (waypoint holds and NAV_DELAYs, `MissionFile.waits_s`); for Litchi,
+        which has neither, the turns at the yaw rate and a photo stop per photo at a waypoint (the safety
+        check's estimate)."""
+        if self.fmt == "litchi":
+            return float(sum(r.flight_time_s for r in self.file_reports))
+        speed = self.mission.limits.speed_m_s
+        return float(sum(r.length_m / speed + f.waits_s for f, r in zip(self.mission.files, self.file_reports)))
+
     def text(self) -> str:
         worst = min((r.min_clearance_m for r in self.file_reports), default=math.inf)
-        minutes = sum(r.flight_time_s for r in self.file_reports) / 60
+        minutes = self.flight_time_s / 60
         files = ", ".join(str(p) for p in self.paths[:3]) + (" ..." if len(self.paths) > 3 else "")
         verdict = "safe" if self.route_report.ok else "UNSAFE"
         return (f"{self.mission.summary(self.fmt)}; route {verdict} (closest approach "
                 f"{self.route_report.min_clearance_m:.2f} m, safety radius {self.route_report.safety_radius_m:.2f} m); as flown with transits: closest approach "
-                f"{worst:.2f} m, {minutes:.1f} min of flight in all -> {files}")
+                f"{worst:.2f} m, {minutes:.1f} min of flight in all at {self.mission.limits.speed_m_s:g} m/s -> {files}")
 
 
 def export_route_mission(city: City, poses: np.ndarray, out: str | Path, fmt: str, frame: LocalFrame,

@@ -763,6 +763,27 @@ def test_camera_mission_clis_carry_the_camera(camera_town, tmp_path):
     assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1].startswith("export_mission: error: camera hfov_deg")
 
 
+def test_flight_time_counts_the_waits_the_files_command(camera_town, tmp_path):
+    """The flight time of a QGC plan is what an autopilot flying the file takes: its length at the mission's
+    speed plus every waypoint hold and NAV_DELAY it commands, read back from the files. Before, it counted a
+    photo stop per capture and the turns at the yaw rate, but not the 1 s hold at each turn or photo waypoint
+    before the delay (the sample district's camera mission: 59.5 min said, 65.4 min written)."""
+    c, cfg, plan = camera_town
+    limits = SafetyLimits(drone_radius_m=1.0, position_error_m=0.0, min_altitude_m=1.0)
+    done = export_route_mission(c, plan.poses, tmp_path / "t.plan", "plan", city_frame(c), limits, cfg,
+                                max_waypoints=120)
+    m, total = done.mission, 0.0
+    for path in done.paths:
+        _, items = read_plan(path, m.frame, m.ground_z)
+        pts = [m.home] + [xyz for cmd, xyz, _ in items if cmd in (NAV_TAKEOFF, NAV_WAYPOINT)] + [m.home]
+        total += float(np.linalg.norm(np.diff(np.array(pts), axis=0), axis=1).sum()) / limits.speed_m_s
+        total += sum(params[0] for cmd, _, params in items if cmd in (NAV_WAYPOINT, NAV_DELAY))
+    assert len(done.paths) > 1 and done.flight_time_s == pytest.approx(total, abs=0.05)
+    assert f"{total / 60:.1f} min of flight in all at 2 m/s" in done.text()
+    litchi = export_route_mission(c, plan.poses, tmp_path / "t.csv", "litchi", city_frame(c), limits, cfg)
+    assert litchi.flight_time_s == pytest.approx(sum(r.flight_time_s for r in litchi.file_reports))
+
+
 def test_missions_set_the_cameras_pitch(camera_town, tmp_path):
     """Every file sets the gimbal to the pitch of the camera the photo points were computed for (the QGC plan and
     WPL files with DO_GIMBAL_MANAGER_PITCHYAW after the speed, Litchi in every row's gimbal pitch); the paper rule
