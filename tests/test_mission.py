@@ -615,6 +615,14 @@ def test_plan_route_writes_a_mission(files):
     assert "planning with the safety check's safety radius 1 m and minimum altitude 1 m" in default.stderr
     summary = json.loads((files / "plan_default" / "summary.json").read_text())
     assert summary["safety_radius_m"] == 1.0 and summary["min_altitude_m"] == 1.0
+    # summary.json records the mission as flown beside the route's own figures (moves only, at --speed)
+    flown = summary["mission"]
+    assert flown["format"] == "plan" and flown["speed_m_s"] == 2.0 and flown["closest_approach_m"] >= 1.0
+    assert [Path(p).name for p in flown["files"]] == sorted(p.name for p in (files / "plan_default").glob("mission*.plan"))
+    assert flown["flown_length_m"] > 0 and flown["flight_time_s"] > summary["flight_time_s"]
+    minutes = default.stdout.split(" min of flight in all")[0].rsplit(" ", 1)[-1]
+    assert f"{flown['flight_time_s'] / 60:.1f}" == minutes
+    assert flown["photo_points"] == int(default.stdout.split(" photo points")[0].rsplit(" ", 1)[-1].replace(",", ""))
 
 
 # ------------------------------------------------------------------------------------------ judged cities

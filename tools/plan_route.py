@@ -138,7 +138,7 @@ class PlanArgs:
     overlap: float = 0.2
     """--inspection camera: share of the vertical footprint consecutive loops share, in [0, 1)"""
     speed: float = 5.0
-    """m/s, for the flight time in summary.json (moves only)"""
+    """m/s, for the route's flight time in summary.json (moves only; a --mission flies at its own 2 m/s, its time under summary.json's \"mission\")"""
     headings: Literal[4, 8] = 4
     """yaws of the world (EnvConfig.headings): 4 (90 degree turns, the paper's), 8 (45 degrees, diagonal moves)"""
     sweep: Sweep = "loops"
@@ -517,7 +517,7 @@ def print_and_mission(args: PlanArgs, city, out: Path, summary: dict, plan, boun
 
                 init_taichi(args.device)
             cfg = EnvConfig(inspection="camera", camera=CameraConfig(**dataclasses.asdict(args.camera)))
-            status = write_mission_files(args, city, plan, cfg, out)
+            status = write_mission_files(args, city, plan, cfg, out, summary)
             if status:
                 return status
         return 0 if summary.get("env_replay", {}).get("coverage_of_seeable", plan.coverage) == 1.0 else 1
@@ -562,7 +562,7 @@ def print_and_mission(args: PlanArgs, city, out: Path, summary: dict, plan, boun
                   f"and flies far longer than by the loops (paper60: 532 against 216 min); --sweep loops, or --sweep "
                   f"best with --turn-cost, for the shorter flight", file=sys.stderr)
         cfg = EnvConfig(inspect_distance=summary["inspect_distance_m"], headings=args.headings)
-        status = write_mission_files(args, city, plan, cfg, out)
+        status = write_mission_files(args, city, plan, cfg, out, summary)
         if status:
             return status
     return 0 if missed == 0 else 1
@@ -589,9 +589,10 @@ def _refusal_hint(city, poses, limits) -> str:
     return "plan with --safety-radius and --min-altitude"
 
 
-def write_mission_files(args: PlanArgs, city, plan, cfg: EnvConfig, out: Path) -> int:
+def write_mission_files(args: PlanArgs, city, plan, cfg: EnvConfig, out: Path, summary: dict | None = None) -> int:
     """`--mission`: the planned route as a mission file, checked with the planning's safety radius and
-    minimum altitude (the export's defaults, 1 m each, where the plan did not set them)."""
+    minimum altitude (the export's defaults, 1 m each, where the plan did not set them); its figures go into
+    `summary` (rewritten to OUT/summary.json) under "mission", beside the route's own."""
     from dataclasses import replace
 
     from taichi_city.mission import SUFFIX, city_frame, export_route_mission
@@ -614,7 +615,26 @@ def write_mission_files(args: PlanArgs, city, plan, cfg: EnvConfig, out: Path) -
         print(f"plan_route: error: the mission export failed ({e}); the plan's files are in {out}", file=sys.stderr)
         return 2
     print(f"mission: {done.text()}")
+    if summary is not None:
+        summary["mission"] = mission_figures(done)
+        (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return 0
+
+
+def mission_figures(done) -> dict:
+    """What summary.json records of the mission written (`mission.MissionExport`): its files and, as flown
+    (take-offs, transits and returns included, at the mission's speed with its holds and turns), its length
+    and time, which the route's own `path_length_m` and `flight_time_s` (moves only, at --speed) leave out."""
+    m = done.mission
+    return {
+        "format": done.fmt, "files": [str(p) for p in done.paths], "waypoints": m.waypoints, "holds": m.holds,
+        "photo_points": m.photo_points, "images": m.images, "gimbal_pitch_deg": m.gimbal_pitch_deg,
+        "speed_m_s": m.limits.speed_m_s, "flown_length_m": round(sum(r.length_m for r in done.file_reports), 1),
+        "flight_time_s": round(done.flight_time_s, 1),
+        "closest_approach_m": round(min(r.min_clearance_m for r in done.file_reports), 3),
+        "rule": "as flown: every file's take-off, transit, part of the route, return and landing, at the mission's "
+                "speed with its holds and turns (the route's flight_time_s: its moves only, at --speed)",
+    }
 
 
 if __name__ == "__main__":
