@@ -368,7 +368,7 @@ def city_from_geojson(
     solids = [s for s in solids if not s.geom.is_empty]
 
     if size is not None:
-        solids = _clip_to_field(solids, size, margin, rep)
+        solids = _clip_to_field(solids, size, rep)
         ceiling_top = size[2] - EDGE_MARGIN_M
         if any(s.top > ceiling_top for s in solids):
             solids = _cap_height(solids, ceiling_top, rep, why=f"the --size ceiling {size[2]} m")
@@ -954,8 +954,10 @@ def _check_budget(field_xy: np.ndarray, height_z: int, solids: list[_Solid], pla
              f"field about their centre, --max-height to lower the ceiling, or cut the file")
 
 
-def _clip_to_field(solids: list[_Solid], size: tuple[int, int, int], margin: int, rep: _Report) -> list[_Solid]:
-    inner = box(margin, margin, size[0] - margin, size[1] - margin)
+def _clip_to_field(solids: list[_Solid], size: tuple[int, int, int], rep: _Report) -> list[_Solid]:
+    """The solids cut to the `--size` field, `EDGE_MARGIN_M` (the city format's least gap) inside its sides, not
+    `--margin`: what stands in the field is kept, as its space is no air a drone may fly through."""
+    inner = box(EDGE_MARGIN_M, EDGE_MARGIN_M, size[0] - EDGE_MARGIN_M, size[1] - EDGE_MARGIN_M)
     out = []
     for s in solids:
         if inner.contains(s.geom):
@@ -966,7 +968,8 @@ def _clip_to_field(solids: list[_Solid], size: tuple[int, int, int], margin: int
             rep.note("outside", s.label, f"dropped: outside the {size[0]} x {size[1]} m field (--size)")
             continue
         rep.note("clipped", s.label, f"clipped to the {size[0]} x {size[1]} m field (--size): "
-                 f"{clipped.area:,.0f} of {s.geom.area:,.0f} m2 kept")
+                 f"{clipped.area:,.0f} of {s.geom.area:,.0f} m2 kept, cut {EDGE_MARGIN_M} m inside the field's side "
+                 f"(the cut is no real wall: the building goes on outside the field)")
         s.geom = clipped
         out.append(s)
     return out

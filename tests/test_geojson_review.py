@@ -261,3 +261,27 @@ def test_notes_name_gdal_osm_ids():
     assert [n.split(":")[0] for n in notes] == ["features[0] (id 'way/101')", "features[1] (id '7')",
                                                 "features[2] (id 5)"]
 
+
+def test_size_keeps_what_stands_in_the_field():
+    """--size clipped the footprints to --margin (10 m) inside the field's sides, not to its edge: a building in
+    that strip was 'dropped: outside the 100 x 60 m field' although it stands in the field, and one across the
+    strip lost the part in it, so the route and the safety check flew through real walls there. Now what
+    stands in the field is kept up to the format's 1 m from the sides, and the note says the cut is no wall."""
+    from taichi_city.city import city_from_dict
+
+    from test_geojson_real import LAT0, LON0, M_PER_DEG_LAT, M_PER_DEG_LON
+
+    data = fc(feature(rect(10, 0, 10, 10), "mid", building="yes", height=9),
+              feature(rect(-42, 0, 5, 10), "in_margin", building="yes", height=9),  # field x 3 to 8
+              feature(rect(50, 0, 20, 10), "across", building="yes", height=9),  # field x 95 to 115
+              feature(rect(60, 20, 10, 10), "outside", building="yes", height=9))  # field x 105 to 115
+    start = (LON0 + 5 / M_PER_DEG_LON, LAT0 + 5 / M_PER_DEG_LAT)  # the field's centre: field x = local x + 45
+    city, notes = notes_of(data, align="none", size=(100, 60, 30), start=start)
+    assert len(city["buildings"]) == 3
+    xs = [(min(x for x, _ in b["footprint"]), max(x for x, _ in b["footprint"])) for b in city["buildings"]]
+    assert xs[0][0] == pytest.approx(55, abs=1) and xs[1] == pytest.approx((3, 8), abs=1)  # in_margin whole
+    assert xs[2] == (pytest.approx(95, abs=1), 99)  # cut 1 m inside the side
+    assert [n.split(":")[0] for n in notes] == ["features[2] (id 'across')", "features[3] (id 'outside')"]
+    assert "cut 1 m inside the field's side (the cut is no real wall" in notes[0]
+    assert "dropped: outside the 100 x 60 m field" in notes[1]
+    city_from_dict(city)  # valid: 1 m from the side is the format's least gap
