@@ -507,8 +507,9 @@ def rule_name(cfg) -> str:
     if cfg.inspection == "camera":
         c = cfg.camera
         gsd = f", GSD <= {c.required_gsd_mm:g} mm/px" if c.required_gsd_mm is not None else ""
+        pitch = f", pitch {c.pitch_deg:g} deg" if c.pitch_deg else ""
         return (f"camera ({c.hfov_deg:g} deg, {c.width_px} x {c.height_px} px, {c.min_range_m:g}-{c.max_range_m:g} m, "
-                f"incidence <= {c.max_incidence_deg:g} deg{gsd}{eight})")
+                f"incidence <= {c.max_incidence_deg:g} deg{gsd}{pitch}{eight})")
     return f"paper (forward ray within {cfg.inspect_distance:g} m{eight})"
 
 

@@ -144,6 +144,27 @@ def test_plan_route_photos_are_the_missions(tmp_path, capsys):
     assert int(photo_rows(c, poses, table=CameraViews(c, cfg)).sum()) == summary["photos"]  # the mission's points
 
 
+def test_plan_route_report_takes_the_summarys_speed_and_the_cameras_pitch(tmp_path):
+    """plan_route --report gives the flight time at the --speed of summary.json (it used to take the report's
+    own 3 m/s, so the page and the summary disagreed), and the page names a pitched camera's pitch."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    import plan_route
+
+    from taichi_city.report import rule_name
+
+    city = tmp_path / "pair.json"
+    city.write_text(json.dumps(PAIR))
+    out = tmp_path / "plan"
+    assert plan_route.main(["--city", str(city), "--out", str(out), "--inspection", "camera", "--no-export",
+                            "--speed", "4", "--camera.pitch-deg", "-10", "--report", str(out / "r.html")]) == 0
+    page = (out / "r.html").read_text()
+    data = json.loads(page.split('<script type="application/json" id="report-data">')[1].split("</script>")[0])
+    assert data["speed_m_s"] == 4.0
+    assert "pitch -10 deg" in rule_name(EnvConfig(inspection="camera", camera=CameraConfig(pitch_deg=-10)))
+    assert "pitch" not in rule_name(EnvConfig(inspection="camera"))
+    assert "pitch -10 deg" in page
+
+
 @pytest.mark.parametrize("flags, message", [
     (["--camera.hfov-deg", "0"], "camera hfov_deg 0.0: the field of view must be between 0 and 180"),
     (["--camera.required-gsd-mm", "0.5"], "camera required_gsd_mm 0.5: this camera"),

@@ -488,7 +488,8 @@ def plan_export_report(args: PlanArgs, city, out: Path, written: list[str], stag
         route = ReportRoute(name, plan.poses, inspected_step, summary.get("env_replay", {}).get("collisions", 0),
                             {"planner": name, "inspection": rule_name(rule)}, args.headings)
         try:
-            done = write_report(args.report, city, [route], cells=inp.cells, grid=inp.grid, lower_bound=bound)
+            done = write_report(args.report, city, [route], cells=inp.cells, grid=inp.grid, lower_bound=bound,
+                                speed_m_s=args.speed)  # the flight time at the summary's speed
         except (ReportError, OSError) as e:
             print(f"plan_route: error: the report failed ({e}); the plan's files are in {out}", file=sys.stderr)
             return 2
