@@ -1379,7 +1379,29 @@ def export_route_mission(city: City, poses: np.ndarray, out: str | Path, fmt: st
                      "route did not inspect; they are not photographed (the route covers "
                      f"{len(seen_route):,} of {city.cells.n:,} cells)")
     paths = write_mission(mission, fmt, out, firmware)
+    note = heading_note(fmt, firmware)
+    if note:
+        notes.append(note)
     return MissionExport(mission, paths, route_report, reports, notes, fmt)
+
+
+def heading_note(fmt: str, firmware: str = "ardupilot") -> str | None:
+    """What the pilot must set for the drone to keep the files' headings: the legs along the walls are flown
+    sideways (the camera facing the wall), which the autopilots' default yaw modes turn into nose-first flight
+    to the next waypoint, so the photos would not face the walls. None for KML (not flown)."""
+    if fmt in ("plan", "wpl") and firmware == "ardupilot":
+        return ("before flying, set the ArduPilot parameter WP_YAW_BEHAVIOR to 0 (never change yaw): the legs along "
+                "the walls are flown sideways facing them, and the default (2) turns the nose to the next waypoint, "
+                "so the photos would not face the walls")
+    if fmt in ("plan", "wpl"):
+        return ("before flying, set the PX4 parameter MIS_YAWMODE to 0 (heading as set by the mission): the legs along "
+                "the walls are flown sideways facing them, and the default turns the nose to the next waypoint, so "
+                "the photos would not face the walls")
+    if fmt == "litchi":
+        return ("in Litchi, set the mission's heading mode to Custom (the rows' headings): the legs along the walls "
+                "are flown sideways facing them, and Auto turns the aircraft to the next waypoint, so the photos "
+                "would not face the walls")
+    return None
 
 
 def plot_mission(city: City, mission: Mission, path: str | Path, title: str = "") -> Path:

@@ -240,6 +240,28 @@ def test_no_waypoint_repeats_the_position_before_it(tmp_path):
         assert inspected(c, expand_items(items, m.frame, c.start_pose)) == inspected(c, poses)
 
 
+def test_exports_say_what_keeps_the_headings(tmp_path, files):
+    """The legs along the walls are flown sideways, facing them; with the autopilots' default yaw modes the drone
+    turns its nose (and camera) to the next waypoint. Each flyable format's export says what to set (ArduPilot's
+    WP_YAW_BEHAVIOR, PX4's MIS_YAWMODE, Litchi's heading mode), and plan_route prints the export's notes (it
+    dropped them)."""
+    c = city_from_dict(OPEN)
+    poses = np.array([(0, 0, 0, 0), (0, 0, 1, 0)] + [(i, 0, 1, 0) for i in range(1, 8)] + [(7, y, 1, 0) for y in (1, 2)])
+    wanted = {("plan", "ardupilot"): "WP_YAW_BEHAVIOR to 0", ("wpl", "ardupilot"): "WP_YAW_BEHAVIOR to 0",
+              ("plan", "px4"): "MIS_YAWMODE to 0", ("litchi", "ardupilot"): "heading mode to Custom",
+              ("kml", "ardupilot"): None}
+    for (fmt, firmware), text in wanted.items():
+        done = export_route_mission(c, poses, tmp_path / f"h_{firmware}{SUFFIX[fmt]}", fmt, city_frame(c),
+                                    SafetyLimits(min_altitude_m=1.0, drone_radius_m=0.4, position_error_m=0),
+                                    firmware=firmware)
+        said = [n for n in done.notes if "sideways" in n]
+        assert (said and text in said[0]) if text else not said, (fmt, firmware, done.notes)
+    run = tool("plan_route.py", "--city", files / "town.json", "--out", tmp_path / "p", "--mission", "wpl",
+               "--no-export", "--no-env-replay")
+    assert run.returncode == 0 and "plan_route: mission: before flying, set the ArduPilot parameter WP_YAW_BEHAVIOR" \
+        in run.stderr, run.stderr
+
+
 def test_turns_on_the_spot_hold_at_the_waypoint(tmp_path):
     """ArduPilot runs the commands after waypoint A during the next navigation command: a turn (and its photo)
     at A is followed by a NAV_DELAY (relative, params 2-4 = -1) of at least the turn at the yaw rate plus the

@@ -616,6 +616,8 @@ def write_mission_files(args: PlanArgs, city, plan, cfg: EnvConfig, out: Path, s
         print(f"plan_route: error: the mission export failed ({e}); the plan's files are in {out}", file=sys.stderr)
         return 2
     print(f"mission: {done.text()}")
+    for note in done.notes:  # as export_mission prints them
+        print(f"plan_route: mission: {note}", file=sys.stderr)
     if summary is not None:
         summary["mission"] = mission_figures(done)
         (out / "summary.json").write_text(json.dumps(summary, indent=1))
