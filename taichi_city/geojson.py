@@ -762,6 +762,7 @@ def _geometry(geometry: Any, label: str, rep: _Report, building: bool = False) -
             and isinstance(line[0], list) and line[0] == line[-1]):
         rep.note("repaired", label, "a closed LineString tagged as a building: read as its outline (a Polygon)")
         geometry, kind = {"type": "Polygon", "coordinates": [line]}, "Polygon"
+    collected = False  # a GeometryCollection's polygons: each member's depth is checked by its rings
     if kind == "GeometryCollection" and isinstance(geometry.get("geometries"), list):
         members = geometry["geometries"]
         polys = [g for g in members if isinstance(g, dict) and g.get("type") in ("Polygon", "MultiPolygon")
@@ -772,7 +773,7 @@ def _geometry(geometry: Any, label: str, rep: _Report, building: bool = False) -
                          f"GeometryCollection are not polygons: skipped (its polygons are imported)")
             coords = [c for g in polys for c in (g["coordinates"] if g["type"] == "MultiPolygon"
                                                  else [g["coordinates"]])]
-            geometry, kind = {"type": "MultiPolygon", "coordinates": coords}, "MultiPolygon"
+            geometry, kind, collected = {"type": "MultiPolygon", "coordinates": coords}, "MultiPolygon", True
     if kind not in ("Polygon", "MultiPolygon"):
         shown = repr(kind)[:40]
         rep.note("skipped", label, f"skipped: geometry type {shown} is not a Polygon or MultiPolygon")
@@ -780,6 +781,18 @@ def _geometry(geometry: Any, label: str, rep: _Report, building: bool = False) -
     coords = geometry.get("coordinates")
     if not isinstance(coords, list) or not coords:
         rep.note("skipped", label, f"skipped: the {kind} has no coordinates")
+        return None
+    depth, want = _depth(coords), (3 if kind == "Polygon" else 4)
+    if kind == "Polygon" and depth == 2 and isinstance(coords[0], list) and coords[0]:  # one ring where a list of rings belongs: a bracket level left out
+        rep.note("repaired", label, "its Polygon's coordinates are one ring, not a list of rings (a level of "
+                 "brackets missing): read as its outline")
+        coords, depth = [coords], 3
+    if depth is not None and depth != want and not collected:
+        what = ("a list of rings, each a list of [longitude, latitude] positions" if kind == "Polygon"
+                else "a list of polygons, each a list of rings of [longitude, latitude] positions")
+        hint = " (a Polygon's depth: is it one?)" if kind == "MultiPolygon" and depth == 3 else ""
+        rep.note("skipped", label, f"skipped: its {kind}'s coordinates nest {depth} levels of arrays deep, not "
+                 f"{want} ({what}){hint}")
         return None
     polygons = []
     for p, polygon in enumerate(coords if kind == "MultiPolygon" else [coords]):
@@ -808,6 +821,20 @@ def _geometry(geometry: Any, label: str, rep: _Report, building: bool = False) -
     if not polygons:
         return None
     return polygons[0] if kind == "Polygon" else MultiPolygon(polygons)
+
+
+def _depth(coords: Any) -> int | None:
+    """How deep the arrays of GeoJSON coordinates nest, down their first non-empty members: a position is 1, a
+    ring 2, a Polygon's coordinates 3, a MultiPolygon's 4 (an empty part is looked past); None when only empty
+    arrays are found (the checks of each ring say what is missing)."""
+    depth = 0
+    while isinstance(coords, list) and depth < 10:
+        depth += 1
+        member = next((m for m in coords if not (isinstance(m, list) and not m)), None)
+        if member is None:
+            return None
+        coords = member
+    return depth
 
 
 def _positions(n: int) -> str:

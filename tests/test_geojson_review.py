@@ -285,3 +285,32 @@ def test_size_keeps_what_stands_in_the_field():
     assert "cut 1 m inside the field's side (the cut is no real wall" in notes[0]
     assert "dropped: outside the 100 x 60 m field" in notes[1]
     city_from_dict(city)  # valid: 1 m from the side is the format's least gap
+
+
+def test_coordinates_nested_too_shallow_or_deep_are_named():
+    """A Polygon whose coordinates are one ring (a bracket level left out, a common hand-made slip) was
+    'skipped: ring 0 needs at least 3 positions' although it has 5; it is now read as its outline, with a note.
+    Other wrong depths say so instead of blaming ring 0's positions."""
+    ring = rect(0, 0, 10, 10)
+
+    def geo(fid, kind, coords):
+        return {"type": "Feature", "id": fid, "properties": {"building": "yes"},
+                "geometry": {"type": kind, "coordinates": coords}}
+
+    data = fc(geo("flat", "Polygon", ring), geo("shallow_mp", "MultiPolygon", [rect(20, 0, 10, 10)]),
+              geo("deep", "Polygon", [[rect(40, 0, 10, 10)]]),
+              geo("mp_empty_part", "MultiPolygon", [[], [rect(60, 0, 10, 10)]]),
+              {"type": "Feature", "id": "gc", "properties": {"building": "yes"}, "geometry": {
+                  "type": "GeometryCollection", "geometries": [{"type": "Polygon", "coordinates": [[]]},
+                                                               {"type": "Polygon", "coordinates": [rect(80, 0, 5, 5)]}]}})
+    city, notes = notes_of(data, align="none")
+    assert notes == [
+        "features[0] (id 'flat'): its Polygon's coordinates are one ring, not a list of rings (a level of brackets "
+        "missing): read as its outline",
+        "features[1] (id 'shallow_mp'): skipped: its MultiPolygon's coordinates nest 3 levels of arrays deep, not 4 "
+        "(a list of polygons, each a list of rings of [longitude, latitude] positions) (a Polygon's depth: is it one?)",
+        "features[2] (id 'deep'): skipped: its Polygon's coordinates nest 4 levels of arrays deep, not 3 (a list of "
+        "rings, each a list of [longitude, latitude] positions)",
+        "features[3] (id 'mp_empty_part'): skipped polygon 0 of the MultiPolygon: it has no rings",
+        "features[4] (id 'gc'): skipped polygon 0 of the MultiPolygon: ring 0 needs at least 3 positions"]
+    assert sorted(round(Polygon(b["footprint"]).area) for b in city["buildings"]) == [25, 100, 100]
