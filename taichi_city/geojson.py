@@ -304,11 +304,14 @@ def city_from_geojson(
     if size is not None and size[2] < 2 * EDGE_MARGIN_M + 1:
         rep.fail(f"--size {list(size)}: Z must be at least {2 * EDGE_MARGIN_M + 1} m (buildings taller than Z - "
                  f"{EDGE_MARGIN_M} m are cut at the ceiling, each with a note)")
-    data = as_feature_collection(data)
-    if data is None:
-        rep.fail("top level must be a GeoJSON FeatureCollection, Feature or geometry (RFC 7946)")
+    collection = as_feature_collection(data)
+    if collection is None:
+        rep.fail("top level must be a GeoJSON FeatureCollection, Feature or geometry (RFC 7946)" + _top_level_hint(data))
+    data = collection
     features = data.get("features")
-    if not isinstance(features, list) or not features:
+    if features is not None and not isinstance(features, list):
+        rep.fail(f"the FeatureCollection's features must be an array of Features, got {_json_kind(features)}")
+    if not features:
         rep.fail("the FeatureCollection has no features")
     transformer = _source_crs(data.get("crs"), rep)
     if transformer is not None:
@@ -502,7 +505,10 @@ GEOMETRY_TYPES = frozenset({"Point", "MultiPoint", "LineString", "MultiLineStrin
 
 def as_feature_collection(data: Any) -> dict | None:
     """The FeatureCollection of a GeoJSON text's top level: itself, a lone Feature in one, or a bare geometry as
-    one feature without properties (a GeometryCollection as one feature per member); None for anything else."""
+    one feature without properties (a GeometryCollection as one feature per member), a JSON array of Features
+    (what a script that dumps a list writes) as their collection; None for anything else."""
+    if isinstance(data, list) and data and isinstance(data[0], dict) and data[0].get("type") == "Feature":
+        return {"type": "FeatureCollection", "features": data}
     if not isinstance(data, dict):
         return None
     kind = data.get("type")
@@ -516,6 +522,28 @@ def as_feature_collection(data: Any) -> dict | None:
     if isinstance(kind, str) and kind in GEOMETRY_TYPES:
         return {"type": "FeatureCollection", "features": [{"type": "Feature", "properties": {}, "geometry": data}]}
     return None
+
+
+def _json_kind(value: Any) -> str:
+    """What a JSON value is, in words: 'an object', 'a string', ..."""
+    kinds = ((bool, "a boolean"), (dict, "an object"), (list, "an array"), (str, "a string"), ((int, float), "a number"))
+    return next((word for t, word in kinds if isinstance(value, t)), "null")
+
+
+def _top_level_hint(data: Any) -> str:
+    """What the top level of a file that is no GeoJSON is, and what to do, for the error's end."""
+    if isinstance(data, dict) and isinstance(data.get("elements"), list):
+        return ("; this is an Overpass API / OSM JSON response (an 'elements' array): convert it to GeoJSON, e.g. "
+                "with osmtogeojson or overpass turbo's Export > GeoJSON")
+    if isinstance(data, dict) and data.get("type") == "Topology":
+        return "; this is TopoJSON: convert it to GeoJSON, e.g. with topo2geo"
+    if isinstance(data, list):
+        return (f"; got an array of {len(data):,} item{'s' if len(data) != 1 else ''}: a file of features wraps them "
+                f"in {{\"type\": \"FeatureCollection\", \"features\": [...]}}")
+    if isinstance(data, dict):
+        kind = data.get("type")
+        return f"; got an object with type {repr(kind)[:40]}" if "type" in data else "; got an object without 'type'"
+    return f"; got {_json_kind(data)}"
 
 
 def _source_crs(crs: Any, rep: _Report) -> Any:

@@ -4,6 +4,7 @@ case a reviewer found wrong, with what the import must do instead."""
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 from shapely.geometry import Polygon
@@ -314,3 +315,28 @@ def test_coordinates_nested_too_shallow_or_deep_are_named():
         "features[3] (id 'mp_empty_part'): skipped polygon 0 of the MultiPolygon: it has no rings",
         "features[4] (id 'gc'): skipped polygon 0 of the MultiPolygon: ring 0 needs at least 3 positions"]
     assert sorted(round(Polygon(b["footprint"]).area) for b in city["buildings"]) == [25, 100, 100]
+
+
+@pytest.mark.parametrize("data, words", [
+    ({"version": 0.6, "generator": "Overpass API", "elements": [{"type": "way", "id": 1}]},
+     "this is an Overpass API / OSM JSON response (an 'elements' array): convert it to GeoJSON"),
+    ({"type": "Topology", "objects": {}}, "this is TopoJSON"),
+    ([1, 2, 3], "got an array of 3 items: a file of features wraps them in"),
+    ("a string", "got a string"),
+    ({"features": []}, "got an object without 'type'"),
+    ({"type": "FeatureCollection", "features": {"0": {"type": "Feature"}}},
+     "the FeatureCollection's features must be an array of Features, got an object"),
+])
+def test_files_that_are_no_geojson_say_what_they_are(data, words):
+    """An Overpass response, TopoJSON, an array or features that are an object were told only 'top level must be
+    a GeoJSON FeatureCollection ...' or 'the FeatureCollection has no features' (which it had)."""
+    with pytest.raises(GeoJSONError, match=re.escape(words)):
+        city_from_geojson(data, "t", "t.geojson")
+
+
+def test_a_json_array_of_features_is_their_collection(tmp_path):
+    one = feature(rect(0, 0, 10, 10), "way/1", building="yes", height=7)
+    src = tmp_path / "list.geojson"
+    src.write_text(json.dumps([one, feature(rect(20, 0, 10, 10), "way/2", building="yes", height=9)]))
+    r = run_city_gen("--from-geojson", str(src), "-o", str(tmp_path / "c.json"), "--no-png")
+    assert r.returncode == 0 and "(2 buildings, field" in r.stdout.decode() and "; 2 features" in r.stdout.decode()
