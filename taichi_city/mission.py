@@ -941,6 +941,16 @@ def check_mission(city: City, mission: Mission, obstacles: Obstacles | None = No
 # ------------------------------------------------------------------------------------------ writers
 
 
+def mission_out_path(out: str | Path, fmt: str) -> Path:
+    """Where a mission in `fmt` goes for the `out` asked: inside an existing folder `mission.<suffix>`, and a
+    name without a suffix gets the format's (`SUFFIX`), so QGroundControl, Mission Planner, Google Earth and
+    Litchi see their files (a folder given used to get suffix-less `FOLDER_01`, ... beside it)."""
+    out = Path(out)
+    if out.is_dir():
+        return out / f"mission{SUFFIX[fmt]}"
+    return out if out.suffix else out.with_name(out.name + SUFFIX[fmt])
+
+
 def file_names(out: Path, n: int) -> list[Path]:
     """`out` itself for one file, else `stem_01.ext`, `stem_02.ext`, ... beside it."""
     if n == 1:
@@ -957,8 +967,11 @@ def write_mission(mission: Mission, fmt: str, out: str | Path, firmware: str = "
         raise MissionError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
     if firmware not in FIRMWARE:
         raise MissionError(f"firmware must be one of {', '.join(FIRMWARE)}, got {firmware!r}")
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = mission_out_path(out, fmt)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OSError(f"{out}: cannot create its folder {out.parent} ({e.strerror or e})") from None
     paths = file_names(out, len(mission.files))
     for path, f in zip(paths, mission.files):
         if fmt == "plan":

@@ -262,6 +262,30 @@ def test_exports_say_what_keeps_the_headings(tmp_path, files):
         in run.stderr, run.stderr
 
 
+def test_mission_out_as_a_folder_or_without_a_suffix(tmp_path):
+    """An existing folder as the output gets `mission.<suffix>` files inside it (they used to be written beside it
+    as FOLDER_01, FOLDER_02, ... without a suffix, which no ground station opens), a name without a suffix gets the
+    format's, and a folder that cannot be made is one message naming it."""
+    c = city_from_dict(OPEN)
+    poses = [(0, 0, 0, 0), (0, 0, 1, 0)]
+    for _ in range(3):  # back and forth, turning at each end: a stop each
+        poses += [(x, 0, 1, 0) for x in range(1, 4)] + [(3, 0, 1, 1), (3, 0, 1, 2)]
+        poses += [(x, 0, 1, 2) for x in range(2, -1, -1)] + [(0, 0, 1, 3), (0, 0, 1, 0)]
+    m = build_mission(c, np.array(poses), city_frame(c), SafetyLimits(min_altitude_m=1.0), max_waypoints=8,
+                      facing_legs=False)
+    assert len(m.files) > 1
+    (tmp_path / "runs").mkdir()
+    paths = write_mission(m, "plan", tmp_path / "runs")
+    assert [p.name for p in paths] == [f"mission_{k + 1:02d}.plan" for k in range(len(m.files))]
+    assert all(p.parent == tmp_path / "runs" and p.is_file() for p in paths)
+    assert not list(tmp_path.glob("runs_*"))
+    assert write_mission(m, "wpl", tmp_path / "named")[0].name == "named_01.waypoints"
+    assert write_mission(m, "kml", tmp_path / "x.kml")[0].name == "x_01.kml"
+    (tmp_path / "file").write_text("")
+    with pytest.raises(OSError, match="cannot create its folder"):
+        write_mission(m, "plan", tmp_path / "file" / "m.plan")
+
+
 def test_turns_on_the_spot_hold_at_the_waypoint(tmp_path):
     """ArduPilot runs the commands after waypoint A during the next navigation command: a turn (and its photo)
     at A is followed by a NAV_DELAY (relative, params 2-4 = -1) of at least the turn at the yaw rate plus the
