@@ -321,7 +321,11 @@ def city_from_geojson(
     solids = _drop_duplicates(solids, rep)
     if not solids:
         what = "the feature is not" if len(features) == 1 else f"none of the {len(features):,} features is"
-        rep.fail(f"{what} a usable building polygon; nothing to import",
+        projected = sum(NOT_DEGREES in n.text for n in rep.notes)
+        hint = ("; their coordinates are no longitude/latitude degrees (metres of a projected CRS such as UTM?): "
+                "name it in a crs member, or reproject the file, e.g. ogr2ogr -t_srs EPSG:4326 out.geojson in.geojson"
+                if projected and projected * 2 >= len(features) else "")
+        rep.fail(f"{what} a usable building polygon; nothing to import{hint}",
                  explained_by_notes=True)
 
     if max_height is not None:
@@ -869,6 +873,9 @@ def _positions(n: int) -> str:
     return f"only {n} distinct position{'s' if n != 1 else ''}"
 
 
+NOT_DEGREES = "not WGS84 longitude/latitude degrees"
+
+
 def _rings_problem(polygon: Any) -> str | None:
     """Why a GeoJSON polygon's rings cannot be read, or None."""
     if not isinstance(polygon, list) or not polygon:
@@ -885,7 +892,7 @@ def _rings_problem(polygon: Any) -> str | None:
             except OverflowError:
                 return f"ring {r} has a coordinate too large for a number"
             if not (-180 <= lon <= 180 and -85 <= lat <= 85):
-                return f"ring {r} has {repr(pos[:2])[:40]}, not WGS84 longitude/latitude degrees (|lat| <= 85)"
+                return f"ring {r} has {repr(pos[:2])[:40]}, {NOT_DEGREES} (|lat| <= 85)"
     return None
 
 

@@ -340,3 +340,23 @@ def test_a_json_array_of_features_is_their_collection(tmp_path):
     src.write_text(json.dumps([one, feature(rect(20, 0, 10, 10), "way/2", building="yes", height=9)]))
     r = run_city_gen("--from-geojson", str(src), "-o", str(tmp_path / "c.json"), "--no-png")
     assert r.returncode == 0 and "(2 buildings, field" in r.stdout.decode() and "; 2 features" in r.stdout.decode()
+
+
+def test_projected_metres_without_a_crs_get_a_hint():
+    """A QGIS / ogr2ogr export in UTM without its crs member: every feature 'not WGS84 longitude/latitude degrees',
+    then only 'none of the 3 features is a usable building polygon'. The error now says what the numbers look like
+    and how to fix it; a file with a few stray bad features does not get the hint."""
+    def square(x, y):
+        return [[x, y], [x + 10, y], [x + 10, y + 10], [x, y + 10], [x, y]]
+
+    utm = fc(*[feature(square(500000 + 20 * k, 5200000), f"w{k}", building="yes") for k in range(3)])
+    with pytest.raises(GeoJSONError, match=r"none of the 3 features .*nothing to import; their coordinates are no "
+                                           r"longitude/latitude degrees .*ogr2ogr -t_srs EPSG:4326") as e:
+        city_from_geojson(utm, "t", "t.geojson")
+    assert len(e.value.notes) == 3
+    mixed = fc(feature(square(500000, 5200000), "bad", building="yes"), feature(rect(0, 0, 10, 10), "ok", building="yes"))
+    city, notes = notes_of(mixed)
+    assert len(city["buildings"]) == 1 and "not WGS84 longitude/latitude degrees" in notes[0]
+    with pytest.raises(GeoJSONError) as e:
+        city_from_geojson(fc(feature(rect(0, 0, 10, 10), "p", building="no")), "t", "t.geojson")
+    assert "crs" not in str(e.value)
