@@ -346,8 +346,13 @@ def city_from_geojson(
     if rotation:
         centre = LocalFrame(centre_lonlat, rotation)
         plans = [_to_local(s.geom, centre) for s in solids]
-    lo = np.min([shapely.bounds(p)[:2] for p in plans], axis=0)
-    hi = np.max([shapely.bounds(p)[2:] for p in plans], axis=0)
+    # The field is sized about the footprints of at least SLIVER_M2 (what can stand): slivers and specks dropped
+    # later would otherwise widen it, with empty metres to their side and the default start there. An invalid
+    # one counts whatever its area (a bow-tie's two lobes cancel: its repair has area).
+    can_stand = (shapely.area(plans) >= SLIVER_M2) | ~shapely.is_valid(plans)
+    sized = [p for p, keep in zip(plans, can_stand) if keep] or plans
+    lo = np.min([shapely.bounds(p)[:2] for p in sized], axis=0)
+    hi = np.max([shapely.bounds(p)[2:] for p in sized], axis=0)
     tallest = max(s.top for s in solids)
     if size is not None:
         mid = (lo + hi) / 2

@@ -360,3 +360,16 @@ def test_projected_metres_without_a_crs_get_a_hint():
     with pytest.raises(GeoJSONError) as e:
         city_from_geojson(fc(feature(rect(0, 0, 10, 10), "p", building="no")), "t", "t.geojson")
     assert "crs" not in str(e.value)
+
+
+def test_specks_dropped_as_slivers_do_not_size_the_field():
+    """The field was sized about every feature, including those under 1 m2 dropped later as slivers: a 0.5 m2
+    speck 600 m south of three houses made a 630 m deep field of empty metres, the default start at its corner
+    600 m from any building. Now the field is sized about what can stand."""
+    data = fc(feature(rect(0, 600, 10, 10), "a", building="yes"), feature(rect(30, 600, 10, 10), "b", building="yes"),
+              feature(rect(5, 0, 0.7, 0.7), "speck", building="yes"))
+    city, notes = notes_of(data, align="none")
+    assert city["size"][:2] == [61, 31] or city["size"][:2] == [61, 30], city["size"]
+    assert len(notes) == 1 and notes[0].startswith("features[2] (id 'speck'): dropped: 0.49 m2, under 1 m2")
+    ys = [y for b in city["buildings"] for _, y in b["footprint"]]
+    assert 10 <= min(ys) < 11
