@@ -428,6 +428,13 @@ def city_from_geojson(
         inside = re.search(r"inside building (\d+)$", str(e))
         building = int(inside.group(1)) if inside else e.building
         where = f" ({owners[building].label})" if building is not None else ""
+        if inside and start is not None and str(e).startswith(f"{source}: start: "):  # say it as it was typed
+            voxel = ", ".join(f"{c:g}" for c in city["start"])
+            b = buildings[building]
+            above = ("" if b.get("clipped") else f", or an altitude at or above its roof ({b['height']} m)")
+            raise GeoJSONError(f"{source}: --start {' '.join(f'{c:.10g}' for c in start)} (the voxel at {voxel} m in "
+                               f"the field) is inside building {building}{where}; give a point in the open{above}") \
+                from None
         raise GeoJSONError(f"{e}{where}") from None
     roofs = [b["height"] for b, s in zip(buildings, owners) if not s.clipped]
     _note_walled_in(checked.grid[:, :, :min(max(roofs, default=0) + 1, city_size[2])], owners, rep)

@@ -373,3 +373,24 @@ def test_specks_dropped_as_slivers_do_not_size_the_field():
     assert len(notes) == 1 and notes[0].startswith("features[2] (id 'speck'): dropped: 0.49 m2, under 1 m2")
     ys = [y for b in city["buildings"] for _, y in b["footprint"]]
     assert 10 <= min(ys) < 11
+
+
+def test_a_start_inside_a_building_is_quoted_as_typed():
+    """'start: [16.5, 17.5, 2.5] is inside building 0' named local voxel metres the user never typed; the line
+    now quotes --start and says what to change (an altitude above the roof, unless the building is clipped)."""
+    from test_geojson_real import LAT0, LON0, M_PER_DEG_LAT, M_PER_DEG_LON
+
+    data = fc(feature(rect(0, 0, 10, 10), "way/7", building="yes", height=12),
+              feature(rect(30, 0, 10, 10), "way/8", building="yes", height=200))
+    inside = (LON0 + 5 / M_PER_DEG_LON, LAT0 + 5 / M_PER_DEG_LAT, 2)
+    with pytest.raises(GeoJSONError, match=re.escape(f"t.geojson: --start {inside[0]:.10g} {inside[1]:.10g} 2 (the "
+                                                     f"voxel at ") + r"[\d.]+, [\d.]+, 2\.5" + re.escape(
+            " m in the field) is inside building 0 (features[0] (id 'way/7')); give a point in the open, or an "
+            "altitude at or above its roof (12 m)")):
+        city_from_geojson(data, "t", "t.geojson", start=inside)
+    city, _ = notes_of(data, start=inside[:2] + (12,))
+    assert city["start"][2] == 12.5
+    tower = (LON0 + 35 / M_PER_DEG_LON, LAT0 + 5 / M_PER_DEG_LAT, 50)
+    with pytest.raises(GeoJSONError, match=r"inside building 1 \(features\[1\] \(id 'way/8'\)\); give a point in the "
+                                           r"open$"):
+        city_from_geojson(data, "t", "t.geojson", start=tower, max_height=100)
