@@ -20,7 +20,7 @@ sys.path.insert(0, str(ROOT / "tools"))
 from bench_walls import turned_square  # noqa: E402
 from test_planners_headings import box, brute_force_optimum, config, diamond, tiny  # noqa: E402
 
-PARTS = ("position_bound_m", "packing_bound_m", "window_bound_m", "window_transfer_bound_m")
+PARTS = ("position_bound_m", "packing_bound_m", "window_bound_m", "window_transfer_bound_m", "class_bound_m")
 
 CASES = {
     "pillar, 2 rows, start above": lambda: tiny((3, 3, 5), [box((1, 1, 0), (2, 2, 4))], cell=(1, 2),
@@ -37,10 +37,16 @@ CASES = {
 }
 
 
+THREE_ROWS = {"pillar, 3 rows": lambda: tiny((3, 3, 7), [box((1, 1, 0), (2, 2, 6))], cell=(1, 2),
+                                             start=(0.5, 0.5, 0.5))}
+"""A pillar of 3 rows of 2 layers: the class changes lift the bound to within 1 m of the optimum at 4 headings
+(35-50 s of brute force per heading count: in the slow run)."""
+
+
 @pytest.mark.parametrize("headings", [4, 8])
-@pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("name", list(CASES) + [pytest.param(n, marks=pytest.mark.slow) for n in THREE_ROWS])
 def test_every_part_below_brute_force_optimum(name, headings):
-    city = CASES[name]()
+    city = {**CASES, **THREE_ROWS}[name]()
     inp = PlanInput.build(city, config(headings))
     assert inp.cells.n <= 14
     b = lower_bound(inp, bound.WINDOW_MOVES)
@@ -122,13 +128,37 @@ def old_position_bound(inp) -> int:
 
 def test_window_bound_beats_the_position_count_on_a_turned_square():
     """On the 45 degree square at 8 headings the windows beat the position counts; the packing with paired band
-    crossings beats both, so the total is the packing's, and windows add nothing there."""
+    crossings beats both, so the total is the packing's or the class changes', and windows add nothing there."""
     city = turned_square(45.0)
     inp = PlanInput.build(city, config(8))
     b = lower_bound(inp, bound.WINDOW_MOVES)
     assert b.window_transfer_bound_m > max(b.position_bound_m, old_position_bound(inp))
     assert b.packing_bound_m > b.window_transfer_bound_m
-    assert b.total_m == math.floor(b.packing_bound_m - 1e-9) == lower_bound(inp).total_m
+    best = max(b.packing_bound_m, b.class_bound_m)
+    assert b.total_m == math.floor(best - 1e-9) == lower_bound(inp).total_m
+    assert b.total_m <= plan_route(city, "nn", inp=inp).path_length_m
+
+
+def test_class_changes_of_a_pillar_count_its_pairs_of_rows_per_wall():
+    """A 1 m pillar of 3 rows at 4 headings: per wall the rows meet at layers 1-2 and 3-4, so two classes (one per
+    pair of meeting layers) hold every cell of a wall; 4 walls need 8 classes, 7 changes, and from the start
+    at the pillar's corner column (no view column, 1 move away) nothing more. The packing cannot see them."""
+    inp = PlanInput.build(THREE_ROWS["pillar, 3 rows"](), config(4))
+    b = lower_bound(inp)
+    assert (b.class_term, b.building_transfer_term) == (7, 0)
+    assert b.total_m == b.class_bound_m > b.packing_bound_m
+
+
+def test_class_changes_charge_every_corner_of_a_city_per_pair_of_rows():
+    """On the imported village (small houses of 4 rows) the class changes beat `W`, which charges each
+    corner once, and lift the bound above the packing's; the route stays above it."""
+    from taichi_city.city import load_city
+
+    city = load_city(ROOT / "cities" / "geojson" / "kirchberg_iller.json")
+    inp = PlanInput.build(city, config(4))
+    b = lower_bound(inp)
+    assert b.class_term + b.building_transfer_term > 1.5 * b.transfer_term
+    assert b.total_m == b.class_bound_m > 1.03 * b.packing_bound_m
     assert b.total_m <= plan_route(city, "nn", inp=inp).path_length_m
 
 

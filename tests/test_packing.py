@@ -119,5 +119,7 @@ def test_one_building_packing_below_the_one_building_optimum(name, headings):
     inp = PlanInput.build(city, config(headings))
     w, _ = packing_weight(inp, one_building=True)
     bound = (math.ceil(w - 1e-6) if headings == 4 else w) + lower_bound(inp).transfer_term
-    assert bound <= brute_force_one_building(city, headings) + 1e-9
+    best = brute_force_one_building(city, headings)
+    assert bound <= best + 1e-9
+    assert lower_bound(inp).class_bound_m <= best + 1e-9  # the class changes count under the same rule
     assert packing_weight(inp, one_building=False)[0] <= brute_force_optimum(city, headings) + 1e-9

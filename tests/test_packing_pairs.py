@@ -10,7 +10,7 @@ import math
 import pytest
 
 from taichi_city.planners import PlanInput, lower_bound
-from taichi_city.planners.packing import packing_weight
+from taichi_city.planners.packing import packing_weight, packing_weights
 from test_packing import brute_force_one_building, cases
 from test_planners_headings import box, brute_force_optimum, config, tiny, turned_square
 
@@ -80,3 +80,13 @@ def test_no_pairs_with_bands_of_one_layer(headings, one_building):
     for city in (steps(cell=(1, 1)), tiny((5, 3, 4), [box((1, 1, 0), (2, 2, 3))], cell=(1, 1))):
         inp = PlanInput.build(city, config(headings))
         assert packing_weight(inp, one_building, pairs=True) == packing_weight(inp, one_building, pairs=False)
+
+
+@pytest.mark.parametrize("headings", [4, 8])
+def test_single_moves_alone_come_with_the_pairs(headings):
+    """`packing_weights` hands out the packing over single moves beside the one with pairs (bound 4 of
+    `bound` adds the moves it does not credit to it): the same as asking for it alone, never above."""
+    inp = PlanInput.build(turned_square(45.0), config(headings))
+    best, single, n = packing_weights(inp, one_building=True, pairs=True)
+    alone, _ = packing_weight(inp, one_building=True, pairs=False)
+    assert single == pytest.approx(alone, rel=1e-6) and single <= best and n == inp.cells.n

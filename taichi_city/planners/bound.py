@@ -105,6 +105,37 @@ are enumerated exactly (`start_walk_ratio`); a window of 3b that starts at a vox
 a first move of gain `c(p_1)` and length at least 1 (kind `entry`, nonzero only where `p_1` has such a
 neighbour).
 
+4. Class changes (with the env's one-building rule). The moves of a walk are *credited* (some cell is first
+inspected at the position they reach; the walk may turn there for free, so visiting a position inspects the
+current building's cells it sees: at a position where a building is finished, the next one's as well) or
+not. The packing over single moves bounds the credited moves (`X_1`, its allowance for the finishing
+positions taken off); this bound counts the moves that are not credited instead of `W`. For a building
+`b` let `S_b(p)` be the cells of `b` seen from voxel `p`, and the *classes* of `b` the connected parts of
+its view positions (`S_b` not empty) under the legal moves `p -> q` with `S_b(p) != S_b(q)`: a move between
+two classes never changes what of `b` is seen. `h_b` is the fewest classes of `b` that hold a view position
+of every cell of `b` not seen from the start, and `D(a, b)` the planar lattice distance between the view
+columns of `a` and of `b` (Manhattan at H = 4, Chebyshev at H = 8; the start is a node with its own column).
+Theorem: `L >= X_1 + sum_b (h_b - 1) + M`, `M` the weight of a minimum spanning tree over the buildings and
+the start with edge weights `max(0, D - 1)`.
+Proof. Let `I(b)` be the stretch of the walk from the position where the building before `b` in the walk's
+order is finished (the start for the first) to the position where `b` is: within it `b` is current, and all
+its cells not seen from the start are inspected at positions of `I(b)`. The stretches share only their end
+positions, so their moves are disjoint. In `I(b)` take the view positions of `b` in time order and their
+classes: each class change between two consecutive ones costs at least one move that is not credited. If
+the two are one move apart, that move does not change `S_b` (it would join the classes) and `S_b` of the
+earlier one was inspected there (`b` current), so the move inspects nothing; if not, the moves in between
+end at voxels that see nothing of `b`, while `b` alone is current. The walk meets at least `h_b` classes of
+`b` in `I(b)`, so at least `h_b - 1` changes. Before the first view position of `b` in `I(b)`, the walk goes
+from a view position of the building before (or the start) to it: at least `D - 1` moves that end at voxels
+seeing nothing of `b`, none credited, and not among the changes. Summed along the walk's order, a path over
+all buildings from the start, these are at least `M`.
+`h_b` is the optimum of a small set cover (HiGHS's MILP, its dual bound rounded up, per building);
+classes are compared exactly (the sorted cells of `b` per position). Where the packing is tight this is
+the higher bound: beside the walls of a building, a wall's positions at one standoff along one pair of
+rows meeting at their layers form a class, so a building needs about one class per wall and pair of rows
+(every convex corner and every step of a wall costs a move per pair of rows), where `W` charges each corner
+once. (`class_bound_m`.)
+
 `total_m` is the best of those computed, in whole metres: at H = 4 all are integers; at H = 8 the
 lengths of 2 and 3 are real and the best is rounded down (a lower bound stays one).
 
@@ -140,6 +171,9 @@ from scipy.sparse.csgraph import minimum_spanning_tree
 
 from .lattice import SQRT2, reachable_free
 
+COVER_TIME_LIMIT_S = 2.0
+"""HiGHS's time per building for bound 4's set cover; where it stops, its dual bound is used."""
+
 WINDOW_MOVES = 2
 """`k` of the window bounds when asked for: windows of `k .. 2k - 1` moves (module docstring)."""
 
@@ -172,6 +206,12 @@ class LowerBound:
     """`X'_k + W` (the window bound beside the transfer moves; 0 when not computed)."""
     window_moves: int = 0
     """`k` of the window bounds, 0: not computed."""
+    class_term: int = 0
+    """`sum_b (h_b - 1)`: class changes within the buildings (bound 4)."""
+    building_transfer_term: int = 0
+    """`M`: moves between the buildings' view positions (bound 4, MST)."""
+    class_bound_m: float = 0.0
+    """`X_1 + sum_b (h_b - 1) + M` (bound 4: the packing over single moves and the moves it does not credit)."""
 
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -181,7 +221,7 @@ def lower_bound(inp, window_moves: int = 0) -> LowerBound:
     """The bound for a `PlanInput` (city, grid, cells, view table): the best of the module docstring's
     bounds 1 and 2, and of 3 with windows of `window_moves .. 2 window_moves - 1` moves when that is not 0
     (`WINDOW_MOVES` is the tested choice; it costs 10 to 20 times bound 1's time)."""
-    from .packing import packing_weight
+    from .packing import packing_weights
 
     t0 = time.perf_counter()
     grid, table, cells = inp.grid, inp.table, inp.cells
@@ -203,9 +243,11 @@ def lower_bound(inp, window_moves: int = 0) -> LowerBound:
     todo = covered & ~seen_at_start
     view_term = _ceil(np.sum(1.0 / m[todo]))
     transfer, n_parts = _transfer(grid, table, pos, cells.n, start)
-    packed, _ = packing_weight(inp, one_building=True, reach=reach, pairs=True)  # one flood fill for both
+    packed, single, _ = packing_weights(inp, one_building=True, reach=reach, pairs=True)  # one flood fill for all
+    class_term, building_transfer = _class_changes(pos, cells, seen_at_start, start)
     bounds = {"position_bound_m": float(view_term + transfer),
-              "packing_bound_m": float((_ceil(packed) if h == 4 else packed) + transfer)}
+              "packing_bound_m": float((_ceil(packed) if h == 4 else packed) + transfer),
+              "class_bound_m": float((_ceil(single) if h == 4 else single) + class_term + building_transfer)}
     if window_moves > 0:
         nuk = np.maximum(pos.window_ratio(window_moves, entry=False, cells_n=cells.n),
                          pos.start_walk_ratio(start_lin, window_moves - 1, cells.n))
@@ -225,6 +267,8 @@ def lower_bound(inp, window_moves: int = 0) -> LowerBound:
         unreachable_cells=int((~covered).sum()),
         seconds=time.perf_counter() - t0,
         window_moves=window_moves,
+        class_term=class_term,
+        building_transfer_term=building_transfer,
         **bounds,
     )
 
@@ -475,34 +519,135 @@ def _transfer(grid, table, pos: _Positions, n_cells: int, start) -> tuple[int, i
     sources = np.where(cols, part[labels - 1] + 1, 0)
     if not cols[start[0], start[1]]:
         sources[start[0], start[1]] = n_parts + 1
+    return _spanning_moves(sources, h), n_parts
+
+
+def _spanning_moves(sources: np.ndarray, h: int) -> int:
+    """Weight of a minimum spanning tree over the groups of columns `sources` (`(nx, ny)`, group id + 1, 0
+    for none), edge weights the planar lattice distance less 1 (Mehlhorn's construction, module docstring)."""
     n_terminals = int(sources.max())
-    transfer = 0
-    if n_terminals > 1:
-        metric = "chessboard" if h == 8 else "taxicab"
-        dist, (ix, iy) = ndimage.distance_transform_cdt(sources == 0, metric=metric, return_indices=True)
-        region = sources[ix, iy]
-        pairs, weights = [], []
-        neighbours = [(region[:-1], region[1:], dist[:-1], dist[1:]),
-                      (region[:, :-1], region[:, 1:], dist[:, :-1], dist[:, 1:])]
-        if h == 8:
-            neighbours += [(region[:-1, :-1], region[1:, 1:], dist[:-1, :-1], dist[1:, 1:]),
-                           (region[:-1, 1:], region[1:, :-1], dist[:-1, 1:], dist[1:, :-1])]
-        for a, b, da, db in neighbours:
-            diff = a != b
-            pairs.append(np.stack([a[diff], b[diff]], axis=1))
-            weights.append(da[diff] + db[diff] + 1)
-        pairs, weights = np.concatenate(pairs) - 1, np.concatenate(weights).astype(np.int64)
-        lo, hi = pairs.min(axis=1), pairs.max(axis=1)
-        key = lo * n_terminals + hi
-        order = np.lexsort((weights, key))
-        key, weights = key[order], weights[order]
-        first = np.r_[True, key[1:] != key[:-1]]
-        key, weights = key[first], weights[first]
-        graph = coo_matrix((weights.astype(np.float64), (key // n_terminals, key % n_terminals)),
-                           shape=(n_terminals, n_terminals)).tocsr()
-        tree = minimum_spanning_tree(graph)
-        transfer = int(round(tree.sum())) - tree.nnz
-    return transfer, n_parts
+    if n_terminals <= 1:
+        return 0
+    metric = "chessboard" if h == 8 else "taxicab"
+    dist, (ix, iy) = ndimage.distance_transform_cdt(sources == 0, metric=metric, return_indices=True)
+    region = sources[ix, iy]
+    pairs, weights = [], []
+    neighbours = [(region[:-1], region[1:], dist[:-1], dist[1:]),
+                  (region[:, :-1], region[:, 1:], dist[:, :-1], dist[:, 1:])]
+    if h == 8:
+        neighbours += [(region[:-1, :-1], region[1:, 1:], dist[:-1, :-1], dist[1:, 1:]),
+                       (region[:-1, 1:], region[1:, :-1], dist[:-1, 1:], dist[1:, :-1])]
+    for a, b, da, db in neighbours:
+        diff = a != b
+        pairs.append(np.stack([a[diff], b[diff]], axis=1))
+        weights.append(da[diff] + db[diff] + 1)
+    pairs, weights = np.concatenate(pairs) - 1, np.concatenate(weights).astype(np.int64)
+    lo, hi = pairs.min(axis=1), pairs.max(axis=1)
+    key = lo * n_terminals + hi
+    order = np.lexsort((weights, key))
+    key, weights = key[order], weights[order]
+    first = np.r_[True, key[1:] != key[:-1]]
+    key, weights = key[first], weights[first]
+    graph = coo_matrix((weights.astype(np.float64), (key // n_terminals, key % n_terminals)),
+                       shape=(n_terminals, n_terminals)).tocsr()
+    tree = minimum_spanning_tree(graph)
+    return int(round(tree.sum())) - tree.nnz
+
+
+def _class_changes(pos: _Positions, cells, seen_at_start: np.ndarray, start) -> tuple[int, int]:
+    """`(sum_b (h_b - 1), M)` of bound 4 (module docstring)."""
+    from scipy.sparse.csgraph import connected_components
+
+    if not len(pos.lin):
+        return 0, 0
+    n_b = cells.n_buildings
+    building = cells.building[pos.entry_cell].astype(np.int64)
+    # one node per (view position, building): its cells of that building, sorted, as a padded row
+    order = np.lexsort((pos.entry_cell, building, pos.entry_position))
+    entry_pos, entry_cell, entry_b = pos.entry_position[order], pos.entry_cell[order], building[order]
+    node_key, first, node = np.unique(entry_pos * n_b + entry_b, return_index=True, return_inverse=True)
+    node = node.reshape(-1)
+    rank = np.arange(len(node)) - first[node]
+    rows = np.full((len(node_key), int(rank.max()) + 1), -1, dtype=np.int64)
+    rows[node, rank] = entry_cell
+    node_pos, node_b = node_key // n_b, node_key % n_b
+    # the moves that change what of its building a node sees join the node's class
+    vecs = [(1, 0, 0), (0, 1, 0), (0, 0, 1)] + ([(1, 1, 0), (1, -1, 0)] if pos.headings == 8 else [])
+    xyz = pos.xyz[node_pos]
+    shape = np.asarray(pos.shape)
+    nx, ny, nz = pos.shape
+    a_all, b_all = [], []
+    for v in vecs:
+        q = xyz + np.asarray(v)
+        inside = ((q >= 0) & (q < shape)).all(axis=1)
+        qc = np.where(inside[:, None], q, 0)
+        j = pos.index((qc[:, 0] * ny + qc[:, 1]) * nz + qc[:, 2])
+        ok = inside & (j >= 0)
+        if v[0] and v[1]:  # a diagonal move needs both side voxels free
+            for side in ((v[0], 0, 0), (0, v[1], 0)):
+                sv = np.clip(xyz + np.asarray(side), 0, shape - 1)
+                ok &= pos.reach[sv[:, 0], sv[:, 1], sv[:, 2]]
+        key = np.where(ok, j, 0) * n_b + node_b
+        at = np.minimum(np.searchsorted(node_key, key), len(node_key) - 1)
+        ok &= node_key[at] == key
+        ok &= (rows != rows[at]).any(axis=1)
+        a_all.append(np.flatnonzero(ok))
+        b_all.append(at[ok])
+    a, b = np.concatenate(a_all), np.concatenate(b_all)
+    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(len(node_key), len(node_key)))
+    _, cls = connected_components(graph, directed=False)
+    # per building, the classes holding a view position of each cell still to inspect: a set cover
+    todo = ~seen_at_start[entry_cell]
+    pairs = np.unique(np.stack([entry_cell[todo], cls[node[todo]]], axis=1), axis=0)
+    by_b = cells.building[pairs[:, 0]]
+    order = np.argsort(by_b, kind="stable")
+    pairs, by_b = pairs[order], by_b[order]
+    bounds = np.searchsorted(by_b, np.arange(n_b + 1))
+    changes = 0
+    for k in range(n_b):
+        lo, hi = bounds[k], bounds[k + 1]
+        if hi > lo:
+            changes += _fewest_classes(pairs[lo:hi, 0], pairs[lo:hi, 1]) - 1
+    # the buildings' view columns (buildings sharing a column are one group) and the start: M
+    col = xyz[:, 0] * ny + xyz[:, 1]
+    groups = _union(node_b, col, n_b)
+    sources = np.zeros((nx, ny), dtype=np.int64)
+    _, label = np.unique(groups[node_b], return_inverse=True)
+    sources.ravel()[col] = label.reshape(-1) + 1
+    if not sources[start[0], start[1]]:
+        sources[start[0], start[1]] = int(sources.max()) + 1
+    return changes, _spanning_moves(sources, pos.headings)
+
+
+def _fewest_classes(cell: np.ndarray, cls: np.ndarray) -> int:
+    """The fewest classes holding every cell (pairs `(cell, class)`, each cell with one at least): the
+    set cover's MILP by HiGHS, its dual bound rounded up (a lower bound even when the time limit stops it)."""
+    from scipy.optimize import Bounds, LinearConstraint, milp
+
+    _, c = np.unique(cell, return_inverse=True)
+    _, k = np.unique(cls, return_inverse=True)
+    c, k = c.reshape(-1), k.reshape(-1)
+    n_c, n_k = int(c.max()) + 1, int(k.max()) + 1
+    if n_k == 1:
+        return 1
+    cover = coo_matrix((np.ones(len(c)), (c, k)), shape=(n_c, n_k)).tocsr()
+    res = milp(np.ones(n_k), constraints=LinearConstraint(cover, lb=1.0), integrality=np.ones(n_k),
+               bounds=Bounds(0, 1), options={"time_limit": COVER_TIME_LIMIT_S})
+    dual = getattr(res, "mip_dual_bound", None)
+    if dual is None or not np.isfinite(dual):
+        return 1
+    return max(1, _ceil(float(dual)))
+
+
+def _union(node_b: np.ndarray, col: np.ndarray, n_b: int) -> np.ndarray:
+    """Per building, a group id: buildings that share a view column are in one group."""
+    from scipy.sparse.csgraph import connected_components
+
+    order = np.lexsort((node_b, col))
+    c, b = col[order], node_b[order]
+    same = c[1:] == c[:-1]
+    graph = coo_matrix((np.ones(int(same.sum())), (b[:-1][same], b[1:][same])), shape=(n_b, n_b))
+    return connected_components(graph, directed=False)[1]
 
 
 def _merge_split_cells(component: np.ndarray, cell: np.ndarray, n_cells: int, n_components: int) -> np.ndarray:

@@ -88,7 +88,15 @@ ROUNDS = 12
 
 def packing_weight(inp, one_building: bool = False, reach: np.ndarray | None = None,
                    pairs: bool = False) -> tuple[float, int]:
-    """`(sum of w over the cells not seen from the start, cells the packing weighs)` for a `PlanInput`
+    """`packing_weights` without the packing over single moves alone."""
+    best, _, covered = packing_weights(inp, one_building, reach, pairs)
+    return best, covered
+
+
+def packing_weights(inp, one_building: bool = False, reach: np.ndarray | None = None,
+                    pairs: bool = False) -> tuple[float, float, int]:
+    """`(sum of w over the cells not seen from the start, the same for the packing over single moves alone,
+    cells the packing weighs)` for a `PlanInput`
     (module docstring). Cells no reachable pose sees weigh nothing. `one_building`: the env's rule that only
     the current building's cells count, with its allowance for the moves where a building is finished
     (`_transition_allowance`) already taken off. `reach`: the voxels reachable from the start, when the
@@ -105,7 +113,7 @@ def packing_weight(inp, one_building: bool = False, reach: np.ndarray | None = N
     keep = reach.ravel()[lin]
     lin, cell = lin[keep], table.cell[keep].astype(np.int64)
     if not len(lin):
-        return 0.0, 0
+        return 0.0, 0.0, 0
     # S(p) as a sparse positions x cells matrix (distinct cells per position)
     pos_lin, pos_index = np.unique(lin, return_inverse=True)
     pos_index = pos_index.reshape(-1)
@@ -165,14 +173,22 @@ def packing_weight(inp, one_building: bool = False, reach: np.ndarray | None = N
     if at < len(pos_lin) and pos_lin[at] == start_lin:
         weighed[seen[at].indices] = False
     n_buildings = int(np.unique(cells.building[covered]).size)
-    best = 0.0
     n_pairs = len(pair_rhs) if n_slack else 0
-    for w, s in _solve(news, length, slack_rows, n_pairs, cells.n, n_slack, weighed):
-        total = float(w.sum()) - n_slack * s
+
+    def total(w: np.ndarray, s: float) -> float:
+        out = float(w.sum()) - n_slack * s
         if one_building:
-            total -= max(n_buildings - 1, 0) * _transition_allowance(seen, w, cells.building)
-        best = max(best, total)
-    return best, int(covered.sum())
+            out -= max(n_buildings - 1, 0) * _transition_allowance(seen, w, cells.building)
+        return out
+
+    solved = _solve(news, length, slack_rows, n_pairs, cells.n, n_slack, weighed)
+    best = max(total(w, s) for w, s in solved)
+    # the first point solves the single moves' rows (slack rows at 1): scaled to meet each of them exactly
+    single_rows = slice(0, len(length) - n_pairs)
+    w = solved[0][0]
+    worst = float(np.max((news[single_rows] @ w) / length[single_rows], initial=0.0))
+    single = total(w / max(worst, 1.0) * (1 - 1e-9), 0.0)
+    return best, single, int(covered.sum())
 
 
 def _steps(h: int) -> list[tuple[int, int, int, float]]:
