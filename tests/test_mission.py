@@ -815,6 +815,12 @@ def test_camera_mission_clis_carry_the_camera(camera_town, tmp_path):
     bad = tool("export_mission.py", *cmd, "--out", tmp_path / "bad.waypoints", "--inspection", "camera",
                "--camera.hfov-deg", "0")
     assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1].startswith("export_mission: error: camera hfov_deg")
+    # the safety check of a camera route counts the camera's photo stops (it used to stop with a Taichi traceback:
+    # the env replay of the camera rule needs Taichi started)
+    check = tool("check_route.py", "--city", tmp_path / "town.json", "--route", out / "route.csv", "--drone-radius", "1",
+                 "--position-error", "0")
+    assert check.returncode == 0 and "Traceback" not in check.stderr, check.stderr
+    assert f"with {planned:,} photo stops" in check.stdout, check.stdout
 
 
 def test_flight_time_counts_the_waits_the_files_command(camera_town, tmp_path):

@@ -76,6 +76,10 @@ def run(args: Args) -> int:
     cfg = with_headings(rule, args.headings or headings_of(recorded))
     poses = read_route_csv(args.route, city, force=args.force, headings=cfg.headings)
     poses_to_actions(city, poses, source=str(args.route), headings=cfg.headings)
+    if cfg.inspection == "camera":  # the camera's photo points come from a replay in the env
+        from taichi_city.runtime import init_taichi
+
+        init_taichi("cpu")
     photos = int(photo_rows(city, poses, table=view_table(city, cfg)).sum())
     report = check_route(city, poses, limits, photos, headings=cfg.headings)
     for problem in report.problems[:args.max_problems]:
