@@ -143,6 +143,8 @@ NOTE_KINDS = {
 }
 """Every note kind, with what it means (the README table's columns)."""
 INFO_KINDS = frozenset({"crs", "parts", "stacked", "feet", "roof"})
+ASKED_KINDS = frozenset({"clipped", "outside"})
+"""Note kinds that only --size and --max-height cause, doing what they were given for: `strict` accepts them too."""
 """Note kinds that describe the data's own structure, not a problem: `strict` accepts them."""
 
 
@@ -259,7 +261,7 @@ class _Report:
 
     def note(self, kind: str, label: str, text: str) -> None:
         line = f"{label}: {text}"
-        if self.strict and kind not in INFO_KINDS:
+        if self.strict and kind not in INFO_KINDS | ASKED_KINDS:
             raise GeoJSONError(f"{self.source}: {line} (--strict refuses at the first problem)", self.notes)
         self.notes.append(Note(kind, line))
 

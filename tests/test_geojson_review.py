@@ -394,3 +394,22 @@ def test_a_start_inside_a_building_is_quoted_as_typed():
     with pytest.raises(GeoJSONError, match=r"inside building 1 \(features\[1\] \(id 'way/8'\)\); give a point in the "
                                            r"open$"):
         city_from_geojson(data, "t", "t.geojson", start=tower, max_height=100)
+
+
+def test_strict_accepts_what_size_and_max_height_were_given_for():
+    """--strict with --max-height 12 refused any file with a building over 12 m ('20 m tall, cut at 12 m ... (--strict
+    refuses at the first problem)'), and with --size any building across the field's side: the cut the options ask
+    for is no problem of the file. A problem of the file is still refused."""
+    from test_geojson_real import LAT0, LON0, M_PER_DEG_LAT, M_PER_DEG_LON
+
+    data = fc(feature(rect(0, 0, 10, 10), "tall", building="yes", height=20),
+              feature(rect(20, 0, 10, 10), "low", building="yes", height=9),
+              feature(rect(200, 0, 10, 10), "far", building="yes", height=9))
+    start = (LON0 + 15 / M_PER_DEG_LON, LAT0 + 30 / M_PER_DEG_LAT)
+    city, notes = city_from_geojson(data, "t", "t.geojson", strict=True, max_height=12, size=(60, 60, 30),
+                                    start=start)
+    assert {n.kind for n in notes} == {"clipped", "outside"} and len(city["buildings"]) == 2
+    assert any("(id 'tall'): 20 m tall, cut at 12 m" in str(n) for n in notes)
+    data["features"][1]["properties"]["height"] = "tall"
+    with pytest.raises(GeoJSONError, match="'low'.*height 'tall'.*--strict refuses"):
+        city_from_geojson(data, "t", "t.geojson", strict=True, max_height=12, size=(60, 60, 30), start=start)
