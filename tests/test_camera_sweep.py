@@ -124,7 +124,8 @@ PAIR = {"name": "pair", "size": [40, 30, 12], "cell": [1, 2], "start": [1.5, 1.5
 def test_plan_route_photos_are_the_missions(tmp_path, capsys):
     """summary.json's `photos` (and the printed line) count what the env replay and the mission count, every cell
     in view; the sweep's own one-building count is `planner_photos`. Before, the summary gave the planner's count
-    and the mission one more photo point (sample_district: 1,783 against 1,786)."""
+    and the mission a few photo points more or fewer (sample_district: 1,783 against 1,786; kirchberg_iller
+    1,923 against 1,916)."""
     sys.path.insert(0, str(ROOT / "tools"))
     import plan_route
 

@@ -24,7 +24,7 @@ the GSD target, loops spaced by the band of wall the camera sees at its `--camer
 `--camera.*` (default: 84 deg, 4000 x 3000 px, 2-20 m, incidence <= 30 deg, 2 mm/px) and replays it in the
 env under the camera rule, every cell in view counting; summary.json adds photos (the env replay's count,
 every cell in view: the mission's photo points; `planner_photos` is the sweep's own count, one building at a
-time, a few fewer where a pose also sees a neighbour's wall), loops, the standoff, the band each loop sees
+time, a few off either way where poses see a neighbour's wall), loops, the standoff, the band each loop sees
 (`loop_band_m`, metres below and above the camera), the flight time at `--speed`, the cells no free pose
 sees under the camera rule (in gaps narrower than the min range) and the share of cells at the required GSD;
 the exit status is 0 when every cell some pose sees was inspected. A camera that cannot work (zero field of
@@ -346,7 +346,7 @@ def standoff_hint(inp: PlanInput, inspect_distance: float) -> int | None:
 
 PLANNER_PHOTOS_RULE = ("the planner's own count: poses at which the camera sees a cell of the building being swept "
                        "that no earlier pose saw (one building at a time; the env replay and the mission count every "
-                       "cell in view, so a view of a neighbouring building's wall adds a few)")
+                       "cell in view, so views of a neighbouring building's wall make them differ by a few, either way)")
 REPLAY_PHOTOS_RULE = ("poses at which the camera sees a cell no earlier pose saw, every cell in view counting (the env "
                       "replay): the mission's photo points; planner_photos counts one building at a time")
 
