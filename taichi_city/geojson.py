@@ -997,9 +997,9 @@ def _clean(geom: Any, s: _Solid, rep: _Report) -> Any:
         rep.note("repaired", s.label, f"a ring of over {MAX_RING_POINTS:,} vertices simplified (tolerance {tol:g} m)")
         geom = simple
     if geom.is_empty:
-        width = 2 * given.area / max(given.length, 1e-12)  # a thin strip's width; a line's is 0
-        what = ("its positions lie on one line, or within a centimetre of it" if width < COORD_GRID_M
-                else "it is under a centimetre across")
+        x0, y0, x1, y1 = given.bounds  # it vanished on the centimetre grid: a speck, or a strip under 1 cm wide
+        what = ("it is under a centimetre across" if max(x1 - x0, y1 - y0) < 2 * COORD_GRID_M
+                else "its positions lie on one line, or within a centimetre of it")
         rep.note("tiny", s.label, f"dropped: {what} ({given.area:.2g} m2): nothing is left of it on the centimetre grid")
     return geom
 

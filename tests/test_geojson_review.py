@@ -413,3 +413,16 @@ def test_strict_accepts_what_size_and_max_height_were_given_for():
     data["features"][1]["properties"]["height"] = "tall"
     with pytest.raises(GeoJSONError, match="'low'.*height 'tall'.*--strict refuses"):
         city_from_geojson(data, "t", "t.geojson", strict=True, max_height=12, size=(60, 60, 30), start=start)
+
+
+def test_a_speck_is_not_said_to_lie_on_a_line():
+    """The note of a footprint that vanishes on the centimetre grid told a 0.1 mm square 'its positions lie on one
+    line' (its width, 2 x area / perimeter, is under 1 cm too); a speck is 'under a centimetre across'."""
+    from test_geojson_real import LAT0, LON0, M_PER_DEG_LAT, M_PER_DEG_LON
+
+    side = 0.0001
+    speck = [[LON0 + x * side / M_PER_DEG_LON, LAT0 + y * side / M_PER_DEG_LAT]
+             for x, y in ((0, 0), (1, 0), (1, 1), (0, 1), (0, 0))]
+    _, notes = notes_of(fc(feature(speck, "speck", building="yes"), feature(rect(10, 0, 10, 10), "ok", building="yes")))
+    assert len(notes) == 1 and notes[0].startswith("features[0] (id 'speck'): dropped: it is under a centimetre "
+                                                   "across (1e-08 m2)"), notes
