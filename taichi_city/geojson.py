@@ -316,7 +316,9 @@ def city_from_geojson(
     if not features:
         rep.fail("the FeatureCollection has no features")
     transformer = _source_crs(data.get("crs"), rep)
+    degrees_as_metres = False  # a crs of metres over coordinates that all look like degrees: a mislabelled file?
     if transformer is not None:
+        degrees_as_metres = transformer.source_crs.is_projected and _all_within_degrees(features)
         features = [_reprojected(f, transformer) for f in features]
 
     solids = _read_features(features, default_height, rep)
@@ -388,7 +390,10 @@ def city_from_geojson(
             solids = _cap_height(solids, ceiling_top, rep, why=f"the --size ceiling {size[2]} m")
     if not solids:
         where = "inside the --size field" if size is not None else "once the geometries are cleaned (see the notes)"
-        rep.fail(f"no building is left {where}; nothing to import", explained_by_notes=True)
+        hint = (f"; every coordinate lies within +-180 and +-90, as degrees do, but the crs member names metres "
+                f"({data['crs']['properties'].get('name', data['crs']['properties'].get('code'))}): if they are "
+                f"longitude/latitude, leave the crs member out" if degrees_as_metres else "")
+        rep.fail(f"no building is left {where}; nothing to import{hint}", explained_by_notes=True)
 
     solids = _replace_outlines_by_parts(solids, rep)
     solids = _resolve_overlaps(solids, rep)
@@ -593,6 +598,24 @@ def _source_crs(crs: Any, rep: _Report) -> Any:
     rep.note("crs", "crs", f"the coordinates are in {name[:60]} ({source.name}): reprojected to WGS84 "
              f"longitude/latitude")
     return Transformer.from_crs(source, "OGC:CRS84", always_xy=True)
+
+
+def _all_within_degrees(features: list) -> bool:
+    """Whether every position of the features' geometries lies within longitude/latitude ranges (+-180, +-90)."""
+    def ok(c: Any) -> bool:
+        if isinstance(c, list) and len(c) >= 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                       for v in c[:2]):
+            return abs(c[0]) <= 180 and abs(c[1]) <= 90
+        return all(ok(v) for v in c) if isinstance(c, list) else True
+
+    def geometry(g: Any) -> bool:
+        if not isinstance(g, dict):
+            return True
+        if isinstance(g.get("geometries"), list):
+            return all(geometry(m) for m in g["geometries"])
+        return ok(g.get("coordinates"))
+
+    return all(geometry(f.get("geometry")) for f in features if isinstance(f, dict))
 
 
 def _reprojected(feature: Any, transformer: Any) -> Any:

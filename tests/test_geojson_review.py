@@ -426,3 +426,19 @@ def test_a_speck_is_not_said_to_lie_on_a_line():
     _, notes = notes_of(fc(feature(speck, "speck", building="yes"), feature(rect(10, 0, 10, 10), "ok", building="yes")))
     assert len(notes) == 1 and notes[0].startswith("features[0] (id 'speck'): dropped: it is under a centimetre "
                                                    "across (1e-08 m2)"), notes
+
+
+def test_degrees_under_a_crs_of_metres_get_a_hint():
+    """A file in longitude/latitude whose crs member names metres (EPSG:3857, a UTM zone: a mislabelled export)
+    is reprojected into millimetre specks near (0, 0): every feature dropped, then only 'no building is left once
+    the geometries are cleaned'. The error now says what the coordinates look like."""
+    data = fc(feature(rect(0, 0, 10, 10), "a", building="yes"), feature(rect(20, 0, 10, 10), "b", building="yes"))
+    for name in ("EPSG:3857", "EPSG:25832"):
+        data["crs"] = {"type": "name", "properties": {"name": name}}
+        with pytest.raises(GeoJSONError, match=re.escape(
+                "no building is left once the geometries are cleaned (see the notes); nothing to import; every "
+                f"coordinate lies within +-180 and +-90, as degrees do, but the crs member names metres ({name}): "
+                "if they are longitude/latitude, leave the crs member out")):
+            city_from_geojson(data, "t", "t.geojson")
+    data["crs"] = {"type": "name", "properties": {"name": "urn:ogc:def:crs:OGC:1.3:CRS84"}}
+    assert len(city_from_geojson(data, "t", "t.geojson")[0]["buildings"]) == 2
