@@ -442,3 +442,23 @@ def test_degrees_under_a_crs_of_metres_get_a_hint():
             city_from_geojson(data, "t", "t.geojson")
     data["crs"] = {"type": "name", "properties": {"name": "urn:ogc:def:crs:OGC:1.3:CRS84"}}
     assert len(city_from_geojson(data, "t", "t.geojson")[0]["buildings"]) == 2
+
+
+def test_the_city_file_gets_the_usual_permissions(tmp_path):
+    """city_gen.py writes through a temporary file (mkstemp: mode 0600) and renamed it as it was: the city JSON was
+    private to its owner (-rw-------) beside a -rw-r--r-- PNG, unlike any file the user writes. Now the umask
+    decides, as for open()."""
+    import os
+    import stat
+    import subprocess
+    import sys
+
+    src = tmp_path / "a.geojson"
+    src.write_text(json.dumps(fc(feature(rect(0, 0, 10, 10), "way/1", building="yes"))))
+    for umask, mode in ((0o022, 0o644), (0o077, 0o600)):
+        out = tmp_path / f"c{umask:o}.json"
+        r = subprocess.run([sys.executable, str(TOOL), "--from-geojson", str(src), "-o", str(out)], cwd=ROOT,
+                           capture_output=True, timeout=120, preexec_fn=lambda u=umask: os.umask(u))
+        assert r.returncode == 0, r.stderr.decode()
+        assert stat.S_IMODE(out.stat().st_mode) == mode
+        assert stat.S_IMODE(out.with_suffix(".png").stat().st_mode) == mode
