@@ -87,8 +87,8 @@ class Args:
         metavar="X Y Z", help_behavior_hint=_hint(f"{' '.join(map(str, DEFAULTS.size))}; with --from-geojson "
                                                   f"the footprints' extent"))] = None
     """field size in metres (Z must leave at least 1 m above the tallest building). With --from-geojson: a field
-    of X by Y centred on --start if given, else on the footprints (those crossing its edge are clipped, those
-    outside dropped, each with a note), and a ceiling of Z (a building that reaches Z - 1 m is cut there, marked
+    of X by Y centred on --start if given, else on the footprints (those crossing its edge are cut 1 m inside it,
+    those outside dropped, each with a note), and a ceiling of Z (a building that reaches Z - 1 m is cut there, marked
     clipped and stands to the ceiling)"""
     seed: int = DEFAULTS.seed
     """random seed (at least 0): same options and seed, same file"""
@@ -136,7 +136,8 @@ class Args:
     there, marked clipped and stands to the ceiling, so nothing flies over it (a cap below every building is
     refused)"""
     strict: bool = False
-    """refuse a GeoJSON file at its first problem instead of importing what can be imported"""
+    """refuse a GeoJSON file at its first problem instead of importing what can be imported (what --size and
+    --max-height cut is no problem of the file)"""
     align: Annotated[str, tyro.conf.arg(metavar="auto|none|DEG")] = "auto"
     """turn the grid of an import: auto = along the dominant wall direction (walls on the grid are flat rows of
     voxel faces, flown straight), none = x east and y north, or DEG counter-clockwise from east; kept in the
