@@ -731,6 +731,8 @@ def _not_a_building(props: dict, tagged_file: bool) -> str | None:
     tagged, no = _building_tags(props)
     if no:
         return "tagged building=no"
+    if str(props.get("location", "")).strip().lower() == "underground":
+        return "tagged location=underground: it stands below the ground, no obstacle and no facade"
     if tagged:
         return None
     area = next((k for k in NON_BUILDING_KEYS if props.get(k) is not None), None)

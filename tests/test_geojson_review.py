@@ -462,3 +462,15 @@ def test_the_city_file_gets_the_usual_permissions(tmp_path):
         assert r.returncode == 0, r.stderr.decode()
         assert stat.S_IMODE(out.stat().st_mode) == mode
         assert stat.S_IMODE(out.with_suffix(".png").stat().st_mode) == mode
+
+
+def test_an_underground_building_is_skipped():
+    """OSM maps underground structures (a car park, a bunker, a metro hall) as building=* with location=underground;
+    they were imported as blocks standing on the ground, an obstacle and facades that are not there."""
+    data = fc(feature(rect(0, 0, 30, 30), "way/1", building="yes", location="underground", height=6),
+              feature(rect(40, 0, 10, 10), "way/2", building="yes", location="overground"),
+              feature(rect(60, 0, 10, 10), "way/3", building="yes", **{"building:levels:underground": 2}))
+    city, notes = notes_of(data, align="none")
+    assert len(city["buildings"]) == 2
+    assert notes == ["features[0] (id 'way/1'): skipped: not a building (tagged location=underground: it stands "
+                     "below the ground, no obstacle and no facade)"]
