@@ -50,7 +50,11 @@ Pilot options: `--standoff`, `--safety-radius` and `--min-altitude` plan a route
 from the real footprints (`taichi_city.planners.plan`); `--mission FORMAT` then writes it as a mission
 file (`tools/export_mission.py`), refused with exit status 1 when it fails the safety check. With `--mission`,
 the pilot options left out are the check's own (1 m radius, 1 m above take-off), so the route planned is one
-the check accepts; without it they are 0 (the paper's lattice).
+the check accepts; without it they are 0 (the paper's lattice). summary.json then records the mission under
+"mission" (files, waypoints, photo points, images, gimbal pitch, and its length and flight time as flown with
+take-offs, transits and returns at the mission's 2 m/s), and the export's notes are printed (among them the
+autopilot setting that keeps the sideways legs facing the walls). An existing folder as `--mission-out` gets
+`mission.<suffix>` files inside it.
 """
 
 from __future__ import annotations
