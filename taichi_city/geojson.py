@@ -308,7 +308,8 @@ def city_from_geojson(
                  f"{EDGE_MARGIN_M} m are cut at the ceiling, each with a note)")
     collection = as_feature_collection(data)
     if collection is None:
-        rep.fail("top level must be a GeoJSON FeatureCollection, Feature or geometry (RFC 7946)" + _top_level_hint(data))
+        rep.fail("top level must be a GeoJSON FeatureCollection, Feature or geometry (RFC 7946)"
+                 + _top_level_hint(data))
     data = collection
     features = data.get("features")
     if features is not None and not isinstance(features, list):
@@ -549,7 +550,8 @@ def as_feature_collection(data: Any) -> dict | None:
 
 def _json_kind(value: Any) -> str:
     """What a JSON value is, in words: 'an object', 'a string', ..."""
-    kinds = ((bool, "a boolean"), (dict, "an object"), (list, "an array"), (str, "a string"), ((int, float), "a number"))
+    kinds = ((bool, "a boolean"), (dict, "an object"), (list, "an array"), (str, "a string"),
+             ((int, float), "a number"))
     return next((word for t, word in kinds if isinstance(value, t)), "null")
 
 
@@ -854,7 +856,8 @@ def _geometry(geometry: Any, label: str, rep: _Report, building: bool = False) -
         rep.note("skipped", label, f"skipped: the {kind} has no coordinates")
         return None
     depth, want = _depth(coords), (3 if kind == "Polygon" else 4)
-    if kind == "Polygon" and depth == 2 and isinstance(coords[0], list) and coords[0]:  # one ring where a list of rings belongs: a bracket level left out
+    if kind == "Polygon" and depth == 2 and isinstance(coords[0], list) and coords[0]:
+        # one ring where a list of rings belongs: a level of brackets left out
         rep.note("repaired", label, "its Polygon's coordinates are one ring, not a list of rings (a level of "
                  "brackets missing): read as its outline")
         coords, depth = [coords], 3
@@ -1025,7 +1028,8 @@ def _clean(geom: Any, s: _Solid, rep: _Report) -> Any:
         x0, y0, x1, y1 = given.bounds  # it vanished on the centimetre grid: a speck, or a strip under 1 cm wide
         what = ("it is under a centimetre across" if max(x1 - x0, y1 - y0) < 2 * COORD_GRID_M
                 else "its positions lie on one line, or within a centimetre of it")
-        rep.note("tiny", s.label, f"dropped: {what} ({given.area:.2g} m2): nothing is left of it on the centimetre grid")
+        rep.note("tiny", s.label, f"dropped: {what} ({given.area:.2g} m2): nothing is left of it on the centimetre "
+                 f"grid")
     return geom
 
 

@@ -116,7 +116,8 @@ def test_utf16_and_utf32_files_are_named_with_the_right_iconv(tmp_path, encoding
 def test_latin1_and_binary_keep_their_messages(tmp_path):
     from taichi_city.geojson import load_geojson
 
-    cases = {"latin1.geojson": ('{"type": "FeatureCollection", "name": "Caf\u00e9"}'.encode("latin-1"), "not UTF-8 text"),
+    cases = {"latin1.geojson": ('{"type": "FeatureCollection", "name": "Caf\u00e9"}'.encode("latin-1"),
+                                "not UTF-8 text"),
              "png.geojson": (b"\x89PNG\r\n\x1a\n\0\0\0\rIHDR" + bytes(range(256)), "binary data")}
     for name, (raw, words) in cases.items():
         (tmp_path / name).write_bytes(raw)
@@ -198,8 +199,10 @@ def test_a_broken_sequence_line_is_named_and_other_json_errors_stay(tmp_path):
     from taichi_city.geojson import load_geojson
 
     good = json.dumps({"type": "Feature", "properties": {}, "geometry": None})
-    cases = {"broken_line.geojsonl": (good + "\n" + good + "\n" + '{"type": "Feature", "x": 1', "line 3, column 27: Expecting .,. delimiter"),
-             "two_collections.geojson": ('{"type": "FeatureCollection", "features": []}\n{}', "line 2, column 1: Extra data"),
+    cases = {"broken_line.geojsonl": (good + "\n" + good + "\n" + '{"type": "Feature", "x": 1',
+                                      "line 3, column 27: Expecting .,. delimiter"),
+             "two_collections.geojson": ('{"type": "FeatureCollection", "features": []}\n{}',
+                                         "line 2, column 1: Extra data"),
              "trailing_comma.geojson": ('{"type": "FeatureCollection", "features": [],}', "line 1, column 46")}
     for name, (text, where) in cases.items():
         (tmp_path / name).write_text(text)
@@ -302,8 +305,9 @@ def test_coordinates_nested_too_shallow_or_deep_are_named():
               geo("deep", "Polygon", [[rect(40, 0, 10, 10)]]),
               geo("mp_empty_part", "MultiPolygon", [[], [rect(60, 0, 10, 10)]]),
               {"type": "Feature", "id": "gc", "properties": {"building": "yes"}, "geometry": {
-                  "type": "GeometryCollection", "geometries": [{"type": "Polygon", "coordinates": [[]]},
-                                                               {"type": "Polygon", "coordinates": [rect(80, 0, 5, 5)]}]}})
+                  "type": "GeometryCollection",
+                  "geometries": [{"type": "Polygon", "coordinates": [[]]},
+                                 {"type": "Polygon", "coordinates": [rect(80, 0, 5, 5)]}]}})
     city, notes = notes_of(data, align="none")
     assert notes == [
         "features[0] (id 'flat'): its Polygon's coordinates are one ring, not a list of rings (a level of brackets "
@@ -354,7 +358,8 @@ def test_projected_metres_without_a_crs_get_a_hint():
                                            r"longitude/latitude degrees .*ogr2ogr -t_srs EPSG:4326") as e:
         city_from_geojson(utm, "t", "t.geojson")
     assert len(e.value.notes) == 3
-    mixed = fc(feature(square(500000, 5200000), "bad", building="yes"), feature(rect(0, 0, 10, 10), "ok", building="yes"))
+    mixed = fc(feature(square(500000, 5200000), "bad", building="yes"),
+               feature(rect(0, 0, 10, 10), "ok", building="yes"))
     city, notes = notes_of(mixed)
     assert len(city["buildings"]) == 1 and "not WGS84 longitude/latitude degrees" in notes[0]
     with pytest.raises(GeoJSONError) as e:
