@@ -167,6 +167,22 @@ def load_geojson(path: str | Path) -> Any:
     if len(raw) > MAX_FILE_BYTES:
         raise GeoJSONError(f"{path}: over {MAX_FILE_BYTES:,} bytes; the import reads at most {MAX_FILE_BYTES:,} "
                            f"(cut the area first)")
+    if raw[:2] == b"\x1f\x8b":  # gzip, as large extracts ship (Microsoft's footprints: .geojsonl.gz)
+        import gzip
+        import io
+        import zlib
+
+        try:
+            with gzip.GzipFile(fileobj=io.BytesIO(raw)) as z:
+                raw = z.read(MAX_FILE_BYTES + 1)
+        except (OSError, EOFError, zlib.error) as e:
+            raise GeoJSONError(f"{path}: gzip-compressed, but it cannot be decompressed ({e or 'truncated'})") from None
+        if len(raw) > MAX_FILE_BYTES:
+            raise GeoJSONError(f"{path}: over {MAX_FILE_BYTES:,} bytes once decompressed; the import reads at most "
+                               f"{MAX_FILE_BYTES:,} (cut the area first)")
+    if raw[:4] == b"PK\x03\x04":
+        raise GeoJSONError(f"{path}: a zip archive, not GeoJSON text: extract the GeoJSON file from it first "
+                           f"(e.g. unzip -l to list it)")
     wide = _wide_encoding(raw)  # before decoding: without a BOM, ASCII in UTF-16 is valid UTF-8 full of NULs
     if wide:
         raise GeoJSONError(f"{path}: {wide.upper()} text, not UTF-8; GeoJSON must be UTF-8 (RFC 7946): re-encode "
@@ -174,8 +190,10 @@ def load_geojson(path: str | Path) -> Any:
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:
-        kind = "binary data" if b"\0" in raw[:4096] else "not UTF-8 text"
-        raise GeoJSONError(f"{path}: {kind} (byte 0x{raw[e.start]:02x} at offset {e.start}); GeoJSON must be "
+        if b"\0" in raw[:4096]:  # no text at all: re-encoding would not help
+            raise GeoJSONError(f"{path}: binary data (byte 0x{raw[e.start]:02x} at offset {e.start}), not GeoJSON's "
+                               f"UTF-8 text (RFC 7946): is it the file meant?") from None
+        raise GeoJSONError(f"{path}: not UTF-8 text (byte 0x{raw[e.start]:02x} at offset {e.start}); GeoJSON must be "
                            f"UTF-8 (RFC 7946): re-encode it, e.g. iconv -f latin1 -t utf-8") from None
     try:
         try:

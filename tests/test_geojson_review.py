@@ -479,3 +479,38 @@ def test_an_underground_building_is_skipped():
     assert len(city["buildings"]) == 2
     assert notes == ["features[0] (id 'way/1'): skipped: not a building (tagged location=underground: it stands "
                      "below the ground, no obstacle and no facade)"]
+
+
+def test_gzip_is_read_zip_and_binary_are_named(tmp_path):
+    """A gzip-compressed file (Microsoft's footprints ship as .geojsonl.gz) was 'binary data (byte 0x8b at offset
+    1) ... re-encode it, e.g. iconv -f latin1 -t utf-8', advice that turns nothing binary into GeoJSON; so were a
+    zip archive and any binary file. A gzip file is now read (bounded once decompressed), the others are named."""
+    import gzip
+
+    from taichi_city.geojson import MAX_FILE_BYTES, load_geojson
+
+    data = fc(feature(rect(0, 0, 10, 10), "way/1", building="yes"))
+    (tmp_path / "a.geojson.gz").write_bytes(gzip.compress(json.dumps(data).encode()))
+    assert load_geojson(tmp_path / "a.geojson.gz") == data
+    lines = "\n".join(json.dumps(f) for f in data["features"] * 2)
+    (tmp_path / "b.geojsonl.gz").write_bytes(gzip.compress(lines.encode()))
+    assert len(load_geojson(tmp_path / "b.geojsonl.gz")["features"]) == 2
+    (tmp_path / "cut.gz").write_bytes(gzip.compress(json.dumps(data).encode())[:30])
+    with pytest.raises(GeoJSONError, match="gzip-compressed, but it cannot be decompressed"):
+        load_geojson(tmp_path / "cut.gz")
+    with gzip.open(tmp_path / "bomb.gz", "wb", compresslevel=1) as z:  # 257 MiB of spaces in a few hundred kB
+        for _ in range(257):
+            z.write(b" " * 2**20)
+    with pytest.raises(GeoJSONError, match=f"over {MAX_FILE_BYTES:,} bytes once decompressed"):
+        load_geojson(tmp_path / "bomb.gz")
+    import zipfile
+
+    with zipfile.ZipFile(tmp_path / "c.zip", "w") as z:
+        z.writestr("c.geojson", json.dumps(data))
+    with pytest.raises(GeoJSONError, match="a zip archive, not GeoJSON text: extract the GeoJSON file"):
+        load_geojson(tmp_path / "c.zip")
+    (tmp_path / "p.png").write_bytes(b"\x89PNG\r\n\x1a\n\0\0\0\rIHDR" + bytes(range(256)))
+    with pytest.raises(GeoJSONError) as e:
+        load_geojson(tmp_path / "p.png")
+    assert "binary data (byte 0x89 at offset 0), not GeoJSON's UTF-8 text" in str(e.value)
+    assert "iconv" not in str(e.value)
