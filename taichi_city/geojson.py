@@ -873,6 +873,10 @@ def _geometry(geometry: Any, label: str, rep: _Report, building: bool = False) -
     if not isinstance(coords, list) or not coords:
         rep.note("skipped", label, f"skipped: the {kind} has no coordinates")
         return None
+    coords, texts = _numbers_in_text(coords)
+    if texts:
+        rep.note("repaired", label, f"{texts:,} coordinate{'s are' if texts != 1 else ' is'} strings of a number "
+                 f"(such as \"{_first_text(geometry.get('coordinates'))[:20]}\"), not numbers: read as numbers")
     depth, want = _depth(coords), (3 if kind == "Polygon" else 4)
     if kind == "Polygon" and depth == 2 and isinstance(coords[0], list) and coords[0]:
         # one ring where a list of rings belongs: a level of brackets left out
@@ -913,6 +917,37 @@ def _geometry(geometry: Any, label: str, rep: _Report, building: bool = False) -
     if not polygons:
         return None
     return polygons[0] if kind == "Polygon" else MultiPolygon(polygons)
+
+
+def _numbers_in_text(coords: Any) -> tuple[Any, int]:
+    """`coords` with each string that spells a finite number ("24.94", as some converters write coordinates) read
+    as that number, and how many there were; other strings are left for the ring checks to refuse."""
+    count = 0
+
+    def walk(c: Any) -> Any:
+        nonlocal count
+        if isinstance(c, list):
+            return [walk(v) for v in c]
+        if isinstance(c, str) and re.fullmatch(r"\s*[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\s*", c):
+            value = float(c)
+            if math.isfinite(value):
+                count += 1
+                return value
+        return c
+
+    out = walk(coords)
+    return (out, count) if count else (coords, 0)
+
+
+def _first_text(c: Any) -> str:
+    """The first string in nested lists (for a note's example), or ''."""
+    if isinstance(c, str):
+        return c
+    for v in c if isinstance(c, list) else ():
+        t = _first_text(v)
+        if t:
+            return t
+    return ""
 
 
 def _depth(coords: Any) -> int | None:

@@ -514,3 +514,21 @@ def test_gzip_is_read_zip_and_binary_are_named(tmp_path):
         load_geojson(tmp_path / "p.png")
     assert "binary data (byte 0x89 at offset 0), not GeoJSON's UTF-8 text" in str(e.value)
     assert "iconv" not in str(e.value)
+
+
+def test_coordinates_written_as_strings_are_read_as_numbers():
+    """Some converters (CSV to GeoJSON, spreadsheets) write coordinates as strings: the feature was 'skipped: ring
+    0 has a position that is not [longitude, latitude]: ['24.94', '60.17']'. A string that spells a number is now
+    read as it, with a note; one that does not is still refused."""
+    ring = [[str(lon), f"{lat}"] for lon, lat in rect(0, 0, 10, 10)]
+    data = fc(feature(ring, "s", building="yes"), feature(rect(20, 0, 10, 10), "n", building="yes"),
+              feature([["east", "north"]] + rect(40, 0, 10, 10)[1:], "w", building="yes"))
+    city, notes = notes_of(data, align="none")
+    assert len(city["buildings"]) == 2
+    assert notes[0] == (f"features[0] (id 's'): 10 coordinates are strings of a number (such as \"{ring[0][0]}\"), "
+                        f"not numbers: read as numbers")
+    assert notes[1].startswith("features[2] (id 'w'): skipped: ring 0 has a position that is not [longitude, latitude]")
+    a, b = city["buildings"]
+    assert Polygon(a["footprint"]).area == pytest.approx(Polygon(b["footprint"]).area, abs=0.01)
+    with pytest.raises(GeoJSONError, match="strings of a number"):
+        city_from_geojson(data, "t", "t.geojson", strict=True)
