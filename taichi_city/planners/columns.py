@@ -286,10 +286,53 @@ def column_estimate_m(slots: BuildingSlots, b: int, pose: tuple[int, ...] | None
     return float(best[np.isfinite(best)].sum()) + way_in
 
 
+RING_BACKTRACK = 64
+"""Columns `ring_order` looks back along its walk for one with an unvisited neighbour."""
+
+
+RING_JUMP_FACTOR = 3.0
+"""`ring_order`: a jump between columns the ring does not join counts this many times its octile distance."""
+
+
 def ring_order(xy: np.ndarray, start: tuple[int, int]) -> np.ndarray:
-    """Indices of the columns `xy` `(n, 2)` in the order a walk around the building meets them: from the
-    column nearest to `start`, step to an unvisited 8-neighbour keeping the direction (else the smallest
-    turn, left first), else jump to the nearest unvisited column (octile distance)."""
+    """Indices of the columns `xy` `(n, 2)` in the order a walk around the building meets them: a greedy walk
+    (`_ring_walk`) improved by 2-opt and Or-opt (`order.local_search`) with the distances through the ring
+    (8-neighbour steps between its columns, so never across the building; a jump between parts of the ring
+    counts `RING_JUMP_FACTOR` times its octile distance), from `start` to a free end."""
+    order = _ring_walk(xy, start)
+    n = len(xy)
+    if n < 4:
+        return order
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import shortest_path
+
+    index = {(int(x), int(y)): i for i, (x, y) in enumerate(xy.tolist())}
+    a, b = [], []
+    for i, (x, y) in enumerate(xy.tolist()):
+        for ux, uy in NEIGHBOURS_8:
+            j = index.get((x + ux, y + uy))
+            if j is not None:
+                a.append(i)
+                b.append(j)
+    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n)).tocsr()
+    through = shortest_path(graph, method="D", directed=False, unweighted=True)
+    d = np.abs(xy[:, None, :] - xy[None, :, :])
+    jump = RING_JUMP_FACTOR * plane_m(d[..., 0], d[..., 1], 8)
+    dist = np.zeros((n + 1, n + 1))
+    dist[1:, 1:] = np.where(np.isfinite(through), through, jump)
+    d0 = np.abs(xy - np.asarray(start))
+    dist[0, 1:] = dist[1:, 0] = plane_m(d0[:, 0], d0[:, 1], 8)
+    path = local_search(np.round(dist * 1000).astype(np.int64), [0] + (order + 1).tolist())
+    return np.array(path[1:], dtype=np.int64) - 1
+
+
+def _ring_walk(xy: np.ndarray, start: tuple[int, int]) -> np.ndarray:
+    """`ring_order`'s first walk: from the column nearest to `start`, step to an unvisited 8-neighbour keeping
+    the direction (else the smallest turn, left first). At a dead end (a spur of the ring, a step in the wall)
+    go back along the walk to the latest column with an unvisited neighbour and on to that neighbour, unless
+    the nearest unvisited column (octile distance) is less than a third as far: the nearest column is often
+    across the building, which a sweep must fly around or over the roof, where the way back runs beside the
+    wall."""
     index = {(int(x), int(y)): i for i, (x, y) in enumerate(xy.tolist())}
     d = np.abs(xy - np.asarray(start))
     dist = plane_m(d[:, 0], d[:, 1], 8)
@@ -298,27 +341,36 @@ def ring_order(xy: np.ndarray, start: tuple[int, int]) -> np.ndarray:
     order = []
     turns = [0, 1, -1, 2, -2, 3, -3, 4]
     direction = None
+
+    def unvisited_neighbour(i: int, candidates=range(8)) -> tuple[int, int] | None:
+        x, y = (int(v) for v in xy[i])
+        for h in candidates:
+            ux, uy = NEIGHBOURS_8[h]
+            j = index.get((x + ux, y + uy))
+            if j is not None and not visited[j]:
+                return j, h
+        return None
+
     while True:
         visited[here] = True
         order.append(here)
         if len(order) == len(xy):
             break
-        x, y = (int(v) for v in xy[here])
-        nxt = None
-        candidates = range(8) if direction is None else [(direction + t) % 8 for t in turns]
-        for h in candidates:
-            ux, uy = NEIGHBOURS_8[h]
-            j = index.get((x + ux, y + uy))
-            if j is not None and not visited[j]:
-                nxt, direction = j, h
+        step = unvisited_neighbour(here, range(8) if direction is None else [(direction + t) % 8 for t in turns])
+        if step is not None:
+            here, direction = step
+            continue
+        left = np.flatnonzero(~visited)
+        d = np.abs(xy[left] - xy[here])
+        dist = plane_m(d[:, 0], d[:, 1], 8)
+        nearest, nearest_m = int(left[np.argmin(dist)]), float(dist.min())
+        here, direction = nearest, None
+        for back in range(1, min(RING_BACKTRACK, len(order))):
+            step = unvisited_neighbour(order[-1 - back])
+            if step is not None:
+                if back + 1 <= 3 * nearest_m:
+                    here = step[0]
                 break
-        if nxt is None:
-            left = np.flatnonzero(~visited)
-            d = np.abs(xy[left] - xy[here])
-            dist = plane_m(d[:, 0], d[:, 1], 8)
-            nxt = int(left[np.argmin(dist)])
-            direction = None
-        here = nxt
     return np.array(order, dtype=np.int64)
 
 
