@@ -214,27 +214,29 @@ def load_geojson(path: str | Path) -> Any:
 
 
 def _feature_sequence(text: str) -> dict | None:
-    """The FeatureCollection of a sequence of GeoJSON texts, one Feature (or geometry) a line: newline-delimited
-    GeoJSON (GeoJSONL, as Microsoft's building footprints ship; ogr2ogr -f GeoJSONSeq) or RFC 8142's text
-    sequence (each text after an RS character, 0x1e). None when the first text is not a Feature or geometry (then
-    the file is no sequence); a later line that is not JSON raises `json.JSONDecodeError` at its place in `text`,
-    and one that is no Feature is kept, for the import to skip with a note."""
-    pieces = [(m.start(), m.group()) for m in re.finditer(r"[^\n\x1e]+", text) if m.group().strip()]
-    if len(pieces) < 2 and "\x1e" not in text:
-        return None
-    features = []
-    for k, (offset, piece) in enumerate(pieces):
+    """The FeatureCollection of a sequence of GeoJSON texts, each a Feature (or geometry): newline-delimited
+    GeoJSON (GeoJSONL, as Microsoft's building footprints ship; ogr2ogr -f GeoJSONSeq), RFC 8142's text sequence
+    (each text after an RS character, 0x1e) or texts one after another however laid out (jq '.features[]').
+    None when the first text is not a Feature or geometry (then the file is no sequence); a later text that is
+    not JSON raises `json.JSONDecodeError` at its place in `text`, and one that is no Feature is kept, for the
+    import to skip with a note."""
+    decoder, gaps = json.JSONDecoder(), re.compile(r"[\s\x1e]*")
+    features, pos = [], gaps.match(text).end()
+    while pos < len(text):
         try:
-            item = json.loads(piece)
-        except json.JSONDecodeError as e:
-            if k == 0:
+            item, pos = decoder.raw_decode(text, pos)
+        except json.JSONDecodeError:
+            if not features:
                 return None
-            raise json.JSONDecodeError(e.msg, text, offset + e.pos) from None
+            raise
         if isinstance(item, dict) and item.get("type") in GEOMETRY_TYPES:
             item = {"type": "Feature", "properties": {}, "geometry": item}
-        elif k == 0 and not (isinstance(item, dict) and item.get("type") == "Feature"):
+        elif not features and not (isinstance(item, dict) and item.get("type") == "Feature"):
             return None
         features.append(item)
+        pos = gaps.match(text, pos).end()
+    if len(features) < 2 and "\x1e" not in text:
+        return None
     return {"type": "FeatureCollection", "features": features}
 
 

@@ -532,3 +532,15 @@ def test_coordinates_written_as_strings_are_read_as_numbers():
     assert Polygon(a["footprint"]).area == pytest.approx(Polygon(b["footprint"]).area, abs=0.01)
     with pytest.raises(GeoJSONError, match="strings of a number"):
         city_from_geojson(data, "t", "t.geojson", strict=True)
+
+
+def test_features_one_after_another_however_laid_out(tmp_path):
+    """jq '.features[]' file.geojson writes each feature pretty-printed, one after another: c9e46cb's reading
+    one text a line refused it ('not valid JSON (line 1, column 2 ...)'); any layout of texts is read now."""
+    from taichi_city.geojson import load_geojson
+
+    feats = [feature(rect(20 * k, 0, 10, 10), f"way/{k}", building="yes") for k in range(3)]
+    (tmp_path / "jq.geojson").write_text("\n".join(json.dumps(f, indent=2) for f in feats) + "\n")
+    assert load_geojson(tmp_path / "jq.geojson")["features"] == feats
+    (tmp_path / "tight.geojson").write_text("".join(json.dumps(f) for f in feats))
+    assert load_geojson(tmp_path / "tight.geojson")["features"] == feats
