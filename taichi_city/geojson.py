@@ -1080,11 +1080,13 @@ def _clean(geom: Any, s: _Solid, rep: _Report) -> Any:
         rep.note("repaired", s.label, f"a ring of over {MAX_RING_POINTS:,} vertices simplified (tolerance {tol:g} m)")
         geom = simple
     if geom.is_empty:
-        x0, y0, x1, y1 = given.bounds  # it vanished on the centimetre grid: a speck, or a strip under 1 cm wide
+        x0, y0, x1, y1 = given.bounds  # it vanished on the centimetre grid: a speck, a strip under 1 cm wide, or
+        outlines = sum(Polygon(p.exterior).area for p in shapely.get_parts(given))  # holes that fill its outline
         what = ("it is under a centimetre across" if max(x1 - x0, y1 - y0) < 2 * COORD_GRID_M
                 else "its positions lie on one line, or within a centimetre of it")
-        rep.note("tiny", s.label, f"dropped: {what} ({given.area:.2g} m2): nothing is left of it on the centimetre "
-                 f"grid")
+        rep.note("tiny", s.label, f"dropped: its holes cover all of its outline ({outlines:,.0f} m2)"
+                 if outlines >= SLIVER_M2 else f"dropped: {what} ({given.area:.2g} m2): nothing is left of it on the "
+                 f"centimetre grid")
     return geom
 
 

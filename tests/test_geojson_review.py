@@ -544,3 +544,16 @@ def test_features_one_after_another_however_laid_out(tmp_path):
     assert load_geojson(tmp_path / "jq.geojson")["features"] == feats
     (tmp_path / "tight.geojson").write_text("".join(json.dumps(f) for f in feats))
     assert load_geojson(tmp_path / "tight.geojson")["features"] == feats
+
+
+def test_holes_that_fill_the_outline_are_named():
+    """A polygon whose hole is its outline (an export that wrote the courtyard ring twice) was 'dropped: nothing is
+    left of it on the centimetre grid', and after 1263a2d 'its positions lie on one line': it spans 10 m. Now the
+    note says the holes cover it."""
+    ring = rect(0, 0, 10, 10)
+    data = fc({"type": "Feature", "id": "donut", "properties": {"building": "yes"},
+               "geometry": {"type": "Polygon", "coordinates": [ring, ring[::-1]]}},
+              feature(rect(20, 0, 10, 10), "ok", building="yes"))
+    city, notes = notes_of(data, align="none")
+    assert len(city["buildings"]) == 1
+    assert notes[-1] == "features[0] (id 'donut'): dropped: its holes cover all of its outline (100 m2)", notes
