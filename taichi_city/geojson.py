@@ -900,6 +900,11 @@ def _geometry(geometry: Any, label: str, rep: _Report, building: bool = False) -
             rep.note("skipped", label, f"skipped{where}: {problem}")
             continue
         rings = [[(float(c[0]), float(c[1])) for c in ring] for ring in polygon]
+        beyond = next((lon for ring in rings for lon, _ in ring if abs(lon) > 180), None)
+        if beyond is not None:
+            rep.note("repaired", label, f"{'a longitude' if where == '' else 'a longitude of' + where} beyond +-180 "
+                     f"({beyond:.10g}: drawn across the antimeridian, not cut there as RFC 7946 asks): read as the "
+                     f"meridian it names ({(beyond + 180) % 360 - 180:.10g})")
         distinct = [len(set(ring)) for ring in rings]
         if distinct[0] < 3:
             rep.note("skipped", label, f"skipped{where}: its outline has {_positions(distinct[0])}; a polygon needs "
@@ -971,6 +976,9 @@ def _positions(n: int) -> str:
 
 
 NOT_DEGREES = "not WGS84 longitude/latitude degrees"
+ANTIMERIDIAN_SLACK_DEG = 1.0
+"""A longitude up to this beyond +-180 is read (with a note): a polygon drawn across the antimeridian, not cut
+there as RFC 7946 asks (179.9999 to 180.0002); the projection takes it as the meridian it names."""
 
 
 def _rings_problem(polygon: Any) -> str | None:
@@ -988,7 +996,7 @@ def _rings_problem(polygon: Any) -> str | None:
                 lon, lat = float(pos[0]), float(pos[1])
             except OverflowError:
                 return f"ring {r} has a coordinate too large for a number"
-            if not (-180 <= lon <= 180 and -85 <= lat <= 85):
+            if not (-180 - ANTIMERIDIAN_SLACK_DEG <= lon <= 180 + ANTIMERIDIAN_SLACK_DEG and -85 <= lat <= 85):
                 return f"ring {r} has {repr(pos[:2])[:40]}, {NOT_DEGREES} (|lat| <= 85)"
     return None
 

@@ -557,3 +557,19 @@ def test_holes_that_fill_the_outline_are_named():
     city, notes = notes_of(data, align="none")
     assert len(city["buildings"]) == 1
     assert notes[-1] == "features[0] (id 'donut'): dropped: its holes cover all of its outline (100 m2)", notes
+
+
+def test_a_polygon_drawn_across_the_antimeridian_is_read():
+    """A building drawn across the antimeridian with longitudes past 180 (179.9998 to 180.0001, not cut there as RFC
+    7946 asks) was skipped as 'not WGS84 longitude/latitude degrees', and with no other feature the error then
+    suggested metres of a projected CRS. Now it is read, with a note, at its true size."""
+    lat, m_lon = -16.5, 1 / 106_700.0  # degrees of longitude per metre at 16.5 S, roughly
+    ring = [[179.9998 + x * m_lon, lat + y / 110_600.0] for x, y in ((0, 0), (30, 0), (30, 10), (0, 10), (0, 0))]
+    assert ring[1][0] > 180
+    city, notes = notes_of(fc(feature(ring, "way/1", building="yes")), align="none")
+    (b,) = city["buildings"]
+    assert Polygon(b["footprint"]).area == pytest.approx(300, rel=0.02)
+    assert len(notes) == 1 and "a longitude beyond +-180 (180.00008" in notes[0] and "(-179.99991" in notes[0]
+    with pytest.raises(GeoJSONError, match="nothing to import") as e:  # far beyond: still refused
+        city_from_geojson(fc(feature([[p[0] + 5, p[1]] for p in ring], "w", building="yes")), "t", "t.geojson")
+    assert "not WGS84 longitude/latitude degrees" in str(e.value.notes[0])
