@@ -785,9 +785,22 @@ def _osm_tags(props: dict) -> dict:
     if isinstance(other, str) and "=>" in other:
         props = {**_hstore(other), **{k: v for k, v in props.items() if k != "other_tags" and v is not None}}
     tags = props.get("tags")
-    if not isinstance(tags, dict):
-        return props
-    return {**{k: v for k, v in props.items() if k != "tags"}, **tags}
+    if isinstance(tags, dict):
+        props = {**{k: v for k, v in props.items() if k != "tags"}, **tags}
+    return _lowercase_keys(props)
+
+
+READ_KEYS = frozenset({"height", "min_height", "building:levels", "building:min_level", "roof:height", "roof:levels",
+                       "building", "building:part", "location"})
+"""The keys the import reads; a shapefile-born export may spell them in capitals (HEIGHT, Height)."""
+
+
+def _lowercase_keys(props: dict) -> dict:
+    """`props` with each of `READ_KEYS` also under its own name where only another case has it (a municipal
+    dataset's HEIGHT column, through ogr2ogr); an exact key wins."""
+    extra = {k.lower(): v for k, v in props.items()
+             if isinstance(k, str) and k.lower() in READ_KEYS and k.lower() not in props and v is not None}
+    return {**props, **extra} if extra else props
 
 
 def _read_features(features: list, default_height: int, rep: _Report) -> list[_Solid]:

@@ -573,3 +573,14 @@ def test_a_polygon_drawn_across_the_antimeridian_is_read():
     with pytest.raises(GeoJSONError, match="nothing to import") as e:  # far beyond: still refused
         city_from_geojson(fc(feature([[p[0] + 5, p[1]] for p in ring], "w", building="yes")), "t", "t.geojson")
     assert "not WGS84 longitude/latitude degrees" in str(e.value.notes[0])
+
+
+def test_keys_in_capitals_are_read():
+    """Open data born as shapefiles (ogr2ogr of a city's building layer) spell columns in capitals: HEIGHT 23.5 was
+    ignored and the building imported at the default 8 m without a note. An exact lowercase key still wins."""
+    data = fc(feature(rect(0, 0, 10, 10), "a", HEIGHT=23.5), feature(rect(20, 0, 10, 10), "b", Height="12 m"),
+              feature(rect(40, 0, 10, 10), "c", height=9, HEIGHT=30),
+              feature(rect(60, 0, 10, 10), "d", **{"BUILDING:LEVELS": "4", "MIN_HEIGHT": 3}))
+    city, notes = notes_of(data, align="none")
+    assert [(b["height"], b.get("bottom", 0)) for b in city["buildings"]] == [(24, 0), (12, 0), (9, 0), (12, 3)]
+    assert notes == []
