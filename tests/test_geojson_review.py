@@ -584,3 +584,21 @@ def test_keys_in_capitals_are_read():
     city, notes = notes_of(data, align="none")
     assert [(b["height"], b.get("bottom", 0)) for b in city["buildings"]] == [(24, 0), (12, 0), (9, 0), (12, 3)]
     assert notes == []
+
+
+def test_layout_options_with_an_import_are_refused(tmp_path):
+    """city_gen.py --from-geojson ms.geojson --height 30 (meant for Microsoft's untagged footprints) wrote every
+    building at the default 8 m without a word: the random layout's options were ignored. They are refused in
+    one line now, pointing at --default-height; the import's own options still work."""
+    src = tmp_path / "a.geojson"
+    src.write_text(json.dumps(fc(feature(rect(0, 0, 10, 10), "w", confidence=0.9))))
+    out = tmp_path / "c.json"
+    line = one_line(run_city_gen("--from-geojson", str(src), "-o", str(out), "--height", "30"))
+    assert line == ("city_gen.py: error: --height applies to a random layout, not to --from-geojson: an import takes "
+                    "its footprints and heights from the file (--default-height sets the height of a feature "
+                    "without one)")
+    line = one_line(run_city_gen("--from-geojson", str(src), "-o", str(out), "-n", "5", "--style", "grid"))
+    assert "--buildings, --style apply to a random layout" in line and not out.exists()
+    r = run_city_gen("--from-geojson", str(src), "-o", str(out), "--default-height", "30", "--margin", "5",
+                     "--no-png")
+    assert r.returncode == 0 and json.loads(out.read_text())["buildings"][0]["height"] == 30

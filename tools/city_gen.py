@@ -152,6 +152,13 @@ class ArgError(ValueError):
     """A command-line argument that breaks a rule; the message names it."""
 
 
+LAYOUT_ONLY = ("buildings", "style", "gap", "width", "depth", "height", "shapes", "block", "street", "clusters",
+               "spread")
+"""Options of the random layout that an import would ignore (so a --height 30 meant for untagged footprints would
+be lost without a word)."""
+DEFAULT_ARGS = Args()
+
+
 def parse_args(argv: list[str] | None = None) -> Args:
     """Parse and check the arguments; `ArgError` (one line) for a broken rule."""
     args = tyro.cli(Args, prog="city_gen.py", args=argv, config=(tyro.conf.FlagCreatePairsOff,))
@@ -172,6 +179,13 @@ def parse_args(argv: list[str] | None = None) -> Args:
         raise ArgError("--max-height applies to --from-geojson only")
     if args.align != "auto" and args.from_geojson is None:
         raise ArgError("--align applies to --from-geojson only")
+    if args.from_geojson is not None:
+        given = [f for f in LAYOUT_ONLY if getattr(args, f) != getattr(DEFAULT_ARGS, f)]
+        if given:
+            names = ", ".join("--" + f.replace("_", "-") for f in given)
+            raise ArgError(f"{names} {'apply' if len(given) > 1 else 'applies'} to a random layout, not to "
+                           f"--from-geojson: an import takes its footprints and heights from the file "
+                           f"(--default-height sets the height of a feature without one)")
     return args
 
 
