@@ -149,6 +149,27 @@ def test_orders_against_exhaustive_search():
     assert costs["2opt"] <= costs["nn"] and costs["sa"] <= costs["nn"]
 
 
+def test_best_orders_on_ring_and_centre_gaps():
+    """Under "best" the order's distance is half the ring gap and half the centre gap (a sweep leaves a
+    building where it entered, so a building's extent costs too), never below the ring gap; other sweeps
+    keep the ring gaps. The route still covers every cell."""
+    import dataclasses
+
+    from taichi_city.planners.order import ring_rectangles
+    from taichi_city.planners.plan import order_distances
+
+    city = CITIES["boxes"]()
+    inp = PlanInput.build(city, sweep="best")
+    mixed = order_distances(inp)
+    assert order_distances(dataclasses.replace(inp, sweep="loops")) is inp.distances
+    lo, hi = ring_rectangles(inp.grid)
+    centre = np.vstack([city.start_voxel[:2], (lo + hi) / 2.0])
+    between = np.abs(centre[:, None] - centre[None]).sum(axis=2)
+    assert np.array_equal(mixed, np.round((inp.distances + between) / 2).astype(np.int64))
+    assert (mixed >= inp.distances).all() and (mixed == mixed.T).all() and not mixed.diagonal().any()
+    assert plan_route(city, "2opt", inp=inp).coverage == 1.0
+
+
 # ------------------------------------------------------------------------------------------ routes
 
 

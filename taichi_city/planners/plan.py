@@ -21,7 +21,7 @@ the next, `walls`), "hybrid" (columns on the turned walls, loops elsewhere), "zi
 crossing between them where a cell is due, `zigzag`), or "best": per building each of them, from the drone's
 pose, keeping the shortest (with
 the straight-line distance on to the next building), so no building's sweep is longer than its loops from
-there.
+there; its building order is solved on `order_distances` (ring gaps mixed with centre gaps).
 
 `EnvConfig.headings` 8 plans in the world of 8 yaws: view table, sweep, travel and bound at 8 headings
 (diagonal moves of sqrt(2) m); `path_length_m` is a float either way.
@@ -45,7 +45,7 @@ from .columns import column_estimate_m, sweep_columns, sweep_hybrid, turned_cell
 from .walls import sweep_walls
 from .zigzag import sweep_zigzag
 from .lattice import ViewTable, build_view_table, plane_m, route_length_m, simulate_inspection
-from .order import building_distances, path_cost, solve_order
+from .order import building_distances, path_cost, ring_rectangles, solve_order
 from .sweep import BuildingSlots, RouteBuilder, choose_entries, sweep_building
 
 SWEEPS = ("loops", "columns", "walls", "hybrid", "zigzag", "best")
@@ -184,7 +184,7 @@ def plan_route(city: City, order: str = "2opt", seed: int = 0, time_limit_s: flo
     cells = inp.cells
     # Buildings with no cell (walled in by neighbours) go last: the env skips them only after the first.
     t1 = time.perf_counter()
-    ids = solve_order(inp.distances, order, seed=seed, time_limit_s=time_limit_s)
+    ids = solve_order(order_distances(inp), order, seed=seed, time_limit_s=time_limit_s)
     has_cells = cells.count[ids] > 0
     ids = [b for b, h in zip(ids, has_cells) if h] + [b for b, h in zip(ids, has_cells) if not h]
     slots = BuildingSlots(inp.table, cells, inp.allowed, inp.sweep_standoff, inp.grid)
@@ -215,6 +215,26 @@ def plan_route(city: City, order: str = "2opt", seed: int = 0, time_limit_s: flo
         headings=inp.headings,
         sweeps=route.sweeps,
     )
+
+
+BEST_CENTRE_WEIGHT = 0.5
+"""Under "best", the building order's distance is this share the gap between the buildings' centres (the
+rest the gap between their rings, `order.building_distances`): a sweep leaves a building next to where it
+entered, so the way on starts where the way in ended and crossing a building's extent costs too."""
+
+
+def order_distances(inp: PlanInput) -> np.ndarray:
+    """The distances the building order is solved on: `inp.distances` (ring to ring), mixed under "best" with
+    the distance between the rings' centres (`BEST_CENTRE_WEIGHT`; on the five imported cities and paper60
+    that orders them 0 to 1.2% shorter, none longer)."""
+    if inp.sweep != "best" or len(inp.distances) < 3:
+        return inp.distances
+    lo, hi = ring_rectangles(inp.grid)
+    start = np.asarray(inp.city.start_voxel[:2], dtype=np.float64)
+    centre = np.vstack([start, (lo + hi) / 2.0])
+    between = np.abs(centre[:, None, :] - centre[None, :, :]).sum(axis=2)
+    mixed = (1 - BEST_CENTRE_WEIGHT) * inp.distances + BEST_CENTRE_WEIGHT * between
+    return np.round(mixed).astype(np.int64)
 
 
 def standoff_voxels(standoff_m: float) -> int:
