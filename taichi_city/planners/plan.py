@@ -225,8 +225,8 @@ entered, so the way on starts where the way in ended and crossing a building's e
 
 def order_distances(inp: PlanInput) -> np.ndarray:
     """The distances the building order is solved on: `inp.distances` (ring to ring), mixed under "best" with
-    the distance between the rings' centres (`BEST_CENTRE_WEIGHT`; on the five imported cities and paper60
-    that orders them 0 to 1.2% shorter, none longer)."""
+    the distance between the rings' centres (`BEST_CENTRE_WEIGHT`; an order heuristic's proxy, figures in the
+    README)."""
     if inp.sweep != "best" or len(inp.distances) < 3:
         return inp.distances
     lo, hi = ring_rectangles(inp.grid)
