@@ -207,7 +207,8 @@ def test_tight_cases(data, headings, radius, altitude, optimum):
     assert best == optimum and b.class_bound_m == optimum
 
 
-FAST, SLOW = 100, 600
+FAST, SLOW = 40, 600
+"""Random cities in the default run (about 10 s) and in the slow one: the default run is kept under 10 minutes."""
 
 
 @pytest.mark.parametrize("i", range(FAST))
