@@ -692,6 +692,10 @@ def _label(n: int, feature: Any) -> str:
     return f"features[{n}]"
 
 
+THOUSANDS = re.compile(r"^\s*\d{1,3},\d{3}(\s|[a-z]|$)", re.IGNORECASE)
+"""A number such as "1,234": the comma is read as a decimal one, which a thousands separator would also look like."""
+
+
 def _number(value: Any) -> float | None:
     """A finite number from a number or a string like "12.5", "12.5 m" or "12.5 metres"; None if it is neither."""
     if isinstance(value, bool):
@@ -734,6 +738,9 @@ def _measure(props: dict, keys: tuple[tuple[str, float], ...], label: str, rep: 
             rep.note("height", label, f"property {key} {repr(props[key])[:40]} is {value * scale:.3g} m, over "
                      f"{MAX_PLAUSIBLE_M:g} m (no building is that tall); treated as missing")
             continue
+        if value is not None and isinstance(props[key], str) and THOUSANDS.search(props[key]):
+            rep.note("height", label, f"property {key} {props[key][:40]!r} read as {value:g} (a decimal comma); "
+                     f"if the comma separates thousands, write the number without it")
         if value is not None and (value > 0 or (zero_ok and value == 0)):
             return value * scale + 0.0  # + 0.0: no -0.0
         shown = repr(props[key])

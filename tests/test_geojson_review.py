@@ -602,3 +602,17 @@ def test_layout_options_with_an_import_are_refused(tmp_path):
     r = run_city_gen("--from-geojson", str(src), "-o", str(out), "--default-height", "30", "--margin", "5",
                      "--no-png")
     assert r.returncode == 0 and json.loads(out.read_text())["buildings"][0]["height"] == 30
+
+
+@pytest.mark.parametrize("text, metres, noted", [("12,5", 12.5, False), ("1,234", 1.234, True),
+                                                 ("12,500 m", 12.5, True), ("12.5", 12.5, False)])
+def test_a_comma_that_could_separate_thousands_is_noted(text, metres, noted):
+    """'12,5' is a decimal comma; '1,234' reads the same way (1.234 m) but could be a thousands separator
+    (1234 m, then over the plausible height): it is read as a decimal comma with a note, and --strict refuses."""
+    data = fc(feature(rect(0, 0, 10, 10), "a", building="yes", height=text))
+    city, notes = notes_of(data, align="none")
+    assert city["buildings"][0]["height"] == pytest.approx(max(1.0, round(metres)), abs=1)
+    assert any("decimal comma" in n for n in notes) == noted
+    if noted:
+        with pytest.raises(GeoJSONError, match="decimal comma"):
+            city_from_geojson(data, "t", "t.geojson", strict=True)
