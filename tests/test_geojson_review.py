@@ -616,3 +616,22 @@ def test_a_comma_that_could_separate_thousands_is_noted(text, metres, noted):
     if noted:
         with pytest.raises(GeoJSONError, match="decimal comma"):
             city_from_geojson(data, "t", "t.geojson", strict=True)
+
+
+def test_notes_of_one_kind_are_folded_after_fifty(tmp_path):
+    """A file of many alike flaws (open-buildings exports write height -1 on every footprint) prints 50 notes of
+    the kind, then one line with the count of the rest; --all-notes prints every one. The import is the same."""
+    data = fc(*(feature(rect(20 * (i % 10), 20 * (i // 10), 8, 8), f"f{i}", building="yes", height=-1)
+                for i in range(62)))
+    src = tmp_path / "many.geojson"
+    src.write_text(json.dumps(data))
+    folded = run_city_gen("--from-geojson", str(src), "-o", str(tmp_path / "a.json"), "--no-png")
+    every = run_city_gen("--from-geojson", str(src), "-o", str(tmp_path / "b.json"), "--no-png", "--all-notes")
+    assert folded.returncode == every.returncode == 0, folded.stderr.decode()
+    lines = folded.stderr.decode().splitlines()
+    height = [ln for ln in lines if "is not a positive number" in ln]
+    assert len(height) == 50
+    assert any(ln.startswith("note: ... and 12 more 'height' notes") for ln in lines), lines[-3:]
+    assert len([ln for ln in every.stderr.decode().splitlines() if "is not a positive number" in ln]) == 62
+    a, b = (json.loads((tmp_path / f"{n}.json").read_text()) for n in "ab")
+    assert {**a, "name": ""} == {**b, "name": ""}  # the name follows the file's

@@ -38,6 +38,7 @@ from taichi_city.citygen import (
 from taichi_city.geo import GeoError
 from taichi_city.geojson import (
     DEFAULT_HEADROOM_M,
+    NOTE_KINDS,
     GeoJSONError,
     as_feature_collection,
     city_from_geojson,
@@ -47,6 +48,8 @@ from taichi_city.geojson import (
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULTS = LayoutParams()
+NOTES_PER_KIND = 50
+"""Notes of one kind printed before the rest of that kind is one line with their count (--all-notes: all)."""
 MODE = tyro.conf.create_mutex_group(required=False, title="mode (at most one; default: a random layout)")
 
 Style = Literal[STYLES]  # type: ignore[valid-type]
@@ -138,6 +141,9 @@ class Args:
     strict: bool = False
     """refuse a GeoJSON file at its first problem instead of importing what can be imported (what --size and
     --max-height cut is no problem of the file)"""
+    all_notes: bool = False
+    """print every note of the import (default: at most 50 of each kind, then one line with the count of the rest:
+    a file of a million untagged footprints prints a million alike)"""
     align: Annotated[str, tyro.conf.arg(metavar="auto|none|DEG")] = "auto"
     """turn the grid of an import: auto = along the dominant wall direction (walls on the grid are flat rows of
     voxel faces, flown straight), none = x east and y north, or DEG counter-clockwise from east; kept in the
@@ -273,11 +279,9 @@ def run(args: Args) -> None:
                 default_height=args.default_height, cell=args.cell, strict=args.strict, size=args.size,
                 start=args.start, max_height=args.max_height, align=args.align)
         except GeoJSONError as e:
-            for note in e.notes:
-                print(f"note: {note}", file=sys.stderr)
+            print_notes(e.notes, args.all_notes)
             raise
-        for note in notes:
-            print(f"note: {note}", file=sys.stderr)
+        print_notes(notes, args.all_notes)
         counts = ", ".join(f"{kind} {n}" for kind, n in summarize(notes).items()) or "no notes"
         n_features = len(as_feature_collection(geojson)["features"])
         turned = data.get("rotation_deg", 0.0)
@@ -297,6 +301,20 @@ def run(args: Args) -> None:
     city = write_city(data, args.out, png)
     print(f"wrote {args.out} ({plural(len(city.buildings), 'building')}, field {list(city.size)})"
           + (f" and {args.out.with_suffix('.png')}" if png else "") + summary)
+
+
+def print_notes(notes: list, every: bool = False) -> None:
+    """The import's notes on stderr, at most `NOTES_PER_KIND` of each kind unless `every`, then per kind one line
+    with the count of those not shown."""
+    seen: dict[str, int] = {}
+    for note in notes:
+        seen[note.kind] = seen.get(note.kind, 0) + 1
+        if every or seen[note.kind] <= NOTES_PER_KIND:
+            print(f"note: {note}", file=sys.stderr)
+    for kind, n in seen.items():
+        if not every and n > NOTES_PER_KIND:
+            print(f"note: ... and {n - NOTES_PER_KIND:,} more '{kind}' notes ({NOTE_KINDS.get(kind, kind)}); "
+                  f"--all-notes prints every one", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:
