@@ -113,13 +113,14 @@ positions taken off); this bound counts the moves that are not credited instead 
 `b` let `S_b(p)` be the cells of `b` seen from voxel `p`, and the *classes* of `b` the connected parts of
 its view positions (`S_b` not empty) under the legal moves `p -> q` with `S_b(p) != S_b(q)`: a move between
 two classes never changes what of `b` is seen. `h_b` is the fewest classes of `b` that hold a view position
-of every cell of `b` not seen from the start, and `D(a, b)` the planar lattice distance between the view
+of every cell of `b` (that a reachable position sees), and `D(a, b)` the planar lattice distance between the view
 columns of `a` and of `b` (Manhattan at H = 4, Chebyshev at H = 8; the start is a node with its own column).
 Theorem: `L >= X_1 + sum_b (h_b - 1) + M`, `M` the weight of a minimum spanning tree over the buildings and
 the start with edge weights `max(0, D - 1)`.
 Proof. Let `I(b)` be the stretch of the walk from the position where the building before `b` in the walk's
 order is finished (the start for the first) to the position where `b` is: within it `b` is current, and all
-its cells not seen from the start are inspected at positions of `I(b)`. The stretches share only their end
+its cells are inspected at positions of `I(b)` (those seen from the start too: the start is in `I(b)` of the
+first building, and a later one's cells are not inspected before it is current). The stretches share only their end
 positions, so their moves are disjoint. In `I(b)` take the view positions of `b` in time order and their
 classes: each class change between two consecutive ones costs at least one move that is not credited. If
 the two are one move apart, that move does not change `S_b` (it would join the classes) and `S_b` of the
@@ -244,7 +245,7 @@ def lower_bound(inp, window_moves: int = 0) -> LowerBound:
     view_term = _ceil(np.sum(1.0 / m[todo]))
     transfer, n_parts = _transfer(grid, table, pos, cells.n, start)
     packed, single, _ = packing_weights(inp, one_building=True, reach=reach, pairs=True)  # one flood fill for all
-    class_term, building_transfer = _class_changes(pos, cells, seen_at_start, start)
+    class_term, building_transfer = _class_changes(pos, cells, start)
     bounds = {"position_bound_m": float(view_term + transfer),
               "packing_bound_m": float((_ceil(packed) if h == 4 else packed) + transfer),
               "class_bound_m": float((_ceil(single) if h == 4 else single) + class_term + building_transfer)}
@@ -554,7 +555,7 @@ def _spanning_moves(sources: np.ndarray, h: int) -> int:
     return int(round(tree.sum())) - tree.nnz
 
 
-def _class_changes(pos: _Positions, cells, seen_at_start: np.ndarray, start) -> tuple[int, int]:
+def _class_changes(pos: _Positions, cells, start) -> tuple[int, int]:
     """`(sum_b (h_b - 1), M)` of bound 4 (module docstring)."""
     from scipy.sparse.csgraph import connected_components
 
@@ -596,9 +597,8 @@ def _class_changes(pos: _Positions, cells, seen_at_start: np.ndarray, start) -> 
     a, b = np.concatenate(a_all), np.concatenate(b_all)
     graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(len(node_key), len(node_key)))
     _, cls = connected_components(graph, directed=False)
-    # per building, the classes holding a view position of each cell still to inspect: a set cover
-    todo = ~seen_at_start[entry_cell]
-    pairs = np.unique(np.stack([entry_cell[todo], cls[node[todo]]], axis=1), axis=0)
+    # per building, the classes holding a view position of each of its cells: a set cover
+    pairs = np.unique(np.stack([entry_cell, cls[node]], axis=1), axis=0)
     by_b = cells.building[pairs[:, 0]]
     order = np.argsort(by_b, kind="stable")
     pairs, by_b = pairs[order], by_b[order]
