@@ -304,6 +304,7 @@ def city_from_geojson(
     start: tuple[float, ...] | None = None,
     max_height: int | None = None,
     align: str | float = "auto",
+    keep_untagged: bool = False,
 ) -> tuple[dict[str, Any], list[Note]]:
     """The city dict of a FeatureCollection (validated by `city_from_dict`) and the notes of the import.
 
@@ -312,7 +313,9 @@ def city_from_geojson(
     `start` is the drone's start as (lon, lat) or (lon, lat, altitude metres), default the field's corner;
     `max_height` cuts buildings at that altitude (and sets the ceiling with `headroom` unless `size` does);
     `align`: "auto" turns the grid to the dominant wall direction, "none" keeps x east, a number of degrees
-    turns the field's x axis that far counter-clockwise from east (the city's `rotation_deg`).
+    turns the field's x axis that far counter-clockwise from east (the city's `rotation_deg`);
+    `keep_untagged` imports footprints without tags in a file whose other features are tagged (OSM buildings
+    merged with an untagged footprint dataset), which are skipped by default as no buildings.
     """
     rep = _Report(source, strict)
     rotation = _align_option(align, rep)
@@ -342,7 +345,7 @@ def city_from_geojson(
         degrees_as_metres = transformer.source_crs.is_projected and _all_within_degrees(features)
         features = [_reprojected(f, transformer) for f in features]
 
-    solids = _read_features(features, default_height, rep)
+    solids = _read_features(features, default_height, rep, keep_untagged)
     solids = _drop_duplicates(solids, rep)
     if not solids:
         what = "the feature is not" if len(features) == 1 else f"none of the {len(features):,} features is"
@@ -768,7 +771,7 @@ def _not_a_building(props: dict, tagged_file: bool) -> str | None:
     if area is not None:
         return f"no building tag, tagged {area}={str(props[area])[:30]!r}"
     if tagged_file:
-        return "no building or building:part tag, unlike the file's other features"
+        return "no building or building:part tag, unlike the file's other features; --keep-untagged imports them"
     return None
 
 
@@ -810,9 +813,9 @@ def _lowercase_keys(props: dict) -> dict:
     return {**props, **extra} if extra else props
 
 
-def _read_features(features: list, default_height: int, rep: _Report) -> list[_Solid]:
+def _read_features(features: list, default_height: int, rep: _Report, keep_untagged: bool = False) -> list[_Solid]:
     out = []
-    tagged_file = any(isinstance(f, dict) and isinstance(f.get("properties"), dict)
+    tagged_file = not keep_untagged and any(isinstance(f, dict) and isinstance(f.get("properties"), dict)
                       and _building_tags(_osm_tags(f["properties"]))[0] for f in features)
     for n, feature in enumerate(features):
         label = _label(n, feature)

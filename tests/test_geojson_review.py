@@ -635,3 +635,15 @@ def test_notes_of_one_kind_are_folded_after_fifty(tmp_path):
     assert len([ln for ln in every.stderr.decode().splitlines() if "is not a positive number" in ln]) == 62
     a, b = (json.loads((tmp_path / f"{n}.json").read_text()) for n in "ab")
     assert {**a, "name": ""} == {**b, "name": ""}  # the name follows the file's
+
+
+def test_untagged_footprints_beside_tagged_ones_are_kept_when_asked():
+    """OSM buildings merged with an untagged footprint dataset: the untagged ones are skipped by default (no
+    building tag, unlike the file's others: a park or parking lot looks the same), with a note naming
+    --keep-untagged; with it they are buildings of the default height."""
+    data = fc(feature(rect(0, 0, 10, 10), "osm", building="yes", height=12),
+              feature(rect(30, 0, 10, 10), "ms", confidence=0.9))
+    city, notes = notes_of(data, align="none")
+    assert len(city["buildings"]) == 1 and any("--keep-untagged imports them" in n for n in notes)
+    city, notes = notes_of(data, align="none", keep_untagged=True)
+    assert sorted(b["height"] for b in city["buildings"]) == [8, 12] and notes == []

@@ -141,6 +141,9 @@ class Args:
     strict: bool = False
     """refuse a GeoJSON file at its first problem instead of importing what can be imported (what --size and
     --max-height cut is no problem of the file)"""
+    keep_untagged: bool = False
+    """import the footprints without tags of a file whose other features are tagged (OSM buildings merged with an
+    untagged footprint dataset); by default they are skipped, with a note, as no buildings"""
     all_notes: bool = False
     """print every note of the import (default: at most 50 of each kind, then one line with the count of the rest:
     a file of a million untagged footprints prints a million alike)"""
@@ -277,7 +280,7 @@ def run(args: Args) -> None:
             data, notes = city_from_geojson(
                 geojson, name, str(args.from_geojson), margin=args.margin, headroom=args.headroom,
                 default_height=args.default_height, cell=args.cell, strict=args.strict, size=args.size,
-                start=args.start, max_height=args.max_height, align=args.align)
+                start=args.start, max_height=args.max_height, align=args.align, keep_untagged=args.keep_untagged)
         except GeoJSONError as e:
             print_notes(e.notes, args.all_notes)
             raise
