@@ -289,9 +289,9 @@ def column_estimate_m(slots: BuildingSlots, b: int, pose: tuple[int, ...] | None
 RING_BACKTRACK = 64
 """Columns `ring_order` looks back along its walk for one with an unvisited neighbour."""
 
-
 RING_JUMP_FACTOR = 3.0
-"""`ring_order`: a jump between columns the ring does not join counts this many times its octile distance."""
+"""`ring_order`: a jump between columns the ring does not join counts this many times its octile distance (a
+dead end's way back beside the wall is taken when no longer than this many times the jump)."""
 
 
 def ring_order(xy: np.ndarray, start: tuple[int, int]) -> np.ndarray:
@@ -299,14 +299,14 @@ def ring_order(xy: np.ndarray, start: tuple[int, int]) -> np.ndarray:
     (`_ring_walk`) improved by 2-opt and Or-opt (`order.local_search`) with the distances through the ring
     (8-neighbour steps between its columns, so never across the building; a jump between parts of the ring
     counts `RING_JUMP_FACTOR` times its octile distance), from `start` to a free end."""
-    order = _ring_walk(xy, start)
+    index = {(int(x), int(y)): i for i, (x, y) in enumerate(xy.tolist())}
+    order = _ring_walk(xy, start, index)
     n = len(xy)
     if n < 4:
         return order
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import shortest_path
 
-    index = {(int(x), int(y)): i for i, (x, y) in enumerate(xy.tolist())}
     a, b = [], []
     for i, (x, y) in enumerate(xy.tolist()):
         for ux, uy in NEIGHBOURS_8:
@@ -326,14 +326,13 @@ def ring_order(xy: np.ndarray, start: tuple[int, int]) -> np.ndarray:
     return np.array(path[1:], dtype=np.int64) - 1
 
 
-def _ring_walk(xy: np.ndarray, start: tuple[int, int]) -> np.ndarray:
-    """`ring_order`'s first walk: from the column nearest to `start`, step to an unvisited 8-neighbour keeping
-    the direction (else the smallest turn, left first). At a dead end (a spur of the ring, a step in the wall)
-    go back along the walk to the latest column with an unvisited neighbour and on to that neighbour, unless
-    the nearest unvisited column (octile distance) is less than a third as far: the nearest column is often
-    across the building, which a sweep must fly around or over the roof, where the way back runs beside the
-    wall."""
-    index = {(int(x), int(y)): i for i, (x, y) in enumerate(xy.tolist())}
+def _ring_walk(xy: np.ndarray, start: tuple[int, int], index: dict[tuple[int, int], int]) -> np.ndarray:
+    """`ring_order`'s first walk (`index`: column -> its index in `xy`): from the column nearest to `start`, step
+    to an unvisited 8-neighbour keeping the direction (else the smallest turn, left first). At a dead end (a
+    spur of the ring, a step in the wall) go back along the walk to the latest column with an unvisited
+    neighbour and on to that neighbour, unless the nearest unvisited column is nearer than that way back over
+    `RING_JUMP_FACTOR` (octile distance): the nearest column is often across the building, which a sweep must
+    fly around or over the roof, where the way back runs beside the wall."""
     d = np.abs(xy - np.asarray(start))
     dist = plane_m(d[:, 0], d[:, 1], 8)
     here = int(np.argmin(dist))
@@ -368,7 +367,7 @@ def _ring_walk(xy: np.ndarray, start: tuple[int, int]) -> np.ndarray:
         for back in range(1, min(RING_BACKTRACK, len(order))):
             step = unvisited_neighbour(order[-1 - back])
             if step is not None:
-                if back + 1 <= 3 * nearest_m:
+                if back + 1 <= RING_JUMP_FACTOR * nearest_m:
                     here = step[0]
                 break
     return np.array(order, dtype=np.int64)

@@ -44,7 +44,8 @@ def sweep_zigzag(rb: RouteBuilder, slots: BuildingSlots, b: int, entry_xy: tuple
         views[p].append((w, c))
     ring = rings(rb.free, pos)
     left = set(range(int(ring.max()) + 1))
-    while left and rb.unseen and rb.metres_since(n_start) <= budget_m:  # each ring (a courtyard, ...) through all its rows, nearest first
+    # each ring (a courtyard, ...) through all its rows, nearest first
+    while left and rb.unseen and rb.metres_since(n_start) <= budget_m:
         here = np.array([rb.x, rb.y, rb.z])
         r = min(left, key=lambda r: int(np.abs(pos[ring == r] - here).sum(axis=1).min()))
         left.discard(r)
